@@ -1,0 +1,56 @@
+"""The ``socnav`` command: one subcommand per service and tool.
+
+Each subcommand lives in its own module exposing ``build_parser(prog) -> ArgumentParser`` and
+``run(args) -> int``; modules are imported only when their command runs, so ``socnav --help`` is
+fast and a service does not pay for another's imports (torch, pymunk).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+
+from shared.errors import SocnavError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "scenarios": ("services.tools.scenarios_cmd", "generate and validate scenario files"),
+    "bus": ("services.tools.bus_cmd", "inspect the Zenoh bus: echo decoded messages, list live services"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    width = max(len(name) for name in COMMANDS)
+    listing = "\n".join(f"  {name:<{width}}  {summary}" for name, (_, summary) in COMMANDS.items())
+    parser = argparse.ArgumentParser(
+        prog="socnav",
+        description="Social navigation learned from demonstrations, as Zenoh services.",
+        epilog=f"commands:\n{listing}\n\nRun 'socnav COMMAND --help' for a command's options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--log-level", default=os.environ.get("SOCNAV_LOG_LEVEL", "INFO"),
+                        choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging level")
+    parser.add_argument("command", choices=sorted(COMMANDS), metavar="COMMAND", help="see below")
+    parser.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    top = _top_parser().parse_args(argv)
+    logging.basicConfig(level=top.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    module = importlib.import_module(COMMANDS[top.command][0])
+    parser = module.build_parser(f"socnav {top.command}")
+    args = parser.parse_args(top.args)
+    try:
+        return int(module.run(args) or 0)
+    except SocnavError as exc:
+        print(f"socnav {top.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""``socnav scenarios generate|validate``: seeded scenario suites and file checks."""
+
+from __future__ import annotations
+
+import argparse
+
+from shared import scenarios
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__)
+    sub = parser.add_subparsers(dest="action", required=True)
+    gen = sub.add_parser("generate", help="write a seeded suite of one family")
+    gen.add_argument("--family", required=True, choices=sorted(scenarios.FAMILIES))
+    gen.add_argument("--count", type=int, required=True)
+    gen.add_argument("--seed", type=int, required=True)
+    gen.add_argument("--out", required=True, help="output suite JSON file")
+    val = sub.add_parser("validate", help="check a scenario or suite file")
+    val.add_argument("file")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.action == "generate":
+        suite = scenarios.generate(args.family, args.count, args.seed)
+        scenarios.save(suite, args.out)
+        print(f"wrote {len(suite)} {args.family} scenarios (seed {args.seed}) to {args.out}")
+        return 0
+    loaded = scenarios.load(args.file)
+    print(f"{args.file}: valid, {len(loaded)} scenario{'s' if len(loaded) != 1 else ''}")
+    return 0

@@ -1,0 +1,325 @@
+"""The Zenoh bus: one way to open a session from CLI flags, and typed pub/sub over the messages.
+
+Every service CLI takes the same flags (as in zenoh-python's examples) with environment-variable
+equivalents for containers::
+
+    --mode {peer,client,router}   SOCNAV_ZENOH_MODE
+    --connect ENDPOINT (repeat)   SOCNAV_ZENOH_CONNECT   (comma-separated)
+    --listen ENDPOINT (repeat)    SOCNAV_ZENOH_LISTEN    (comma-separated)
+    --config FILE                 SOCNAV_ZENOH_CONFIG    (a Zenoh JSON5 config file)
+    --no-multicast                SOCNAV_ZENOH_NO_MULTICAST=1
+
+Flags win over environment variables, which win over the config file. The transport lease is
+lowered to 2 s so a dead peer is noticed quickly.
+
+Subscribers decode and validate every sample; a bad payload is counted and logged (rate-limited)
+and never raised into the caller. Handler exceptions are caught, counted and logged too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Generic, NamedTuple, TypeVar
+
+import zenoh
+
+from shared.errors import ConfigError, DecodeError
+from shared.messages import Message
+
+log = logging.getLogger("socnav.bus")
+
+MSGPACK_ENCODING = "application/msgpack"
+DEFAULT_LEASE_MS = 2000
+MODES = ("peer", "client", "router")
+
+M = TypeVar("M", bound=Message)
+
+
+class QoS(NamedTuple):
+    """Publisher quality of service."""
+
+    congestion: zenoh.CongestionControl
+    priority: zenoh.Priority
+    express: bool
+
+
+# Velocity commands: never queue stale commands, go first, skip batching.
+CONTROL = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.REAL_TIME, True)
+# World state streamed at the control rate.
+STREAM = QoS(zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH, False)
+# Messages that must not be lost (events, lockstep answers, recorder-bound traffic).
+RELIABLE = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False)
+
+
+@dataclass
+class ZenohOptions:
+    """How to open a Zenoh session; built from flags and environment by :func:`options_from_args`."""
+
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    multicast: bool = True
+    lease_ms: int = DEFAULT_LEASE_MS
+
+    def to_config(self) -> zenoh.Config:
+        if self.mode not in MODES:
+            raise ConfigError(f"--mode: {self.mode!r} is not one of {', '.join(MODES)}")
+        if self.config_file:
+            try:
+                config = zenoh.Config.from_file(self.config_file)
+            except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
+                raise ConfigError(f"--config: cannot load {self.config_file}: {exc}") from None
+        else:
+            config = zenoh.Config()
+        _insert(config, "mode", self.mode, "--mode")
+        if self.connect:
+            _insert(config, "connect/endpoints", self.connect, "--connect")
+        if self.listen:
+            _insert(config, "listen/endpoints", self.listen, "--listen")
+        if not self.multicast:
+            _insert(config, "scouting/multicast/enabled", False, "--no-multicast")
+        _insert(config, "transport/link/tx/lease", int(self.lease_ms), "lease")
+        return config
+
+
+def _insert(config: zenoh.Config, key: str, value: object, flag: str) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # noqa: BLE001
+        raise ConfigError(f"{flag}: invalid value {value!r}: {exc}") from None
+
+
+def _env_list(name: str) -> list[str]:
+    return [part.strip() for part in os.environ.get(name, "").split(",") if part.strip()]
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the shared Zenoh flags to a CLI parser."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--mode", "-m", choices=MODES, default=None,
+                       help="Zenoh session mode (env SOCNAV_ZENOH_MODE; default peer)")
+    group.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                       help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env SOCNAV_ZENOH_CONNECT)")
+    group.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                       help="endpoint to listen on (repeatable; env SOCNAV_ZENOH_LISTEN)")
+    group.add_argument("--config", "-c", default=None, metavar="FILE",
+                       help="Zenoh JSON5 config file (env SOCNAV_ZENOH_CONFIG)")
+    group.add_argument("--no-multicast", action="store_true", default=None,
+                       help="disable multicast scouting (env SOCNAV_ZENOH_NO_MULTICAST=1)")
+
+
+def options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    """Merge flags over environment variables into :class:`ZenohOptions`."""
+    mode = args.mode or os.environ.get("SOCNAV_ZENOH_MODE") or "peer"
+    if mode not in MODES:
+        raise ConfigError(f"SOCNAV_ZENOH_MODE: {mode!r} is not one of {', '.join(MODES)}")
+    no_multicast = args.no_multicast
+    if no_multicast is None:
+        no_multicast = os.environ.get("SOCNAV_ZENOH_NO_MULTICAST", "").lower() in ("1", "true", "yes")
+    return ZenohOptions(
+        mode=mode,
+        connect=args.connect if args.connect else _env_list("SOCNAV_ZENOH_CONNECT"),
+        listen=args.listen if args.listen else _env_list("SOCNAV_ZENOH_LISTEN"),
+        config_file=args.config or os.environ.get("SOCNAV_ZENOH_CONFIG") or None,
+        multicast=not no_multicast,
+    )
+
+
+def open_session(options: ZenohOptions) -> zenoh.Session:
+    """Open a Zenoh session; a bad option raises ConfigError naming the flag."""
+    config = options.to_config()
+    try:
+        return zenoh.open(config)
+    except Exception as exc:  # noqa: BLE001
+        raise ConfigError(f"cannot open Zenoh session ({options.mode}): {exc}") from None
+
+
+class _RateLimitedLog:
+    """Logs the first few events, then one in every `every`."""
+
+    def __init__(self, first: int = 5, every: int = 1000):
+        self.first, self.every = first, every
+
+    def should_log(self, count: int) -> bool:
+        return count <= self.first or count % self.every == 0
+
+
+@dataclass
+class SubscriberStats:
+    received: int = 0
+    decoded: int = 0
+    dropped: int = 0
+    handler_errors: int = 0
+    last_error: str = ""
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key; numbers messages with :meth:`next_seq`."""
+
+    def __init__(self, session: zenoh.Session, key: str, message_type: type[M], qos: QoS):
+        self.key = key
+        self.message_type = message_type
+        self._seq = 0
+        self._publisher = session.declare_publisher(
+            key,
+            encoding=zenoh.Encoding(MSGPACK_ENCODING),
+            congestion_control=qos.congestion,
+            priority=qos.priority,
+            express=qos.express,
+        )
+
+    def next_seq(self) -> int:
+        """The sequence number the next message should carry."""
+        return self._seq
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self.message_type):
+            raise TypeError(f"{self.key} carries {self.message_type.__name__}, not {type(message).__name__}")
+        self._publisher.put(message.to_msgpack())
+        self._seq = message.seq + 1
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+class TypedSubscriber(Generic[M]):
+    """Decodes samples on a key expression into one message type and hands them to a callback.
+
+    The callback gets ``(key, message)``. It runs on a Zenoh thread; keep it short.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, message_type: type[M],
+                 callback: Callable[[str, M], None]):
+        self.key_expr = key_expr
+        self.message_type = message_type
+        self.stats = SubscriberStats()
+        self._callback = callback
+        self._lock = threading.Lock()
+        self._limiter = _RateLimitedLog()
+        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            self.stats.received += 1
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            message = self.message_type.from_msgpack(sample.payload.to_bytes())
+        except DecodeError as exc:
+            with self._lock:
+                self.stats.dropped += 1
+                self.stats.last_error = str(exc)
+                count = self.stats.dropped
+            if self._limiter.should_log(count):
+                log.warning("dropped bad message on %s (%d so far): %s", key, count, exc)
+            return
+        with self._lock:
+            self.stats.decoded += 1
+        try:
+            self._callback(key, message)
+        except Exception:  # noqa: BLE001 - never let a handler kill the Zenoh thread silently
+            with self._lock:
+                self.stats.handler_errors += 1
+                count = self.stats.handler_errors
+            if self._limiter.should_log(count):
+                log.exception("handler for %s failed (%d so far)", key, count)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
+class Latest(Generic[M]):
+    """Keeps the newest valid message on a key and when it arrived (monotonic clock)."""
+
+    def __init__(self, bus: "Bus", key_expr: str, message_type: type[M]):
+        self._lock = threading.Lock()
+        self._message: M | None = None
+        self._received_at = float("-inf")
+        self._event = threading.Event()
+        self.subscriber = bus.subscribe(key_expr, message_type, self._store)
+
+    def _store(self, key: str, message: M) -> None:
+        with self._lock:
+            self._message = message
+            self._received_at = time.monotonic()
+        self._event.set()
+
+    def get(self) -> tuple[M | None, float]:
+        """The newest message (or None) and its age in seconds (inf if none)."""
+        with self._lock:
+            return self._message, time.monotonic() - self._received_at
+
+    def wait(self, timeout: float) -> M | None:
+        """Block until a message has arrived (or timeout); returns the newest."""
+        self._event.wait(timeout)
+        return self.get()[0]
+
+
+class Bus:
+    """A Zenoh session with typed helpers. Use as a context manager; closing undeclares all."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self._declared: list[object] = []
+
+    @classmethod
+    def open(cls, options: ZenohOptions) -> "Bus":
+        return cls(open_session(options))
+
+    def publisher(self, key: str, message_type: type[M], qos: QoS = STREAM) -> TypedPublisher[M]:
+        publisher = TypedPublisher(self.session, key, message_type, qos)
+        self._declared.append(publisher)
+        return publisher
+
+    def subscribe(self, key_expr: str, message_type: type[M],
+                  callback: Callable[[str, M], None]) -> TypedSubscriber[M]:
+        subscriber = TypedSubscriber(self.session, key_expr, message_type, callback)
+        self._declared.append(subscriber)
+        return subscriber
+
+    def latest(self, key_expr: str, message_type: type[M]) -> Latest[M]:
+        return Latest(self, key_expr, message_type)
+
+    def liveliness_token(self, key: str) -> zenoh.LivelinessToken:
+        """Declare a liveliness token; it disappears (DELETE) when this process dies."""
+        token = self.session.liveliness().declare_token(key)
+        self._declared.append(token)
+        return token
+
+    def watch_liveliness(self, key_expr: str,
+                         on_change: Callable[[str, bool], None]) -> zenoh.Subscriber:
+        """Call ``on_change(key, alive)`` for tokens present now and for every appear/vanish."""
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # noqa: BLE001
+                log.exception("liveliness handler for %s failed", key_expr)
+
+        subscriber = self.session.liveliness().declare_subscriber(key_expr, handler, history=True)
+        self._declared.append(subscriber)
+        return subscriber
+
+    def close(self) -> None:
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:  # noqa: BLE001 - best effort on shutdown
+                pass
+        self._declared.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,101 @@
+"""What a planner sees and returns: the pure-core interface shared by every planner.
+
+A planner core never does I/O. The in-process runner builds a :class:`WorldView` from the
+simulator's state; a planner node builds the same view from bus messages
+(:func:`view_from_messages`), so a planner behaves identically in both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from shared.messages import Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
+
+ROBOT_RADIUS = 0.225
+
+
+@dataclass(frozen=True)
+class Twist:
+    """A velocity in the world frame: vx, vy (m/s), omega (rad/s)."""
+
+    vx: float
+    vy: float
+    omega: float = 0.0
+
+    def is_finite(self) -> bool:
+        return math.isfinite(self.vx) and math.isfinite(self.vy) and math.isfinite(self.omega)
+
+
+@dataclass(frozen=True)
+class WorldView:
+    """One tick's observation. Arrays are float64; shapes are given per field.
+
+    robot: (6,) x, y, theta, vx, vy, omega (world frame)
+    goal: (2,) x, y
+    obstacles: (N, 5) x, y, radius, vx, vy
+    pedestrians: (M, 5) x, y, radius, vx, vy
+    room: (4,) x_min, x_max, y_min, y_max
+    path: (K, 2) global path points or None; path_sigma: (K, 2) or None
+    """
+
+    time: float
+    robot: np.ndarray
+    goal: np.ndarray
+    obstacles: np.ndarray
+    pedestrians: np.ndarray
+    room: np.ndarray
+    path: np.ndarray | None = None
+    path_sigma: np.ndarray | None = None
+
+
+class LocalPlanner(Protocol):
+    """A local planner core: a world view in, a world-frame twist out, no I/O."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def step(self, view: WorldView) -> Twist: ...
+
+
+def world_to_base(vx: float, vy: float, theta: float) -> tuple[float, float]:
+    """Rotate a world-frame velocity into the base frame of a robot at heading theta."""
+    c, s = math.cos(theta), math.sin(theta)
+    return c * vx + s * vy, -s * vx + c * vy
+
+
+def base_to_world(vx: float, vy: float, theta: float) -> tuple[float, float]:
+    c, s = math.cos(theta), math.sin(theta)
+    return c * vx - s * vy, s * vx + c * vy
+
+
+def twist_to_command(twist: Twist, theta: float, stamp: float, seq: int, source: str) -> VelocityCommand:
+    """A world-frame twist as a base-frame ``cmd_vel`` message."""
+    vx, vy = world_to_base(twist.vx, twist.vy, theta)
+    return VelocityCommand(stamp=stamp, seq=seq, vx=vx, vy=vy, omega=twist.omega, source=source)
+
+
+def view_from_messages(state: RobotState, goal: Goal, obstacles: Obstacles | None,
+                       pedestrians: Pedestrians | None, path: Path | None = None) -> WorldView:
+    """Build the planner's view from the latest bus messages."""
+    obstacle_rows = [] if obstacles is None else [
+        (o.x, o.y, o.radius, o.vx, o.vy) for o in obstacles.obstacles]
+    pedestrian_rows = [] if pedestrians is None else [
+        (p.x, p.y, p.radius, p.vx, p.vy) for p in pedestrians.pedestrians]
+    room = (np.array([obstacles.room.x_min, obstacles.room.x_max, obstacles.room.y_min,
+                      obstacles.room.y_max]) if obstacles is not None
+            else np.array([-np.inf, np.inf, -np.inf, np.inf]))
+    return WorldView(
+        time=state.stamp,
+        robot=np.array([state.x, state.y, state.theta, state.vx, state.vy, state.omega]),
+        goal=np.array([goal.x, goal.y]),
+        obstacles=np.array(obstacle_rows, dtype=float).reshape(-1, 5),
+        pedestrians=np.array(pedestrian_rows, dtype=float).reshape(-1, 5),
+        room=room,
+        path=None if path is None else np.array(path.points, dtype=float).reshape(-1, 2),
+        path_sigma=None if path is None else np.array(path.sigmas, dtype=float).reshape(-1, 2),
+    )
