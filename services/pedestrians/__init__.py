@@ -1,0 +1,1 @@
+"""Pedestrians service: a crowd walking by the Social Force Model."""

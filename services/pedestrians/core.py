@@ -1,0 +1,165 @@
+"""Pedestrian crowd core: the scenario's pedestrians walking by the Social Force Model, no I/O.
+
+Each pedestrian follows its route (waypoints in order, then the goal; with ``loop`` the route
+start -> waypoints -> goal -> start repeats). A pedestrian without ``loop`` that comes within
+``params.goal_tolerance`` of its goal has arrived: its desired velocity is zero from then on (it
+still yields to others). Pedestrians repel each other and the robot repels them like one more
+agent (radius :data:`shared.planning.ROBOT_RADIUS`), so they react to it. Integration is
+semi-implicit Euler with the speed capped at ``max_speed_factor`` times each one's desired speed.
+The model has no randomness, so the same inputs give bit-identical states.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.planning import ROBOT_RADIUS
+from shared.scenarios import Scenario
+from shared.sfm import DEFAULT_PARAMS, PairTerms, SFMParams, WallTerms, repulsion
+
+STATE_COLUMNS = ("x", "y", "radius", "vx", "vy")
+
+
+class PedestrianCrowd:
+    """All pedestrians of one scenario; :meth:`step` advances them together (vectorised)."""
+
+    def __init__(self, scenario: Scenario, params: SFMParams = DEFAULT_PARAMS):
+        self.params = params
+        peds = scenario.pedestrians
+        m = len(peds)
+        self._m = m
+        self._room = np.array([scenario.room.x_min, scenario.room.x_max,
+                               scenario.room.y_min, scenario.room.y_max])
+        self._pos = np.array([p.start for p in peds], dtype=float).reshape(m, 2)
+        self._vel = np.zeros((m, 2))
+        self._radius = np.array([p.radius for p in peds], dtype=float)
+        self._speed = np.array([p.speed for p in peds], dtype=float)
+        self._max_speed = params.max_speed_factor * self._speed
+        self._loop = np.array([p.loop for p in peds], dtype=bool)
+        routes, tolerances = [], []
+        for p in peds:
+            points = [tuple(w) for w in p.waypoints] + [tuple(p.goal)]
+            tol = [params.waypoint_tolerance] * len(p.waypoints) + [params.goal_tolerance]
+            if p.loop:
+                points.append(tuple(p.start))
+                tol.append(params.goal_tolerance)
+            routes.append(points)
+            tolerances.append(tol)
+        length = max((len(r) for r in routes), default=1)
+        self._route = np.zeros((m, length, 2))
+        self._route_tol = np.zeros((m, length))
+        for i, (points, tol) in enumerate(zip(routes, tolerances)):
+            self._route[i, :len(points)] = points
+            self._route_tol[i, :len(tol)] = tol
+        self._route_len = np.array([len(r) for r in routes], dtype=np.int64)
+        self._rows = np.arange(m)
+        self._index = np.zeros(m, dtype=np.int64)
+        self._arrived = np.zeros(m, dtype=bool)
+        self._target = self._route[:, 0].copy()
+        self._tol = self._route_tol[:, 0].copy()
+        self._z = self._pos.view(np.complex128)[:, 0]
+        self._v = self._vel.view(np.complex128)[:, 0]
+        self._zt = self._target.view(np.complex128)[:, 0]
+        self._active = np.ones(m)
+        self._walls = WallTerms.build(self._room, self._radius, params)
+        self._terms: dict[tuple[bool, bytes], PairTerms] = {}
+        self._discs = np.zeros((m + 1, 2))
+
+    @property
+    def count(self) -> int:
+        return self._m
+
+    @property
+    def arrived(self) -> np.ndarray:
+        """(M,) bool: which pedestrians have reached their final goal and stopped."""
+        return self._arrived.copy()
+
+    @property
+    def targets(self) -> np.ndarray:
+        """(M, 2) the point each pedestrian currently walks towards."""
+        return self._target.copy()
+
+    def states(self) -> np.ndarray:
+        """(M, 5) float64: x, y, radius, vx, vy."""
+        return np.concatenate((self._pos, self._radius[:, None], self._vel), axis=1)
+
+    def _pair_terms(self, robot: bool, obstacle_radii: np.ndarray) -> PairTerms:
+        """Constants for pedestrians against [pedestrians, robot?, obstacles], cached by layout."""
+        key = (robot, obstacle_radii.tobytes())
+        terms = self._terms.get(key)
+        if terms is None:
+            p = self.params
+            agents = self._m + int(robot)
+            radii = np.concatenate((self._radius, [ROBOT_RADIUS] if robot else [], obstacle_radii))
+            k = len(obstacle_radii)
+            amplitude = np.r_[np.full(agents, p.agent_strength), np.full(k, p.obstacle_amplitude)]
+            decay = np.r_[np.full(agents, p.agent_range), np.full(k, p.obstacle_range)]
+            anisotropic = np.r_[np.ones(agents, bool), np.zeros(k, bool)]
+            terms = PairTerms.build(self._radius, radii, amplitude, decay, anisotropic=anisotropic,
+                                    skip_self=True, params=p)
+            if len(self._terms) > 64:
+                self._terms.clear()
+            self._terms[key] = terms
+        return terms
+
+    def step(self, dt: float, robot: np.ndarray | None, obstacles: np.ndarray | None) -> np.ndarray:
+        """Advance every pedestrian by ``dt`` s and return the new states (M, 5).
+
+        robot: (6,) x, y, theta, vx, vy, omega, or None for no robot. obstacles: (N, >=3) rows
+        x, y, radius, ... (their velocities are ignored), or None.
+        """
+        m = self._m
+        if m == 0:
+            return np.zeros((0, 5))
+        p = self.params
+        z, v = self._z, self._v
+        delta = self._zt - z
+        dist = np.abs(delta)
+        if (dist < self._tol).any():
+            self._advance(dist < self._tol)
+            delta = self._zt - z
+            dist = np.abs(delta)
+        e = delta * (self._active / np.maximum(dist, 1e-12))
+        force = (self._speed * e - v) * (1.0 / p.tau)
+
+        has_robot = robot is not None
+        agents = m + int(has_robot)
+        count = 0 if obstacles is None else len(obstacles)
+        if len(self._discs) != agents + count:
+            self._discs = np.zeros((agents + count, 2))
+        discs = self._discs
+        discs[:m] = self._pos
+        if has_robot:
+            discs[m] = robot[0:2]
+        if count:
+            discs[agents:] = obstacles[:, 0:2]
+            terms = self._pair_terms(has_robot, np.ascontiguousarray(obstacles[:, 2], dtype=float))
+        else:
+            terms = self._pair_terms(has_robot, np.zeros(0))
+        centres = discs.view(np.complex128)[:, 0]
+        u = None
+        if p.prediction_horizon > 0.0:
+            other_vel = np.zeros(len(centres), dtype=np.complex128)
+            other_vel[:m] = v
+            if has_robot:
+                other_vel[m] = complex(robot[3], robot[4])
+            u = v[:, None] - other_vel
+        force += repulsion(z, centres, terms, p, e, u)
+        force += self._walls.force(self._pos, p).view(np.complex128)[:, 0]
+
+        v += force * dt
+        speed = np.abs(v)
+        v *= np.minimum(1.0, self._max_speed / np.maximum(speed, 1e-12))
+        z += v * dt
+        return self.states()
+
+    def _advance(self, reached: np.ndarray) -> None:
+        """Move the reached pedestrians' targets on; a non-looping one at its goal has arrived."""
+        last = self._index == self._route_len - 1
+        done = reached & last & ~self._loop
+        self._arrived |= done
+        move = reached & ~done
+        self._index[move] = (self._index[move] + 1) % self._route_len[move]
+        self._target[:] = self._route[self._rows, self._index]
+        self._tol[:] = np.where(self._arrived, -1.0, self._route_tol[self._rows, self._index])
+        self._active[:] = np.where(self._arrived, 0.0, 1.0)
