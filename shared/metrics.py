@@ -1,0 +1,135 @@
+"""Per-episode metrics and their summary over a planner's episodes (DESIGN evaluation contract).
+
+Distances are edge to edge: robot disc (radius 0.225 m) to the other disc, clamped at 0 (touching
+or overlapping). Time-weighted quantities use each sample's interval to the next sample.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable
+
+import numpy as np
+
+from shared.outcomes import Outcome
+from shared.planning import ROBOT_RADIUS
+from shared.scenarios import GOAL_TOLERANCE
+
+PERSONAL_SPACE = 0.5
+EPISODE_KEYS = ("outcome", "time", "path_length", "min_pedestrian_distance", "min_obstacle_distance",
+                "personal_space_time", "jerk")
+_MEAN_KEYS = ("path_length", "min_pedestrian_distance", "min_obstacle_distance", "personal_space_time", "jerk")
+
+
+def _tracks(tracks, steps: int) -> np.ndarray:
+    """(T, K, 5) float array from an array or a list of per-step (K, 5) arrays."""
+    if tracks is None:
+        return np.zeros((steps, 0, 5))
+    if isinstance(tracks, np.ndarray):
+        array = tracks.astype(float, copy=False)
+    else:
+        rows = list(tracks)
+        array = (np.stack([np.asarray(r, dtype=float).reshape(-1, 5) for r in rows])
+                 if rows else np.zeros((0, 0, 5)))
+    if array.size == 0:
+        return np.zeros((steps, 0, 5))
+    if array.ndim != 3 or array.shape[0] != steps or array.shape[2] != 5:
+        raise ValueError(f"expected tracks of shape ({steps}, K, 5), got {array.shape}")
+    return array
+
+
+def _edge_gaps(robot_xy: np.ndarray, discs: np.ndarray) -> np.ndarray:
+    """(T, K) robot-disc edge-to-edge gaps (negative when overlapping)."""
+    delta = discs[:, :, :2] - robot_xy[:, None, :]
+    return np.hypot(delta[..., 0], delta[..., 1]) - discs[:, :, 2] - ROBOT_RADIUS
+
+
+def _mean_jerk(times: np.ndarray, xy: np.ndarray) -> float:
+    """Mean |d^3 p / dt^3| (m/s^3) by finite differences on the (possibly uneven) samples."""
+    if len(times) < 4:
+        return 0.0
+    t, p = times, xy
+    for _ in range(3):
+        dt = np.diff(t)
+        keep = dt > 0.0
+        p = np.diff(p, axis=0)[keep] / dt[keep, None]
+        t = 0.5 * (t[1:] + t[:-1])[keep]
+        if len(t) == 0:
+            return 0.0
+    return float(np.mean(np.hypot(p[:, 0], p[:, 1])))
+
+
+def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | str, goal) -> dict[str, Any]:
+    """The DESIGN's per-episode metrics from sampled tracks.
+
+    times (T,) s; robot_xy (T, 2) (extra columns are ignored); pedestrians (T, M, 5) or a list of
+    (M, 5); obstacles (T, N, 5) or a list; outcome; goal (2,). ``time`` is the episode's end, and
+    on success the first sample within the goal tolerance (the time to goal); ``min_*_distance``
+    is None when there is nothing of that kind.
+    """
+    times = np.asarray(times, dtype=float).reshape(-1)
+    steps = len(times)
+    if steps == 0:
+        raise ValueError("an episode needs at least one sample")
+    xy = np.asarray(robot_xy, dtype=float).reshape(steps, -1)[:, :2]
+    peds = _tracks(pedestrians, steps)
+    obs = _tracks(obstacles, steps)
+    intervals = np.append(np.diff(times), 0.0)
+
+    min_ped = min_obs = None
+    personal = 0.0
+    if peds.shape[1]:
+        gaps = _edge_gaps(xy, peds)
+        min_ped = max(0.0, float(gaps.min()))
+        inside = (gaps < PERSONAL_SPACE).any(axis=1)
+        personal = float(intervals[inside].sum())
+    if obs.shape[1]:
+        min_obs = max(0.0, float(_edge_gaps(xy, obs).min()))
+
+    outcome = Outcome(outcome)
+    end = times[-1]
+    if outcome is Outcome.SUCCESS:
+        at_goal = np.flatnonzero(np.hypot(*(xy - np.asarray(goal, dtype=float)[:2]).T) <= GOAL_TOLERANCE + 1e-9)
+        if len(at_goal):
+            end = times[at_goal[0]]
+    steps_xy = np.diff(xy, axis=0)
+    return {
+        "outcome": outcome.value,
+        "time": float(end - times[0]),
+        "path_length": float(np.hypot(steps_xy[:, 0], steps_xy[:, 1]).sum()) if steps > 1 else 0.0,
+        "min_pedestrian_distance": min_ped,
+        "min_obstacle_distance": min_obs,
+        "personal_space_time": personal,
+        "jerk": _mean_jerk(times, xy),
+    }
+
+
+def _mean(values: Iterable[Any]) -> float | None:
+    kept = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    return float(np.mean(kept)) if kept else None
+
+
+def summarize(episodes: list[dict], planner: str) -> dict[str, dict[str, Any]]:
+    """``{planner: {...}}``, the DESIGN's summary entry, over the episodes of that planner.
+
+    Episodes carrying a ``planner`` field for another planner are left out. Rates are fractions
+    of the episodes; ``mean_time`` is over successes only; ``mean_<metric>`` averages the other
+    metrics over the episodes that have them (None when none does).
+    """
+    mine = [e for e in episodes if e.get("planner", planner) == planner]
+    count = len(mine)
+    outcomes = [Outcome(e["outcome"]) for e in mine]
+
+    def rate(kind: Outcome) -> float:
+        return sum(o is kind for o in outcomes) / count if count else 0.0
+
+    summary: dict[str, Any] = {
+        "episodes": count,
+        "success_rate": rate(Outcome.SUCCESS),
+        "collision_rate": rate(Outcome.COLLISION),
+        "timeout_rate": rate(Outcome.TIMEOUT),
+        "mean_time": _mean(e.get("time") for e, o in zip(mine, outcomes) if o is Outcome.SUCCESS),
+    }
+    for key in _MEAN_KEYS:
+        summary[f"mean_{key}"] = _mean(e.get(key) for e in mine)
+    return {planner: summary}
