@@ -250,10 +250,35 @@ def test_step_is_cheap_with_ten_pedestrians():
     ticks = 1000
     start = time.process_time()
     for k in range(ticks):
-        states[:, 0] = -3.5 + 0.5 * math.sin(0.01 * k) + 0.0 * states[:, 0]
+        states[:, 0] = -3.5 + 0.5 * math.sin(0.01 * k)
         sim.set_pedestrians(states)
         sim.step((0.3 * math.cos(0.02 * k), 0.3 * math.sin(0.02 * k), 0.2))
     per_step = (time.process_time() - start) / ticks
     print(f"sim step with 10 pedestrians: {per_step * 1e6:.1f} us")
     assert not sim.done
     assert per_step < 1e-3
+
+
+def test_pymunk_contacts_are_a_second_detector(monkeypatch):
+    """With the geometric test blinded, pymunk's contact callback still ends the episode."""
+    sim = Simulator(scenario(obstacles=[{"center": [0.0, 3.0], "radius": 0.4}]), substeps=1)
+    monkeypatch.setattr(sim, "_nearby", lambda peds, disp: ([], [], []))
+    while not sim.done:
+        sim.step((0.0, 0.8, 0.0))
+    assert sim.outcome is Outcome.COLLISION and sim.collided_with == "obstacle:0"
+    assert 3.0 - sim.robot_state()[1] - 0.4 - ROBOT_RADIUS < 0.0
+
+
+def test_events_after_an_uneven_time_limit_are_timeouts():
+    """A goal reached inside the tick that crosses time_limit, but after it, is a timeout."""
+    def run(limit: float) -> Simulator:
+        sim = Simulator(scenario(time_limit=limit, robot={"start": [0.0, 0.0], "goal": [0.0, 1.0]}))
+        while not sim.done:
+            sim.step((0.0, 0.5, 0.0))
+        return sim
+
+    reached = run(20.0)
+    assert reached.outcome is Outcome.SUCCESS
+    assert run(reached.time + 0.001).outcome is Outcome.SUCCESS
+    late = run(reached.time - 0.01)
+    assert late.outcome is Outcome.TIMEOUT and late.collided_with is None

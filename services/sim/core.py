@@ -24,7 +24,8 @@ Outcomes (DESIGN contract), checked after every substep:
   between substeps; pymunk's own contact callbacks are a second detector.
 - success: the robot centre comes within 0.2 m of the goal (also tested over the substep), with
   no collision in the same substep or before.
-- timeout: at the end of a tick, time >= time_limit.
+- timeout: at the end of a tick, time >= time_limit (also when the tick's collision or success
+  came after time_limit, for a time_limit that is not a whole number of ticks).
 
 An outcome ends the episode at the end of that substep: ``time`` is that substep's end (every
 other tick ends on the tick grid, ``tick * dt``) and the pedestrians are left part way.
@@ -342,6 +343,8 @@ class Simulator:
         start_time = self.time
         self.tick += 1
         self.time = self.tick * dt if outcome is None else start_time + done_substeps * h
+        if outcome is not None and self.time > self._time_limit + 1e-9:
+            outcome, self.collided_with = None, None  # it came after the time limit
         if outcome is None and self.time >= self._time_limit - 1e-9:
             outcome = Outcome.TIMEOUT
         if outcome is not None:

@@ -1,0 +1,152 @@
+"""The in-process episode runner: simulator, crowd and a local planner in one loop, no Zenoh.
+
+Tick order (a distributed lockstep run reproduces it exactly). At tick k the simulator holds
+state_k (robot_k, obstacles_k, peds_k, time t_k = k dt):
+
+1. ``view_k = sim.view()``
+2. ``twist_k = planner.step(view_k)``: a world-frame twist, turned into the base-frame
+   ``command_k`` with ``world_to_base`` at robot_k's heading;
+3. ``peds_{k+1} = crowd.step(dt, robot_k, obstacles_k)``;
+4. ``sim.set_pedestrians(peds_{k+1})`` then ``sim.step(command_k)``, which moves the pedestrians
+   to peds_{k+1} over the tick and gives state_{k+1}.
+
+The loop ends when the simulator reports an outcome. At the start the simulator's pedestrians
+are placed at the crowd's initial states.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from services.sim.core import DEFAULT_DT, Simulator
+from shared.metrics import episode_metrics
+from shared.outcomes import Outcome
+from shared.planning import LocalPlanner, world_to_base
+from shared.scenarios import Scenario
+
+CrowdFactory = Callable[[Scenario], Any]
+
+
+@dataclass
+class EpisodeResult:
+    """One episode's record. T samples (state_0 ... state_end); arrays are float64.
+
+    times (T,); robot (T, 6) x, y, theta, vx, vy, omega; pedestrians (T, M, 5); obstacles
+    (T, N, 5); commands (T, 3) the base-frame command sent at each state and twists (T, 3) the
+    planner's world-frame twist (the last row of both is NaN: no command follows the last state).
+    """
+
+    scenario: str
+    outcome: Outcome
+    metrics: dict[str, Any]
+    times: np.ndarray
+    robot: np.ndarray
+    pedestrians: np.ndarray
+    obstacles: np.ndarray
+    commands: np.ndarray
+    twists: np.ndarray
+    collided_with: str | None = None
+    rejected_commands: int = 0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def default_crowd(scenario: Scenario):
+    """The Social Force crowd of services.pedestrians (imported lazily)."""
+    from services.pedestrians.core import PedestrianCrowd
+    return PedestrianCrowd(scenario)
+
+
+def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
+                dt: float = DEFAULT_DT, substeps: int | None = None) -> EpisodeResult:
+    """Run one episode to its outcome and return the record with its metrics."""
+    sim = Simulator(scenario, dt=dt) if substeps is None else Simulator(scenario, dt=dt, substeps=substeps)
+    crowd = None
+    if scenario.pedestrians or crowd_factory is not None:
+        crowd = (crowd_factory or default_crowd)(scenario)
+        sim.place_pedestrians(crowd.states())
+    planner.reset()
+
+    limit = int(math.ceil(scenario.time_limit / dt)) + 2
+    capacity = limit + 1
+    m, n = len(scenario.pedestrians), len(scenario.obstacles)
+    times = np.empty(capacity)
+    robot = np.empty((capacity, 6))
+    peds = np.empty((capacity, m, 5))
+    obs = np.empty((capacity, n, 5))
+    commands = np.full((capacity, 3), np.nan)
+    twists = np.full((capacity, 3), np.nan)
+
+    k = 0
+    while True:
+        view = sim.view()
+        times[k], robot[k], peds[k], obs[k] = view.time, view.robot, view.pedestrians, view.obstacles
+        if sim.done or k >= limit:
+            break
+        twist = planner.step(view)
+        vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
+        command = (vx, vy, float(twist.omega))
+        twists[k] = (twist.vx, twist.vy, twist.omega)
+        commands[k] = command
+        if crowd is not None:
+            sim.set_pedestrians(crowd.step(dt, view.robot, view.obstacles))
+        sim.step(command)
+        k += 1
+    steps = k + 1
+    outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
+    goal = np.asarray(scenario.robot.goal, dtype=float)
+    metrics = episode_metrics(times[:steps], robot[:steps, :2], peds[:steps], obs[:steps], outcome, goal)
+    return EpisodeResult(scenario=scenario.name, outcome=outcome, metrics=metrics, times=times[:steps].copy(),
+                         robot=robot[:steps].copy(), pedestrians=peds[:steps].copy(), obstacles=obs[:steps].copy(),
+                         commands=commands[:steps].copy(), twists=twists[:steps].copy(),
+                         collided_with=sim.collided_with, rejected_commands=sim.rejected_commands)
+
+
+def plot_episode(result: EpisodeResult, scenario: Scenario, out_png) -> None:
+    """Draw an episode: room, obstacles (with moving ones' tracks), pedestrians' tracks, the robot's
+    track coloured by time (colour bar), start and goal, and the outcome in the title."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle, Rectangle
+
+    room = scenario.room
+    fig, ax = plt.subplots(figsize=(5.5, 8.0))
+    ax.add_patch(Rectangle((room.x_min, room.y_min), room.x_max - room.x_min, room.y_max - room.y_min,
+                           fill=False, lw=2.0, ec="black"))
+    for i, spec in enumerate(scenario.obstacles):
+        track = result.obstacles[:, i, :2]
+        if spec.moving:
+            ax.plot(track[:, 0], track[:, 1], ls=":", c="dimgray", lw=1.0)
+            ax.add_patch(Circle(tuple(spec.center), spec.radius, fc="none", ec="dimgray", ls="--"))
+        ax.add_patch(Circle(tuple(track[-1]), spec.radius, fc="gray", ec="black", alpha=0.8))
+    for j in range(result.pedestrians.shape[1]):
+        track = result.pedestrians[:, j, :2]
+        line, = ax.plot(track[:, 0], track[:, 1], lw=1.0, alpha=0.8)
+        ax.plot(*track[0], marker="x", ms=5, c=line.get_color(), ls="none")
+        ax.add_patch(Circle(tuple(track[-1]), result.pedestrians[-1, j, 2], fc=line.get_color(), alpha=0.4))
+    xy = result.robot[:, :2]
+    if len(xy) > 1:
+        segments = np.stack([xy[:-1], xy[1:]], axis=1)
+        lines = LineCollection(segments, cmap="viridis", lw=2.5)
+        lines.set_array(result.times[:-1])
+        ax.add_collection(lines)
+        fig.colorbar(lines, ax=ax, label="time (s)", shrink=0.7)
+    ax.add_patch(Circle(tuple(xy[-1]), 0.225, fc="none", ec="tab:blue"))
+    ax.plot(*scenario.robot.start, marker="o", ms=9, c="tab:green", ls="none", label="start")
+    ax.plot(*scenario.robot.goal, marker="*", ms=14, c="tab:red", ls="none", label="goal")
+    detail = f" ({result.collided_with})" if result.collided_with else ""
+    ax.set_title(f"{result.scenario}: {result.outcome.value}{detail} at {result.metrics['time']:.2f} s")
+    ax.set_xlim(room.x_min - 0.3, room.x_max + 0.3)
+    ax.set_ylim(room.y_min - 0.3, room.y_max + 0.3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
