@@ -61,7 +61,7 @@ RELIABLE = QoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False)
 class ZenohOptions:
     """How to open a Zenoh session; built from flags and environment by :func:`options_from_args`."""
 
-    mode: str = "peer"
+    mode: str | None = None
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
@@ -69,7 +69,7 @@ class ZenohOptions:
     lease_ms: int = DEFAULT_LEASE_MS
 
     def to_config(self) -> zenoh.Config:
-        if self.mode not in MODES:
+        if self.mode is not None and self.mode not in MODES:
             raise ConfigError(f"--mode: {self.mode!r} is not one of {', '.join(MODES)}")
         if self.config_file:
             try:
@@ -78,7 +78,8 @@ class ZenohOptions:
                 raise ConfigError(f"--config: cannot load {self.config_file}: {exc}") from None
         else:
             config = zenoh.Config()
-        _insert(config, "mode", self.mode, "--mode")
+        if self.mode is not None or not self.config_file:
+            _insert(config, "mode", self.mode or "peer", "--mode")
         if self.connect:
             _insert(config, "connect/endpoints", self.connect, "--connect")
         if self.listen:
@@ -104,7 +105,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the shared Zenoh flags to a CLI parser."""
     group = parser.add_argument_group("zenoh")
     group.add_argument("--mode", "-m", choices=MODES, default=None,
-                       help="Zenoh session mode (env SOCNAV_ZENOH_MODE; default peer)")
+                       help="Zenoh session mode (env SOCNAV_ZENOH_MODE; default: the config file's, else peer)")
     group.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
                        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env SOCNAV_ZENOH_CONNECT)")
     group.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
@@ -117,8 +118,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     """Merge flags over environment variables into :class:`ZenohOptions`."""
-    mode = args.mode or os.environ.get("SOCNAV_ZENOH_MODE") or "peer"
-    if mode not in MODES:
+    mode = args.mode or os.environ.get("SOCNAV_ZENOH_MODE") or None
+    if mode is not None and mode not in MODES:
         raise ConfigError(f"SOCNAV_ZENOH_MODE: {mode!r} is not one of {', '.join(MODES)}")
     no_multicast = args.no_multicast
     if no_multicast is None:
@@ -138,7 +139,7 @@ def open_session(options: ZenohOptions) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except Exception as exc:  # noqa: BLE001
-        raise ConfigError(f"cannot open Zenoh session ({options.mode}): {exc}") from None
+        raise ConfigError(f"cannot open Zenoh session: {exc}") from None
 
 
 class _RateLimitedLog:

@@ -1,0 +1,248 @@
+"""The Zenoh bus over real sessions: typed pub/sub across OS processes, liveliness, flags."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from shared import keys
+from shared.bus import (
+    CONTROL,
+    Bus,
+    ZenohOptions,
+    add_zenoh_arguments,
+    options_from_args,
+)
+from shared.errors import ConfigError
+from shared.examples import example_messages as sample_messages
+from shared.messages import Goal, Message, VelocityCommand, decode_any
+
+from conftest import zenoh_cli_flags
+
+ROBOT = keys.RobotKeys()
+
+
+def _read_line(stream, timeout: float) -> str:
+    ready, _, _ = select.select([stream], [], [], timeout)
+    if not ready:
+        raise TimeoutError(f"no output within {timeout} s")
+    return stream.readline()
+
+
+def _wait_for(stream, text: str, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = _read_line(stream, deadline - time.monotonic())
+        if text in line:
+            return
+        if not line:
+            raise RuntimeError("process ended before it was ready")
+    raise TimeoutError(f"{text!r} not seen")
+
+
+def test_typed_messages_cross_processes(processes, zenoh_endpoint):
+    """Parent publishes every type; a separate `socnav bus echo` process decodes them all."""
+    messages = sample_messages()
+    echo = processes.socnav("bus", "echo", "socnav/**", "--count", str(len(messages)),
+                            *zenoh_cli_flags(zenoh_endpoint, "listen"))
+    _wait_for(echo.stderr, "# listening")
+    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
+        publishers = {key: bus.publisher(key, type(m)) for key, m in messages}
+        time.sleep(0.5)
+        for key, message in messages:
+            publishers[key].put(message)
+        received = [json.loads(_read_line(echo.stdout, 10.0)) for _ in messages]
+    echo.wait(timeout=10)
+    assert echo.returncode == 0
+    by_key = {record["key"]: record for record in received}
+    for key, message in messages:
+        record = by_key[key]
+        assert record["schema"] == message.schema_name()
+        assert type(message).model_validate_json(json.dumps(record["message"])) == message
+
+
+PUBLISHER_CHILD = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from shared.bus import Bus, ZenohOptions
+from shared.examples import example_messages as sample_messages
+with Bus.open(ZenohOptions(listen=[{endpoint!r}], multicast=False)) as bus:
+    pubs = [(bus.publisher(k, type(m)), m) for k, m in sample_messages()]
+    print("ready", flush=True)
+    sys.stdin.readline()
+    for pub, message in pubs:
+        pub.put(message)
+    bus.session.put("socnav/robotino/state", b"\\x93not a message")
+    print("sent", flush=True)
+    time.sleep(1.0)
+"""
+
+
+def test_child_publishes_and_parent_decodes_with_drop_count(processes, zenoh_endpoint):
+    """The other direction, plus a bad payload that is counted and dropped, not raised."""
+    from conftest import REPO
+
+    child = processes.start([sys.executable, "-c",
+                             PUBLISHER_CHILD.format(repo=str(REPO), endpoint=zenoh_endpoint)],
+                            stdin=subprocess.PIPE)
+    _wait_for(child.stdout, "ready")
+    got: list[Message] = []
+    done = threading.Event()
+    expected = sample_messages()
+    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
+        subscribers = []
+        for key, message in expected:
+            def on_message(_key, decoded, sink=got):
+                sink.append(decoded)
+                if len(sink) == len(expected):
+                    done.set()
+            subscribers.append(bus.subscribe(key, type(message), on_message))
+        time.sleep(0.5)
+        child.stdin.write("go\n")
+        child.stdin.flush()
+        assert done.wait(10.0)
+        time.sleep(0.3)
+    assert sorted(got, key=repr) == sorted((m for _, m in expected), key=repr)
+    state_stats = subscribers[0].stats
+    assert state_stats.dropped == 1 and state_stats.decoded == 1
+    assert "RobotState.payload" in state_stats.last_error
+
+
+LIVELINESS_CHILD = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from shared.bus import Bus, ZenohOptions
+from shared import keys
+bus = Bus.open(ZenohOptions(connect=[{endpoint!r}], multicast=False))
+bus.liveliness_token(keys.alive("victim"))
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def test_liveliness_delete_within_one_second_of_sigkill(processes, zenoh_endpoint):
+    from conftest import REPO
+
+    events: list[tuple[str, bool, float]] = []
+    appeared, vanished = threading.Event(), threading.Event()
+
+    def on_change(key: str, alive: bool) -> None:
+        events.append((key, alive, time.monotonic()))
+        (appeared if alive else vanished).set()
+
+    with Bus.open(ZenohOptions(listen=[zenoh_endpoint], multicast=False)) as bus:
+        bus.watch_liveliness(keys.ALIVE_ALL, on_change)
+        child = processes.start([sys.executable, "-c",
+                                 LIVELINESS_CHILD.format(repo=str(REPO), endpoint=zenoh_endpoint)])
+        _wait_for(child.stdout, "ready")
+        assert appeared.wait(5.0), "token never seen"
+        killed_at = time.monotonic()
+        os.kill(child.pid, signal.SIGKILL)
+        assert vanished.wait(2.0), "no DELETE after SIGKILL"
+    key, alive, seen_at = events[-1]
+    assert key == "socnav/alive/victim" and not alive
+    assert seen_at - killed_at < 1.0
+
+
+def test_handler_exceptions_are_counted_not_raised(listener_options, connector_options):
+    with Bus.open(listener_options) as a, Bus.open(connector_options) as b:
+        def explode(_key, _message):
+            raise RuntimeError("handler bug")
+        subscriber = b.subscribe(ROBOT.cmd_vel, VelocityCommand, explode)
+        publisher = a.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
+        time.sleep(0.5)
+        for seq in range(3):
+            publisher.put(VelocityCommand(stamp=0.0, seq=seq, vx=0.0, vy=0.0, omega=0.0))
+        deadline = time.monotonic() + 5
+        while subscriber.stats.handler_errors < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert subscriber.stats.handler_errors == 3
+        assert publisher.next_seq() == 3
+
+
+def test_latest_keeps_newest_and_its_age(listener_options, connector_options):
+    with Bus.open(listener_options) as a, Bus.open(connector_options) as b:
+        latest = b.latest(ROBOT.goal, Goal)
+        assert latest.get() == (None, float("inf"))
+        publisher = a.publisher(ROBOT.goal, Goal)
+        time.sleep(0.5)
+        publisher.put(Goal(stamp=0.0, seq=0, x=1.0, y=2.0))
+        publisher.put(Goal(stamp=1.0, seq=1, x=3.0, y=4.0))
+        assert latest.wait(5.0) is not None
+        deadline = time.monotonic() + 5
+        while latest.get()[0].seq != 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        message, age = latest.get()
+        assert (message.x, message.y) == (3.0, 4.0) and 0 <= age < 5
+
+
+def test_publisher_refuses_the_wrong_type(listener_options):
+    with Bus.open(listener_options) as bus:
+        publisher = bus.publisher(ROBOT.goal, Goal)
+        with pytest.raises(TypeError):
+            publisher.put(VelocityCommand(stamp=0.0, seq=0, vx=0.0, vy=0.0, omega=0.0))
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_flags_override_environment(monkeypatch):
+    monkeypatch.setenv("SOCNAV_ZENOH_MODE", "client")
+    monkeypatch.setenv("SOCNAV_ZENOH_CONNECT", "tcp/127.0.0.1:7001, tcp/127.0.0.1:7002")
+    monkeypatch.setenv("SOCNAV_ZENOH_NO_MULTICAST", "1")
+    from_env = options_from_args(_parse([]))
+    assert from_env.mode == "client" and not from_env.multicast
+    assert from_env.connect == ["tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"]
+    flags = options_from_args(_parse(["--mode", "peer", "-e", "tcp/127.0.0.1:7100",
+                                      "--listen", "tcp/127.0.0.1:7101"]))
+    assert flags.mode == "peer" and flags.connect == ["tcp/127.0.0.1:7100"]
+    assert flags.listen == ["tcp/127.0.0.1:7101"]
+
+
+def test_config_carries_the_options_and_short_lease():
+    config = ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"], multicast=False).to_config()
+    assert json.loads(config.get_json("mode")) == "client"
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("transport/link/tx/lease")) == 2000
+
+
+def test_bad_options_are_config_errors(tmp_path, monkeypatch):
+    with pytest.raises(ConfigError, match="--config"):
+        ZenohOptions(config_file=str(tmp_path / "missing.json5")).to_config()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ConfigError, match="--config"):
+        ZenohOptions(config_file=str(bad)).to_config()
+    with pytest.raises(ConfigError, match="--connect"):
+        ZenohOptions(connect=["not an endpoint"]).to_config()
+    monkeypatch.setenv("SOCNAV_ZENOH_MODE", "satellite")
+    with pytest.raises(ConfigError, match="SOCNAV_ZENOH_MODE"):
+        options_from_args(_parse([]))
+
+
+def test_config_file_is_the_base_that_flags_override(tmp_path):
+    config_file = tmp_path / "zenoh.json5"
+    config_file.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    kept = ZenohOptions(mode=None, config_file=str(config_file)).to_config()
+    assert json.loads(kept.get_json("mode")) == "client"
+    config = ZenohOptions(mode="peer", config_file=str(config_file)).to_config()
+    assert json.loads(config.get_json("mode")) == "peer"
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+
+
+def test_decode_any_on_bus_payloads():
+    for _, message in sample_messages():
+        assert decode_any(message.to_msgpack()) == message
