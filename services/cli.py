@@ -16,6 +16,12 @@ import sys
 from shared.errors import SocnavError
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("services.sim.node", "Robotino simulator service (pymunk), realtime or lockstep"),
+    "pedestrians": ("services.pedestrians.node", "Social Force Model pedestrian service"),
+    "local-planner": ("services.local_planner.node", "local planner service (sfm expert, ...)"),
+    "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
+    "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
+    "bench": ("services.tools.bench_cmd", "benchmarks (sim speed, ...)"),
     "scenarios": ("services.tools.scenarios_cmd", "generate and validate scenario files"),
     "bus": ("services.tools.bus_cmd", "inspect the Zenoh bus: echo decoded messages, list live services"),
 }
@@ -40,7 +46,14 @@ def _top_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     top = _top_parser().parse_args(argv)
     logging.basicConfig(level=top.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    module = importlib.import_module(COMMANDS[top.command][0])
+    module_name = COMMANDS[top.command][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        print(f"socnav {top.command}: not available in this build", file=sys.stderr)
+        return 2
     parser = module.build_parser(f"socnav {top.command}")
     args = parser.parse_args(top.args)
     try:
