@@ -14,9 +14,12 @@ Model, for agent a:
   field of view ``w`` (HM1995 eq. 8): 1 inside +/-phi around the desired direction, ``c`` outside,
   so an agent behind feels less;
 - obstacle and wall repulsion from the 1995 border potential ``U(g) = U0 exp(-g / R)``, i.e. a
-  force ``(U0 / R) exp(-g / R)`` along the outward normal, ``g`` being the gap between the agent's
-  disc and the obstacle's disc or the wall (HM1995 eq. 5 applied to discs with a radius);
-- speed capped at ``max_speed_factor * v0`` (HM1995 eq. 6 with v_max = 1.3 v0).
+  force ``(U0 / R) exp(-g / R)`` along the outward normal, where, as in HM1995 eq. 5, ``g`` is the
+  distance from the agent's position (its centre) to the nearest border point: the obstacle
+  disc's edge or the wall;
+- speed capped at ``max_speed_factor * v0`` (HM1995 eq. 6 with v_max = 1.3 v0);
+- by default agent pairs are evaluated at their predicted closest approach (Zanlungo et al. 2011);
+  ``prediction_horizon=0`` gives the plain 1995 interaction.
 
 Internally 2-D vectors are complex numbers (x + iy), which halves the number of numpy calls: at
 10-20 agents the cost is numpy's per-call overhead, not arithmetic. :class:`PairTerms` holds the
@@ -53,8 +56,10 @@ class SFMParams:
     wall_strength, wall_range: the same for the room's four walls (HM1995: 10 m^2/s^2, 0.2 m).
     max_speed_factor: v_max / v0 (HM1995: 1.3).
     prediction_horizon: s; if > 0 agent repulsion is evaluated at the predicted time of closest
-        approach, capped at this horizon (Zanlungo, Ikeda & Kanda 2011, "Social force model with
-        explicit collision prediction"); 0 is the 1995 model (current positions).
+        approach (constant velocities), capped at this horizon (Zanlungo, Ikeda & Kanda 2011,
+        "Social force model with explicit collision prediction"; 2 s). 0 is the 1995 model
+        (current positions), under which two walkers meeting head-on at 1.2 m/s overlap (closest
+        centre distance 0.28 m for radii 0.3 m); with 2 s they keep 0.9 m.
     goal_tolerance: m, a walker within this distance of its final goal has arrived and stops.
     waypoint_tolerance: m, a walker within this distance of a waypoint heads for the next one.
     max_exponent: clip of the repulsion exponents (numerical guard for deep overlaps).
@@ -71,7 +76,7 @@ class SFMParams:
     wall_strength: float = 10.0
     wall_range: float = 0.2
     max_speed_factor: float = 1.3
-    prediction_horizon: float = 0.0
+    prediction_horizon: float = 2.0
     goal_tolerance: float = 0.3
     waypoint_tolerance: float = 0.5
     max_exponent: float = 30.0
@@ -142,7 +147,7 @@ def fov_weight(direction: np.ndarray, to_other: np.ndarray, params: SFMParams = 
 class PairTerms:
     """Per-pair constants of a repulsion sum between N agents (rows) and K discs (columns).
 
-    rsum: r_a + r_k. neg_inv_decay: -1 / decay_k. amplitude: force at contact (0 for self
+    rsum: r_a + r_k (just r_k for columns where the agent's body does not count). neg_inv_decay: -1 / decay_k. amplitude: force at contact (0 for self
     pairs). amplitude_behind: amplitude times ``fov_outside_weight`` on anisotropic columns (1995
     step form). fov_slope: amplitude (1 - lambda) / 2 on anisotropic columns (lambda form). tie:
     complex offset that separates coincident centres along x by :data:`_TIE`, sign by index.
@@ -158,12 +163,13 @@ class PairTerms:
 
     @classmethod
     def build(cls, radius: np.ndarray, other_radius: np.ndarray, amplitude, decay, *,
-              anisotropic=False, skip_self: bool = False,
+              anisotropic=False, body=True, skip_self: bool = False,
               params: SFMParams = DEFAULT_PARAMS) -> "PairTerms":
         """Constants for rows of ``radius`` against columns of ``other_radius``.
 
-        amplitude, decay, anisotropic: scalars or (K,) per column. With ``skip_self`` the first N
-        columns are the agents themselves and contribute nothing.
+        amplitude, decay, anisotropic, body: scalars or (K,) per column; ``body`` False measures
+        the gap from the agent's centre (1995 borders) instead of its disc (agent pairs). With
+        ``skip_self`` the first N columns are the agents themselves and contribute nothing.
         """
         radius = np.asarray(radius, dtype=float).reshape(-1)
         other_radius = np.asarray(other_radius, dtype=float).reshape(-1)
@@ -175,7 +181,8 @@ class PairTerms:
         lam = 1.0 if params.fov_lambda is None else params.fov_lambda
         decay = np.broadcast_to(np.asarray(decay, dtype=float), (k,))
         rows, cols = np.arange(n)[:, None], np.arange(k)[None, :]
-        return cls(rsum=radius[:, None] + other_radius[None, :],
+        body = np.broadcast_to(np.asarray(body, dtype=bool), (k,))
+        return cls(rsum=radius[:, None] * body + other_radius[None, :],
                    neg_inv_decay=np.broadcast_to(-1.0 / decay, (n, k)).copy(),
                    amplitude=amp,
                    amplitude_behind=np.where(aniso, amp * params.fov_outside_weight, amp),
@@ -212,13 +219,14 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
     return (dz * mag).sum(axis=1)
 
 
-def circle_repulsion(pos: np.ndarray, radius: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+def circle_repulsion(pos: np.ndarray, radius: np.ndarray | float, centres: np.ndarray, radii: np.ndarray,
                      amplitude, decay, *, direction: np.ndarray | None = None,
                      params: SFMParams = DEFAULT_PARAMS, skip_self: bool = False,
                      vel: np.ndarray | None = None, other_vel: np.ndarray | None = None) -> np.ndarray:
     """(N, 2) sum over discs k of ``w * amplitude_k * exp(-gap / decay_k)`` along the normal away from k.
 
-    ``gap`` is the distance between the discs' edges (negative when they overlap). With
+    ``gap`` is the distance between the discs' edges (negative when they overlap); pass
+    ``radius`` 0 to measure it from the agents' centres. With
     ``direction`` (N, 2) the field-of-view weight applies; with ``skip_self`` the first N discs
     are the agents themselves and are ignored; with ``vel`` and ``other_vel`` and a positive
     ``params.prediction_horizon`` the geometry is taken at the predicted closest approach.
@@ -226,6 +234,7 @@ def circle_repulsion(pos: np.ndarray, radius: np.ndarray, centres: np.ndarray, r
     n, k = len(pos), len(centres)
     if n == 0 or k == 0:
         return np.zeros((n, 2))
+    radius = np.broadcast_to(np.asarray(radius, dtype=float), (n,))
     terms = PairTerms.build(radius, radii, amplitude, decay, anisotropic=direction is not None,
                             skip_self=skip_self, params=params)
     u = None
@@ -250,11 +259,14 @@ def agent_repulsion(pos: np.ndarray, radius: np.ndarray, direction: np.ndarray,
                             skip_self=skip_self, vel=vel, other_vel=other_vel)
 
 
-def obstacle_repulsion(pos: np.ndarray, radius: np.ndarray, obstacles: np.ndarray,
+def obstacle_repulsion(pos: np.ndarray, obstacles: np.ndarray,
                        params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
-    """Repulsion (N, 2) from circular obstacles (rows x, y, radius, ...): ``(U0/R) exp(-gap/R)``, isotropic."""
+    """Repulsion (N, 2) from circular obstacles (rows x, y, radius, ...), isotropic.
+
+    ``(U0/R) exp(-g/R)`` with g the distance from each agent's centre to the obstacle's edge.
+    """
     obstacles = np.atleast_2d(np.asarray(obstacles, dtype=float))
-    return circle_repulsion(pos, radius, obstacles[:, 0:2], obstacles[:, 2],
+    return circle_repulsion(pos, 0.0, obstacles[:, 0:2], obstacles[:, 2],
                             params.obstacle_amplitude, params.obstacle_range, params=params)
 
 
@@ -262,8 +274,8 @@ def obstacle_repulsion(pos: np.ndarray, radius: np.ndarray, obstacles: np.ndarra
 class WallTerms:
     """The four walls' repulsion as two matrix products (few numpy calls for repeated use).
 
-    Wall j's exponent ``-gap_j / R`` is linear in the position: ``pos @ gain + offset`` with
-    gain (2, 4), offset (N, 4) per agent radius; the forces are ``exp(.) @ push`` with push (4, 2)
+    Wall j's exponent ``-g_j / R`` (g_j: distance from the agent's centre to wall j) is linear
+    in the position: ``pos @ gain + offset`` with gain (2, 4), offset (4,); the forces are ``exp(.) @ push`` with push (4, 2)
     holding +/- U0/R along each wall's inward normal. Walls at infinity give offset -inf (no force).
     """
 
@@ -272,31 +284,29 @@ class WallTerms:
     push: np.ndarray
 
     @classmethod
-    def build(cls, room: np.ndarray, radius: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> "WallTerms":
+    def build(cls, room: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> "WallTerms":
         x_min, x_max, y_min, y_max = (float(v) for v in np.asarray(room, dtype=float).reshape(4))
         k = 1.0 / params.wall_range
-        radius = np.asarray(radius, dtype=float).reshape(-1, 1)
         gain = np.array([[-k, k, 0.0, 0.0], [0.0, 0.0, -k, k]])
-        offset = (np.array([x_min, -x_max, y_min, -y_max]) + radius) * k
+        offset = np.array([x_min, -x_max, y_min, -y_max]) * k
         a = params.wall_amplitude
         push = np.array([[a, 0.0], [-a, 0.0], [0.0, a], [0.0, -a]])
         return cls(gain=gain, offset=offset, push=push)
 
     def force(self, pos: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
-        """(N, 2) wall force on agents at ``pos`` (the radii given to :meth:`build`)."""
+        """(N, 2) wall force on agents at ``pos``."""
         exponent = pos @ self.gain
         exponent += self.offset
         return np.exp(np.minimum(exponent, params.max_exponent)) @ self.push
 
 
-def wall_repulsion(pos: np.ndarray, radius: np.ndarray, room: np.ndarray,
-                   params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
+def wall_repulsion(pos: np.ndarray, room: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
     """Repulsion (N, 2) from the walls of ``room`` = (x_min, x_max, y_min, y_max); infinite ones are absent.
 
-    Each wall pushes along its inward normal with ``(U0/R) exp(-gap/R)``, gap = distance from the
-    agent's disc to the wall (negative when it is through the wall).
+    Each wall pushes along its inward normal with ``(U0/R) exp(-g/R)``, g = distance from the
+    agent's centre to the wall (HM1995; negative when it is through the wall).
     """
-    return WallTerms.build(room, radius, params).force(np.asarray(pos, dtype=float), params)
+    return WallTerms.build(room, params).force(np.asarray(pos, dtype=float), params)
 
 
 def total_force(pos: np.ndarray, vel: np.ndarray, radius: np.ndarray, target: np.ndarray,
@@ -314,9 +324,9 @@ def total_force(pos: np.ndarray, vel: np.ndarray, radius: np.ndarray, target: np
         force += agent_repulsion(pos, radius, e, others[:, 0:2], others[:, 2], params,
                                  skip_self=others_include_self, vel=vel, other_vel=others[:, 3:5])
     if obstacles is not None and len(obstacles):
-        force += obstacle_repulsion(pos, radius, obstacles, params)
+        force += obstacle_repulsion(pos, obstacles, params)
     if room is not None:
-        force += wall_repulsion(pos, radius, room, params)
+        force += wall_repulsion(pos, room, params)
     return force
 
 

@@ -132,16 +132,16 @@ def test_total_force_finite_when_everything_coincides():
 
 
 def test_obstacle_repulsion_points_away_and_uses_gap_to_disc_edge():
-    r = np.array([0.225])
+    """HM1995 border potential: g is the distance from the agent's centre to the disc edge."""
     obstacle = np.array([[0.0, 5.0, 0.4, 0.0, 0.0]])
-    f = sfm.obstacle_repulsion(_one(0.0, 4.0), r, obstacle)[0]
+    f = sfm.obstacle_repulsion(_one(0.0, 4.0), obstacle)[0]
     assert f[1] < 0.0 and abs(f[0]) < 1e-6
-    gap = 1.0 - 0.4 - 0.225
+    gap = 1.0 - 0.4
     assert _norm(f) == pytest.approx(P.obstacle_strength / P.obstacle_range * math.exp(-gap / P.obstacle_range),
                                      rel=1e-6)
-    bigger = sfm.obstacle_repulsion(_one(0.0, 4.0), r, np.array([[0.0, 5.0, 0.5, 0.0, 0.0]]))[0]
+    bigger = sfm.obstacle_repulsion(_one(0.0, 4.0), np.array([[0.0, 5.0, 0.5, 0.0, 0.0]]))[0]
     assert _norm(bigger) / _norm(f) == pytest.approx(math.exp(0.1 / P.obstacle_range), rel=1e-6)
-    diag = sfm.obstacle_repulsion(_one(1.0, 6.0), r, obstacle)[0]
+    diag = sfm.obstacle_repulsion(_one(1.0, 6.0), obstacle)[0]
     assert diag[0] > 0.0 and diag[1] > 0.0 and diag[0] == pytest.approx(diag[1])
 
 
@@ -152,21 +152,19 @@ def test_obstacle_repulsion_points_away_and_uses_gap_to_disc_edge():
     ((0.0, 13.5), (0.0, -1.0)),
 ])
 def test_wall_repulsion_points_into_the_room(point, direction):
-    r = np.array([0.3])
-    f = sfm.wall_repulsion(_one(*point), r, ROOM)[0]
+    f = sfm.wall_repulsion(_one(*point), ROOM)[0]
     unit = f / np.hypot(*f)
     np.testing.assert_allclose(unit, direction, atol=1e-6)
-    gap = 0.5 - 0.3
+    gap = 0.5
     assert _norm(f) == pytest.approx(P.wall_strength / P.wall_range * math.exp(-gap / P.wall_range), rel=1e-4)
 
 
 def test_wall_repulsion_vectorised_and_absent_for_infinite_room():
     pos = np.array([[-3.5, 6.0], [3.5, 6.0], [0.0, 6.0]])
-    r = np.full(3, 0.3)
-    f = sfm.wall_repulsion(pos, r, ROOM)
+    f = sfm.wall_repulsion(pos, ROOM)
     assert f[0, 0] > 0 > f[1, 0]
     assert abs(f[2, 0]) < 1e-3
-    none = sfm.wall_repulsion(pos, r, np.array([-np.inf, np.inf, -np.inf, np.inf]))
+    none = sfm.wall_repulsion(pos, np.array([-np.inf, np.inf, -np.inf, np.inf]))
     assert np.all(none == 0.0)
 
 
@@ -183,15 +181,16 @@ def test_total_force_is_the_sum_of_its_terms():
                             obstacles=obstacles, room=room)
     e, _ = sfm.unit_towards(pos, goal)
     expect = (sfm.desired_force(pos, vel, goal, speed)
-              + sfm.agent_repulsion(pos, r, e, pos, r, skip_self=True)
-              + sfm.obstacle_repulsion(pos, r, obstacles)
-              + sfm.wall_repulsion(pos, r, room))
+              + sfm.agent_repulsion(pos, r, e, pos, r, skip_self=True, vel=vel, other_vel=vel)
+              + sfm.obstacle_repulsion(pos, obstacles)
+              + sfm.wall_repulsion(pos, room))
     np.testing.assert_allclose(total, expect, rtol=1e-12, atol=1e-12)
 
 
 def test_collision_prediction_reacts_to_an_approaching_agent():
     """Zanlungo et al. 2011: an agent heading at me counts where it will be, one leaving less."""
     params = SFMParams(prediction_horizon=2.0)
+    plain = SFMParams(prediction_horizon=0.0)
     r = np.array([0.3])
     here, still = _one(0, 0), np.zeros((1, 2))
     other = _one(3.0, 0.2)
@@ -200,6 +199,9 @@ def test_collision_prediction_reacts_to_an_approaching_agent():
     leaving = sfm.agent_repulsion(here, r, np.zeros((1, 2)), other, r, params,
                                   vel=still, other_vel=_one(1.0, 0.0))
     static = sfm.agent_repulsion(here, r, np.zeros((1, 2)), other, r)
+    unpredicted = sfm.agent_repulsion(here, r, np.zeros((1, 2)), other, r, plain,
+                                      vel=still, other_vel=_one(-1.0, 0.0))
+    np.testing.assert_allclose(unpredicted, static)
     assert _norm(approaching) > 10 * _norm(static)
     assert _norm(leaving) == pytest.approx(_norm(static))
     assert approaching[0, 1] < 0.0

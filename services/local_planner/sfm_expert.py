@@ -6,7 +6,8 @@ It is the demonstrator for learning, the fallback when the learned planner is un
 - the driving term ``(v_des e - v) / tau`` towards the goal (or a look-ahead point on the global
   path), with ``v_des = min(max_speed, sqrt(2 stop_decel d))`` at distance d from the goal (a
   constant-deceleration arrival profile: the robot settles on the goal and, unlike a linear
-  ramp, still pulls hard enough close to it to beat residual wall repulsion);
+  ramp, still pulls hard enough close to it to beat residual wall repulsion), scaled down when
+  a pedestrian's predicted closest approach is a near-collision soon (yielding);
 - the 1995 border repulsion from obstacles and walls, and agent repulsion (with field of view and
   collision prediction) from pedestrians, all from :mod:`shared.sfm`;
 - a tangential side-step term for each obstacle ahead: a force along the obstacle's tangent,
@@ -32,14 +33,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
-from shared.sfm import SFMParams, circle_repulsion
+from shared.sfm import DEFAULT_PARAMS, SFMParams, circle_repulsion
 
-EXPERT_PARAMS = SFMParams(prediction_horizon=2.0, wall_range=0.1)
-"""The robot's force-model parameters: the 1995 values, plus Zanlungo et al. 2011 collision
-prediction (2 s horizon) so the robot reacts to where a walker is going, and a shorter wall range
-(0.1 m instead of 0.2 m): with the pedestrians' 0.2 m, a goal 0.8 m from two walls (a corner of the
-paper's goal range) feels ~1.5 m/s^2 of wall push, more than the arrival term can cancel within the
-0.2 m goal tolerance."""
+EXPERT_PARAMS = DEFAULT_PARAMS
+"""The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
+prediction over 2 s, so it reacts to where a walker is going)."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +54,9 @@ class ExpertConfig:
         the robot starts to veer well before the radial repulsion brakes it).
     clearance_margin: m, free space wanted beside an obstacle on top of the robot's diameter
         before passing on that side.
+    yield_time: s, the robot slows when a pedestrian's predicted closest approach comes within
+        ``yield_gap`` of contact sooner than this (desired speed scaled by t / yield_time).
+    yield_gap: m, predicted gap (disc to disc) that counts as a near-collision for yielding.
     noise_std: rad, standard deviation of the desired-direction noise (0: deterministic).
     noise_time: s, correlation time of that noise.
     """
@@ -68,7 +69,9 @@ class ExpertConfig:
     lookahead: float = 1.0
     side_strength: float = 3.0
     side_range: float = 0.6
-    clearance_margin: float = 0.15
+    clearance_margin: float = 0.6
+    yield_time: float = 1.5
+    yield_gap: float = 0.3
     noise_std: float = 0.0
     noise_time: float = 2.0
 
@@ -118,22 +121,23 @@ class SFMExpert:
         if cfg.noise_std > 0.0:
             e = _rotate(e, self._advance_noise())
         v_des = min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
-        force = (v_des * e - vel[0]) / p.tau
         radius = np.array([ROBOT_RADIUS])
-
+        force = np.zeros(2)
         obstacles = np.asarray(view.obstacles, dtype=float).reshape(-1, 5)
         if len(obstacles):
-            force += circle_repulsion(pos, radius, obstacles[:, 0:2], obstacles[:, 2],
+            force += circle_repulsion(pos, 0.0, obstacles[:, 0:2], obstacles[:, 2],
                                       p.obstacle_amplitude, p.obstacle_range, params=p)[0]
             force += self._side_step(pos[0], e, obstacles, np.asarray(view.room, dtype=float))
         else:
             self._sides.clear()
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
         if len(pedestrians):
+            v_des *= self._yield_factor(pos[0], vel[0], pedestrians)
             force += circle_repulsion(pos, radius, pedestrians[:, 0:2], pedestrians[:, 2],
                                       p.agent_strength, p.agent_range, direction=e[None, :],
                                       params=p, vel=vel, other_vel=pedestrians[:, 3:5])[0]
         force += _wall_force(pos[0], np.asarray(view.room, dtype=float), p)
+        force += (v_des * e - vel[0]) / p.tau
 
         accel = math.hypot(force[0], force[1])
         if accel > cfg.max_accel:
@@ -155,6 +159,20 @@ class SFMExpert:
         nearest = int(np.argmin(dist))
         ahead = np.nonzero(dist[nearest:] >= self.config.lookahead)[0]
         return path[nearest + ahead[0]] if len(ahead) else goal
+
+    def _yield_factor(self, pos: np.ndarray, vel: np.ndarray, pedestrians: np.ndarray) -> float:
+        """Desired-speed scale in [0, 1]: slow down for a walker about to cut across (constant velocities)."""
+        cfg = self.config
+        rel = pos - pedestrians[:, 0:2]
+        u = vel - pedestrians[:, 3:5]
+        uu = np.maximum(np.einsum("ij,ij->i", u, u), 1e-12)
+        t = np.clip(-np.einsum("ij,ij->i", rel, u) / uu, 0.0, cfg.yield_time)
+        closest = rel + u * t[:, None]
+        gap = np.hypot(closest[:, 0], closest[:, 1]) - pedestrians[:, 2] - ROBOT_RADIUS
+        threat = gap < cfg.yield_gap
+        if not threat.any():
+            return 1.0
+        return float(np.min(t[threat])) / cfg.yield_time
 
     def _advance_noise(self) -> float:
         cfg = self.config
@@ -237,15 +255,14 @@ def _free_width(obstacles: np.ndarray, k: int, direction: np.ndarray, room: np.n
 
 
 def _wall_force(pos: np.ndarray, room: np.ndarray, p: SFMParams) -> np.ndarray:
-    """Border repulsion from the four walls for the robot disc (scalar maths; walls at inf vanish)."""
+    """1995 border repulsion from the four walls (scalar maths; walls at inf vanish)."""
     a, k = p.wall_amplitude, 1.0 / p.wall_range
-    x, y, r = pos[0], pos[1], ROBOT_RADIUS
+    x, y = pos[0], pos[1]
 
     def push(gap: float) -> float:
         return a * math.exp(min(-gap * k, p.max_exponent)) if math.isfinite(gap) else 0.0
 
-    return np.array([push(x - room[0] - r) - push(room[1] - x - r),
-                     push(y - room[2] - r) - push(room[3] - y - r)])
+    return np.array([push(x - room[0]) - push(room[1] - x), push(y - room[2]) - push(room[3] - y)])
 
 
 def _rotate(v: np.ndarray, angle: float) -> np.ndarray:

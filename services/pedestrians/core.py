@@ -61,7 +61,7 @@ class PedestrianCrowd:
         self._v = self._vel.view(np.complex128)[:, 0]
         self._zt = self._target.view(np.complex128)[:, 0]
         self._active = np.ones(m)
-        self._walls = WallTerms.build(self._room, self._radius, params)
+        self._walls = WallTerms.build(self._room, params)
         self._terms: dict[tuple[bool, bytes], PairTerms] = {}
         self._discs = np.zeros((m + 1, 2))
 
@@ -94,9 +94,9 @@ class PedestrianCrowd:
             k = len(obstacle_radii)
             amplitude = np.r_[np.full(agents, p.agent_strength), np.full(k, p.obstacle_amplitude)]
             decay = np.r_[np.full(agents, p.agent_range), np.full(k, p.obstacle_range)]
-            anisotropic = np.r_[np.ones(agents, bool), np.zeros(k, bool)]
-            terms = PairTerms.build(self._radius, radii, amplitude, decay, anisotropic=anisotropic,
-                                    skip_self=True, params=p)
+            is_agent = np.r_[np.ones(agents, bool), np.zeros(k, bool)]
+            terms = PairTerms.build(self._radius, radii, amplitude, decay, anisotropic=is_agent,
+                                    body=is_agent, skip_self=True, params=p)
             if len(self._terms) > 64:
                 self._terms.clear()
             self._terms[key] = terms

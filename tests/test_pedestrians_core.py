@@ -1,0 +1,155 @@
+"""Pedestrian crowd core: routes, arrival, reaction to the robot, determinism, speed."""
+
+from __future__ import annotations
+
+import math
+import timeit
+
+import numpy as np
+import pytest
+
+from services.pedestrians.core import PedestrianCrowd
+from shared.planning import ROBOT_RADIUS
+from shared.scenarios import generate, parse
+from shared.sfm import DEFAULT_PARAMS
+
+DT = 0.05
+NO_OBSTACLES = np.zeros((0, 5))
+FAR_ROBOT = np.array([100.0, 100.0, 0.0, 0.0, 0.0, 0.0])
+
+
+def _scenario(pedestrians, obstacles=()):
+    return parse({"name": "t", "robot": {"start": [0.0, 0.0], "goal": [0.0, 13.0]},
+                  "pedestrians": list(pedestrians), "obstacles": list(obstacles)})[0]
+
+
+def _walk(crowd, steps, robot=FAR_ROBOT, obstacles=NO_OBSTACLES, dt=DT):
+    return np.array([crowd.step(dt, robot, obstacles) for _ in range(steps)])
+
+
+def test_states_layout_and_empty_crowd():
+    crowd = PedestrianCrowd(_scenario([{"start": [-1.0, 5.0], "goal": [1.0, 5.0], "radius": 0.25}]))
+    s = crowd.states()
+    assert s.shape == (1, 5) and s.dtype == np.float64
+    np.testing.assert_array_equal(s, [[-1.0, 5.0, 0.25, 0.0, 0.0]])
+    empty = PedestrianCrowd(_scenario([]))
+    assert empty.states().shape == (0, 5)
+    assert empty.step(DT, FAR_ROBOT, NO_OBSTACLES).shape == (0, 5)
+
+
+def test_lone_pedestrian_relaxes_to_desired_speed_with_tau():
+    crowd = PedestrianCrowd(_scenario([{"start": [-2.5, 5.0], "goal": [3.5, 5.0], "speed": 1.2}]))
+    dt = 0.005
+    states = _walk(crowd, round(DEFAULT_PARAMS.tau / dt), dt=dt)
+    speed = math.hypot(*states[-1, 0, 3:5])
+    assert speed / 1.2 == pytest.approx(1 - math.exp(-1), abs=0.01)
+    states = _walk(crowd, round(2.0 / dt), dt=dt)
+    assert math.hypot(*states[-1, 0, 3:5]) == pytest.approx(1.2, abs=0.02)
+    assert abs(states[-1, 0, 4]) < 1e-6
+
+
+def test_pedestrian_stops_at_goal_without_loop():
+    crowd = PedestrianCrowd(_scenario([{"start": [-2.0, 5.0], "goal": [2.0, 5.0]}]))
+    states = _walk(crowd, 200)
+    final = states[-1, 0]
+    assert math.hypot(final[0] - 2.0, final[1] - 5.0) < 0.6
+    assert math.hypot(*final[3:5]) < 0.01
+    assert crowd.arrived.tolist() == [True]
+    assert np.all(np.isfinite(states))
+
+
+def test_waypoints_are_followed_in_order():
+    waypoints = [[-2.0, 8.0], [2.0, 8.0]]
+    crowd = PedestrianCrowd(_scenario([{"start": [-2.0, 2.0], "goal": [2.0, 2.0], "waypoints": waypoints}]))
+    states = _walk(crowd, 400)
+    xy = states[:, 0, 0:2]
+    times = []
+    for point in waypoints + [[2.0, 2.0]]:
+        d = np.hypot(*(xy - point).T)
+        assert d.min() < DEFAULT_PARAMS.waypoint_tolerance + 0.05
+        times.append(int(np.argmax(d < DEFAULT_PARAMS.waypoint_tolerance + 0.05)))
+    assert times == sorted(times)
+    assert crowd.arrived.tolist() == [True]
+
+
+def test_loop_returns_to_start_and_keeps_walking():
+    crowd = PedestrianCrowd(_scenario([{"start": [-2.0, 5.0], "goal": [2.0, 5.0], "loop": True}]))
+    xy = _walk(crowd, 600)[:, 0, 0:2]
+    near_goal = np.hypot(*(xy - [2.0, 5.0]).T) < 0.35
+    near_start = np.hypot(*(xy - [-2.0, 5.0]).T) < 0.35
+    first_goal = int(np.argmax(near_goal))
+    assert near_goal.any() and near_start[first_goal:].any()
+    back_at_start = first_goal + int(np.argmax(near_start[first_goal:]))
+    assert near_goal[back_at_start:].any()
+    assert crowd.arrived.tolist() == [False]
+
+
+def test_pedestrian_reacts_to_the_robot():
+    """Walking straight at a standing robot it deviates; without the robot it would not."""
+    spec = [{"start": [0.05, 10.0], "goal": [0.05, 1.0]}]
+    robot = np.array([0.0, 5.0, 0.0, 0.0, 0.0, 0.0])
+    with_robot = _walk(PedestrianCrowd(_scenario(spec)), 160, robot=robot)[:, 0]
+    without = _walk(PedestrianCrowd(_scenario(spec)), 160, robot=None)[:, 0]
+    assert np.max(np.abs(without[:, 0] - 0.05)) < 1e-4
+    assert np.max(np.abs(with_robot[:, 0] - 0.05)) > 0.2
+    gap = np.hypot(with_robot[:, 0] - 0.0, with_robot[:, 1] - 5.0) - 0.3 - ROBOT_RADIUS
+    assert gap.min() > 0.0
+    assert with_robot[-1, 1] < 3.0
+
+
+def test_pedestrians_avoid_each_other_and_obstacles_and_walls():
+    spec = [{"start": [-3.0, 5.0], "goal": [3.0, 5.05]}, {"start": [3.0, 5.0], "goal": [-3.0, 4.95]},
+            {"start": [-3.5, 9.0], "goal": [3.5, 9.0]}, {"start": [0.0, 13.5], "goal": [0.0, 11.0]}]
+    obstacles = np.array([[0.0, 9.0, 0.4, 0.0, 0.0]])
+    crowd = PedestrianCrowd(_scenario(spec, [{"center": [0.0, 9.0], "radius": 0.4}]))
+    states = _walk(crowd, 300, obstacles=obstacles)
+    xy = states[:, :, 0:2]
+    pair = np.hypot(*(xy[:, 0] - xy[:, 1]).T)
+    assert pair.min() > 0.6
+    assert np.hypot(*(xy[:, 2] - [0.0, 9.0]).T).min() > 0.4 + 0.15
+    assert np.all(xy[..., 0] > -4.0) and np.all(xy[..., 0] < 4.0)
+    assert np.all(xy[..., 1] > -1.0) and np.all(xy[..., 1] < 14.0)
+
+
+def test_speed_never_exceeds_cap():
+    scenario = generate("crowd", 1, 5)[0]
+    crowd = PedestrianCrowd(scenario)
+    robot = np.array([0.0, 6.0, 0.0, 0.0, 0.0, 0.0])
+    states = _walk(crowd, 400, robot=robot)
+    speeds = np.hypot(states[..., 3], states[..., 4])
+    caps = DEFAULT_PARAMS.max_speed_factor * np.array([p.speed for p in scenario.pedestrians])
+    assert np.all(speeds <= caps + 1e-9)
+    assert np.all(np.isfinite(states))
+
+
+def test_coincident_pedestrians_and_robot_stay_finite():
+    spec = [{"start": [1.0, 5.0], "goal": [1.0, 5.0 + 0.1]}, {"start": [1.0, 5.0], "goal": [2.0, 5.0]}]
+    crowd = PedestrianCrowd(_scenario(spec))
+    robot = np.array([1.0, 5.0, 0.0, 0.0, 0.0, 0.0])
+    states = _walk(crowd, 20, robot=robot, obstacles=np.array([[1.0, 5.0, 0.3, 0.0, 0.0]]))
+    assert np.all(np.isfinite(states))
+    assert states[-1, 0, 0] != states[-1, 1, 0]
+
+
+def test_determinism_bit_identical():
+    scenario = generate("crowd", 1, 11)[0]
+    runs = []
+    for _ in range(2):
+        crowd = PedestrianCrowd(scenario)
+        robot = np.array([0.0, 0.0, 0.0, 0.0, 0.6, 0.0])
+        out = []
+        for k in range(300):
+            robot[1] = 0.03 * k
+            out.append(crowd.step(DT, robot, np.array([[0.5, 6.0, 0.4, 0.1, 0.0]])))
+        runs.append(np.array(out))
+    assert runs[0].tobytes() == runs[1].tobytes()
+
+
+def test_step_is_fast():
+    """Budget for in-process episodes: a 10-pedestrian step stays far below a control period."""
+    peds = [{"start": [-3.5 + 0.75 * i, 2.0 + i], "goal": [3.5 - 0.75 * i, 11.0 - i]} for i in range(10)]
+    crowd = PedestrianCrowd(_scenario(peds))
+    robot = np.array([0.0, 5.0, 0.0, 0.0, 0.5, 0.0])
+    obstacles = np.array([[1.0, 6.0, 0.4, 0.0, 0.0], [-1.0, 3.0, 0.3, 0.0, 0.0]])
+    per_step = min(timeit.repeat(lambda: crowd.step(DT, robot, obstacles), number=200, repeat=5)) / 200
+    assert per_step < 1e-3
