@@ -1,0 +1,12 @@
+# One image for every socnav service; the command picks the service (see docker-compose.yml).
+FROM python:3.11-slim
+ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /opt/socnav
+# CPU-only torch first, from the PyTorch CPU index, so pip never pulls CUDA wheels.
+RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+COPY pyproject.toml README.md ./
+COPY shared ./shared
+COPY services ./services
+COPY deploy ./deploy
+RUN pip install .
+ENTRYPOINT ["socnav"]

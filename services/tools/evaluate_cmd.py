@@ -1,0 +1,112 @@
+"""``socnav evaluate``: run a scenario suite with one or more planners, in one process.
+
+Writes the DESIGN's results file (``episodes`` and per-planner ``summary``), a CSV of the episodes
+and a PNG of the outcome rates next to it. Exits 0 when the run completed, whatever the outcomes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from pathlib import Path
+
+from tqdm import tqdm
+
+from services.local_planner.registry import PLANNERS, make_planner
+from services.runner import run_episode
+from shared import scenarios
+from shared.errors import SocnavError
+from shared.metrics import EPISODE_KEYS, summarize
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
+    parser.add_argument("--planner", action="append", required=True,
+                        help=f"planner name (repeatable): {', '.join(sorted(PLANNERS))}")
+    parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
+             progress: bool = True) -> dict:
+    """Run every scenario with every planner; the DESIGN's results dictionary."""
+    for name in planner_names:
+        if name not in PLANNERS:
+            raise SocnavError(f"--planner: unknown planner {name!r} (known: {', '.join(sorted(PLANNERS))})")
+    episodes = []
+    total = len(suite) * len(planner_names)
+    with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
+        for name in planner_names:
+            planner = make_planner(name)
+            for scenario in suite:
+                result = run_episode(scenario, planner)
+                episodes.append({"scenario": scenario.name, "planner": name, **result.metrics,
+                                 "collided_with": result.collided_with})
+                bar.update(1)
+                bar.set_postfix_str(f"{name}: {result.outcome.value}")
+    summary: dict = {}
+    for name in planner_names:
+        summary.update(summarize(episodes, name))
+    return {"episodes": episodes, "summary": summary}
+
+
+def write_results(results: dict, out: Path) -> None:
+    """JSON (atomically), CSV of the episodes, and a PNG of outcome rates per planner."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    os.replace(tmp, out)
+    columns = ["scenario", "planner", *EPISODE_KEYS, "collided_with"]
+    with open(out.with_suffix(".csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(results["episodes"])
+    plot_summary(results["summary"], out.with_suffix(".png"))
+
+
+def plot_summary(summary: dict, out_png: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary)
+    fig, (rates, times) = plt.subplots(1, 2, figsize=(9, 3.6))
+    width = 0.25
+    for i, (key, colour) in enumerate((("success_rate", "tab:green"), ("collision_rate", "tab:red"),
+                                       ("timeout_rate", "tab:orange"))):
+        positions = [j + (i - 1) * width for j in range(len(names))]
+        values = [summary[n][key] for n in names]
+        rates.bar(positions, values, width, label=key.replace("_rate", ""), color=colour)
+    rates.set_xticks(range(len(names)), names)
+    rates.set_ylim(0, 1.05)
+    rates.set_ylabel("fraction of episodes")
+    rates.legend(fontsize=8)
+    rates.set_title("outcomes")
+    mean_times = [summary[n]["mean_time"] or 0.0 for n in names]
+    times.bar(range(len(names)), mean_times, color="tab:blue")
+    times.set_xticks(range(len(names)), names)
+    times.set_ylabel("mean time to goal (s)")
+    times.set_title("successful episodes")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    suite = scenarios.load(args.scenarios)
+    results = evaluate(suite, args.planner, progress=not args.no_progress)
+    out = Path(args.out)
+    write_results(results, out)
+    for name, figures in results["summary"].items():
+        mean_time = figures["mean_time"]
+        print(f"{name}: {figures['episodes']} episodes, success {figures['success_rate']:.3f}, "
+              f"collision {figures['collision_rate']:.3f}, timeout {figures['timeout_rate']:.3f}, "
+              f"mean time {mean_time:.2f} s" if mean_time is not None else
+              f"{name}: {figures['episodes']} episodes, no success")
+    print(f"wrote {out}, {out.with_suffix('.csv')}, {out.with_suffix('.png')}")
+    return 0

@@ -1,0 +1,75 @@
+"""``socnav run``: one episode, all cores in one process (fast) or each service as its own process.
+
+Writes ``metrics.json`` (the DESIGN's per-episode metrics), ``trajectory.npz`` and
+``trajectory.png`` (room, obstacles, pedestrians' tracks, the robot's track coloured by time) to
+``--out``. ``--distributed`` starts the sim, pedestrians and local planner as separate OS
+processes talking over Zenoh on loopback in lockstep, which gives the same trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from services.local_planner.registry import PLANNERS, make_planner
+from services.runner import EpisodeResult, plot_episode, run_episode
+from shared import scenarios
+from shared.errors import ScenarioError
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
+    parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
+    parser.add_argument("--planner", default="sfm", choices=sorted(PLANNERS))
+    parser.add_argument("--distributed", action="store_true",
+                        help="run each service as its own process over Zenoh (lockstep)")
+    parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    parser.add_argument("--timeout", type=float, default=300.0,
+                        help="wall-clock limit for a distributed run, s")
+    return parser
+
+
+def pick_scenario(path: str, name: str | None) -> scenarios.Scenario:
+    suite = scenarios.load(path)
+    if name is None:
+        return suite[0]
+    for scenario in suite:
+        if scenario.name == name:
+            return scenario
+    raise ScenarioError(f"{path}: --name: no scenario named {name!r}")
+
+
+def save_result(result: EpisodeResult, scenario: scenarios.Scenario, planner: str, out: Path) -> dict:
+    """metrics.json, trajectory.npz and trajectory.png for one episode."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {"scenario": scenario.name, "planner": planner, **result.metrics,
+               "collided_with": result.collided_with}
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=1) + "\n")
+    os.replace(tmp, out / "metrics.json")
+    np.savez_compressed(out / "trajectory.npz", times=result.times, robot=result.robot,
+                        pedestrians=result.pedestrians, obstacles=result.obstacles,
+                        commands=result.commands)
+    plot_episode(result, scenario, out / "trajectory.png")
+    return metrics
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = pick_scenario(args.scenario, args.name)
+    out = Path(args.out)
+    if args.distributed:
+        from services.distributed import run_distributed
+
+        metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout)
+    else:
+        result = run_episode(scenario, make_planner(args.planner))
+        metrics = save_result(result, scenario, args.planner, out)
+    print(json.dumps(metrics))
+    print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
+    return 0
