@@ -151,14 +151,14 @@ class SFMExpert:
         return Twist(float(cmd[0]), float(cmd[1]), 0.0)
 
     def _target(self, pos: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
-        """The goal, or the first path point ``lookahead`` beyond the nearest one (then the goal)."""
+        """The goal, or the first path point after the nearest one that is ``lookahead`` away (then the goal)."""
         if path is None or len(path) < 2:
             return goal
         path = np.asarray(path, dtype=float).reshape(-1, 2)
         dist = np.hypot(path[:, 0] - pos[0], path[:, 1] - pos[1])
         nearest = int(np.argmin(dist))
-        ahead = np.nonzero(dist[nearest:] >= self.config.lookahead)[0]
-        return path[nearest + ahead[0]] if len(ahead) else goal
+        ahead = np.nonzero(dist[nearest + 1:] >= self.config.lookahead)[0]
+        return path[nearest + 1 + ahead[0]] if len(ahead) else goal
 
     def _yield_factor(self, pos: np.ndarray, vel: np.ndarray, pedestrians: np.ndarray) -> float:
         """Desired-speed scale in [0, 1]: slow down for a walker about to cut across (constant velocities)."""
