@@ -48,7 +48,7 @@ def crowd_scenario(pedestrians: int, seed: int) -> scenarios.Scenario:
 
 
 def bench_sim(repeat: int) -> Figures:
-    from services.local_planner.registry import make_planner
+    from services.local_planner import registry
     from services.runner import run_episode
 
     figures: Figures = {}
@@ -57,7 +57,7 @@ def bench_sim(repeat: int) -> Figures:
         ticks = 0
         for seed in range(repeat):
             scenario = crowd_scenario(count, seed)
-            planner = make_planner("sfm")
+            planner = registry.make("sfm")
             start = time.perf_counter()
             result = run_episode(scenario, planner)
             wall += time.perf_counter() - start

@@ -14,10 +14,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from services.local_planner.registry import PLANNERS, make_planner
+from services.local_planner import registry
 from services.runner import run_episode
 from shared import scenarios
-from shared.errors import SocnavError
 from shared.metrics import EPISODE_KEYS, summarize
 
 
@@ -26,7 +25,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True,
-                        help=f"planner name (repeatable): {', '.join(sorted(PLANNERS))}")
+                        help=f"planner name (repeatable): {', '.join(registry.names())}")
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
@@ -35,14 +34,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
              progress: bool = True) -> dict:
     """Run every scenario with every planner; the DESIGN's results dictionary."""
-    for name in planner_names:
-        if name not in PLANNERS:
-            raise SocnavError(f"--planner: unknown planner {name!r} (known: {', '.join(sorted(PLANNERS))})")
+    planners = {name: registry.make(name) for name in planner_names}
     episodes = []
     total = len(suite) * len(planner_names)
     with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
-        for name in planner_names:
-            planner = make_planner(name)
+        for name, planner in planners.items():
             for scenario in suite:
                 result = run_episode(scenario, planner)
                 episodes.append({"scenario": scenario.name, "planner": name, **result.metrics,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.local_planner.registry import PLANNERS, make_planner
+from services.local_planner import registry
 from services.runner import EpisodeResult, plot_episode, run_episode
 from shared import scenarios
 from shared.errors import ScenarioError
@@ -26,7 +26,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
-    parser.add_argument("--planner", default="sfm", choices=sorted(PLANNERS))
+    parser.add_argument("--planner", default="sfm", choices=registry.names())
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
     parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 
         metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout)
     else:
-        result = run_episode(scenario, make_planner(args.planner))
+        result = run_episode(scenario, registry.make(args.planner))
         metrics = save_result(result, scenario, args.planner, out)
     print(json.dumps(metrics))
     print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
