@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
-from shared.sfm import DEFAULT_PARAMS, SFMParams, circle_repulsion
+from shared.sfm import DEFAULT_PARAMS, PairTerms, SFMParams, as_complex, repulsion
 
 EXPERT_PARAMS = DEFAULT_PARAMS
 """The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
@@ -103,52 +103,72 @@ class SFMExpert:
             self._seed = seed
         self._rng = np.random.default_rng(self._seed)
         self._sides: dict[int, float] = {}
+        self._terms: dict[tuple[str, bytes], PairTerms] = {}
         self._noise = (float(self._rng.normal(0.0, self.config.noise_std))
                        if self.config.noise_std > 0.0 else 0.0)
 
     def step(self, view: WorldView) -> Twist:
         """One control tick: the world-frame velocity command for ``view``."""
         cfg, p = self.config, self.params
-        pos = np.asarray(view.robot[0:2], dtype=float).reshape(1, 2)
-        vel = np.asarray(view.robot[3:5], dtype=float).reshape(1, 2)
+        x, y, vx, vy = (float(view.robot[i]) for i in (0, 1, 3, 4))
+        pos = np.array([x, y])
         goal = np.asarray(view.goal, dtype=float).reshape(2)
-        to_goal = goal - pos[0]
-        goal_dist = math.hypot(to_goal[0], to_goal[1])
-        target = self._target(pos[0], goal, view.path)
-        heading = target - pos[0]
-        norm = math.hypot(heading[0], heading[1])
-        e = heading / norm if norm > 1e-9 else np.zeros(2)
+        goal_dist = math.hypot(goal[0] - x, goal[1] - y)
+        target = self._target(pos, goal, view.path)
+        hx, hy = target[0] - x, target[1] - y
+        norm = math.hypot(hx, hy)
+        e = np.array([hx / norm, hy / norm]) if norm > 1e-9 else np.zeros(2)
         if cfg.noise_std > 0.0:
             e = _rotate(e, self._advance_noise())
         v_des = min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
-        radius = np.array([ROBOT_RADIUS])
-        force = np.zeros(2)
+        z, v = complex(x, y), complex(vx, vy)
+        room = np.asarray(view.room, dtype=float)
+        force = complex(*_wall_force(x, y, room, p))
         obstacles = np.asarray(view.obstacles, dtype=float).reshape(-1, 5)
         if len(obstacles):
-            force += circle_repulsion(pos, 0.0, obstacles[:, 0:2], obstacles[:, 2],
-                                      p.obstacle_amplitude, p.obstacle_range, params=p)[0]
-            force += self._side_step(pos[0], e, obstacles, np.asarray(view.room, dtype=float))
+            force += repulsion(np.array([z]), as_complex(obstacles[:, 0:2]),
+                               self._pair_terms("obstacles", obstacles[:, 2]), p)[0]
+            sx, sy = self._side_step(pos, e, obstacles, room)
+            force += complex(sx, sy)
         else:
             self._sides.clear()
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
         if len(pedestrians):
-            v_des *= self._yield_factor(pos[0], vel[0], pedestrians)
-            force += circle_repulsion(pos, radius, pedestrians[:, 0:2], pedestrians[:, 2],
-                                      p.agent_strength, p.agent_range, direction=e[None, :],
-                                      params=p, vel=vel, other_vel=pedestrians[:, 3:5])[0]
-        force += _wall_force(pos[0], np.asarray(view.room, dtype=float), p)
-        force += (v_des * e - vel[0]) / p.tau
+            centres = as_complex(pedestrians[:, 0:2])
+            u = v - as_complex(pedestrians[:, 3:5])
+            v_des *= self._yield_factor(z - centres, u, pedestrians[:, 2])
+            force += repulsion(np.array([z]), centres, self._pair_terms("pedestrians", pedestrians[:, 2]),
+                               p, np.array([complex(e[0], e[1])]), u[None, :])[0]
+        force += (v_des * complex(e[0], e[1]) - v) / p.tau
 
-        accel = math.hypot(force[0], force[1])
+        accel = abs(force)
         if accel > cfg.max_accel:
             force *= cfg.max_accel / accel
-        cmd = vel[0] + force * cfg.dt_control
-        speed = math.hypot(cmd[0], cmd[1])
+        cmd = v + force * cfg.dt_control
+        speed = abs(cmd)
         if speed > cfg.max_speed:
             cmd *= cfg.max_speed / speed
-        if not np.all(np.isfinite(cmd)):
-            cmd = np.zeros(2)
-        return Twist(float(cmd[0]), float(cmd[1]), 0.0)
+        if not (math.isfinite(cmd.real) and math.isfinite(cmd.imag)):
+            cmd = 0j
+        return Twist(float(cmd.real), float(cmd.imag), 0.0)
+
+    def _pair_terms(self, kind: str, radii: np.ndarray) -> PairTerms:
+        """Robot-vs-discs constants, cached by the discs' radii (fixed within an episode)."""
+        radii = np.ascontiguousarray(radii, dtype=float)
+        key = (kind, radii.tobytes())
+        terms = self._terms.get(key)
+        if terms is None:
+            p = self.params
+            if kind == "obstacles":
+                terms = PairTerms.build([ROBOT_RADIUS], radii, p.obstacle_amplitude, p.obstacle_range,
+                                        body=False, params=p)
+            else:
+                terms = PairTerms.build([ROBOT_RADIUS], radii, p.agent_strength, p.agent_range,
+                                        anisotropic=True, params=p)
+            if len(self._terms) > 64:
+                self._terms.clear()
+            self._terms[key] = terms
+        return terms
 
     def _target(self, pos: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
         """The goal, or the first path point after the nearest one that is ``lookahead`` away (then the goal)."""
@@ -160,15 +180,15 @@ class SFMExpert:
         ahead = np.nonzero(dist[nearest + 1:] >= self.config.lookahead)[0]
         return path[nearest + 1 + ahead[0]] if len(ahead) else goal
 
-    def _yield_factor(self, pos: np.ndarray, vel: np.ndarray, pedestrians: np.ndarray) -> float:
-        """Desired-speed scale in [0, 1]: slow down for a walker about to cut across (constant velocities)."""
+    def _yield_factor(self, rel: np.ndarray, u: np.ndarray, radii: np.ndarray) -> float:
+        """Desired-speed scale in [0, 1]: slow down for a walker about to cut across.
+
+        rel: robot minus pedestrian positions, u: robot minus pedestrian velocities (complex, (K,));
+        closest approach under constant velocities within ``yield_time``.
+        """
         cfg = self.config
-        rel = pos - pedestrians[:, 0:2]
-        u = vel - pedestrians[:, 3:5]
-        uu = np.maximum(np.einsum("ij,ij->i", u, u), 1e-12)
-        t = np.clip(-np.einsum("ij,ij->i", rel, u) / uu, 0.0, cfg.yield_time)
-        closest = rel + u * t[:, None]
-        gap = np.hypot(closest[:, 0], closest[:, 1]) - pedestrians[:, 2] - ROBOT_RADIUS
+        t = np.clip(-(rel * u.conj()).real / np.maximum((u * u.conj()).real, 1e-12), 0.0, cfg.yield_time)
+        gap = np.abs(rel + u * t) - radii - ROBOT_RADIUS
         threat = gap < cfg.yield_gap
         if not threat.any():
             return 1.0
@@ -254,15 +274,15 @@ def _free_width(obstacles: np.ndarray, k: int, direction: np.ndarray, room: np.n
     return width
 
 
-def _wall_force(pos: np.ndarray, room: np.ndarray, p: SFMParams) -> np.ndarray:
+def _wall_force(x: float, y: float, room: np.ndarray, p: SFMParams) -> tuple[float, float]:
     """1995 border repulsion from the four walls (scalar maths; walls at inf vanish)."""
     a, k = p.wall_amplitude, 1.0 / p.wall_range
-    x, y = pos[0], pos[1]
+    x_min, x_max, y_min, y_max = (float(b) for b in room)
 
     def push(gap: float) -> float:
         return a * math.exp(min(-gap * k, p.max_exponent)) if math.isfinite(gap) else 0.0
 
-    return np.array([push(x - room[0]) - push(room[1] - x), push(y - room[2]) - push(room[3] - y)])
+    return push(x - x_min) - push(x_max - x), push(y - y_min) - push(y_max - y)
 
 
 def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
