@@ -16,8 +16,10 @@ are placed at the crowd's initial states.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path as FilePath
 from typing import Any, Callable
 
 import numpy as np
@@ -60,6 +62,72 @@ def default_crowd(scenario: Scenario):
     return PedestrianCrowd(scenario)
 
 
+class EpisodeRecorder:
+    """Collects one episode's samples (state_k and the command sent at it) into an EpisodeResult.
+
+    Shared by the in-process runner and the sim node, so both record and score episodes the same
+    way. ``capacity`` bounds the number of samples (the runner's tick limit + 1).
+    """
+
+    def __init__(self, scenario: Scenario, capacity: int):
+        m, n = len(scenario.pedestrians), len(scenario.obstacles)
+        self.scenario = scenario
+        self.count = 0
+        self._times = np.empty(capacity)
+        self._robot = np.empty((capacity, 6))
+        self._peds = np.empty((capacity, m, 5))
+        self._obs = np.empty((capacity, n, 5))
+        self._commands = np.full((capacity, 3), np.nan)
+        self._twists = np.full((capacity, 3), np.nan)
+
+    @property
+    def capacity(self) -> int:
+        return len(self._times)
+
+    def add(self, view) -> int:
+        """Record state_k from a WorldView; returns k. Grows the buffers when full."""
+        k = self.count
+        if k >= self.capacity:
+            self._grow()
+        self._times[k], self._robot[k] = view.time, view.robot
+        self._peds[k], self._obs[k] = view.pedestrians, view.obstacles
+        self.count = k + 1
+        return k
+
+    def command(self, k: int, command, twist) -> None:
+        """The base-frame command and world-frame twist sent at state_k."""
+        self._commands[k] = command
+        self._twists[k] = twist
+
+    def _grow(self) -> None:
+        extra = max(16, self.capacity)
+        self._times = np.concatenate((self._times, np.empty(extra)))
+        for name in ("_robot", "_peds", "_obs"):
+            array = getattr(self, name)
+            setattr(self, name, np.concatenate((array, np.empty((extra, *array.shape[1:])))))
+        for name in ("_commands", "_twists"):
+            setattr(self, name, np.concatenate((getattr(self, name), np.full((extra, 3), np.nan))))
+
+    def result(self, outcome: Outcome, collided_with: str | None = None, rejected_commands: int = 0,
+               info: dict[str, Any] | None = None) -> EpisodeResult:
+        """The record so far with its metrics (shared.metrics.episode_metrics)."""
+        steps = self.count
+        goal = np.asarray(self.scenario.robot.goal, dtype=float)
+        metrics = episode_metrics(self._times[:steps], self._robot[:steps, :2], self._peds[:steps],
+                                  self._obs[:steps], outcome, goal)
+        return EpisodeResult(scenario=self.scenario.name, outcome=outcome, metrics=metrics,
+                             times=self._times[:steps].copy(), robot=self._robot[:steps].copy(),
+                             pedestrians=self._peds[:steps].copy(), obstacles=self._obs[:steps].copy(),
+                             commands=self._commands[:steps].copy(), twists=self._twists[:steps].copy(),
+                             collided_with=collided_with, rejected_commands=rejected_commands,
+                             info=dict(info or {}))
+
+
+def tick_limit(scenario: Scenario, dt: float) -> int:
+    """The last tick index an episode may reach (a guard beyond the simulator's own timeout)."""
+    return int(math.ceil(scenario.time_limit / dt)) + 2
+
+
 def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
                 dt: float = DEFAULT_DT, substeps: int | None = None) -> EpisodeResult:
     """Run one episode to its outcome and return the record with its metrics."""
@@ -70,39 +138,47 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
         sim.place_pedestrians(crowd.states())
     planner.reset()
 
-    limit = int(math.ceil(scenario.time_limit / dt)) + 2
-    capacity = limit + 1
-    m, n = len(scenario.pedestrians), len(scenario.obstacles)
-    times = np.empty(capacity)
-    robot = np.empty((capacity, 6))
-    peds = np.empty((capacity, m, 5))
-    obs = np.empty((capacity, n, 5))
-    commands = np.full((capacity, 3), np.nan)
-    twists = np.full((capacity, 3), np.nan)
-
+    limit = tick_limit(scenario, dt)
+    recorder = EpisodeRecorder(scenario, limit + 1)
     k = 0
     while True:
         view = sim.view()
-        times[k], robot[k], peds[k], obs[k] = view.time, view.robot, view.pedestrians, view.obstacles
+        recorder.add(view)
         if sim.done or k >= limit:
             break
         twist = planner.step(view)
         vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
         command = (vx, vy, float(twist.omega))
-        twists[k] = (twist.vx, twist.vy, twist.omega)
-        commands[k] = command
+        recorder.command(k, command, (twist.vx, twist.vy, twist.omega))
         if crowd is not None:
             sim.set_pedestrians(crowd.step(dt, view.robot, view.obstacles))
         sim.step(command)
         k += 1
-    steps = k + 1
     outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
-    goal = np.asarray(scenario.robot.goal, dtype=float)
-    metrics = episode_metrics(times[:steps], robot[:steps, :2], peds[:steps], obs[:steps], outcome, goal)
-    return EpisodeResult(scenario=scenario.name, outcome=outcome, metrics=metrics, times=times[:steps].copy(),
-                         robot=robot[:steps].copy(), pedestrians=peds[:steps].copy(), obstacles=obs[:steps].copy(),
-                         commands=commands[:steps].copy(), twists=twists[:steps].copy(),
-                         collided_with=sim.collided_with, rejected_commands=sim.rejected_commands)
+    return recorder.result(outcome, sim.collided_with, sim.rejected_commands)
+
+
+def write_episode(result: EpisodeResult, scenario: Scenario, out_dir, planner: str,
+                  extra: dict[str, Any] | None = None, plot: bool = True) -> dict[str, Any]:
+    """Write trajectory.npz, metrics.json and (optionally) trajectory.png into ``out_dir``.
+
+    metrics.json holds the DESIGN's per-episode fields plus scenario, planner, outcome, ticks and
+    ``extra``; the same dict is returned.
+    """
+    out = FilePath(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "trajectory.npz", times=result.times, robot=result.robot, pedestrians=result.pedestrians,
+             obstacles=result.obstacles, commands=result.commands, twists=result.twists)
+    metrics = {"scenario": result.scenario, "planner": planner, **result.metrics,
+               "outcome": result.outcome.value, "ticks": int(len(result.times)) - 1,
+               "collided_with": result.collided_with, "rejected_commands": result.rejected_commands,
+               **(extra or {})}
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(out / "metrics.json")
+    if plot:
+        plot_episode(result, scenario, out / "trajectory.png")
+    return metrics
 
 
 def plot_episode(result: EpisodeResult, scenario: Scenario, out_png) -> None:

@@ -1,0 +1,126 @@
+"""``socnav local-planner``: a local planner core (by name, services.local_planner.registry) as a
+Zenoh service.
+
+Reads ``state``, ``goal``, ``obstacles``, ``pedestrians`` (and ``path`` when a global planner
+publishes one), writes ``cmd_vel`` (CONTROL QoS; RELIABLE in lockstep). Lockstep: answers tick k
+with VelocityCommand seq k computed from ``view_from_messages(state_k, goal_k, obstacles_k,
+pedestrians_k)``, exactly the in-process runner's view_k (see services.lockstep). Realtime: each
+new state gives a command from the newest goal, obstacles and pedestrians; no goal, no command.
+
+Every command is finite and within ``--max-speed`` / ``--max-omega`` (a non-finite twist becomes
+zero, an over-limit one is scaled down keeping its direction); the simulator's kinematics limits
+apply on top.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+
+from services.local_planner import registry
+from services.lockstep import Input, Participant, add_timing_arguments, stop_event
+from shared import keys
+from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
+from shared.messages import ClockTick, Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
+from shared.planning import Twist, twist_to_command, view_from_messages
+
+log = logging.getLogger("socnav.local_planner")
+
+DEFAULT_MAX_SPEED = 1.2
+DEFAULT_MAX_OMEGA = 4.0
+
+
+def safe_twist(twist: Twist, max_speed: float, max_omega: float) -> Twist:
+    """A finite twist with |v| <= max_speed and |omega| <= max_omega (scaled, direction kept)."""
+    if not twist.is_finite():
+        return Twist(0.0, 0.0, 0.0)
+    vx, vy, omega = twist.vx, twist.vy, twist.omega
+    speed = math.hypot(vx, vy)
+    if speed > max_speed:
+        vx, vy = vx * (max_speed / speed), vy * (max_speed / speed)
+    omega = max(-max_omega, min(max_omega, omega))
+    if (vx, vy, omega) == (twist.vx, twist.vy, twist.omega):
+        return twist
+    return Twist(vx, vy, omega)
+
+
+class LocalPlannerNode(Participant):
+    """Runs one planner core; the world view is rebuilt from bus messages at every answer."""
+
+    service = "local-planner"
+
+    def __init__(self, bus: Bus, planner, robot: str, timing: str, dt: float, stop, *,
+                 wait_for_pedestrians: bool = True, max_speed: float = DEFAULT_MAX_SPEED,
+                 max_omega: float = DEFAULT_MAX_OMEGA):
+        robot_keys = self.keys = keys.RobotKeys(robot)
+        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
+                               "goal": Input(robot_keys.goal, Goal),
+                               "obstacles": Input(keys.OBSTACLES, Obstacles),
+                               "pedestrians": Input(keys.PEDESTRIANS, Pedestrians),
+                               "path": Input(robot_keys.path, Path),
+                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+        self.planner = planner
+        self.wait_for_pedestrians = wait_for_pedestrians
+        self.max_speed, self.max_omega = max_speed, max_omega
+        self._warned_no_goal = False
+        planner.reset()
+
+    def reset(self) -> None:
+        self.planner.reset()
+
+    def needs(self, k: int) -> list[tuple[str, int]]:
+        wanted = [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
+        if self.wait_for_pedestrians:
+            wanted.append(("pedestrians", k))
+        return wanted
+
+    def _command(self, state: RobotState, goal: Goal, obstacles, pedestrians, seq: int) -> VelocityCommand:
+        path, _ = self.store.newest("path")
+        view = view_from_messages(state, goal, obstacles, pedestrians, path)
+        twist = safe_twist(self.planner.step(view), self.max_speed, self.max_omega)
+        return twist_to_command(twist, state.theta, state.stamp, seq, self.planner.name)
+
+    def _publisher(self):
+        return self.publisher(self.keys.cmd_vel, VelocityCommand, CONTROL)
+
+    def answer_tick(self, k: int, inputs) -> list:
+        command = self._command(inputs["state"], inputs["goal"], inputs["obstacles"],
+                                inputs.get("pedestrians"), k)
+        return [(self._publisher(), command)]
+
+    def answer_state(self, state: RobotState) -> list:
+        goal, _ = self.store.newest("goal")
+        if goal is None:
+            if not self._warned_no_goal:
+                log.warning("no goal yet: not driving")
+                self._warned_no_goal = True
+            return []
+        obstacles, _ = self.store.newest("obstacles")
+        pedestrians, _ = self.store.newest("pedestrians")
+        return [(self._publisher(), self._command(state, goal, obstacles, pedestrians, state.seq))]
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--planner", default="sfm", help=f"planner core (known: {', '.join(registry.names())})")
+    parser.add_argument("--no-pedestrians", action="store_true",
+                        help="lockstep: do not wait for pedestrians (no pedestrians service runs)")
+    parser.add_argument("--max-speed", type=float, default=DEFAULT_MAX_SPEED,
+                        help=f"command speed limit, m/s (default {DEFAULT_MAX_SPEED})")
+    parser.add_argument("--max-omega", type=float, default=DEFAULT_MAX_OMEGA,
+                        help=f"command turn-rate limit, rad/s (default {DEFAULT_MAX_OMEGA})")
+    add_timing_arguments(parser, participant=True)
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    planner = registry.make(args.planner)
+    stop = stop_event()
+    with Bus.open(options_from_args(args)) as bus:
+        node = LocalPlannerNode(bus, planner, args.robot, args.timing, args.dt, stop,
+                                wait_for_pedestrians=not args.no_pedestrians,
+                                max_speed=args.max_speed, max_omega=args.max_omega)
+        return node.run()

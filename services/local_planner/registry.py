@@ -1,0 +1,39 @@
+"""Local planner registry: planner name -> factory of a pure core (shared.planning.LocalPlanner).
+
+Only ``sfm`` (the SFM expert) exists now; ``cnp-local``, ``ffnn-local`` and ``dwa`` register
+here when their cores land. Factories import lazily, so listing names costs nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from shared.errors import ConfigError
+from shared.planning import LocalPlanner
+
+PlannerFactory = Callable[..., LocalPlanner]
+
+
+def _sfm(**options: Any) -> LocalPlanner:
+    from services.local_planner.sfm_expert import SFMExpert
+    return SFMExpert(**options)
+
+
+PLANNERS: dict[str, PlannerFactory] = {"sfm": _sfm}
+
+
+def register(name: str, factory: PlannerFactory) -> None:
+    """Add (or replace) a planner factory under ``name``."""
+    PLANNERS[name] = factory
+
+
+def names() -> list[str]:
+    return sorted(PLANNERS)
+
+
+def make(name: str, **options: Any) -> LocalPlanner:
+    """A fresh planner core by name; an unknown name is a ConfigError listing the known ones."""
+    factory = PLANNERS.get(name)
+    if factory is None:
+        raise ConfigError(f"--planner: unknown local planner {name!r} (known: {', '.join(names())})")
+    return factory(**options)

@@ -1,0 +1,353 @@
+"""Shared machinery of the service nodes: timing flags, wire <-> array conversion, and the
+participant loop that answers the simulator in realtime or lockstep.
+
+Lockstep protocol (like CARLA's synchronous mode; deterministic, as fast as the slowest service)
+------------------------------------------------------------------------------------------------
+Tick k has sim time ``t_k = k * dt`` (:func:`stamp_of`, computed the same way everywhere). Every
+message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the state they describe).
+
+1. Participants declare their subscribers first and their liveliness token
+   ``socnav/alive/<service>`` last, so a visible token means "ready to receive". The sim waits
+   until the token of every name in ``--participants`` exists.
+2. For tick k the sim publishes ``state_k``, ``obstacles_k``, ``goal_k`` and then
+   ``ClockTick(tick=k, mode="lockstep")``, all RELIABLE (congestion BLOCK).
+3. Messages from different publishers (and keys) are not ordered relative to each other, so a
+   participant never acts on the clock alone: it buffers every input by seq and answers tick k
+   only once it holds every input for k.
+   - pedestrians answers with ``Pedestrians`` seq k (its current states, a re-send) and seq k+1
+     (``crowd.step(dt, robot_k, obstacles_k)``); it also publishes seq 0 at startup.
+   - local-planner answers with ``VelocityCommand`` seq k computed from
+     ``view_from_messages(state_k, goal_k, obstacles_k, pedestrians_k)``.
+4. The sim steps once it holds ``cmd_k`` and ``peds_{k+1}`` (and ``peds_0`` at k = 0), in the
+   in-process runner's order: ``place_pedestrians(peds_0)`` (k = 0 only), record view_k,
+   ``set_pedestrians(peds_{k+1})``, ``step(cmd_k)``.
+5. Loss recovery: if answers are missing after ``--resend-timeout`` (2 s) the sim re-publishes
+   tick k unchanged (logged); a participant that already answered k re-sends its cached answer
+   (idempotent: the core is stepped exactly once per tick), so a dropped sample cannot deadlock.
+   After ``--answer-timeout`` without answers the sim aborts the episode.
+6. A tick 0 after later ticks is a new episode: participants reset their cores.
+
+Realtime: the sim steps on the wall clock; participants answer each new ``state`` with the
+newest data they hold (same messages, STREAM/CONTROL QoS). Participants started with
+``--timing auto`` (the default) follow the ``mode`` of the ClockTicks they receive and do nothing
+before the first one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from shared import keys
+from shared.bus import CONTROL, RELIABLE, STREAM, Bus, QoS, TypedPublisher
+from shared.errors import ConfigError
+from shared.messages import (
+    ClockTick,
+    Message,
+    ObstacleState,
+    Obstacles,
+    Pedestrians,
+    PedestrianState,
+    RobotState,
+    Room,
+)
+from shared.scenarios import Scenario, load
+
+TIMINGS = ("realtime", "lockstep")
+DEFAULT_DT = 0.05
+RESEND_TIMEOUT = 2.0
+KEEP_SEQS = 16
+
+log = logging.getLogger("socnav.lockstep")
+
+
+def stamp_of(k: int, dt: float) -> float:
+    """Sim time of tick k, as the simulator core computes it (``tick * dt``)."""
+    return k * dt
+
+
+def add_timing_arguments(parser: argparse.ArgumentParser, participant: bool) -> None:
+    """--timing, --dt and --robot. Participants also accept ``auto`` (follow the sim's clock)."""
+    choices = ("auto", *TIMINGS) if participant else TIMINGS
+    default = "auto" if participant else "realtime"
+    parser.add_argument("--timing", choices=choices, default=default,
+                        help=("realtime: step on the wall clock; lockstep: step when every participant "
+                              "has answered (deterministic)" + ("; auto: follow the sim's ClockTick mode"
+                                                                if participant else "")
+                              + f" (default {default}). Not --mode, which is the Zenoh session mode."))
+    parser.add_argument("--dt", type=float, default=DEFAULT_DT,
+                        help=f"tick period, s (default {DEFAULT_DT}; participants use the sim's ClockTick dt)")
+    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
+
+
+def load_scenario(path: str, name: str | None) -> Scenario:
+    """One scenario from a file; a suite needs ``name`` (or holds a single scenario)."""
+    scenarios = load(path)
+    if name is None:
+        if len(scenarios) != 1:
+            raise ConfigError(f"--scenario: {path} holds {len(scenarios)} scenarios; pick one with --scenario-name")
+        return scenarios[0]
+    for scenario in scenarios:
+        if scenario.name == name:
+            return scenario
+    raise ConfigError(f"--scenario-name: no scenario {name!r} in {path}")
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, for a clean shutdown."""
+    event = threading.Event()
+
+    def handler(signum, _frame) -> None:
+        log.info("signal %d: shutting down", signum)
+        event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return event
+
+
+# ----------------------------------------------------------------------------------------------
+# Wire <-> arrays (exact float64 both ways: msgpack carries doubles unchanged)
+
+
+def robot_message(robot: np.ndarray, wheels, stamp: float, seq: int) -> RobotState:
+    x, y, theta, vx, vy, omega = (float(v) for v in robot)
+    return RobotState(stamp=stamp, seq=seq, x=x, y=y, theta=theta, vx=vx, vy=vy, omega=omega,
+                      wheel_speeds=tuple(float(w) for w in wheels))
+
+
+def robot_array(state: RobotState) -> np.ndarray:
+    """(6,) x, y, theta, vx, vy, omega: the layout of WorldView.robot."""
+    return np.array([state.x, state.y, state.theta, state.vx, state.vy, state.omega])
+
+
+def obstacles_message(obstacles: np.ndarray, room: np.ndarray, stamp: float, seq: int) -> Obstacles:
+    x_min, x_max, y_min, y_max = (float(v) for v in room)
+    return Obstacles(stamp=stamp, seq=seq, room=Room(x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max),
+                     obstacles=tuple(ObstacleState(id=i, x=x, y=y, radius=r, vx=vx, vy=vy)
+                                     for i, (x, y, r, vx, vy) in enumerate(np.asarray(obstacles).tolist())))
+
+
+def obstacles_array(message: Obstacles) -> np.ndarray:
+    """(N, 5) x, y, radius, vx, vy: the layout of WorldView.obstacles."""
+    return np.array([(o.x, o.y, o.radius, o.vx, o.vy) for o in message.obstacles], dtype=float).reshape(-1, 5)
+
+
+def pedestrians_message(states: np.ndarray, stamp: float, seq: int) -> Pedestrians:
+    return Pedestrians(stamp=stamp, seq=seq, pedestrians=tuple(
+        PedestrianState(id=j, x=x, y=y, vx=vx, vy=vy, radius=r)
+        for j, (x, y, r, vx, vy) in enumerate(np.asarray(states).tolist())))
+
+
+def pedestrians_array(message: Pedestrians) -> np.ndarray:
+    """(M, 5) x, y, radius, vx, vy: the layout of WorldView.pedestrians and the crowd's states."""
+    return np.array([(p.x, p.y, p.radius, p.vx, p.vy) for p in message.pedestrians], dtype=float).reshape(-1, 5)
+
+
+# ----------------------------------------------------------------------------------------------
+# Buffers
+
+
+class SeqStore:
+    """Messages of several named inputs kept by seq (a window around the newest), plus the newest
+    arrival of each with its receive time (monotonic). Shares one condition variable."""
+
+    def __init__(self, names, condition: threading.Condition | None = None, keep: int = KEEP_SEQS):
+        self.cond = condition or threading.Condition()
+        self._keep = keep
+        self._by_seq: dict[str, dict[int, Message]] = {name: {} for name in names}
+        self._newest: dict[str, tuple[Message, float]] = {}
+
+    def put(self, name: str, message: Message) -> None:
+        with self.cond:
+            table = self._by_seq[name]
+            table[message.seq] = message
+            if len(table) > self._keep:
+                for seq in [s for s in table if abs(s - message.seq) > self._keep]:
+                    del table[seq]
+            self._newest[name] = (message, time.monotonic())
+            self.cond.notify_all()
+
+    def get(self, name: str, seq: int) -> Message | None:
+        with self.cond:
+            return self._by_seq[name].get(seq)
+
+    def newest(self, name: str) -> tuple[Message | None, float]:
+        """The newest arrival and its receive time (monotonic; -inf if none)."""
+        with self.cond:
+            return self._newest.get(name, (None, float("-inf")))
+
+    def has(self, wanted: list[tuple[str, int]]) -> bool:
+        with self.cond:
+            return all(seq in self._by_seq[name] for name, seq in wanted)
+
+    def missing(self, wanted: list[tuple[str, int]]) -> list[str]:
+        with self.cond:
+            return [f"{name}[{seq}]" for name, seq in wanted if seq not in self._by_seq[name]]
+
+
+Answer = list[tuple[TypedPublisher, Message]]
+
+
+@dataclass(frozen=True)
+class Input:
+    key: str
+    message_type: type[Message]
+
+
+class Participant:
+    """A service answering the simulator: per new state in realtime, per clock tick in lockstep.
+
+    Subclasses set ``service`` and implement :meth:`needs`, :meth:`answer_tick`,
+    :meth:`answer_state` and :meth:`reset`; a worker thread calls them (never concurrently), and
+    the Zenoh callbacks only store messages. Inputs must include ``state`` and ``clock``.
+    """
+
+    service = "participant"
+
+    def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event):
+        self.bus = bus
+        self.timing = timing
+        self.mode: str | None = None if timing == "auto" else timing
+        self.default_dt = dt
+        self.stop = stop
+        self.store = SeqStore(list(inputs))
+        self._requested: int | None = None
+        self._answered: int | None = None
+        self._cached: Answer = []
+        self._last_state_seq: int | None = None
+        self._last_state_msg: Message | None = None
+        self._publishers: dict[tuple[str, str], TypedPublisher] = {}
+        self.stats = {"ticks": 0, "resends": 0, "realtime_answers": 0}
+        for name, spec in inputs.items():
+            bus.subscribe(spec.key, spec.message_type, self._storer(name))
+
+    def _storer(self, name: str) -> Callable[[str, Message], None]:
+        def store(_key: str, message: Message) -> None:
+            self.store.put(name, message)
+            if name == "clock":
+                with self.store.cond:
+                    if self.timing == "auto":
+                        self.mode = message.mode
+                    if message.mode == "lockstep":
+                        self._requested = message.tick
+                    self.store.cond.notify_all()
+        return store
+
+    # Hooks --------------------------------------------------------------------------------------
+
+    def needs(self, k: int) -> list[tuple[str, int]]:
+        """(input name, seq) pairs required to answer tick k."""
+        raise NotImplementedError
+
+    def answer_tick(self, k: int, inputs: dict[str, Message]) -> Answer:
+        raise NotImplementedError
+
+    def answer_state(self, state: Message) -> Answer:
+        """Realtime: the answer to a new state from the newest data held ([] to skip)."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+    def on_ready(self) -> None:
+        """Called once after the liveliness token is declared."""
+
+    # Helpers -----------------------------------------------------------------------------------
+
+    def publisher(self, key: str, message_type: type[Message], realtime_qos: QoS = STREAM) -> TypedPublisher:
+        """A publisher on key with the QoS of the current mode (RELIABLE in lockstep)."""
+        qos = RELIABLE if self.mode == "lockstep" else realtime_qos
+        slot = (key, "lockstep" if qos is RELIABLE else "realtime")
+        publisher = self._publishers.get(slot)
+        if publisher is None:
+            publisher = self._publishers[slot] = self.bus.publisher(key, message_type, qos)
+        return publisher
+
+    def dt_of(self, tick: ClockTick | None) -> float:
+        return tick.dt if tick is not None else self.default_dt
+
+    # Loop --------------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Declare the token, answer until SIGINT/SIGTERM, return the exit code (0)."""
+        self.bus.liveliness_token(keys.alive(self.service))
+        log.info("%s ready (timing %s)", self.service, self.timing)
+        self.on_ready()
+        worker = threading.Thread(target=self._work, name=f"{self.service}-worker", daemon=True)
+        worker.start()
+        while not self.stop.wait(0.5):
+            if not worker.is_alive():
+                log.error("%s worker died", self.service)
+                return 1
+        worker.join(timeout=2.0)
+        log.info("%s stopping: %s", self.service, self.stats)
+        return 0
+
+    def _next_job(self):
+        """Under the lock: ('resend', answer) | ('tick', k, inputs) | ('state', msg) | None."""
+        if self.mode == "lockstep" and self._requested is not None:
+            k = self._requested
+            if k == self._answered:
+                self._requested = None
+                return ("resend", list(self._cached))
+            if self._answered is not None and k < self._answered and k != 0:
+                self._requested = None
+                return None
+            wanted = self.needs(k)
+            if not self.store.has(wanted):
+                return None
+            self._requested = None
+            return ("tick", k, {name: self.store.get(name, seq) for name, seq in wanted})
+        if self.mode == "realtime":
+            state, _ = self.store.newest("state")
+            if state is not None and state is not self._last_state_msg:
+                self._last_state_msg = state
+                return ("state", state)
+        return None
+
+    def _work(self) -> None:
+        while not self.stop.is_set():
+            with self.store.cond:
+                job = self._next_job()
+                if job is None:
+                    self.store.cond.wait(0.1)
+                    continue
+            try:
+                self._do(job)
+            except Exception:  # noqa: BLE001 - a bad tick must not kill the service
+                log.exception("%s failed to answer %s", self.service, job[0])
+
+    def _do(self, job) -> None:
+        kind = job[0]
+        if kind == "resend":
+            self.stats["resends"] += 1
+            log.info("%s re-sends its answer to tick %s", self.service, self._answered)
+            for publisher, message in job[1]:
+                publisher.put(message)
+            return
+        if kind == "tick":
+            k, inputs = job[1], job[2]
+            if k == 0 and self._answered is not None:
+                log.info("%s: tick 0 again, new episode: reset", self.service)
+                self.reset()
+            elif k != (0 if self._answered is None else self._answered + 1):
+                log.warning("%s joined at tick %d (expected %s): not deterministic", self.service, k,
+                            0 if self._answered is None else self._answered + 1)
+            answer = self.answer_tick(k, inputs)
+            self._answered, self._cached = k, answer
+            self.stats["ticks"] += 1
+            for publisher, message in answer:
+                publisher.put(message)
+            return
+        answer = self.answer_state(job[1])
+        self.stats["realtime_answers"] += 1
+        for publisher, message in answer:
+            publisher.put(message)

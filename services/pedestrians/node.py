@@ -1,0 +1,99 @@
+"""``socnav pedestrians``: the Social Force crowd (services.pedestrians.core) as a Zenoh service.
+
+Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``. Lockstep: answers
+tick k with Pedestrians seq k (a re-send of its current states) and seq k+1 =
+``crowd.step(dt, robot_k, obstacles_k)``; see services.lockstep for the protocol. Realtime: each
+new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
+(seq 0) at startup.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import numpy as np
+
+from services.lockstep import (
+    Input,
+    Participant,
+    add_timing_arguments,
+    load_scenario,
+    obstacles_array,
+    pedestrians_message,
+    robot_array,
+    stamp_of,
+    stop_event,
+)
+from shared import keys
+from shared.bus import Bus, add_zenoh_arguments, options_from_args
+from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState
+
+log = logging.getLogger("socnav.pedestrians")
+
+
+class PedestriansNode(Participant):
+    """Steps the crowd once per tick (lockstep) or per new robot state (realtime)."""
+
+    service = "pedestrians"
+
+    def __init__(self, bus: Bus, scenario, robot: str, timing: str, dt: float, stop):
+        robot_keys = keys.RobotKeys(robot)
+        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
+                               "obstacles": Input(keys.OBSTACLES, Obstacles),
+                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+        self.scenario = scenario
+        self.reset()
+
+    def reset(self) -> None:
+        from services.pedestrians.core import PedestrianCrowd
+        self.crowd = PedestrianCrowd(self.scenario)
+        self._states = self.crowd.states()
+        self._seq = 0
+
+    def _publisher(self):
+        return self.publisher(keys.PEDESTRIANS, Pedestrians)
+
+    def on_ready(self) -> None:
+        self._publisher().put(pedestrians_message(self._states, stamp_of(0, self.default_dt), 0))
+
+    def needs(self, k: int) -> list[tuple[str, int]]:
+        return [("clock", k), ("state", k), ("obstacles", k)]
+
+    def answer_tick(self, k: int, inputs) -> list:
+        dt = inputs["clock"].dt
+        if self._seq != k:
+            log.warning("crowd is at seq %d but tick %d came", self._seq, k)
+        current = pedestrians_message(self._states, stamp_of(k, dt), k)
+        self._advance(dt, inputs["state"], inputs["obstacles"])
+        publisher = self._publisher()
+        return [(publisher, current), (publisher, pedestrians_message(self._states, stamp_of(k + 1, dt), k + 1))]
+
+    def answer_state(self, state: RobotState) -> list:
+        obstacles, _ = self.store.newest("obstacles")
+        clock, _ = self.store.newest("clock")
+        dt = self.dt_of(clock)
+        self._advance(dt, state, obstacles)
+        return [(self._publisher(), pedestrians_message(self._states, state.stamp + dt, state.seq + 1))]
+
+    def _advance(self, dt: float, state: RobotState, obstacles: Obstacles | None) -> None:
+        obstacle_rows = obstacles_array(obstacles) if obstacles is not None else np.zeros((0, 5))
+        self._states = self.crowd.step(dt, robot_array(state), obstacle_rows)
+        self._seq = state.seq + 1
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
+    parser.add_argument("--scenario-name", default=None, metavar="NAME", help="scenario to use from a suite")
+    add_timing_arguments(parser, participant=True)
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, args.scenario_name)
+    stop = stop_event()
+    with Bus.open(options_from_args(args)) as bus:
+        return PedestriansNode(bus, scenario, args.robot, args.timing, args.dt, stop).run()

@@ -1,0 +1,348 @@
+"""``socnav sim``: the simulator core (services.sim.core) as a Zenoh service.
+
+Publishes the robot ``state``, ``goal`` (so planners know it), ``obstacles`` (with the room), the
+``clock`` (ClockTick) and ``events`` (EpisodeEvent started / success / collision / timeout /
+stopped); reads ``cmd_vel`` and ``pedestrians``. Writes the episode into ``--out DIR``
+(trajectory.npz, metrics.json, trajectory.png) when the episode ends, on ``--max-ticks`` and on
+SIGINT/SIGTERM.
+
+Timing (``--timing``; ``--mode`` is the Zenoh session mode):
+
+- ``realtime``: one tick every ``--dt`` s of wall time on a monotonic schedule (absolute tick
+  times, no sleep drift; a tick more than one period late re-bases the schedule and is counted
+  as an overrun). Each tick applies the newest ``cmd_vel`` and the newest pedestrian states, steps
+  and publishes (STREAM QoS). Watchdog: a command is applied over a tick only if it will still be
+  younger than 0.5 s (by receive time) at the tick's end; otherwise, or with no command, the
+  robot brakes to a stop at once (wheel speeds zeroed: an emergency stop, not the acceleration
+  ramp), so no stale command ever moves the robot.
+- ``lockstep``: see services.lockstep for the protocol; reproduces services.runner.run_episode's
+  tick order exactly, so a distributed run gives the in-process trajectory bit for bit.
+
+Both modes first wait (``--start-timeout``) for the liveliness tokens of ``--participants``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.lockstep import (
+    RESEND_TIMEOUT,
+    SeqStore,
+    add_timing_arguments,
+    load_scenario,
+    obstacles_message,
+    pedestrians_array,
+    robot_message,
+    stop_event,
+)
+from services.runner import EpisodeRecorder, tick_limit, write_episode
+from services.sim.core import Simulator
+from shared import keys
+from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args
+from shared.errors import ConfigError
+from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
+from shared.outcomes import Outcome
+from shared.planning import base_to_world
+
+log = logging.getLogger("socnav.sim")
+
+WATCHDOG = 0.5
+ANSWER_TIMEOUT = 30.0
+START_TIMEOUT = 30.0
+KNOWN_PARTICIPANTS = ("pedestrians", "local-planner")
+
+
+class LockstepAborted(RuntimeError):
+    """A participant did not answer a tick within the answer timeout."""
+
+
+def emergency_stop(sim: Simulator) -> None:
+    """Zero the wheel speeds at once (watchdog brake), bypassing the acceleration ramp."""
+    sim._wheels = (0.0, 0.0, 0.0)
+    sim._base_twist = (0.0, 0.0, 0.0)
+
+
+class SimNode:
+    """One episode of a scenario, stepped in realtime or lockstep and published on the bus."""
+
+    def __init__(self, bus: Bus, scenario, *, dt: float, timing: str, participants: list[str], robot: str,
+                 stop: threading.Event, max_ticks: int | None = None, resend_timeout: float = RESEND_TIMEOUT,
+                 answer_timeout: float = ANSWER_TIMEOUT, start_timeout: float = START_TIMEOUT):
+        self.bus, self.scenario, self.dt, self.timing = bus, scenario, dt, timing
+        self.participants = participants
+        self.stop = stop
+        self.max_ticks = max_ticks
+        self.resend_timeout, self.answer_timeout, self.start_timeout = resend_timeout, answer_timeout, start_timeout
+        self.keys = keys.RobotKeys(robot)
+        self.sim = Simulator(scenario, dt=dt)
+        self.recorder = EpisodeRecorder(scenario, tick_limit(scenario, dt) + 1)
+        self.has_crowd = bool(scenario.pedestrians) and "pedestrians" in participants
+        self.planner_name = "unknown"
+        self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0}
+        self.outcome_kind = "stopped"
+
+        world_qos = RELIABLE if timing == "lockstep" else STREAM
+        self.pub_state = bus.publisher(self.keys.state, RobotState, world_qos)
+        self.pub_obstacles = bus.publisher(keys.OBSTACLES, Obstacles, world_qos)
+        self.pub_goal = bus.publisher(self.keys.goal, Goal, world_qos)
+        self.pub_clock = bus.publisher(keys.CLOCK, ClockTick, world_qos)
+        self.pub_events = bus.publisher(self.keys.events, EpisodeEvent, RELIABLE)
+        self.store = SeqStore(["cmd", "peds"])
+        bus.subscribe(self.keys.cmd_vel, VelocityCommand, lambda _k, m: self.store.put("cmd", m))
+        bus.subscribe(keys.PEDESTRIANS, Pedestrians, lambda _k, m: self.store.put("peds", m))
+        self._alive: set[str] = set()
+        bus.watch_liveliness(keys.ALIVE_ALL, self._on_alive)
+
+    # Bus ---------------------------------------------------------------------------------------
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        with self.store.cond:
+            (self._alive.add if alive else self._alive.discard)(name)
+            self.store.cond.notify_all()
+        if name in self.participants:
+            log.info("participant %s %s", name, "alive" if alive else "GONE")
+
+    def _publish_world(self, k: int, clock: bool = True) -> None:
+        sim = self.sim
+        stamp = sim.time
+        self.pub_state.put(robot_message(sim.robot_state(), sim.wheel_speeds(), stamp, k))
+        self.pub_obstacles.put(obstacles_message(sim.obstacles(), sim.room(), stamp, k))
+        goal = self.scenario.robot.goal
+        self.pub_goal.put(Goal(stamp=stamp, seq=k, x=float(goal[0]), y=float(goal[1])))
+        if clock:
+            self.pub_clock.put(ClockTick(stamp=stamp, seq=k, tick=k, dt=self.dt, mode=self.timing))
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        self.pub_events.put(EpisodeEvent(stamp=self.sim.time, seq=self.pub_events.next_seq(), kind=kind,
+                                         scenario=self.scenario.name, detail=detail[:256]))
+
+    def _wait_for_participants(self) -> bool:
+        deadline = time.monotonic() + self.start_timeout
+        with self.store.cond:
+            while not set(self.participants) <= self._alive:
+                left = deadline - time.monotonic()
+                if self.stop.is_set() or left <= 0:
+                    missing = sorted(set(self.participants) - self._alive)
+                    if not self.stop.is_set():
+                        log.error("participants not alive after %.1f s: %s", self.start_timeout, missing)
+                    return False
+                self.store.cond.wait(min(left, 0.2))
+        log.info("participants alive: %s", self.participants)
+        return True
+
+    # Episode -----------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Run the episode; 0 when it ended (outcome, max ticks or signal), 1 when aborted."""
+        if not self._wait_for_participants():
+            return 0 if self.stop.is_set() else 1
+        self._event("started")
+        self._wall_start = time.monotonic()
+        try:
+            (self._run_lockstep if self.timing == "lockstep" else self._run_realtime)()
+        except LockstepAborted as exc:
+            log.error("lockstep aborted: %s", exc)
+            self.outcome_kind = "stopped"
+            self._finish(str(exc))
+            return 1
+        self._finish()
+        return 0
+
+    def _finish(self, detail: str = "") -> None:
+        sim = self.sim
+        self._wall_time = time.monotonic() - self._wall_start
+        if sim.outcome is not None:
+            self.outcome_kind = sim.outcome.value
+            detail = detail or (sim.collided_with or "")
+        self._publish_world(self.stats["ticks"], clock=False)
+        self._event(self.outcome_kind, detail)
+        log.info("episode %s: %s after %d ticks in %.2f s (%s)", self.scenario.name, self.outcome_kind,
+                 self.stats["ticks"], self._wall_time, self.stats)
+
+    def result(self):
+        """The EpisodeResult so far (outcome TIMEOUT for the metrics if none yet)."""
+        sim = self.sim
+        outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
+        return self.recorder.result(outcome, sim.collided_with, sim.rejected_commands)
+
+    def write(self, out_dir) -> dict:
+        wall = getattr(self, "_wall_time", 0.0)
+        extra = {"outcome": self.outcome_kind, "timing": self.timing, "dt": self.dt,
+                 "wall_time": wall, "ticks_per_s": self.stats["ticks"] / wall if wall > 0 else None,
+                 "stats": dict(self.stats)}
+        return write_episode(self.result(), self.scenario, out_dir, self.planner_name, extra)
+
+    def _record_command(self, k: int, command, theta: float) -> None:
+        if command is None:
+            self.recorder.command(k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            return
+        wx, wy = base_to_world(command[0], command[1], theta)
+        self.recorder.command(k, command, (wx, wy, command[2]))
+
+    def _limit(self) -> int:
+        limit = tick_limit(self.scenario, self.dt)
+        return limit if self.max_ticks is None else min(limit, self.max_ticks)
+
+    def _run_lockstep(self) -> None:
+        sim, limit = self.sim, self._limit()
+        k = 0
+        while not (sim.done or k >= limit or self.stop.is_set()):
+            self._publish_world(k)
+            answers = self._await_answers(k)
+            if answers is None:
+                break
+            command_msg, peds_now, peds_next = answers
+            if k == 0 and self.has_crowd:
+                sim.place_pedestrians(pedestrians_array(peds_now))
+            view = sim.view()
+            self.recorder.add(view)
+            command = None
+            if command_msg is not None:
+                command = (command_msg.vx, command_msg.vy, command_msg.omega)
+                self.planner_name = command_msg.source or self.planner_name
+            self._record_command(k, command, float(view.robot[2]))
+            if self.has_crowd:
+                sim.set_pedestrians(pedestrians_array(peds_next))
+            sim.step(command)
+            k += 1
+            self.stats["ticks"] = k
+        self.recorder.add(sim.view())
+
+    def _wanted(self, k: int) -> list[tuple[str, int]]:
+        wanted = []
+        if "local-planner" in self.participants:
+            wanted.append(("cmd", k))
+        if "pedestrians" in self.participants:
+            wanted.append(("peds", k + 1))
+            if k == 0:
+                wanted.append(("peds", 0))
+        return wanted
+
+    def _await_answers(self, k: int):
+        """(cmd_k | None, peds_k | None, peds_{k+1} | None) once held; None when stopped."""
+        wanted = self._wanted(k)
+        started = time.monotonic()
+        resend_at = started + self.resend_timeout
+        while True:
+            with self.store.cond:
+                self.store.cond.wait_for(lambda: self.stop.is_set() or self.store.has(wanted),
+                                         timeout=max(0.0, resend_at - time.monotonic()))
+            if self.store.has(wanted):
+                break
+            if self.stop.is_set():
+                return None
+            now = time.monotonic()
+            missing = self.store.missing(wanted)
+            if now - started > self.answer_timeout:
+                raise LockstepAborted(f"tick {k}: no answer within {self.answer_timeout:.0f} s (missing {missing})")
+            with self.store.cond:
+                alive = sorted(self._alive)
+            log.warning("tick %d: missing %s after %.1f s, re-publishing (alive: %s)", k, missing,
+                        now - started, alive)
+            self.stats["resends"] += 1
+            self._publish_world(k)
+            resend_at = now + self.resend_timeout
+        peds_now, peds_next = self.store.get("peds", k), self.store.get("peds", k + 1)
+        if self.has_crowd:
+            count = len(self.scenario.pedestrians)
+            for message in (peds_now, peds_next):
+                if message is not None and len(message.pedestrians) != count:
+                    raise LockstepAborted(f"tick {k}: pedestrians carries {len(message.pedestrians)} states, "
+                                          f"the scenario has {count} (different scenario?)")
+        return self.store.get("cmd", k), peds_now, peds_next
+
+    def _run_realtime(self) -> None:
+        sim, dt, limit = self.sim, self.dt, self._limit()
+        applied_peds = -1
+        stale = True
+        k = 0
+        self.recorder.add(sim.view())
+        self._publish_world(0)
+        base = time.monotonic()
+        while not (sim.done or k >= limit):
+            due = base + (k + 1) * dt
+            if self.stop.wait(max(0.0, due - time.monotonic())):
+                break
+            now = time.monotonic()
+            if now - due > dt:
+                self.stats["overruns"] += 1
+                base = now - (k + 1) * dt
+            message, received = self.store.newest("cmd")
+            fresh = message is not None and (now - received) + dt <= WATCHDOG
+            command = (message.vx, message.vy, message.omega) if fresh else None
+            if fresh:
+                self.planner_name = message.source or self.planner_name
+            elif not stale:
+                self.stats["watchdog_stops"] += 1
+                log.warning("watchdog: no cmd_vel for %.2f s, stopping the robot", now - received)
+            if fresh and stale:
+                log.info("cmd_vel from %s: driving", message.source or "?")
+            stale = not fresh
+            if command is None:
+                emergency_stop(sim)
+            self._record_command(k, command, float(sim.robot_state()[2]))
+            peds, _ = self.store.newest("peds")
+            if peds is not None and self.has_crowd and peds.seq > applied_peds:
+                try:
+                    sim.set_pedestrians(pedestrians_array(peds))
+                    applied_peds = peds.seq
+                except ValueError as exc:
+                    self.stats["bad_pedestrians"] += 1
+                    log.warning("ignored pedestrians seq %d: %s", peds.seq, exc)
+            sim.step(command)
+            k += 1
+            self.stats["ticks"] = k
+            self.recorder.add(sim.view())
+            if not sim.done:
+                self._publish_world(k)
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
+    parser.add_argument("--scenario-name", default=None, metavar="NAME", help="scenario to run from a suite")
+    add_timing_arguments(parser, participant=False)
+    parser.add_argument("--participants", default=",".join(KNOWN_PARTICIPANTS),
+                        help="comma-separated services to wait for (liveliness) and, in lockstep, for "
+                             f"answers (default {','.join(KNOWN_PARTICIPANTS)}; '' for none)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="write trajectory.npz, metrics.json, trajectory.png")
+    parser.add_argument("--max-ticks", type=int, default=None, metavar="N", help="stop after N ticks")
+    parser.add_argument("--resend-timeout", type=float, default=RESEND_TIMEOUT,
+                        help=f"lockstep: re-publish a tick not answered within this, s (default {RESEND_TIMEOUT})")
+    parser.add_argument("--answer-timeout", type=float, default=ANSWER_TIMEOUT,
+                        help=f"lockstep: abort when a tick is not answered within this, s (default {ANSWER_TIMEOUT})")
+    parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT,
+                        help=f"wait this long for the participants' liveliness, s (default {START_TIMEOUT})")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, args.scenario_name)
+    if not (math.isfinite(args.dt) and args.dt > 0.0):
+        raise ConfigError(f"--dt: must be a positive number of seconds, got {args.dt}")
+    if args.max_ticks is not None and args.max_ticks < 0:
+        raise ConfigError("--max-ticks: must be >= 0")
+    participants = [p.strip() for p in args.participants.split(",") if p.strip()]
+    for name in participants:
+        keys.check_segment(name, "--participants")
+    stop = stop_event()
+    with Bus.open(options_from_args(args)) as bus:
+        node = SimNode(bus, scenario, dt=args.dt, timing=args.timing, participants=participants,
+                       robot=args.robot, stop=stop, max_ticks=args.max_ticks,
+                       resend_timeout=args.resend_timeout, answer_timeout=args.answer_timeout,
+                       start_timeout=args.start_timeout)
+        code = node.run()
+        if args.out:
+            metrics = node.write(Path(args.out))
+            log.info("wrote %s (%s)", args.out, metrics["outcome"])
+    return code
