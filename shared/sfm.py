@@ -202,8 +202,10 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
     dz = (z[:, None] + terms.tie) - zc
     if relative_velocity is not None and params.prediction_horizon > 0.0:
         u = relative_velocity
-        t = -(dz * u.conj()).real / np.maximum((u * u.conj()).real, _TINY)
-        dz = dz + u * np.clip(t, 0.0, params.prediction_horizon)
+        speed = np.abs(u)
+        t = (dz * u.conj()).real
+        t /= np.maximum(speed * speed, _TINY)
+        dz = dz - u * np.minimum(np.maximum(t, -params.prediction_horizon), 0.0)
     dist = np.abs(dz)
     mag = np.exp(np.minimum((dist - terms.rsum) * terms.neg_inv_decay, params.max_exponent))
     if direction is None or not terms.anisotropic:

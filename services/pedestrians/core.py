@@ -64,6 +64,7 @@ class PedestrianCrowd:
         self._walls = WallTerms.build(self._room, params)
         self._terms: dict[tuple[bool, bytes], PairTerms] = {}
         self._discs = np.zeros((m + 1, 2))
+        self._disc_vel = np.zeros(0, dtype=np.complex128)
 
     @property
     def count(self) -> int:
@@ -139,7 +140,9 @@ class PedestrianCrowd:
         centres = discs.view(np.complex128)[:, 0]
         u = None
         if p.prediction_horizon > 0.0:
-            other_vel = np.zeros(len(centres), dtype=np.complex128)
+            if len(self._disc_vel) != len(centres):
+                self._disc_vel = np.zeros(len(centres), dtype=np.complex128)
+            other_vel = self._disc_vel
             other_vel[:m] = v
             if has_robot:
                 other_vel[m] = complex(robot[3], robot[4])
