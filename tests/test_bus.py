@@ -246,3 +246,17 @@ def test_config_file_is_the_base_that_flags_override(tmp_path):
 def test_decode_any_on_bus_payloads():
     for _, message in sample_messages():
         assert decode_any(message.to_msgpack()) == message
+
+
+def test_bus_alive_reports_appear_and_vanish(processes, zenoh_endpoint):
+    watcher = processes.socnav("bus", "alive", "--count", "2", *zenoh_cli_flags(zenoh_endpoint, "listen"))
+    _wait_for(watcher.stderr, "# listening")
+    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
+        time.sleep(0.3)
+        token = bus.liveliness_token(keys.alive("planner-a"))
+        first = json.loads(_read_line(watcher.stdout, 10.0))
+        token.undeclare()
+        second = json.loads(_read_line(watcher.stdout, 10.0))
+    assert first == {"key": "socnav/alive/planner-a", "alive": True}
+    assert second == {"key": "socnav/alive/planner-a", "alive": False}
+    assert watcher.wait(timeout=10) == 0
