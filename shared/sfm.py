@@ -151,6 +151,8 @@ class PairTerms:
     pairs). amplitude_behind: amplitude times ``fov_outside_weight`` on anisotropic columns (1995
     step form). fov_slope: amplitude (1 - lambda) / 2 on anisotropic columns (lambda form). tie:
     complex offset that separates coincident centres along x by :data:`_TIE`, sign by index.
+    peak: the largest exponent ``(d - rsum) / -decay`` can reach (d >= 0); when it is at most
+    ``params.max_exponent`` the exponent clip is a no-op and :func:`repulsion` skips it.
     """
 
     rsum: np.ndarray
@@ -160,6 +162,7 @@ class PairTerms:
     fov_slope: np.ndarray
     tie: np.ndarray
     anisotropic: bool
+    peak: float = math.inf
 
     @classmethod
     def build(cls, radius: np.ndarray, other_radius: np.ndarray, amplitude, decay, *,
@@ -182,13 +185,16 @@ class PairTerms:
         decay = np.broadcast_to(np.asarray(decay, dtype=float), (k,))
         rows, cols = np.arange(n)[:, None], np.arange(k)[None, :]
         body = np.broadcast_to(np.asarray(body, dtype=bool), (k,))
-        return cls(rsum=radius[:, None] * body + other_radius[None, :],
-                   neg_inv_decay=np.broadcast_to(-1.0 / decay, (n, k)).copy(),
+        rsum = radius[:, None] * body + other_radius[None, :]
+        neg_inv_decay = np.broadcast_to(-1.0 / decay, (n, k)).copy()
+        bounded = (neg_inv_decay < 0.0) & (rsum >= 0.0)
+        peak = float(np.max(np.where(bounded, -rsum * neg_inv_decay, np.inf), initial=-np.inf))
+        return cls(rsum=rsum, neg_inv_decay=neg_inv_decay,
                    amplitude=amp,
                    amplitude_behind=np.where(aniso, amp * params.fov_outside_weight, amp),
                    fov_slope=np.where(aniso, amp * 0.5 * (1.0 - lam), 0.0),
                    tie=np.where(rows > cols, _TIE, -_TIE).astype(np.complex128),
-                   anisotropic=bool(aniso.any()))
+                   anisotropic=bool(aniso.any()), peak=peak)
 
 
 def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams = DEFAULT_PARAMS,
@@ -199,15 +205,23 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
     directions for the field-of-view weight w (None: w = 1). relative_velocity: (N, K) complex
     v_a - v_k for collision prediction (used when ``params.prediction_horizon`` > 0).
     """
-    dz = (z[:, None] + terms.tie) - zc
+    dz = z[:, None] + terms.tie
+    dz -= zc
     if relative_velocity is not None and params.prediction_horizon > 0.0:
         u = relative_velocity
-        speed = np.abs(u)
+        speed_sq = np.abs(u)
+        speed_sq *= speed_sq
         t = (dz * u.conj()).real
-        t /= np.maximum(speed * speed, _TINY)
-        dz = dz - u * np.minimum(np.maximum(t, -params.prediction_horizon), 0.0)
+        t /= np.maximum(speed_sq, _TINY, out=speed_sq)
+        np.maximum(t, -params.prediction_horizon, out=t)
+        np.minimum(t, 0.0, out=t)
+        dz -= u * t
     dist = np.abs(dz)
-    mag = np.exp(np.minimum((dist - terms.rsum) * terms.neg_inv_decay, params.max_exponent))
+    mag = dist - terms.rsum
+    mag *= terms.neg_inv_decay
+    if terms.peak > params.max_exponent:
+        np.minimum(mag, params.max_exponent, out=mag)
+    np.exp(mag, out=mag)
     if direction is None or not terms.anisotropic:
         mag *= terms.amplitude
     else:
@@ -218,7 +232,8 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
         else:
             mag *= (terms.amplitude - terms.fov_slope) - terms.fov_slope * (along / dist)
     mag /= dist
-    return (dz * mag).sum(axis=1)
+    dz *= mag
+    return dz.sum(axis=1)
 
 
 def circle_repulsion(pos: np.ndarray, radius: np.ndarray | float, centres: np.ndarray, radii: np.ndarray,

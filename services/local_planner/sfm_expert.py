@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
-from shared.sfm import DEFAULT_PARAMS, PairTerms, SFMParams, as_complex, repulsion
+from shared.sfm import _TIE, _TINY, DEFAULT_PARAMS, SFMParams
 
 EXPERT_PARAMS = DEFAULT_PARAMS
 """The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
@@ -103,43 +103,57 @@ class SFMExpert:
             self._seed = seed
         self._rng = np.random.default_rng(self._seed)
         self._sides: dict[int, float] = {}
-        self._terms: dict[tuple[str, bytes], PairTerms] = {}
         self._noise = (float(self._rng.normal(0.0, self.config.noise_std))
                        if self.config.noise_std > 0.0 else 0.0)
+        self._constants()
+
+    def _constants(self) -> None:
+        """Per-episode scalars of the robot's force terms (the same values PairTerms would hold)."""
+        p = self.params
+        self._tie = complex(-_TIE, 0.0)
+        self._obstacle_amp = p.obstacle_amplitude
+        self._obstacle_nid = -1.0 / p.obstacle_range
+        self._agent_amp = p.agent_strength
+        self._agent_nid = -1.0 / p.agent_range
+        self._agent_behind = p.agent_strength * p.fov_outside_weight
+        lam = 1.0 if p.fov_lambda is None else p.fov_lambda
+        self._agent_slope = p.agent_strength * 0.5 * (1.0 - lam)
+        self._agent_front = p.agent_strength - self._agent_slope
+        self._fov_cos = -math.cos(p.fov_half_angle)
 
     def step(self, view: WorldView) -> Twist:
-        """One control tick: the world-frame velocity command for ``view``."""
+        """One control tick: the world-frame velocity command for ``view``.
+
+        Single-agent maths in plain Python floats and complex numbers (x + iy): for one robot
+        numpy's per-call overhead would dominate.
+        """
         cfg, p = self.config, self.params
-        x, y, vx, vy = (float(view.robot[i]) for i in (0, 1, 3, 4))
-        pos = np.array([x, y])
-        goal = np.asarray(view.goal, dtype=float).reshape(2)
-        goal_dist = math.hypot(goal[0] - x, goal[1] - y)
-        target = self._target(pos, goal, view.path)
-        hx, hy = target[0] - x, target[1] - y
+        x, y, _, vx, vy = np.asarray(view.robot, dtype=float).reshape(6)[:5].tolist()
+        gx, gy = np.asarray(view.goal, dtype=float).reshape(2).tolist()
+        goal_dist = math.hypot(gx - x, gy - y)
+        tx, ty = self._target(x, y, gx, gy, view.path)
+        hx, hy = tx - x, ty - y
         norm = math.hypot(hx, hy)
-        e = np.array([hx / norm, hy / norm]) if norm > 1e-9 else np.zeros(2)
+        ex, ey = (hx / norm, hy / norm) if norm > 1e-9 else (0.0, 0.0)
         if cfg.noise_std > 0.0:
-            e = _rotate(e, self._advance_noise())
+            ex, ey = _rotate(ex, ey, self._advance_noise())
         v_des = min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
         z, v = complex(x, y), complex(vx, vy)
-        room = np.asarray(view.room, dtype=float)
+        room = np.asarray(view.room, dtype=float).reshape(4).tolist()
         force = complex(*_wall_force(x, y, room, p))
-        obstacles = np.asarray(view.obstacles, dtype=float).reshape(-1, 5)
-        if len(obstacles):
-            force += repulsion(np.array([z]), as_complex(obstacles[:, 0:2]),
-                               self._pair_terms("obstacles", obstacles[:, 2]), p)[0]
-            sx, sy = self._side_step(pos, e, obstacles, room)
+        obstacles = np.asarray(view.obstacles, dtype=float).reshape(-1, 5).tolist()
+        if obstacles:
+            force += self._obstacle_force(z, obstacles)
+            sx, sy = self._side_step(x, y, ex, ey, obstacles, room)
             force += complex(sx, sy)
         else:
             self._sides.clear()
-        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
-        if len(pedestrians):
-            centres = as_complex(pedestrians[:, 0:2])
-            u = v - as_complex(pedestrians[:, 3:5])
-            v_des *= self._yield_factor(z - centres, u, pedestrians[:, 2])
-            force += repulsion(np.array([z]), centres, self._pair_terms("pedestrians", pedestrians[:, 2]),
-                               p, np.array([complex(e[0], e[1])]), u[None, :])[0]
-        force += (v_des * complex(e[0], e[1]) - v) / p.tau
+        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5).tolist()
+        if pedestrians:
+            factor, repulsion = self._pedestrians(z, v, complex(ex, -ey), pedestrians)
+            v_des *= factor
+            force += repulsion
+        force += (v_des * complex(ex, ey) - v) / p.tau
 
         accel = abs(force)
         if accel > cfg.max_accel:
@@ -152,47 +166,70 @@ class SFMExpert:
             cmd = 0j
         return Twist(float(cmd.real), float(cmd.imag), 0.0)
 
-    def _pair_terms(self, kind: str, radii: np.ndarray) -> PairTerms:
-        """Robot-vs-discs constants, cached by the discs' radii (fixed within an episode)."""
-        radii = np.ascontiguousarray(radii, dtype=float)
-        key = (kind, radii.tobytes())
-        terms = self._terms.get(key)
-        if terms is None:
-            p = self.params
-            if kind == "obstacles":
-                terms = PairTerms.build([ROBOT_RADIUS], radii, p.obstacle_amplitude, p.obstacle_range,
-                                        body=False, params=p)
-            else:
-                terms = PairTerms.build([ROBOT_RADIUS], radii, p.agent_strength, p.agent_range,
-                                        anisotropic=True, params=p)
-            if len(self._terms) > 64:
-                self._terms.clear()
-            self._terms[key] = terms
-        return terms
+    def _obstacle_force(self, z: complex, obstacles: list) -> complex:
+        """1995 border repulsion from the obstacle discs (rows x, y, radius, vx, vy)."""
+        zt, amp, nid, cap = z + self._tie, self._obstacle_amp, self._obstacle_nid, self.params.max_exponent
+        total = 0j
+        for ox, oy, r, _, _ in obstacles:
+            dz = zt - complex(ox, oy)
+            dist = abs(dz)
+            total += dz * _over(math.exp(min((dist - r) * nid, cap)) * amp, dist)
+        return total
 
-    def _target(self, pos: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
+    def _pedestrians(self, z: complex, v: complex, e_conj: complex,
+                     pedestrians: list) -> tuple[float, complex]:
+        """The yield factor and the agent repulsion of the pedestrians (rows x, y, radius, vx, vy).
+
+        Yield factor in [0, 1]: the earliest predicted near-collision within ``yield_time``
+        (closest approach under constant velocities closer than ``yield_gap``) scales the
+        desired speed by t / yield_time. Repulsion as ``shared.sfm.repulsion`` (field of view,
+        collision prediction); e_conj is the conjugate of the desired direction.
+        """
+        cfg, p = self.config, self.params
+        yield_time, yield_gap = cfg.yield_time, cfg.yield_gap
+        zt, nid, cap, horizon = z + self._tie, self._agent_nid, p.max_exponent, p.prediction_horizon
+        amp, behind, front, slope, fov_cos = (self._agent_amp, self._agent_behind, self._agent_front,
+                                              self._agent_slope, self._fov_cos)
+        step_fov = p.fov_lambda is None
+        first, total = math.inf, 0j
+        for qx, qy, r, qvx, qvy in pedestrians:
+            q = complex(qx, qy)
+            u = v - complex(qvx, qvy)
+            uc = u.conjugate()
+            den = max((u * uc).real, _TINY)
+            rel = z - q
+            t = -(rel * uc).real / den
+            t = 0.0 if t < 0.0 else (yield_time if t > yield_time else t)
+            if t < first and abs(rel + u * t) - r - ROBOT_RADIUS < yield_gap:
+                first = t
+            dz = zt - q
+            if horizon > 0.0:
+                t = (dz * uc).real / den
+                if t < 0.0:
+                    dz = dz - u * (t if t > -horizon else -horizon)
+            dist = abs(dz)
+            mag = math.exp(min((dist - (ROBOT_RADIUS + r)) * nid, cap))
+            along = (dz * e_conj).real
+            if step_fov:
+                mag *= behind if along > fov_cos * dist else amp
+            else:
+                mag *= front - slope * (along / dist if dist else math.nan)
+            total += dz * _over(mag, dist)
+        return (1.0 if first == math.inf else first / yield_time), total
+
+    def _target(self, x: float, y: float, gx: float, gy: float,
+                path: np.ndarray | None) -> tuple[float, float]:
         """The goal, or the first path point after the nearest one that is ``lookahead`` away (then the goal)."""
         if path is None or len(path) < 2:
-            return goal
+            return gx, gy
         path = np.asarray(path, dtype=float).reshape(-1, 2)
-        dist = np.hypot(path[:, 0] - pos[0], path[:, 1] - pos[1])
+        dist = np.hypot(path[:, 0] - x, path[:, 1] - y)
         nearest = int(np.argmin(dist))
         ahead = np.nonzero(dist[nearest + 1:] >= self.config.lookahead)[0]
-        return path[nearest + 1 + ahead[0]] if len(ahead) else goal
-
-    def _yield_factor(self, rel: np.ndarray, u: np.ndarray, radii: np.ndarray) -> float:
-        """Desired-speed scale in [0, 1]: slow down for a walker about to cut across.
-
-        rel: robot minus pedestrian positions, u: robot minus pedestrian velocities (complex, (K,));
-        closest approach under constant velocities within ``yield_time``.
-        """
-        cfg = self.config
-        t = np.clip(-(rel * u.conj()).real / np.maximum((u * u.conj()).real, 1e-12), 0.0, cfg.yield_time)
-        gap = np.abs(rel + u * t) - radii - ROBOT_RADIUS
-        threat = gap < cfg.yield_gap
-        if not threat.any():
-            return 1.0
-        return float(np.min(t[threat])) / cfg.yield_time
+        if not len(ahead):
+            return gx, gy
+        tx, ty = path[nearest + 1 + ahead[0]].tolist()
+        return tx, ty
 
     def _advance_noise(self) -> float:
         cfg = self.config
@@ -201,34 +238,33 @@ class SFMExpert:
             self._rng.standard_normal())
         return self._noise
 
-    def _side_step(self, pos: np.ndarray, e: np.ndarray, obstacles: np.ndarray,
-                   room: np.ndarray) -> np.ndarray:
+    def _side_step(self, x: float, y: float, ex: float, ey: float, obstacles: list,
+                   room: list) -> tuple[float, float]:
         """Tangential force around each obstacle ahead, on a side kept while it stays ahead."""
         cfg = self.config
-        rel = obstacles[:, 0:2] - pos
-        dist = np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)
-        towards = rel / dist[:, None]
-        ahead = towards @ e
-        gap = dist - obstacles[:, 2] - ROBOT_RADIUS
-        lateral = e[0] * rel[:, 1] - e[1] * rel[:, 0]
-        total = np.zeros(2)
-        for k in range(len(obstacles)):
-            if ahead[k] <= 0.0:
+        total_x = total_y = 0.0
+        for k, (ox, oy, r, _, _) in enumerate(obstacles):
+            rx, ry = ox - x, oy - y
+            dist = max(abs(complex(rx, ry)), 1e-9)
+            tx, ty = rx / dist, ry / dist
+            ahead = tx * ex + ty * ey
+            if ahead <= 0.0:
                 self._sides.pop(k, None)
                 continue
             side = self._sides.get(k)
             if side is None:
-                side = self._choose_side(k, e, lateral[k], obstacles, room)
+                side = self._choose_side(k, ex, ey, ex * ry - ey * rx, obstacles, room)
                 self._sides[k] = side
-            left = np.array([-towards[k, 1], towards[k, 0]])
-            magnitude = cfg.side_strength * math.exp(-max(gap[k], 0.0) / cfg.side_range) * ahead[k]
-            total += side * magnitude * left
+            gap = dist - r - ROBOT_RADIUS
+            scale = side * (cfg.side_strength * math.exp(-max(gap, 0.0) / cfg.side_range) * ahead)
+            total_x += scale * -ty
+            total_y += scale * tx
         for k in [k for k in self._sides if k >= len(obstacles)]:
             del self._sides[k]
-        return total
+        return total_x, total_y
 
-    def _choose_side(self, k: int, e: np.ndarray, lateral: float, obstacles: np.ndarray,
-                     room: np.ndarray) -> float:
+    def _choose_side(self, k: int, ex: float, ey: float, lateral: float, obstacles: list,
+                     room: list) -> float:
         """+1 to pass obstacle k on the robot's left, -1 on its right.
 
         The preferred side is away from the obstacle's lateral offset (an obstacle left of the
@@ -236,9 +272,8 @@ class SFMExpert:
         pass, goes to the side with more room.
         """
         need = 2.0 * ROBOT_RADIUS + self.config.clearance_margin
-        normal = np.array([-e[1], e[0]])
-        room_left = _free_width(obstacles, k, normal, room)
-        room_right = _free_width(obstacles, k, -normal, room)
+        room_left = _free_width(obstacles, k, -ey, ex, room)
+        room_right = _free_width(obstacles, k, ey, -ex, room)
         if lateral > 0.0:
             preferred = -1.0
         elif lateral < 0.0:
@@ -252,32 +287,36 @@ class SFMExpert:
         return preferred
 
 
-def _free_width(obstacles: np.ndarray, k: int, direction: np.ndarray, room: np.ndarray) -> float:
-    """Free distance beside obstacle k's edge along ``direction`` to the walls or another obstacle."""
-    centre, radius = obstacles[k, 0:2], obstacles[k, 2]
+def _over(value: float, dist: float) -> float:
+    """value / dist, inf for a zero distance (as numpy would give: the force becomes NaN)."""
+    return value / dist if dist else math.inf
+
+
+def _free_width(obstacles: list, k: int, dx: float, dy: float, room: list) -> float:
+    """Free distance beside obstacle k's edge along (dx, dy) to the walls or another obstacle."""
+    cx, cy, radius = obstacles[k][0], obstacles[k][1], obstacles[k][2]
     width = math.inf
-    for axis, (low, high) in enumerate(((room[0], room[1]), (room[2], room[3]))):
-        d = direction[axis]
+    for d, c, low, high in ((dx, cx, room[0], room[1]), (dy, cy, room[2], room[3])):
         if d > 1e-9 and math.isfinite(high):
-            width = min(width, (high - centre[axis]) / d)
+            width = min(width, (high - c) / d)
         elif d < -1e-9 and math.isfinite(low):
-            width = min(width, (low - centre[axis]) / d)
+            width = min(width, (low - c) / d)
     width -= radius
-    for j in range(len(obstacles)):
+    for j, (qx, qy, r, _, _) in enumerate(obstacles):
         if j == k:
             continue
-        rel = obstacles[j, 0:2] - centre
-        along = rel @ direction
-        off = abs(direction[0] * rel[1] - direction[1] * rel[0])
-        if along > 0.0 and off < obstacles[j, 2] + ROBOT_RADIUS:
-            width = min(width, along - radius - obstacles[j, 2])
+        rx, ry = qx - cx, qy - cy
+        along = rx * dx + ry * dy
+        off = abs(dx * ry - dy * rx)
+        if along > 0.0 and off < r + ROBOT_RADIUS:
+            width = min(width, along - radius - r)
     return width
 
 
-def _wall_force(x: float, y: float, room: np.ndarray, p: SFMParams) -> tuple[float, float]:
+def _wall_force(x: float, y: float, room: list, p: SFMParams) -> tuple[float, float]:
     """1995 border repulsion from the four walls (scalar maths; walls at inf vanish)."""
     a, k = p.wall_amplitude, 1.0 / p.wall_range
-    x_min, x_max, y_min, y_max = (float(b) for b in room)
+    x_min, x_max, y_min, y_max = room
 
     def push(gap: float) -> float:
         return a * math.exp(min(-gap * k, p.max_exponent)) if math.isfinite(gap) else 0.0
@@ -285,6 +324,6 @@ def _wall_force(x: float, y: float, room: np.ndarray, p: SFMParams) -> tuple[flo
     return push(x - x_min) - push(x_max - x), push(y - y_min) - push(y_max - y)
 
 
-def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
+def _rotate(x: float, y: float, angle: float) -> tuple[float, float]:
     c, s = math.cos(angle), math.sin(angle)
-    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+    return c * x - s * y, s * x + c * y

@@ -30,8 +30,10 @@ class PedestrianCrowd:
         self._m = m
         self._room = np.array([scenario.room.x_min, scenario.room.x_max,
                                scenario.room.y_min, scenario.room.y_max])
-        self._pos = np.array([p.start for p in peds], dtype=float).reshape(m, 2)
-        self._vel = np.zeros((m, 2))
+        self._layout_key: tuple[bool, int] | None = None
+        self._centres = np.array([complex(*p.start) for p in peds], dtype=np.complex128).reshape(m)
+        self._other_vel = np.zeros(m, dtype=np.complex128)
+        self._bind(self._centres[:m], self._other_vel[:m])
         self._radius = np.array([p.radius for p in peds], dtype=float)
         self._speed = np.array([p.speed for p in peds], dtype=float)
         self._max_speed = params.max_speed_factor * self._speed
@@ -57,14 +59,37 @@ class PedestrianCrowd:
         self._arrived = np.zeros(m, dtype=bool)
         self._target = self._route[:, 0].copy()
         self._tol = self._route_tol[:, 0].copy()
-        self._z = self._pos.view(np.complex128)[:, 0]
-        self._v = self._vel.view(np.complex128)[:, 0]
         self._zt = self._target.view(np.complex128)[:, 0]
         self._active = np.ones(m)
+        self._radius_column = self._radius[:, None]
+        self._inv_tau = 1.0 / params.tau
         self._walls = WallTerms.build(self._room, params)
         self._terms: dict[tuple[bool, bytes], PairTerms] = {}
-        self._discs = np.zeros((m + 1, 2))
-        self._disc_vel = np.zeros(0, dtype=np.complex128)
+
+    def _bind(self, z: np.ndarray, v: np.ndarray) -> None:
+        """Use the complex arrays ``z``, ``v`` (M,) as the positions and velocities (float views too)."""
+        self._z, self._v = z, v
+        self._pos = z.view(np.float64).reshape(-1, 2)
+        self._vel = v.view(np.float64).reshape(-1, 2)
+
+    def _layout(self, robot: bool, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Disc centres and velocities (complex) as [pedestrians, robot?, obstacles].
+
+        The pedestrians' own positions and velocities live in the first M entries, so they
+        need no copying each step; the buffers are rebuilt when the layout changes.
+        """
+        key = (robot, count)
+        if key != self._layout_key:
+            m = self._m
+            size = m + int(robot) + count
+            centres = np.zeros(size, dtype=np.complex128)
+            other_vel = np.zeros(size, dtype=np.complex128)
+            centres[:m], other_vel[:m] = self._z, self._v
+            self._bind(centres[:m], other_vel[:m])
+            self._centres, self._other_vel = centres, other_vel
+            self._obstacle_xy = centres[size - count:].view(np.float64).reshape(-1, 2)
+            self._layout_key = key
+        return self._centres, self._other_vel
 
     @property
     def count(self) -> int:
@@ -82,7 +107,7 @@ class PedestrianCrowd:
 
     def states(self) -> np.ndarray:
         """(M, 5) float64: x, y, radius, vx, vy."""
-        return np.concatenate((self._pos, self._radius[:, None], self._vel), axis=1)
+        return np.concatenate((self._pos, self._radius_column, self._vel), axis=1)
 
     def _pair_terms(self, robot: bool, obstacle_radii: np.ndarray) -> PairTerms:
         """Constants for pedestrians against [pedestrians, robot?, obstacles], cached by layout."""
@@ -90,6 +115,7 @@ class PedestrianCrowd:
         terms = self._terms.get(key)
         if terms is None:
             p = self.params
+            obstacle_radii = np.ascontiguousarray(obstacle_radii, dtype=float)
             agents = self._m + int(robot)
             radii = np.concatenate((self._radius, [ROBOT_RADIUS] if robot else [], obstacle_radii))
             k = len(obstacle_radii)
@@ -113,46 +139,40 @@ class PedestrianCrowd:
         if m == 0:
             return np.zeros((0, 5))
         p = self.params
+        has_robot = robot is not None
+        count = 0 if obstacles is None else len(obstacles)
+        centres, other_vel = self._layout(has_robot, count)
         z, v = self._z, self._v
         delta = self._zt - z
         dist = np.abs(delta)
-        if (dist < self._tol).any():
-            self._advance(dist < self._tol)
+        reached = dist < self._tol
+        if reached.any():
+            self._advance(reached)
             delta = self._zt - z
             dist = np.abs(delta)
         e = delta * (self._active / np.maximum(dist, 1e-12))
-        force = (self._speed * e - v) * (1.0 / p.tau)
+        force = self._speed * e
+        force -= v
+        force *= self._inv_tau
 
-        has_robot = robot is not None
-        agents = m + int(has_robot)
-        count = 0 if obstacles is None else len(obstacles)
-        if len(self._discs) != agents + count:
-            self._discs = np.zeros((agents + count, 2))
-        discs = self._discs
-        discs[:m] = self._pos
         if has_robot:
-            discs[m] = robot[0:2]
+            centres[m] = complex(robot[0], robot[1])
+            other_vel[m] = complex(robot[3], robot[4])
         if count:
-            discs[agents:] = obstacles[:, 0:2]
-            terms = self._pair_terms(has_robot, np.ascontiguousarray(obstacles[:, 2], dtype=float))
+            self._obstacle_xy[:] = obstacles[:, 0:2]
+            terms = self._pair_terms(has_robot, obstacles[:, 2])
         else:
             terms = self._pair_terms(has_robot, np.zeros(0))
-        centres = discs.view(np.complex128)[:, 0]
-        u = None
-        if p.prediction_horizon > 0.0:
-            if len(self._disc_vel) != len(centres):
-                self._disc_vel = np.zeros(len(centres), dtype=np.complex128)
-            other_vel = self._disc_vel
-            other_vel[:m] = v
-            if has_robot:
-                other_vel[m] = complex(robot[3], robot[4])
-            u = v[:, None] - other_vel
+        u = v[:, None] - other_vel if p.prediction_horizon > 0.0 else None
         force += repulsion(z, centres, terms, p, e, u)
         force += self._walls.force(self._pos, p).view(np.complex128)[:, 0]
 
-        v += force * dt
+        force *= dt
+        v += force
         speed = np.abs(v)
-        v *= np.minimum(1.0, self._max_speed / np.maximum(speed, 1e-12))
+        np.maximum(speed, 1e-12, out=speed)
+        scale = np.divide(self._max_speed, speed, out=speed)
+        v *= np.minimum(1.0, scale, out=scale)
         z += v * dt
         return self.states()
 
