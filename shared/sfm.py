@@ -211,8 +211,7 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
         u = relative_velocity
         speed_sq = np.abs(u)
         speed_sq *= speed_sq
-        t = (dz * u.conj()).real
-        t /= np.maximum(speed_sq, _TINY, out=speed_sq)
+        t = (dz * u.conj()).real / np.maximum(speed_sq, _TINY, out=speed_sq)
         np.maximum(t, -params.prediction_horizon, out=t)
         np.minimum(t, 0.0, out=t)
         dz -= u * t
@@ -233,7 +232,7 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
             mag *= (terms.amplitude - terms.fov_slope) - terms.fov_slope * (along / dist)
     mag /= dist
     dz *= mag
-    return dz.sum(axis=1)
+    return np.add.reduce(dz, axis=1)
 
 
 def circle_repulsion(pos: np.ndarray, radius: np.ndarray | float, centres: np.ndarray, radii: np.ndarray,
@@ -312,9 +311,10 @@ class WallTerms:
 
     def force(self, pos: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
         """(N, 2) wall force on agents at ``pos``."""
-        exponent = pos @ self.gain
+        exponent = np.dot(pos, self.gain)
         exponent += self.offset
-        return np.exp(np.minimum(exponent, params.max_exponent)) @ self.push
+        np.minimum(exponent, params.max_exponent, out=exponent)
+        return np.dot(np.exp(exponent, out=exponent), self.push)
 
 
 def wall_repulsion(pos: np.ndarray, room: np.ndarray, params: SFMParams = DEFAULT_PARAMS) -> np.ndarray:
