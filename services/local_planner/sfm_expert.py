@@ -191,16 +191,19 @@ class SFMExpert:
         amp, behind, front, slope, fov_cos = (self._agent_amp, self._agent_behind, self._agent_front,
                                               self._agent_slope, self._fov_cos)
         step_fov = p.fov_lambda is None
+        robot_radius, tiny, exp = ROBOT_RADIUS, _TINY, math.exp
         first, total = math.inf, 0j
         for qx, qy, r, qvx, qvy in pedestrians:
             q = complex(qx, qy)
             u = v - complex(qvx, qvy)
             uc = u.conjugate()
-            den = max((u * uc).real, _TINY)
+            den = (u * uc).real
+            if den < tiny:
+                den = tiny
             rel = z - q
             t = -(rel * uc).real / den
             t = 0.0 if t < 0.0 else (yield_time if t > yield_time else t)
-            if t < first and abs(rel + u * t) - r - ROBOT_RADIUS < yield_gap:
+            if t < first and abs(rel + u * t) - r - robot_radius < yield_gap:
                 first = t
             dz = zt - q
             if horizon > 0.0:
@@ -208,13 +211,14 @@ class SFMExpert:
                 if t < 0.0:
                     dz = dz - u * (t if t > -horizon else -horizon)
             dist = abs(dz)
-            mag = math.exp(min((dist - (ROBOT_RADIUS + r)) * nid, cap))
+            exponent = (dist - (robot_radius + r)) * nid
+            mag = exp(cap if cap < exponent else exponent)
             along = (dz * e_conj).real
             if step_fov:
                 mag *= behind if along > fov_cos * dist else amp
             else:
                 mag *= front - slope * (along / dist if dist else math.nan)
-            total += dz * _over(mag, dist)
+            total += dz * (mag / dist if dist else math.inf)
         return (1.0 if first == math.inf else first / yield_time), total
 
     def _target(self, x: float, y: float, gx: float, gy: float,
