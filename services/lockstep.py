@@ -8,7 +8,11 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
 
 1. Participants declare their subscribers first and their liveliness token
    ``socnav/alive/<service>`` last, so a visible token means "ready to receive". The sim waits
-   until the token of every name in ``--participants`` exists.
+   until the token of every name in ``--participants`` exists. Participants also talk to each
+   other (pedestrians -> local-planner) over peer links that gossip sets up a little later, so
+   pedestrians re-announces its seq 0 every 0.1 s until the first ClockTick, and a lockstep
+   local-planner that waits for pedestrians declares its token only once it holds one (at most
+   10 s): when the sim starts, every data path is known to work.
 2. For tick k the sim publishes ``state_k``, ``obstacles_k``, ``goal_k`` and then
    ``ClockTick(tick=k, mode="lockstep")``, all RELIABLE (congestion BLOCK).
 3. Messages from different publishers (and keys) are not ordered relative to each other, so a
@@ -64,6 +68,8 @@ TIMINGS = ("realtime", "lockstep")
 DEFAULT_DT = 0.05
 RESEND_TIMEOUT = 2.0
 KEEP_SEQS = 16
+READY_TIMEOUT = 10.0
+ANNOUNCE_PERIOD = 0.1
 
 log = logging.getLogger("socnav.lockstep")
 
@@ -222,7 +228,7 @@ class Participant:
         self._requested: int | None = None
         self._answered: int | None = None
         self._cached: Answer = []
-        self._last_state_seq: int | None = None
+        self._waiting_since: tuple[int, float] | None = None
         self._last_state_msg: Message | None = None
         self._publishers: dict[tuple[str, str], TypedPublisher] = {}
         self.stats = {"ticks": 0, "resends": 0, "realtime_answers": 0}
@@ -260,6 +266,13 @@ class Participant:
     def on_ready(self) -> None:
         """Called once after the liveliness token is declared."""
 
+    def ready(self) -> bool:
+        """Whether to declare the liveliness token yet (checked until READY_TIMEOUT passes)."""
+        return True
+
+    def idle(self) -> None:
+        """Called by the worker about every 0.1 s when there is nothing to answer."""
+
     # Helpers -----------------------------------------------------------------------------------
 
     def publisher(self, key: str, message_type: type[Message], realtime_qos: QoS = STREAM) -> TypedPublisher:
@@ -278,6 +291,13 @@ class Participant:
 
     def run(self) -> int:
         """Declare the token, answer until SIGINT/SIGTERM, return the exit code (0)."""
+        deadline = time.monotonic() + READY_TIMEOUT
+        while not self.ready():
+            if self.stop.wait(0.02):
+                return 0
+            if time.monotonic() > deadline:
+                log.warning("%s: not ready after %.0f s, declaring the token anyway", self.service, READY_TIMEOUT)
+                break
         self.bus.liveliness_token(keys.alive(self.service))
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()
@@ -303,6 +323,12 @@ class Participant:
                 return None
             wanted = self.needs(k)
             if not self.store.has(wanted):
+                now = time.monotonic()
+                if self._waiting_since is None or self._waiting_since[0] != k:
+                    self._waiting_since = (k, now)
+                elif now - self._waiting_since[1] > 1.0:
+                    log.warning("%s: tick %d still waits for %s", self.service, k, self.store.missing(wanted))
+                    self._waiting_since = (k, now)
                 return None
             self._requested = None
             return ("tick", k, {name: self.store.get(name, seq) for name, seq in wanted})
@@ -319,9 +345,11 @@ class Participant:
                 job = self._next_job()
                 if job is None:
                     self.store.cond.wait(0.1)
-                    continue
             try:
-                self._do(job)
+                if job is None:
+                    self.idle()
+                else:
+                    self._do(job)
             except Exception:  # noqa: BLE001 - a bad tick must not kill the service
                 log.exception("%s failed to answer %s", self.service, job[0])
 

@@ -216,3 +216,28 @@ def test_local_planner_answers_a_hand_built_world(processes, zenoh_endpoint):
         repeats = [m for _, m in commands.items if m.seq == 1]
         assert len(repeats) == 2 and repeats[1] == first
     assert planner.poll() is None
+
+
+def test_lockstep_sim_republishes_an_unanswered_tick(processes, zenoh_endpoint, tmp_path):
+    """A participant that misses tick 2 once gets it again after --resend-timeout; no deadlock."""
+    scenario = _scenario_file(tmp_path)
+    out = tmp_path / "out"
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(scenario), "--timing", "lockstep",
+                           "--participants", "local-planner", "--resend-timeout", "0.3",
+                           "--max-ticks", "5", "--out", str(out), *zenoh_cli_flags(zenoh_endpoint, "listen"))
+    ticks: list[int] = []
+    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
+        cmd = bus.publisher(ROBOT.cmd_vel, VelocityCommand, RELIABLE)
+
+        def on_tick(_key, tick: ClockTick) -> None:
+            ticks.append(tick.tick)
+            if tick.tick == 2 and ticks.count(2) == 1:
+                return
+            cmd.put(VelocityCommand(stamp=tick.stamp, seq=tick.tick, vx=0.2, vy=0.0, omega=0.0, source="fake"))
+
+        bus.subscribe(keys.CLOCK, ClockTick, on_tick)
+        bus.liveliness_token(keys.alive("local-planner"))
+        assert _exit_code(sim, 20.0) == 0, sim.stderr.read()
+    assert ticks == [0, 1, 2, 2, 3, 4]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["ticks"] == 5 and metrics["stats"]["resends"] == 1 and metrics["planner"] == "fake"

@@ -69,6 +69,12 @@ class LocalPlannerNode(Participant):
     def reset(self) -> None:
         self.planner.reset()
 
+    def ready(self) -> bool:
+        """Lockstep with pedestrians: only once the pedestrians -> planner data path has worked."""
+        if self.timing != "lockstep" or not self.wait_for_pedestrians:
+            return True
+        return self.store.newest("pedestrians")[0] is not None
+
     def needs(self, k: int) -> list[tuple[str, int]]:
         wanted = [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
         if self.wait_for_pedestrians:

@@ -4,17 +4,19 @@ Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``
 tick k with Pedestrians seq k (a re-send of its current states) and seq k+1 =
 ``crowd.step(dt, robot_k, obstacles_k)``; see services.lockstep for the protocol. Realtime: each
 new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
-(seq 0) at startup.
+(seq 0) at startup, every 0.1 s until the first ClockTick.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 import numpy as np
 
 from services.lockstep import (
+    ANNOUNCE_PERIOD,
     Input,
     Participant,
     add_timing_arguments,
@@ -43,6 +45,7 @@ class PedestriansNode(Participant):
                                "obstacles": Input(keys.OBSTACLES, Obstacles),
                                "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
         self.scenario = scenario
+        self._announced = float("-inf")
         self.reset()
 
     def reset(self) -> None:
@@ -55,7 +58,16 @@ class PedestriansNode(Participant):
         return self.publisher(keys.PEDESTRIANS, Pedestrians)
 
     def on_ready(self) -> None:
-        self._publisher().put(pedestrians_message(self._states, stamp_of(0, self.default_dt), 0))
+        self._announce()
+
+    def idle(self) -> None:
+        """Re-announce the initial states until the sim's clock starts (peer links come up late)."""
+        if self.store.newest("clock")[0] is None and time.monotonic() - self._announced >= ANNOUNCE_PERIOD:
+            self._announce()
+
+    def _announce(self) -> None:
+        self._announced = time.monotonic()
+        self._publisher().put(pedestrians_message(self.crowd.states(), stamp_of(0, self.default_dt), 0))
 
     def needs(self, k: int) -> list[tuple[str, int]]:
         return [("clock", k), ("state", k), ("obstacles", k)]
