@@ -50,7 +50,7 @@ from typing import Callable
 import numpy as np
 
 from shared import keys
-from shared.bus import CONTROL, RELIABLE, STREAM, Bus, QoS, TypedPublisher
+from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher
 from shared.errors import ConfigError
 from shared.messages import (
     ClockTick,

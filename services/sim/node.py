@@ -30,7 +30,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
 from services.lockstep import (
     RESEND_TIMEOUT,
@@ -174,6 +173,8 @@ class SimNode:
         return self.recorder.result(outcome, sim.collided_with, sim.rejected_commands)
 
     def write(self, out_dir) -> dict:
+        if self.recorder.count == 0:
+            self.recorder.add(self.sim.view())
         wall = getattr(self, "_wall_time", 0.0)
         extra = {"outcome": self.outcome_kind, "timing": self.timing, "dt": self.dt,
                  "wall_time": wall, "ticks_per_s": self.stats["ticks"] / wall if wall > 0 else None,
