@@ -30,7 +30,6 @@ import threading
 import time
 from pathlib import Path
 
-
 from services.lockstep import (
     RESEND_TIMEOUT,
     SeqStore,
