@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
     "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
     "bench": ("services.tools.bench_cmd", "benchmarks (sim speed, ...)"),
+    "collect": ("services.tools.collect_cmd", "SFM expert demonstrations as a training dataset"),
     "scenarios": ("services.tools.scenarios_cmd", "generate and validate scenario files"),
     "bus": ("services.tools.bus_cmd", "inspect the Zenoh bus: echo decoded messages, list live services"),
 }

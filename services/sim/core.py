@@ -273,6 +273,11 @@ class Simulator:
     # ------------------------------------------------------------------------------------------
     # Stepping
 
+    def brake(self) -> None:
+        """Emergency stop: zero the wheel speeds at once, bypassing the acceleration ramp (watchdog)."""
+        self._wheels = (0.0, 0.0, 0.0)
+        self._base_twist = (0.0, 0.0, 0.0)
+
     def _target_wheels(self, command) -> tuple[float, float, float]:
         """Speed-limited wheel targets for a command; zero for None, non-finite or malformed ones."""
         if command is None:

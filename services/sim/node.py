@@ -61,12 +61,6 @@ class LockstepAborted(RuntimeError):
     """A participant did not answer a tick within the answer timeout."""
 
 
-def emergency_stop(sim: Simulator) -> None:
-    """Zero the wheel speeds at once (watchdog brake), bypassing the acceleration ramp."""
-    sim._wheels = (0.0, 0.0, 0.0)
-    sim._base_twist = (0.0, 0.0, 0.0)
-
-
 class SimNode:
     """One episode of a scenario, stepped in realtime or lockstep and published on the bus."""
 
@@ -287,7 +281,7 @@ class SimNode:
                 log.info("cmd_vel from %s: driving", message.source or "?")
             stale = not fresh
             if command is None:
-                emergency_stop(sim)
+                sim.brake()
             self._record_command(k, command, float(sim.robot_state()[2]))
             peds, _ = self.store.newest("peds")
             if peds is not None and self.has_crowd and peds.seq > applied_peds:

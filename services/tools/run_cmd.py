@@ -10,13 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
-import numpy as np
-
 from services.local_planner import registry
-from services.runner import EpisodeResult, plot_episode, run_episode
+from services.runner import run_episode, write_episode
 from shared import scenarios
 from shared.errors import ScenarioError
 
@@ -45,21 +42,6 @@ def pick_scenario(path: str, name: str | None) -> scenarios.Scenario:
     raise ScenarioError(f"{path}: --name: no scenario named {name!r}")
 
 
-def save_result(result: EpisodeResult, scenario: scenarios.Scenario, planner: str, out: Path) -> dict:
-    """metrics.json, trajectory.npz and trajectory.png for one episode."""
-    out.mkdir(parents=True, exist_ok=True)
-    metrics = {"scenario": scenario.name, "planner": planner, **result.metrics,
-               "collided_with": result.collided_with}
-    tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(metrics, indent=1) + "\n")
-    os.replace(tmp, out / "metrics.json")
-    np.savez_compressed(out / "trajectory.npz", times=result.times, robot=result.robot,
-                        pedestrians=result.pedestrians, obstacles=result.obstacles,
-                        commands=result.commands)
-    plot_episode(result, scenario, out / "trajectory.png")
-    return metrics
-
-
 def run(args: argparse.Namespace) -> int:
     scenario = pick_scenario(args.scenario, args.name)
     out = Path(args.out)
@@ -69,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout)
     else:
         result = run_episode(scenario, registry.make(args.planner))
-        metrics = save_result(result, scenario, args.planner, out)
+        metrics = write_episode(result, scenario, out, args.planner)
     print(json.dumps(metrics))
     print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
     return 0
