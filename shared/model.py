@@ -1,0 +1,243 @@
+"""The learning models, self-contained: Conditional Neural Process and the feed-forward baseline.
+
+CNP (Garnelo et al. 2018; CNMP, Seker et al. 2019). An observation is an input row ``u`` (the
+query variable X and the task parameters gamma, concatenated) with its output ``y``. The encoder
+maps each observation (u, y) to a representation; their masked mean ``r`` summarises the context;
+the decoder maps (r, u_query) to a Gaussian over y: mean and sigma = floor + softplus(.). Trained
+with the Gaussian negative log-likelihood.
+
+FFNN: the paper's 5-layer baseline (4 hidden layers + output), same inputs, no context, MSE.
+
+Checkpoints carry the model kind, its config, the input/output normalisation and training
+metadata, and are written atomically (temp file + ``os.replace``). Loading checks all of it and
+raises :class:`CheckpointError` with a clear message.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from shared.errors import SocnavError
+
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(SocnavError, ValueError):
+    """A checkpoint is missing, corrupt, of the wrong kind or does not match its config."""
+
+
+@dataclass(frozen=True)
+class CNPConfig:
+    in_dim: int
+    out_dim: int
+    hidden: tuple[int, ...] = (128, 128, 128)
+    latent: int = 128
+    sigma_floor: float = 0.01
+
+
+@dataclass(frozen=True)
+class FFNNConfig:
+    in_dim: int
+    out_dim: int
+    hidden: tuple[int, ...] = (256, 256, 256, 256)
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class CNP(nn.Module):
+    kind = "cnp"
+
+    def __init__(self, config: CNPConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = _mlp([config.in_dim + config.out_dim, *config.hidden, config.latent])
+        self.decoder = _mlp([config.latent + config.in_dim, *config.hidden, 2 * config.out_dim])
+
+    def encode(self, context_u: torch.Tensor, context_y: torch.Tensor,
+               context_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, in), (B, N, out), (B, N) bool -> r (B, latent), the masked mean."""
+        h = self.encoder(torch.cat([context_u, context_y], dim=-1))
+        if context_mask is None:
+            return h.mean(dim=1)
+        weights = context_mask.to(h.dtype).unsqueeze(-1)
+        return (h * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
+
+    def decode(self, r: torch.Tensor, query_u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """r (B, latent), query (B, T, in) -> mean, sigma (B, T, out)."""
+        r = r.unsqueeze(1).expand(-1, query_u.shape[1], -1)
+        out = self.decoder(torch.cat([r, query_u], dim=-1))
+        mean, raw = out.chunk(2, dim=-1)
+        return mean, self.config.sigma_floor + F.softplus(raw)
+
+    def forward(self, context_u, context_y, query_u, context_mask=None):
+        return self.decode(self.encode(context_u, context_y, context_mask), query_u)
+
+
+class FFNN(nn.Module):
+    kind = "ffnn"
+
+    def __init__(self, config: FFNNConfig):
+        super().__init__()
+        self.config = config
+        self.net = _mlp([config.in_dim, *config.hidden, config.out_dim])
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        return self.net(u)
+
+
+def gaussian_nll(mean: torch.Tensor, sigma: torch.Tensor, target: torch.Tensor,
+                 mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean negative log-likelihood of ``target`` under independent Gaussians (masked)."""
+    nll = torch.log(sigma) + 0.5 * ((target - mean) / sigma) ** 2 + 0.5 * math.log(2 * math.pi)
+    nll = nll.sum(dim=-1)
+    if mask is None:
+        return nll.mean()
+    weights = mask.to(nll.dtype)
+    return (nll * weights).sum() / weights.sum().clamp_min(1.0)
+
+
+@dataclass
+class Normaliser:
+    """Per-dimension affine normalisation of inputs and outputs, fitted on training data."""
+
+    u_mean: list[float]
+    u_std: list[float]
+    y_mean: list[float]
+    y_std: list[float]
+
+    @classmethod
+    def fit(cls, u: torch.Tensor, y: torch.Tensor, min_std: float = 1e-3) -> "Normaliser":
+        u, y = u.reshape(-1, u.shape[-1]).double(), y.reshape(-1, y.shape[-1]).double()
+        return cls(u.mean(0).tolist(), u.std(0).clamp_min(min_std).tolist(),
+                   y.mean(0).tolist(), y.std(0).clamp_min(min_std).tolist())
+
+    def _t(self, values: list[float], like: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(values, dtype=like.dtype, device=like.device)
+
+    def u(self, u: torch.Tensor) -> torch.Tensor:
+        return (u - self._t(self.u_mean, u)) / self._t(self.u_std, u)
+
+    def y(self, y: torch.Tensor) -> torch.Tensor:
+        return (y - self._t(self.y_mean, y)) / self._t(self.y_std, y)
+
+    def y_back(self, y: torch.Tensor) -> torch.Tensor:
+        return y * self._t(self.y_std, y) + self._t(self.y_mean, y)
+
+    def sigma_back(self, sigma: torch.Tensor) -> torch.Tensor:
+        return sigma * self._t(self.y_std, sigma)
+
+
+MODEL_TYPES: dict[str, tuple[type[nn.Module], type]] = {"cnp": (CNP, CNPConfig), "ffnn": (FFNN, FFNNConfig)}
+
+
+@dataclass
+class Checkpoint:
+    """A trained model with what is needed to use and trust it."""
+
+    role: str
+    model: nn.Module
+    normaliser: Normaliser
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def weights_digest(state_dict: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the weights (names, shapes, bytes), so corrupted tensor data is detected."""
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tuple(tensor.shape)}:{tensor.dtype}".encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
+
+
+def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
+    """Write atomically: a temp file in the same directory, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "checkpoint_version": CHECKPOINT_VERSION,
+        "role": checkpoint.role,
+        "kind": checkpoint.model.kind,
+        "config": asdict(checkpoint.model.config),
+        "normaliser": asdict(checkpoint.normaliser),
+        "meta": checkpoint.meta,
+        "state_dict": {k: v.detach().cpu() for k, v in checkpoint.model.state_dict().items()},
+    }
+    payload["weights_sha256"] = weights_digest(payload["state_dict"])
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_checkpoint(path: str | Path, role: str | None = None, kind: str | None = None) -> Checkpoint:
+    """Load and check a checkpoint; ``role``/``kind`` (e.g. "global", "cnp") must match if given."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: not a socnav checkpoint")
+    missing = [k for k in ("checkpoint_version", "role", "kind", "config", "normaliser", "meta", "state_dict",
+                           "weights_sha256") if k not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: missing {missing[0]!r}: not a socnav checkpoint")
+    if payload["checkpoint_version"] != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {payload['checkpoint_version']!r} unsupported "
+                              f"(supported: {CHECKPOINT_VERSION})")
+    if role is not None and payload["role"] != role:
+        raise CheckpointError(f"{path}: is a {payload['role']!r} model, expected {role!r}")
+    if payload["kind"] not in MODEL_TYPES or (kind is not None and payload["kind"] != kind):
+        raise CheckpointError(f"{path}: model kind {payload['kind']!r}, expected {kind or list(MODEL_TYPES)}")
+    model_type, config_type = MODEL_TYPES[payload["kind"]]
+    try:
+        digest = weights_digest(payload["state_dict"])
+    except Exception as exc:  # noqa: BLE001
+        raise CheckpointError(f"{path}: unreadable weights ({type(exc).__name__})") from None
+    if digest != payload["weights_sha256"]:
+        raise CheckpointError(f"{path}: weights checksum mismatch: the file is corrupted")
+    try:
+        raw = dict(payload["config"])
+        names = {f.name for f in fields(config_type)}
+        if set(raw) - names:
+            raise TypeError(f"unknown config field {sorted(set(raw) - names)[0]!r}")
+        if "hidden" in raw:
+            raw["hidden"] = tuple(raw["hidden"])
+        config = config_type(**raw)
+        model = model_type(config)
+        model.load_state_dict(payload["state_dict"], strict=True)
+        normaliser = Normaliser(**payload["normaliser"])
+    except (TypeError, RuntimeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: weights do not match the config: {str(exc)[:300]}") from None
+    for name in ("u_mean", "u_std"):
+        if len(getattr(normaliser, name)) != config.in_dim:
+            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for in_dim {config.in_dim}")
+    for name in ("y_mean", "y_std"):
+        if len(getattr(normaliser, name)) != config.out_dim:
+            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for out_dim {config.out_dim}")
+    if not all(math.isfinite(v) for values in asdict(normaliser).values() for v in values):
+        raise CheckpointError(f"{path}: normaliser holds non-finite values")
+    model.eval()
+    return Checkpoint(role=payload["role"], model=model, normaliser=normaliser, meta=dict(payload["meta"]))
