@@ -101,11 +101,18 @@ def _env_list(name: str) -> list[str]:
     return [part.strip() for part in os.environ.get(name, "").split(",") if part.strip()]
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the shared Zenoh flags to a CLI parser."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, timing_aliases: tuple[str, ...] = ()) -> None:
+    """Add the shared Zenoh flags to a CLI parser.
+
+    ``timing_aliases`` (for the services with a ``--timing`` flag) lets ``--mode realtime`` or
+    ``--mode lockstep`` stand for ``--timing``; :func:`resolve_timing_alias` moves them there.
+    """
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", "-m", choices=MODES, default=None,
-                       help="Zenoh session mode (env SOCNAV_ZENOH_MODE; default: the config file's, else peer)")
+    alias_help = (f"; {'/'.join(timing_aliases)} are accepted as aliases of --timing"
+                  if timing_aliases else "")
+    group.add_argument("--mode", "-m", choices=(*MODES, *timing_aliases), default=None,
+                       help="Zenoh session mode (env SOCNAV_ZENOH_MODE; default: the config file's, "
+                            f"else peer){alias_help}")
     group.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
                        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env SOCNAV_ZENOH_CONNECT)")
     group.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
@@ -114,6 +121,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                        help="Zenoh JSON5 config file (env SOCNAV_ZENOH_CONFIG)")
     group.add_argument("--no-multicast", action="store_true", default=None,
                        help="disable multicast scouting (env SOCNAV_ZENOH_NO_MULTICAST=1)")
+
+
+def resolve_timing_alias(args: argparse.Namespace) -> None:
+    """Move a ``--mode realtime|lockstep`` alias into ``args.timing`` (the session mode stays default)."""
+    if args.mode is not None and args.mode not in MODES:
+        args.timing = args.mode
+        args.mode = None
 
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:

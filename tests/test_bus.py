@@ -260,3 +260,16 @@ def test_bus_alive_reports_appear_and_vanish(processes, zenoh_endpoint):
     assert first == {"key": "socnav/alive/planner-a", "alive": True}
     assert second == {"key": "socnav/alive/planner-a", "alive": False}
     assert watcher.wait(timeout=10) == 0
+
+
+def test_mode_realtime_or_lockstep_is_an_alias_of_timing():
+    from services.sim.node import build_parser
+    from shared.bus import resolve_timing_alias
+
+    args = build_parser("socnav sim").parse_args(["--scenario", "s.json", "--mode", "lockstep"])
+    resolve_timing_alias(args)
+    assert args.timing == "lockstep" and args.mode is None
+    assert options_from_args(args).mode is None
+    args = build_parser("socnav sim").parse_args(["--scenario", "s.json", "--mode", "client"])
+    resolve_timing_alias(args)
+    assert args.timing == "realtime" and args.mode == "client"

@@ -81,3 +81,17 @@ def test_sfm_expert_is_a_good_teacher_on_200_paper_scenes():
     assert summary["episodes"] == 200
     assert summary["success_rate"] >= 0.98, summary
     assert summary["collision_rate"] == 0.0, summary
+
+
+def test_run_distributed_matches_in_process(tmp_path):
+    suite = tmp_path / "crowd.json"
+    scenario = scenarios.generate("crowd", 1, 77)[0].model_copy(update={"time_limit": 6.0})
+    scenarios.save([scenario], suite)
+    local = socnav("run", "--scenario", str(suite), "--out", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr
+    distributed = socnav("run", "--scenario", str(suite), "--distributed", "--out", str(tmp_path / "dist"))
+    assert distributed.returncode == 0, distributed.stderr
+    a = np.load(tmp_path / "local" / "trajectory.npz")["robot"]
+    b = np.load(tmp_path / "dist" / "trajectory.npz")["robot"]
+    assert a.shape == b.shape and np.max(np.abs(a[:, :2] - b[:, :2])) < 1e-6
+    assert (tmp_path / "dist" / "trajectory.png").exists()

@@ -19,9 +19,9 @@ import logging
 import math
 
 from services.local_planner import registry
-from services.lockstep import Input, Participant, add_timing_arguments, stop_event
+from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
-from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
+from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.messages import ClockTick, Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
 from shared.planning import Twist, twist_to_command, view_from_messages
 
@@ -118,11 +118,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--max-omega", type=float, default=DEFAULT_MAX_OMEGA,
                         help=f"command turn-rate limit, rad/s (default {DEFAULT_MAX_OMEGA})")
     add_timing_arguments(parser, participant=True)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
+    resolve_timing_alias(args)
     planner = registry.make(args.planner)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from services.lockstep import (
+    TIMINGS,
     ANNOUNCE_PERIOD,
     Input,
     Participant,
@@ -28,7 +29,7 @@ from services.lockstep import (
     stop_event,
 )
 from shared import keys
-from shared.bus import Bus, add_zenoh_arguments, options_from_args
+from shared.bus import Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState
 
 log = logging.getLogger("socnav.pedestrians")
@@ -100,11 +101,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
     parser.add_argument("--scenario-name", default=None, metavar="NAME", help="scenario to use from a suite")
     add_timing_arguments(parser, participant=True)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
+    resolve_timing_alias(args)
     scenario = load_scenario(args.scenario, args.scenario_name)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:

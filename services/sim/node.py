@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 from services.lockstep import (
+    TIMINGS,
     RESEND_TIMEOUT,
     SeqStore,
     add_timing_arguments,
@@ -43,7 +44,7 @@ from services.lockstep import (
 from services.runner import EpisodeRecorder, tick_limit, write_episode
 from services.sim.core import Simulator
 from shared import keys
-from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args
+from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.errors import ConfigError
 from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
 from shared.outcomes import Outcome
@@ -316,11 +317,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help=f"lockstep: abort when a tick is not answered within this, s (default {ANSWER_TIMEOUT})")
     parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT,
                         help=f"wait this long for the participants' liveliness, s (default {START_TIMEOUT})")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
+    resolve_timing_alias(args)
     scenario = load_scenario(args.scenario, args.scenario_name)
     if not (math.isfinite(args.dt) and args.dt > 0.0):
         raise ConfigError(f"--dt: must be a positive number of seconds, got {args.dt}")
