@@ -25,6 +25,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("services.tools.collect_cmd", "SFM expert demonstrations as a training dataset"),
     "scenarios": ("services.tools.scenarios_cmd", "generate and validate scenario files"),
     "bus": ("services.tools.bus_cmd", "inspect the Zenoh bus: echo decoded messages, list live services"),
+    "recorder": ("services.recorder.node", "record the bus (socnav/**) into an MCAP file"),
+    "replay": ("services.replay", "republish an MCAP recording on the bus with its original timing"),
+    "export": ("services.tools.export_cmd", "export a recording, e.g. with Foxglove channels (--foxglove)"),
+    "demos-from-recordings": ("services.tools.demos_cmd", "turn recordings into a demonstration dataset (.npz)"),
+    "goldens": ("services.recorder.goldens", "regenerate the golden recorded sessions in recordings/"),
 }
 
 

@@ -1,0 +1,277 @@
+"""Recorder core: Zenoh samples (key, payload bytes, receive time) -> MCAP records, no I/O of its own.
+
+One channel per key (topic = the key, message encoding ``msgpack``), one ``jsonschema`` schema per
+message type (``Type.json_schema()``, found by the payload's ``schema`` field). ``log_time`` is the
+receive time (ns since the Unix epoch), ``publish_time`` the message's sim ``stamp`` (ns) and
+``sequence`` its ``seq`` (mod 2**32). Chunks are zstd-compressed with CRCs and closed (and the
+stream flushed) once they hold about ``chunk_seconds`` of log time or ``chunk_bytes`` of data, so
+a killed recorder loses at most the open chunk.
+
+The recorder records the bytes it received, unchanged: it needs only the envelope (``schema``,
+``version``, ``stamp``) to file a message. A payload whose envelope cannot be read (not msgpack,
+not a map, unknown schema or version, bad stamp) is *undecodable*: counted as dropped, not written.
+``validate=True`` additionally decodes every body with its pydantic type (slower). Our own
+encoder's canonical layout (``stamp`` first, ``schema``/``version`` last) is read with a few byte
+compares; anything else goes through a full msgpack parse.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+from typing import IO, Iterator, NamedTuple
+
+import msgpack
+from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
+
+from shared.errors import DecodeError
+from shared.messages import MAX_PAYLOAD_BYTES, MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+PROFILE = ""
+LIBRARY = "socnav-recorder"
+DEFAULT_CHUNK_SECONDS = 1.0
+DEFAULT_CHUNK_BYTES = 1 << 20
+NS = 1_000_000_000
+MAX_STAMP = 1.0e9
+
+_STAMP_KEY = b"\xa5stamp\xcb"
+_SCHEMA_KEY = b"\xa6schema"
+_DOUBLE = struct.Struct(">d")
+
+
+def _canonical_tail(message_type: type[Message]) -> bytes:
+    """The bytes our encoder ends every message of this type with: schema and version entries."""
+    return (_SCHEMA_KEY + msgpack.packb(message_type.schema_name())
+            + msgpack.packb("version") + msgpack.packb(message_type.VERSION))
+
+
+_TAILS: dict[bytes, type[Message]] = {_canonical_tail(t): t for t in MESSAGE_TYPES_BY_SCHEMA.values()}
+_TAIL_WINDOW = max(len(tail) for tail in _TAILS)
+
+
+class Envelope(NamedTuple):
+    """What the recorder needs of a payload: its type, sim stamp (s) and seq."""
+
+    message_type: type[Message]
+    stamp: float
+    seq: int
+
+
+def _fast_envelope(payload: bytes) -> Envelope | None:
+    """The envelope of a payload in our encoder's canonical layout, or None (use the slow path)."""
+    if len(payload) < 32 or not 0x80 <= payload[0] <= 0x8F or payload[1:8] != _STAMP_KEY:
+        return None
+    start = payload.rfind(_SCHEMA_KEY, max(0, len(payload) - _TAIL_WINDOW))
+    message_type = _TAILS.get(payload[start:]) if start >= 0 else None
+    if message_type is None:
+        return None
+    stamp = _DOUBLE.unpack_from(payload, 8)[0]
+    if not 0.0 <= stamp <= MAX_STAMP or payload[16:20] != b"\xa3seq":
+        return None
+    tag = payload[20]
+    if tag < 0x80:
+        seq = tag
+    elif tag == 0xCC:
+        seq = payload[21]
+    elif tag == 0xCD:
+        seq = int.from_bytes(payload[21:23], "big")
+    elif tag == 0xCE:
+        seq = int.from_bytes(payload[21:25], "big")
+    elif tag == 0xCF:
+        seq = int.from_bytes(payload[21:29], "big")
+    else:
+        return None
+    return Envelope(message_type, stamp, seq)
+
+
+def read_envelope(payload: bytes, validate: bool = False) -> Envelope:
+    """The envelope of a payload; raises DecodeError when it cannot be read (see module doc)."""
+    if not isinstance(payload, (bytes, bytearray)):
+        raise DecodeError("Message", "payload", f"expected bytes, got {type(payload).__name__}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError("Message", "payload", f"{len(payload)} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}")
+    if validate:
+        message = decode_any(bytes(payload))
+        return Envelope(type(message), message.stamp, message.seq)
+    envelope = _fast_envelope(payload)
+    if envelope is None:
+        envelope = _slow_envelope(payload)
+    if not (0.0 <= envelope.stamp <= MAX_STAMP):
+        raise DecodeError(envelope.message_type.__name__, "stamp", f"not a sim time in [0, {MAX_STAMP:g}] s")
+    return envelope
+
+
+def _slow_envelope(payload: bytes) -> Envelope:
+    try:
+        data = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=True)
+    except Exception as exc:  # noqa: BLE001 - msgpack raises many types
+        raise DecodeError("Message", "payload", f"not valid msgpack ({type(exc).__name__})") from None
+    if not isinstance(data, dict):
+        raise DecodeError("Message", "payload", f"expected a map, got {type(data).__name__}")
+    schema = data.get("schema")
+    message_type = MESSAGE_TYPES_BY_SCHEMA.get(schema) if isinstance(schema, str) else None
+    if message_type is None:
+        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}")
+    name = message_type.__name__
+    if data.get("version") != message_type.VERSION or type(data.get("version")) is not int:
+        raise DecodeError(name, "version", f"unknown schema version {data.get('version')!r:.40}")
+    stamp, seq = data.get("stamp"), data.get("seq")
+    if type(stamp) not in (float, int) or not math.isfinite(stamp):
+        raise DecodeError(name, "stamp", "missing or not a finite number")
+    if type(seq) is not int or seq < 0:
+        raise DecodeError(name, "seq", "missing or not a non-negative integer")
+    return Envelope(message_type, float(stamp), seq)
+
+
+@dataclass
+class RecorderStats:
+    dropped: int = 0
+    chunks: int = 0
+    last_error: str = ""
+
+
+class RecorderCore:
+    """Writes samples into an MCAP stream. Not thread-safe: one writer thread owns it.
+
+    ``stream`` is a binary file opened for writing (the core flushes it whenever a chunk closes).
+    """
+
+    def __init__(self, stream: IO[bytes], *, chunk_seconds: float = DEFAULT_CHUNK_SECONDS,
+                 chunk_bytes: int = DEFAULT_CHUNK_BYTES, compression: CompressionType = CompressionType.ZSTD,
+                 validate: bool = False, metadata: dict[str, str] | None = None):
+        if not chunk_seconds > 0 or chunk_bytes <= 0:
+            raise ValueError("chunk_seconds and chunk_bytes must be positive")
+        self.validate = validate
+        self.stats = RecorderStats()
+        self._chunk_ns = int(chunk_seconds * NS)
+        self._chunk_bytes = chunk_bytes
+        self._writer = Writer(stream, chunk_size=2 * chunk_bytes, compression=compression,
+                              enable_crcs=True, use_chunking=True)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        if metadata:
+            self._writer.add_metadata("socnav", dict(metadata))
+        self._schemas: dict[type[Message], int] = {}
+        self._channels: dict[str, int] = {}
+        self._counts: list[int] = [0]
+        self._open_since: int | None = None
+        self._open_bytes = 0
+        self._finished = False
+
+    def add(self, key: str, payload: bytes, receive_ns: int) -> bool:
+        """Record one sample; False (and counted as dropped) when its payload is undecodable."""
+        try:
+            envelope = (_fast_envelope(payload) if not self.validate and type(payload) is bytes else None) \
+                or read_envelope(payload, self.validate)
+        except DecodeError as exc:
+            self.stats.dropped += 1
+            self.stats.last_error = f"{key}: {exc}"
+            return False
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._channel(key, envelope.message_type)
+        self._writer.add_message(channel, receive_ns, payload, int(envelope.stamp * NS),
+                                 envelope.seq & 0xFFFFFFFF)
+        self._counts[channel] += 1
+        if self._open_since is None:
+            self._open_since = receive_ns
+        self._open_bytes += len(payload) + 40
+        if receive_ns - self._open_since >= self._chunk_ns or self._open_bytes >= self._chunk_bytes:
+            self.close_chunk()
+        return True
+
+    def _channel(self, key: str, message_type: type[Message]) -> int:
+        schema = self._schemas.get(message_type)
+        if schema is None:
+            data = json.dumps(message_type.json_schema(), separators=(",", ":")).encode()
+            schema = self._schemas[message_type] = self._writer.register_schema(
+                message_type.schema_name(), SCHEMA_ENCODING, data)
+        channel = self._channels[key] = self._writer.register_channel(key, MESSAGE_ENCODING, schema)
+        self._counts.append(0)
+        return channel
+
+    @property
+    def written(self) -> int:
+        return sum(self._counts)
+
+    def counts(self) -> dict[str, int]:
+        """Messages written per key."""
+        return {key: self._counts[channel] for key, channel in self._channels.items()}
+
+    def tick(self, now_ns: int) -> None:
+        """Close the open chunk if it is older than the chunk period (call when idle)."""
+        if self._open_since is not None and now_ns - self._open_since >= self._chunk_ns:
+            self.close_chunk()
+
+    def close_chunk(self) -> None:
+        """Write the open chunk (if any) and flush the stream to the OS."""
+        if self._open_since is not None:
+            self.stats.chunks += 1
+        self._writer.flush()
+        self._open_since = None
+        self._open_bytes = 0
+
+    def finish(self) -> None:
+        """Close the last chunk and write the summary, index and footer (idempotent)."""
+        if self._finished:
+            return
+        self._finished = True
+        if self._open_since is not None:
+            self.stats.chunks += 1
+        self._writer.finish()
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+
+class Recorded(NamedTuple):
+    """One recorded message: topic (key), receive time and sim stamp (ns), raw payload."""
+
+    topic: str
+    log_time: int
+    publish_time: int
+    payload: bytes
+
+    def decode(self) -> Message:
+        return decode_any(self.payload)
+
+
+def iter_recording(stream: IO[bytes], *, seeking: bool = True, validate_crcs: bool = True,
+                   allow_truncated: bool = False, stats: dict | None = None) -> Iterator[Recorded]:
+    """Every message of an MCAP stream in file order (seeking: log-time order).
+
+    ``allow_truncated`` (non-seeking only) ends quietly at a cut-off tail, as a killed recorder
+    leaves it; ``stats["truncated"]`` then says whether it was. CRC errors are always raised.
+    """
+    reader = (SeekingReader if seeking else NonSeekingReader)(stream, validate_crcs=validate_crcs)
+    if stats is not None:
+        stats["truncated"] = False
+    try:
+        for _schema, channel, message in reader.iter_messages(log_time_order=seeking):
+            yield Recorded(channel.topic, message.log_time, message.publish_time, message.data)
+    except (EndOfFile, struct.error) as exc:
+        if seeking or not allow_truncated:
+            raise McapError(f"truncated MCAP file ({type(exc).__name__})") from None
+        if stats is not None:
+            stats["truncated"] = True
+
+
+def read_recording(path, **options) -> list[Recorded]:
+    """All messages of a recording file (see :func:`iter_recording` for the options)."""
+    with open(path, "rb") as stream:
+        return list(iter_recording(stream, **options))
+
+
+def recording_metadata(path) -> dict[str, str]:
+    """The ``socnav`` metadata record of a recording ({} if none)."""
+    with open(path, "rb") as stream:
+        for record in make_reader(stream).iter_metadata():
+            if record.name == "socnav":
+                return dict(record.metadata)
+    return {}

@@ -1,0 +1,195 @@
+"""Recordings -> episodes: the per-tick inputs and outputs of each episode in a recording.
+
+A recording may hold several episodes; one ends at the sim's outcome event (anything but
+``started``), and everything after it belongs to the next. Within an episode every message of
+tick k carries seq k (DESIGN, services.lockstep), so the view of tick k is rebuilt from
+``state_k``, ``goal_k``, ``obstacles_k`` and ``pedestrians_k`` and the planner's answer is
+``cmd_vel`` seq k. Sample k of an episode is the sim's state_k; the last one is the final state
+(published after the last step, with no command). Realtime recordings use the same seqs; a
+missing pedestrians seq falls back to the newest earlier one.
+
+Used by ``socnav demos-from-recordings`` (training data from your sessions), the golden replay
+tests and ``socnav export``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.recorder.core import Recorded
+from shared import keys
+from shared.dataset import Demonstrations, from_episode
+from shared.errors import SocnavError
+from shared.messages import (
+    ClockTick,
+    EpisodeEvent,
+    Goal,
+    Message,
+    Obstacles,
+    Pedestrians,
+    RobotState,
+    VelocityCommand,
+)
+from shared.planning import LocalPlanner, base_to_world, twist_to_command, view_from_messages
+
+
+class RecordingError(SocnavError):
+    """A recording holds no usable episode (names the file and what is missing)."""
+
+
+@dataclass
+class RecordedEpisode:
+    """One episode's messages by seq (first arrival of each seq wins; re-sends are identical)."""
+
+    scenario: str = ""
+    outcome: str = "stopped"
+    detail: str = ""
+    dt: float | None = None
+    states: dict[int, RobotState] = field(default_factory=dict)
+    goals: dict[int, Goal] = field(default_factory=dict)
+    obstacles: dict[int, Obstacles] = field(default_factory=dict)
+    pedestrians: dict[int, Pedestrians] = field(default_factory=dict)
+    commands: dict[int, VelocityCommand] = field(default_factory=dict)
+    clock: dict[int, ClockTick] = field(default_factory=dict)
+
+    @property
+    def seqs(self) -> list[int]:
+        """Sample seqs (the sim's states), ascending."""
+        return sorted(self.states)
+
+    def ticks(self) -> list[int]:
+        """Seqs that have a command (every tick of a complete lockstep episode)."""
+        return [k for k in self.seqs if k in self.commands]
+
+    def goal_at(self, k: int) -> Goal:
+        goal = self._at(self.goals, k) or (self.goals[min(self.goals)] if self.goals else None)
+        if goal is None:
+            raise RecordingError(f"episode {self.scenario!r}: no goal message")
+        return goal
+
+    def obstacles_at(self, k: int) -> Obstacles | None:
+        return self._at(self.obstacles, k)
+
+    def pedestrians_at(self, k: int) -> Pedestrians | None:
+        return self._at(self.pedestrians, k)
+
+    @staticmethod
+    def _at(table: dict[int, Message], k: int):
+        if k in table:
+            return table[k]
+        earlier = [s for s in table if s <= k]
+        return table[max(earlier)] if earlier else None
+
+    def view(self, k: int):
+        """The planner's WorldView at tick k, rebuilt from the recorded messages."""
+        return view_from_messages(self.states[k], self.goal_at(k), self.obstacles_at(k), self.pedestrians_at(k))
+
+
+_TABLES = {RobotState: "states", Goal: "goals", Obstacles: "obstacles", Pedestrians: "pedestrians",
+           VelocityCommand: "commands", ClockTick: "clock"}
+
+
+def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> list[RecordedEpisode]:
+    """The episodes of one robot in a recording (log-time order), each with at least one state."""
+    robot_keys = keys.RobotKeys(robot)
+    wanted = {robot_keys.state, robot_keys.goal, robot_keys.cmd_vel, robot_keys.events,
+              keys.OBSTACLES, keys.PEDESTRIANS, keys.CLOCK}
+    episodes: list[RecordedEpisode] = []
+    current = RecordedEpisode()
+    for record in sorted(records, key=lambda r: r.log_time):
+        if record.topic not in wanted:
+            continue
+        message = record.decode()
+        if isinstance(message, EpisodeEvent):
+            current.scenario = message.scenario or current.scenario
+            if message.kind != "started":
+                current.outcome, current.detail = message.kind, message.detail
+                episodes.append(current)
+                current = RecordedEpisode()
+            continue
+        table = getattr(current, _TABLES[type(message)])
+        table.setdefault(message.seq, message)
+        if isinstance(message, ClockTick):
+            current.dt = message.dt
+    if current.states:
+        episodes.append(current)
+    return [e for e in episodes if e.states]
+
+
+def episode_arrays(episode: RecordedEpisode) -> dict[str, np.ndarray]:
+    """times (T,), robot (T, 6), commands (T, 3) world-frame twist (last row NaN when no command),
+    obstacles (T, K, 5) and pedestrians (T, M, 5): the layout of services.runner.EpisodeResult."""
+    seqs = episode.seqs
+    times = np.array([episode.states[k].stamp for k in seqs])
+    robot = np.array([[s.x, s.y, s.theta, s.vx, s.vy, s.omega] for s in (episode.states[k] for k in seqs)])
+    commands = np.full((len(seqs), 3), np.nan)
+    for row, k in enumerate(seqs):
+        command = episode.commands.get(k)
+        if command is not None:
+            wx, wy = base_to_world(command.vx, command.vy, episode.states[k].theta)
+            commands[row] = (wx, wy, command.omega)
+    views = [episode.view(k) for k in seqs]
+    obstacles = _stack([v.obstacles for v in views])
+    pedestrians = _stack([v.pedestrians for v in views])
+    return {"times": times, "robot": robot, "commands": commands, "obstacles": obstacles,
+            "pedestrians": pedestrians}
+
+
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
+    """(T, K, 5) from per-sample (K_t, 5), padded with zero rows (radius 0) to the widest."""
+    width = max((len(r) for r in rows), default=0)
+    out = np.zeros((len(rows), width, 5))
+    for t, r in enumerate(rows):
+        out[t, :len(r)] = r
+    return out
+
+
+def to_demonstrations(episodes: list[RecordedEpisode], meta: dict | None = None,
+                      outcomes: tuple[str, ...] | None = None) -> Demonstrations:
+    """Episodes as a shared.dataset.Demonstrations (world-frame commands); ``outcomes`` filters."""
+    parts = []
+    for episode in episodes:
+        if outcomes is not None and episode.outcome not in outcomes:
+            continue
+        arrays = episode_arrays(episode)
+        if len(arrays["times"]) < 2 or not np.isfinite(arrays["commands"][0]).all():
+            continue
+        goal = episode.goal_at(episode.seqs[0])
+        parts.append(from_episode(arrays["times"], arrays["robot"], _fill_commands(arrays["commands"]),
+                                  arrays["obstacles"], arrays["pedestrians"], start=arrays["robot"][0, :2],
+                                  goal=(goal.x, goal.y), outcome=episode.outcome, scenario=episode.scenario))
+    if not parts:
+        raise RecordingError("no episode with commands (and the wanted outcome) in the recordings")
+    return Demonstrations.concatenate(parts, meta=dict(meta or {}))
+
+
+def _fill_commands(commands: np.ndarray) -> np.ndarray:
+    """Rows without a command (other than the last) take the previous command."""
+    filled = commands.copy()
+    for row in range(1, len(filled) - 1):
+        if not np.isfinite(filled[row]).all():
+            filled[row] = filled[row - 1]
+    return filled
+
+
+def planner_commands(episode: RecordedEpisode, planner: LocalPlanner, max_speed: float | None = None,
+                     max_omega: float | None = None) -> dict[int, tuple[float, float, float]]:
+    """Feed the recorded inputs of every tick with a command to a planner core (reset first).
+
+    Returns the base-frame (vx, vy, omega) the local-planner node would publish for each tick,
+    with its safety limits (services.local_planner.node.safe_twist; default: the node's) applied.
+    """
+    from services.local_planner.node import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist
+
+    max_speed = DEFAULT_MAX_SPEED if max_speed is None else max_speed
+    max_omega = DEFAULT_MAX_OMEGA if max_omega is None else max_omega
+    planner.reset()
+    out = {}
+    for k in episode.ticks():
+        state = episode.states[k]
+        twist = safe_twist(planner.step(episode.view(k)), max_speed, max_omega)
+        command = twist_to_command(twist, state.theta, state.stamp, k, planner.name)
+        out[k] = (command.vx, command.vy, command.omega)
+    return out

@@ -1,0 +1,169 @@
+"""``socnav recorder``: records the bus (``socnav/**`` or ``--keys``) into an MCAP file.
+
+The Zenoh callback only copies the sample (key, payload bytes, receive time) into a bounded
+queue; one writer thread owns the :class:`~services.recorder.core.RecorderCore` (so a slow disk
+never stalls Zenoh). A full queue drops the sample and counts it. Chunks close every ~1 s of data
+(also when idle), so after a SIGKILL the file holds everything up to the last closed chunk
+(readable with the non-seeking reader). SIGINT/SIGTERM drain the queue and finish the file
+(summary, index, footer). The liveliness token ``socnav/alive/recorder`` is declared after the
+subscriber, so a sim started with ``--participants ...,recorder`` waits until recording works.
+Reports messages written and dropped in the log (every ``--report`` s) and as one final JSON line
+on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from services.lockstep import stop_event
+from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
+from shared import keys
+from shared.bus import Bus, _RateLimitedLog, add_zenoh_arguments, options_from_args
+from shared.errors import ConfigError
+
+log = logging.getLogger("socnav.recorder")
+
+SERVICE = "recorder"
+DEFAULT_QUEUE = 100_000
+IDLE_POLL = 0.1
+_STOP = None
+
+
+class RecorderNode:
+    """Subscribes to a key expression and feeds a writer thread through a bounded queue."""
+
+    def __init__(self, bus: Bus, out: Path, key_expr: str = keys.ALL, *, queue_size: int = DEFAULT_QUEUE,
+                 chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+                 validate: bool = False, metadata: dict[str, str] | None = None):
+        self.bus, self.out, self.key_expr = bus, out, key_expr
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.overflow = 0
+        self._overflow_lock = threading.Lock()
+        self._limiter = _RateLimitedLog()
+        self._stream = open(out, "wb")
+        self.core = RecorderCore(self._stream, chunk_seconds=chunk_seconds, chunk_bytes=chunk_bytes,
+                                 validate=validate, metadata=metadata)
+        self._logged_drops = 0
+        self._writer = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
+        self._writer.start()
+        self._subscriber = bus.session.declare_subscriber(key_expr, self._on_sample)
+        bus.liveliness_token(keys.alive(SERVICE))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh thread: copy and enqueue, nothing else."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            self.queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except queue.Full:
+            with self._overflow_lock:
+                self.overflow += 1
+                count = self.overflow
+            if self._limiter.should_log(count):
+                log.warning("queue full: dropped a sample on %s (%d so far)", sample.key_expr, count)
+
+    def _write_loop(self) -> None:
+        core = self.core
+        while True:
+            try:
+                item = self.queue.get(timeout=IDLE_POLL)
+            except queue.Empty:
+                core.tick(time.time_ns())
+                continue
+            if item is _STOP:
+                return
+            if not core.add(*item):
+                self._log_dropped()
+
+    def _log_dropped(self) -> None:
+        count = self.core.stats.dropped
+        if self._limiter.should_log(count):
+            log.warning("undecodable payload, not recorded (%d so far): %s", count, self.core.stats.last_error)
+
+    @property
+    def dropped(self) -> int:
+        return self.core.stats.dropped + self.overflow
+
+    def report(self) -> dict:
+        stats = self.core.stats
+        return {"out": str(self.out), "written": self.core.written, "dropped": self.dropped,
+                "undecodable": stats.dropped, "queue_overflow": self.overflow,
+                "chunks": stats.chunks, "keys": self.core.counts()}
+
+    def close(self) -> dict:
+        """Stop receiving, drain the queue, finish the file; returns the final report."""
+        try:
+            self._subscriber.undeclare()
+        except Exception:  # noqa: BLE001 - the session may already be closing
+            pass
+        self.queue.put(_STOP)
+        self._writer.join()
+        self.core.finish()
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+        self._stream.close()
+        return self.report()
+
+
+def _parse_metadata(items: list[str]) -> dict[str, str]:
+    metadata = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--metadata: expected NAME=VALUE, got {item!r}")
+        metadata[name] = value
+    return metadata
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
+    parser.add_argument("--keys", default=keys.ALL, metavar="EXPR", help=f"key expression (default {keys.ALL})")
+    parser.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS,
+                        help=f"close a chunk after this much log time, s (default {DEFAULT_CHUNK_SECONDS})")
+    parser.add_argument("--chunk-bytes", type=int, default=DEFAULT_CHUNK_BYTES,
+                        help=f"... or this much data, bytes (default {DEFAULT_CHUNK_BYTES})")
+    parser.add_argument("--queue", type=int, default=DEFAULT_QUEUE,
+                        help=f"samples buffered between Zenoh and the writer (default {DEFAULT_QUEUE})")
+    parser.add_argument("--validate", action="store_true",
+                        help="decode every message body too (slower); invalid ones are dropped")
+    parser.add_argument("--metadata", action="append", default=[], metavar="NAME=VALUE",
+                        help="store in the file's 'socnav' metadata record (repeatable)")
+    parser.add_argument("--report", type=float, default=10.0, help="log the counts every this many s")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (args.chunk_seconds > 0 and args.chunk_bytes > 0 and args.queue > 0):
+        raise ConfigError("--chunk-seconds, --chunk-bytes and --queue must be positive")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    metadata = _parse_metadata(args.metadata)
+    try:
+        zenoh.KeyExpr(args.keys)
+    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+        raise ConfigError(f"--keys: invalid key expression {args.keys!r}: {exc}") from None
+    stop = stop_event()
+    with Bus.open(options_from_args(args)) as bus:
+        node = RecorderNode(bus, out, args.keys, queue_size=args.queue, chunk_seconds=args.chunk_seconds,
+                            chunk_bytes=args.chunk_bytes, validate=args.validate, metadata=metadata)
+        log.info("recording %s into %s", args.keys, out)
+        while not stop.wait(args.report):
+            log.info("recorded %d, dropped %d", node.core.written, node.dropped)
+        report = node.close()
+    log.info("finished %s: %d written, %d dropped", out, report["written"], report["dropped"])
+    sys.stdout.write(json.dumps(report) + "\n")
+    sys.stdout.flush()
+    return 0
