@@ -5,9 +5,11 @@ unchanged; the gap between two messages is their log-time (receive-time) gap div
 ``--rate`` (``--max-rate``: no gaps). ``--keys`` selects the recorded keys to replay and
 ``--exclude`` (repeatable) drops some, e.g. the outputs of the service under test.
 
-For regression tests ``--await-key EXPR`` turns replay into a lockstep driver: after each
-recorded lockstep ClockTick k it waits until a message with seq k has arrived on every awaited
-key expression (e.g. the local planner's ``cmd_vel``), so a slow service never misses a tick.
+For regression tests ``--await-key EXPR`` turns replay into a lockstep driver: before the
+recorded lockstep ClockTick k+1 (and at the end) it waits until a message with seq k has arrived on
+every awaited key expression (e.g. the local planner's ``cmd_vel``), so a slow service never
+misses a tick. (Waiting before the next tick rather than right after tick k lets the inputs of
+tick k that the recorder happened to receive after its ClockTick go out first.)
 ``--wait-for SERVICE`` waits for that service's liveliness token before starting. Prints one JSON
 line with the counts on stdout.
 """
@@ -139,6 +141,19 @@ def replay(bus: Bus, records: list[Recorded], rate: float | None, stop: threadin
     offsets = schedule(records, rate)
     stats = ReplayStats()
     start = base = time.monotonic()
+    pending: int | None = None
+
+    def await_answers(tick: int) -> bool:
+        nonlocal base
+        waited = time.monotonic()
+        if not answers.wait(tick, await_timeout, stop):
+            if stop.is_set():
+                return False
+            raise ReplayError(f"tick {tick}: no answer on {', '.join(await_keys)} within {await_timeout:g} s")
+        stats.ticks_awaited += 1
+        base += time.monotonic() - waited
+        return True
+
     try:
         for offset, record in zip(offsets, records):
             delay = base + offset - time.monotonic()
@@ -146,19 +161,16 @@ def replay(bus: Bus, records: list[Recorded], rate: float | None, stop: threadin
                 break
             if stop.is_set():
                 break
+            tick = lockstep_tick(record) if answers is not None else None
+            if tick is not None and pending is not None and not await_answers(pending):
+                break
             publishers[record.topic].put(record.payload)
             stats.published += 1
-            if answers is not None:
-                tick = lockstep_tick(record)
-                if tick is not None:
-                    waited = time.monotonic()
-                    if not answers.wait(tick, await_timeout, stop):
-                        if stop.is_set():
-                            break
-                        raise ReplayError(f"tick {tick}: no answer on {', '.join(await_keys)} "
-                                          f"within {await_timeout:g} s")
-                    stats.ticks_awaited += 1
-                    base += time.monotonic() - waited
+            if tick is not None:
+                pending = tick
+        else:
+            if pending is not None:
+                await_answers(pending)
     finally:
         for publisher in publishers.values():
             publisher.undeclare()

@@ -1,0 +1,151 @@
+"""``socnav export --foxglove IN OUT``: a copy of a recording with Foxglove channels added.
+
+Every original channel, schema and message is copied unchanged (same log and publish times).
+Added JSON channels (message encoding ``json``, ``jsonschema`` schemas from
+shared/foxglove_schemas/), at the log time of the message they are drawn from:
+
+=============================  =======================  ======================================
+topic                          schema                   from
+=============================  =======================  ======================================
+``/foxglove/scene/room``       foxglove.SceneUpdate     obstacles (the room's walls)
+``/foxglove/scene/obstacles``  foxglove.SceneUpdate     obstacles
+``/foxglove/scene/pedestrians``foxglove.SceneUpdate     pedestrians
+``/foxglove/scene/robot``      foxglove.SceneUpdate     robot state (+ the newest goal)
+``/foxglove/robot/pose``       foxglove.PoseInFrame     robot state
+``/foxglove/path``             foxglove.PosesInFrame    path
+``/foxglove/scene/path``       foxglove.SceneUpdate     path (line strip)
+=============================  =======================  ======================================
+
+Open OUT in Foxglove, add a 3D panel with display frame ``world`` and enable the topics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import IO, Callable, Iterator
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from shared import foxglove, keys
+from shared.errors import ConfigError, DecodeError
+from shared.messages import Goal, Message, Obstacles, Path as PathMessage, Pedestrians, RobotState, decode_any
+
+JSON_ENCODING = "json"
+CHUNK_BYTES = 1 << 20
+
+Converter = Callable[[Message], dict]
+FOXGLOVE_TOPICS: dict[str, tuple[str, type[Message]]] = {
+    "/foxglove/scene/room": ("foxglove.SceneUpdate", Obstacles),
+    "/foxglove/scene/obstacles": ("foxglove.SceneUpdate", Obstacles),
+    "/foxglove/scene/pedestrians": ("foxglove.SceneUpdate", Pedestrians),
+    "/foxglove/scene/robot": ("foxglove.SceneUpdate", RobotState),
+    "/foxglove/robot/pose": ("foxglove.PoseInFrame", RobotState),
+    "/foxglove/path": ("foxglove.PosesInFrame", PathMessage),
+    "/foxglove/scene/path": ("foxglove.SceneUpdate", PathMessage),
+}
+
+
+class FoxgloveConverter:
+    """Pure: one recorded message -> the Foxglove (topic, JSON dict) messages drawn from it."""
+
+    def __init__(self, robot: str = keys.DEFAULT_ROBOT):
+        self.robot_keys = keys.RobotKeys(robot)
+        self.goal: Goal | None = None
+        self.last_room = None
+
+    def convert(self, topic: str, message: Message) -> Iterator[tuple[str, dict]]:
+        if isinstance(message, Goal) and topic == self.robot_keys.goal:
+            self.goal = message
+        elif isinstance(message, Obstacles):
+            if message.room != self.last_room:
+                self.last_room = message.room
+                yield "/foxglove/scene/room", foxglove.room_scene(message)
+            yield "/foxglove/scene/obstacles", foxglove.obstacles_scene(message)
+        elif isinstance(message, Pedestrians):
+            yield "/foxglove/scene/pedestrians", foxglove.pedestrians_scene(message)
+        elif isinstance(message, RobotState) and topic == self.robot_keys.state:
+            yield "/foxglove/scene/robot", foxglove.robot_scene(message, self.goal)
+            yield "/foxglove/robot/pose", foxglove.robot_pose(message)
+        elif isinstance(message, PathMessage) and topic == self.robot_keys.path:
+            yield "/foxglove/path", foxglove.path_poses(message)
+            yield "/foxglove/scene/path", foxglove.path_scene(message)
+
+
+def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
+    """Copy ``source`` into ``target`` adding the Foxglove channels; returns message counts."""
+    reader = make_reader(source, validate_crcs=True)
+    writer = Writer(target, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True)
+    header = reader.get_header()
+    writer.start(profile=header.profile, library="socnav-export")
+    for record in reader.iter_metadata():
+        writer.add_metadata(record.name, dict(record.metadata))
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    fox_schemas = {name: writer.register_schema(name, "jsonschema", foxglove.schema_bytes(name))
+                   for name in dict.fromkeys(s for s, _ in FOXGLOVE_TOPICS.values())}
+    fox_channels: dict[str, int] = {}
+    converter = FoxgloveConverter(robot)
+    counts = {"copied": 0, "foxglove": 0, "undecodable": 0}
+    for schema, channel, message in reader.iter_messages(log_time_order=True):
+        if channel.id not in channel_ids:
+            schema_id = 0
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                schema_id = schema_ids[schema.id]
+            channel_ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                              schema_id, dict(channel.metadata))
+        writer.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
+                           message.sequence)
+        counts["copied"] += 1
+        if channel.message_encoding != "msgpack":
+            continue
+        try:
+            decoded = decode_any(message.data)
+        except DecodeError:
+            counts["undecodable"] += 1
+            continue
+        for topic, body in converter.convert(channel.topic, decoded):
+            if topic not in fox_channels:
+                fox_channels[topic] = writer.register_channel(topic, JSON_ENCODING, fox_schemas[FOXGLOVE_TOPICS[topic][0]])
+            writer.add_message(fox_channels[topic], message.log_time, json.dumps(body).encode(),
+                               message.publish_time, message.sequence)
+            counts["foxglove"] += 1
+    writer.finish()
+    return counts
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--foxglove", action="store_true", required=True,
+                        help="add Foxglove well-known-schema JSON channels (the only export so far)")
+    parser.add_argument("input", metavar="IN", help="MCAP recording")
+    parser.add_argument("output", metavar="OUT", help="MCAP file to write")
+    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    source, target = Path(args.input), Path(args.output)
+    if source.resolve() == target.resolve():
+        raise ConfigError("OUT: must differ from IN")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + ".tmp")
+    try:
+        with open(source, "rb") as src, open(tmp, "wb") as dst:
+            counts = export_foxglove(src, dst, args.robot)
+    except OSError as exc:
+        raise ConfigError(f"IN: cannot read {source}: {exc}") from None
+    except (McapError, ValueError) as exc:
+        tmp.unlink(missing_ok=True)
+        raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
+    os.replace(tmp, target)
+    sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")
+    return 0
