@@ -1,0 +1,154 @@
+"""The recorder as a real process: a recorded lockstep stack, SIGTERM, SIGKILL, bad payloads."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import jsonschema
+import msgpack
+import pytest
+import zenoh
+from mcap.reader import NonSeekingReader, SeekingReader
+
+from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
+from services.recorder.session import service_commands
+from shared import keys
+from shared.bus import RELIABLE, Bus, ZenohOptions
+from shared.examples import example_messages
+from shared.messages import MESSAGE_TYPES_BY_SCHEMA, RobotState, decode_any
+from shared.scenarios import generate, save
+
+from conftest import zenoh_cli_flags
+
+ROBOT = keys.RobotKeys()
+
+
+def _wait_alive(bus: Bus, service: str, timeout: float = 20.0) -> None:
+    seen = threading.Event()
+    bus.watch_liveliness(keys.alive(service), lambda _k, alive: alive and seen.set())
+    assert seen.wait(timeout), f"{service} never came alive"
+
+
+def _final_report(child, timeout: float = 20.0) -> dict:
+    out, err = child.communicate(timeout=timeout)
+    assert child.returncode == 0, err[-2000:]
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(processes, tmp_path):
+    scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 6.0})
+    save([scenario], tmp_path / "scenario.json")
+    mcap_path = tmp_path / "session.mcap"
+    commands = service_commands(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm",
+                                metadata={"scenario": scenario.name})
+    children = {name: processes.socnav("--log-level", "WARNING", *args) for name, args in commands.items()}
+    assert children["sim"].wait(timeout=60) == 0, children["sim"].stderr.read()[-2000:]
+    for name in ("pedestrians", "local-planner", "recorder"):
+        os.killpg(children[name].pid, signal.SIGTERM)
+    report = _final_report(children["recorder"])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    ticks, resends = metrics["ticks"], metrics["stats"]["resends"]
+    assert ticks == 120 and resends == 0 and report["dropped"] == 0
+
+    for seeking in (True, False):
+        with open(mcap_path, "rb") as stream:
+            records = list(iter_recording(stream, seeking=seeking, validate_crcs=True))
+        counts = {}
+        for record in records:
+            counts[record.topic] = counts.get(record.topic, 0) + 1
+        assert counts == report["keys"]
+    assert counts[ROBOT.state] == counts[ROBOT.goal] == counts[keys.OBSTACLES] == ticks + 1
+    assert counts[keys.CLOCK] == counts[ROBOT.cmd_vel] == ticks and counts[ROBOT.events] == 2
+    seqs = [decode_any(r.payload).seq for r in records if r.topic == keys.PEDESTRIANS]
+    # pedestrians answer tick k with seq k (a re-send) and k+1, after announcing seq 0 at least once
+    assert sorted(s for s in seqs if s > 0) == sorted([*range(1, ticks), *range(1, ticks + 1)])
+    assert seqs.count(0) >= 2
+    assert report["written"] == len(records)
+
+    with open(mcap_path, "rb") as stream:
+        seeking_reader = SeekingReader(stream, validate_crcs=True)
+        summary = seeking_reader.get_summary()
+        assert summary.statistics.message_count == len(records) and summary.chunk_indexes
+        validators = {}
+        for schema, channel, message in seeking_reader.iter_messages():
+            assert channel.message_encoding == "msgpack" and schema.encoding == "jsonschema"
+            validator = validators.setdefault(schema.name, jsonschema.Draft202012Validator(json.loads(schema.data)))
+            validator.validate(msgpack.unpackb(message.data))
+            assert message.publish_time == round(decode_any(message.data).stamp * NS)
+    assert set(validators) == set(MESSAGE_TYPES_BY_SCHEMA) - {"socnav.Path"}
+    with open(mcap_path, "rb") as stream:
+        assert sum(1 for _ in NonSeekingReader(stream, validate_crcs=True).iter_messages()) == len(records)
+    assert recording_metadata(mcap_path) == {"scenario": scenario.name}
+
+
+def _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, chunk_seconds: str = "1.0"):
+    mcap_path = tmp_path / "rec.mcap"
+    recorder = processes.socnav("--log-level", "WARNING", "recorder", "--out", str(mcap_path),
+                                "--chunk-seconds", chunk_seconds, *zenoh_cli_flags(zenoh_endpoint, "connect"))
+    bus = Bus.open(ZenohOptions(mode="peer", listen=[zenoh_endpoint], multicast=False))
+    _wait_alive(bus, "recorder")
+    return bus, recorder, mcap_path
+
+
+def _publish_for(bus: Bus, seconds: float, rate_hz: float) -> list[tuple[int, float]]:
+    """Publish RobotState seq 0, 1, ... at rate_hz for `seconds`; returns (seq, wall time sent)."""
+    publisher = bus.publisher(ROBOT.state, RobotState, RELIABLE)
+    template = example_messages()[0][1]
+    sent, start = [], time.monotonic()
+    seq = 0
+    while time.monotonic() - start < seconds:
+        publisher.put(template.model_copy(update={"seq": seq, "stamp": seq / rate_hz}))
+        sent.append((seq, time.monotonic()))
+        seq += 1
+        time.sleep(max(0.0, start + seq / rate_hz - time.monotonic()))
+    return sent
+
+
+def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_endpoint, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path)
+    with bus:
+        sent = _publish_for(bus, 3.5, 200.0)
+        os.killpg(recorder.pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        recorder.wait(timeout=10)
+    stats = {}
+    with open(mcap_path, "rb") as stream:
+        seqs = [decode_any(r.payload).seq for r in iter_recording(stream, seeking=False, allow_truncated=True,
+                                                                 stats=stats)]
+    assert seqs == list(range(len(seqs))), "a gap-free prefix of what was sent"
+    lost = len(sent) - len(seqs)
+    last_sent_time = dict(sent)
+    oldest_lost = last_sent_time[len(seqs)] if lost else killed_at
+    print(f"SIGKILL: sent {len(sent)}, recovered {len(seqs)}, lost {lost} "
+          f"({killed_at - oldest_lost:.2f} s before the kill)")
+    assert len(seqs) > 0 and killed_at - oldest_lost <= 1.5
+    with pytest.raises(Exception):
+        list(iter_recording(open(mcap_path, "rb"), seeking=True))
+
+
+def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh_endpoint, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path)
+    with bus:
+        raw = bus.session.declare_publisher(ROBOT.state, congestion_control=zenoh.CongestionControl.BLOCK)
+        for junk in (b"junk", msgpack.packb({"schema": "socnav.Unknown"}), b""):
+            raw.put(junk)
+        sent = _publish_for(bus, 0.5, 200.0)
+        time.sleep(0.3)
+        os.killpg(recorder.pid, signal.SIGTERM)
+        report = _final_report(recorder)
+    assert report["written"] == len(sent) and report["undecodable"] == 3 and report["dropped"] == 3
+    records = read_recording(mcap_path, seeking=True, validate_crcs=True)
+    assert [decode_any(r.payload).seq for r in records] == [seq for seq, _ in sent]
+    with open(mcap_path, "rb") as stream:
+        summary = SeekingReader(stream, validate_crcs=True).get_summary()
+    assert summary.statistics.message_count == len(sent)
+
+
+def test_recorder_rejects_bad_flags(processes, tmp_path):
+    child = processes.socnav("recorder", "--out", str(tmp_path / "x.mcap"), "--keys", "socnav/**/a**b")
+    assert child.wait(timeout=20) == 2 and "--keys" in child.stderr.read()
