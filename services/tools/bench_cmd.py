@@ -5,6 +5,9 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
 
 - ``sim``: in-process episode speed (simulator + SFM crowd + SFM expert) with 0, 10 and 20
   pedestrians, as a multiple of real time; target 200x with 10 pedestrians.
+- ``recorder``: recorder core throughput with a golden session's real message mix (target
+  100,000 msg/s), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s (several
+  times the lockstep stack's ~2,000 msg/s), which must drop nothing.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -69,7 +73,103 @@ def bench_sim(repeat: int) -> Figures:
     return figures
 
 
-GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim}
+def _recorded_payloads() -> list[tuple[str, bytes]]:
+    """(key, payload) of a golden session: the stack's real message mix and sizes."""
+    from services.recorder.core import read_recording
+
+    golden = Path(__file__).resolve().parents[2] / "recordings" / "crowd-3.mcap"
+    return [(r.topic, r.payload) for r in read_recording(golden)]
+
+
+def _mcap_writer_rate(samples: list[tuple[str, bytes]], tmp: Path) -> float:
+    """The mcap library's own Writer.add_message rate on one channel: the recorder's ceiling."""
+    from mcap.writer import Writer
+
+    batch = [p for _, p in samples] * max(1, 100_000 // len(samples))
+    with open(tmp / "raw.mcap", "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        channel = writer.register_channel("raw", "msgpack", writer.register_schema("raw", "jsonschema", b"{}"))
+        t0 = time.time_ns()
+        start = time.perf_counter()
+        for i, payload in enumerate(batch):
+            writer.add_message(channel, t0 + i * 20_000, payload, 0)
+        writer.finish()
+        return len(batch) / (time.perf_counter() - start)
+
+
+def bench_recorder(repeat: int) -> Figures:
+    """Recorder core throughput (real message mix into a real file) and a recorder process fed
+    over Zenoh at several times the lockstep stack's rate, which must drop nothing."""
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    import zenoh
+
+    from services.distributed import REPO, free_port
+    from services.recorder.core import NS, RecorderCore
+    from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, ZenohOptions
+
+    samples = _recorded_payloads()
+    figures: Figures = {}
+    best = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(max(1, repeat)):
+            batch = samples * max(1, 100_000 // len(samples))
+            with open(Path(tmp) / "core.mcap", "wb") as stream:
+                core = RecorderCore(stream)
+                t0 = time.time_ns()
+                start = time.perf_counter()
+                for i, (key, payload) in enumerate(batch):
+                    core.add(key, payload, t0 + i * 20_000)
+                core.finish()
+                best = max(best, len(batch) / (time.perf_counter() - start))
+        figures["recorder_msgs_per_s"] = figure(best, "msgs/s", 100_000.0)
+        figures["recorder_mcap_writer_ceiling_msgs_per_s"] = figure(_mcap_writer_rate(samples, Path(tmp)), "msgs/s")
+        figures["recorder_mean_payload_bytes"] = figure(sum(len(p) for _, p in samples) / len(samples), "bytes")
+
+        rate, seconds = 10_000.0, 2.0
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        out = Path(tmp) / "e2e.mcap"
+        child = subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "recorder",
+                                  "--out", str(out), "--mode", "peer", "--connect", endpoint, "--no-multicast"],
+                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 start_new_session=True)
+        try:
+            with Bus.open(ZenohOptions(mode="peer", listen=[endpoint], multicast=False)) as bus:
+                alive = threading.Event()
+                bus.watch_liveliness("socnav/alive/recorder", lambda _k, up: up and alive.set())
+                if not alive.wait(30.0):
+                    raise SocnavError("bench recorder: the recorder process never came alive")
+                publishers = {key: bus.session.declare_publisher(
+                    key, encoding=zenoh.Encoding(MSGPACK_ENCODING), congestion_control=RELIABLE.congestion,
+                    priority=RELIABLE.priority) for key in dict.fromkeys(k for k, _ in samples)}
+                sent, start = 0, time.monotonic()
+                while time.monotonic() - start < seconds:
+                    key, payload = samples[sent % len(samples)]
+                    publishers[key].put(payload)
+                    sent += 1
+                    if sent % 100 == 0:
+                        time.sleep(max(0.0, start + sent / rate - time.monotonic()))
+                achieved = sent / (time.monotonic() - start)
+                time.sleep(0.5)
+                os.killpg(child.pid, signal.SIGTERM)
+                report_text, _ = child.communicate(timeout=30)
+        finally:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+        report = json.loads(report_text.strip().splitlines()[-1])
+        lost = sent - report["written"]
+        figures["recorder_zenoh_offered_msgs_per_s"] = figure(achieved, "msgs/s")
+        figures["recorder_zenoh_dropped"] = figure(float(report["dropped"] + lost), "messages", None)
+        figures["recorder_zenoh_lost_fraction"] = figure((report["dropped"] + lost) / max(sent, 1), "fraction")
+    return figures
+
+
+GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "recorder": bench_recorder}
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
