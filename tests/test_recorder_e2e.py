@@ -152,3 +152,34 @@ def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh
 def test_recorder_rejects_bad_flags(processes, tmp_path):
     child = processes.socnav("recorder", "--out", str(tmp_path / "x.mcap"), "--keys", "socnav/**/a**b")
     assert child.wait(timeout=20) == 2 and "--keys" in child.stderr.read()
+
+
+def test_sigkill_of_the_recorder_mid_run_of_the_stack(processes, tmp_path):
+    """The sim, pedestrians and planner go on; the file keeps a gap-free prefix of every key."""
+    scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 40.0})
+    save([scenario], tmp_path / "scenario.json")
+    mcap_path = tmp_path / "session.mcap"
+    commands = service_commands(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm")
+    commands["recorder"] += ["--chunk-seconds", "0.25"]  # the episode lasts only ~1-2 s of wall time
+    children = {name: processes.socnav("--log-level", "WARNING", *args) for name, args in commands.items()}
+    deadline = time.monotonic() + 30
+    while (not mcap_path.exists() or mcap_path.stat().st_size < 20_000) and time.monotonic() < deadline:
+        assert children["sim"].poll() is None, "the episode ended before a few chunks were written"
+        time.sleep(0.05)
+    time.sleep(0.15)  # into the next, open chunk
+    os.killpg(children["recorder"].pid, signal.SIGKILL)
+    killed_at = time.time()
+    assert children["sim"].wait(timeout=90) == 0
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    stats = {}
+    with open(mcap_path, "rb") as stream:
+        records = list(iter_recording(stream, seeking=False, allow_truncated=True, stats=stats))
+    states = [decode_any(r.payload).seq for r in records if r.topic == ROBOT.state]
+    answers = [decode_any(r.payload).seq for r in records if r.topic == ROBOT.cmd_vel]
+    assert stats["truncated"] and states == list(range(len(states))) and answers == list(range(len(answers)))
+    assert 0 < len(states) < metrics["ticks"]
+    unrecorded = killed_at - max(r.log_time for r in records) / NS
+    print(f"stack SIGKILL: recovered {len(records)} messages ({len(states)} of {metrics['ticks'] + 1} states); "
+          f"the last {unrecorded:.2f} s before the kill (~{unrecorded * metrics['ticks_per_s']:.0f} ticks at "
+          f"{metrics['ticks_per_s']:.0f} ticks/s) were in the open chunk")
+    assert unrecorded <= 0.25 + 0.5
