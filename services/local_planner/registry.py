@@ -1,7 +1,8 @@
 """Local planner registry: planner name -> factory of a pure core (shared.planning.LocalPlanner).
 
-Only ``sfm`` (the SFM expert) exists now; ``cnp-local``, ``ffnn-local`` and ``dwa`` register
-here when their cores land. Factories import lazily, so listing names costs nothing.
+``sfm`` (the SFM expert), ``cnp-local`` and ``ffnn-local`` (the learned local models, shipped
+weights unless ``checkpoint=`` names another file); ``dwa`` registers here when its core lands.
+Factories import lazily, so listing names costs nothing.
 """
 
 from __future__ import annotations
@@ -19,7 +20,17 @@ def _sfm(**options: Any) -> LocalPlanner:
     return SFMExpert(**options)
 
 
-PLANNERS: dict[str, PlannerFactory] = {"sfm": _sfm}
+def _cnp_local(**options: Any) -> LocalPlanner:
+    from services.local_planner.learned import CNPLocalPlanner
+    return CNPLocalPlanner(**options)
+
+
+def _ffnn_local(**options: Any) -> LocalPlanner:
+    from services.local_planner.learned import FFNNLocalPlanner
+    return FFNNLocalPlanner(**options)
+
+
+PLANNERS: dict[str, PlannerFactory] = {"sfm": _sfm, "cnp-local": _cnp_local, "ffnn-local": _ffnn_local}
 
 
 def register(name: str, factory: PlannerFactory) -> None:

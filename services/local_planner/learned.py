@@ -1,0 +1,229 @@
+"""Learned local planners: the local CNP (``cnp-local``) and the FFNN baseline (``ffnn-local``).
+
+Both map the robot's view to a world-frame velocity (vx, vy), driving straight at the goal (no
+global planner). The model input is a row of named features, listed in the checkpoint:
+
+- ``goal``: goal - robot position (X in the paper), m;
+- ``goal_direction``: that offset as a unit vector (sharp near the goal, where the raw offset is
+  tiny in normalised units);
+- ``obstacle``: nearest disc centre - robot position (gamma), m. "Nearest" is by surface distance
+  over obstacles and pedestrians; with none in view, a virtual disc ``NO_OBSTACLE_DISTANCE``
+  behind the robot (where a passed obstacle ends up in the demonstrations);
+- ``radius``: that disc's radius, m;
+- ``velocity``: the robot's current world-frame velocity, m/s.
+
+The CNP is conditioned on a fixed context set (random (input, velocity) pairs from the whole
+training set, stored in the checkpoint): context drawn from the same demonstration makes the
+decoder lean on it and fail in closed loop (issue 5). With a fixed context the representation r
+is a constant, so at load time r, the input normalisation and the decoder's first layer are
+folded into one affine map and ``step()`` is a small numpy MLP (tens of microseconds).
+
+``step()`` always returns a finite twist with speed <= ``max_speed``; the model's sigma (m/s)
+and the largest normalised input |z| of the last step are kept in ``last_sigma`` and
+``last_input_z`` for extrapolation detection (the fallback issue).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
+from shared.planning import Twist, WorldView
+
+ROLE = "local"
+FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "velocity": 2}
+OUTPUTS = ("vx", "vy")
+NO_OBSTACLE_DISTANCE = 10.0
+NO_OBSTACLE_RADIUS = 0.4
+MAX_SPEED = 0.8
+WEIGHTS = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = {"cnp": WEIGHTS / "cnp.pt", "ffnn": WEIGHTS / "ffnn.pt"}
+
+
+def in_dim(names: tuple[str, ...] | list[str]) -> int:
+    return sum(FEATURES[n] for n in names)
+
+
+def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
+             names: tuple[str, ...] | list[str]) -> np.ndarray:
+    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5) -> (S, in_dim).
+
+    Disc rows with radius <= 0 are padding. Vectorised: used to build training sets.
+    """
+    robot = np.asarray(robot, dtype=np.float64)
+    goal = np.asarray(goal, dtype=np.float64)
+    discs = np.asarray(discs, dtype=np.float64).reshape(len(robot), -1, 5)
+    pos = robot[:, :2]
+    to_goal = goal - pos
+    offset = discs[:, :, :2] - pos[:, None, :]
+    radius = discs[:, :, 2]
+    gap = np.where(radius > 0, np.hypot(offset[..., 0], offset[..., 1]) - radius, np.inf)
+    nearest = np.argmin(gap, axis=1) if discs.shape[1] else np.zeros(len(robot), dtype=int)
+    rows = np.arange(len(robot))
+    present = np.isfinite(gap[rows, nearest]) if discs.shape[1] else np.zeros(len(robot), dtype=bool)
+    heading = to_goal / np.maximum(np.hypot(to_goal[:, 0], to_goal[:, 1]), 1e-9)[:, None]
+    obstacle = np.where(present[:, None], offset[rows, nearest] if discs.shape[1] else 0.0,
+                        -NO_OBSTACLE_DISTANCE * heading)
+    obstacle_radius = np.where(present, radius[rows, nearest] if discs.shape[1] else 0.0,
+                               NO_OBSTACLE_RADIUS)
+    parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle, "radius": obstacle_radius[:, None],
+             "velocity": robot[:, 3:5]}
+    return np.concatenate([parts[n] for n in names], axis=1)
+
+
+def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.ndarray:
+    """Model inputs (in_dim,) for one world view (same maths as :func:`features`, one sample)."""
+    robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
+    x, y = robot[0], robot[1]
+    gx, gy = float(view.goal[0]) - x, float(view.goal[1]) - y
+    discs = np.concatenate([np.asarray(view.obstacles, dtype=np.float64).reshape(-1, 5),
+                            np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)])
+    discs = discs[discs[:, 2] > 0]
+    norm = max(math.hypot(gx, gy), 1e-9)
+    if len(discs):
+        dx, dy = discs[:, 0] - x, discs[:, 1] - y
+        k = int(np.argmin(np.hypot(dx, dy) - discs[:, 2]))
+        ox, oy, radius = dx[k], dy[k], discs[k, 2]
+    else:
+        ox, oy, radius = -NO_OBSTACLE_DISTANCE * gx / norm, -NO_OBSTACLE_DISTANCE * gy / norm, NO_OBSTACLE_RADIUS
+    parts = {"goal": (gx, gy), "goal_direction": (gx / norm, gy / norm), "obstacle": (ox, oy),
+             "radius": (radius,), "velocity": (robot[3], robot[4])}
+    return np.array([v for n in names for v in parts[n]], dtype=np.float64)
+
+
+def _linears(sequential: torch.nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy())
+            for m in sequential if isinstance(m, torch.nn.Linear)]
+
+
+def context_digest(context_u: list, context_y: list) -> str:
+    """SHA-256 of the stored context set (the weights checksum does not cover meta)."""
+    data = np.asarray(context_u, dtype=np.float64).tobytes() + np.asarray(context_y, dtype=np.float64).tobytes()
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...]:
+    """Validate a local checkpoint's features and shapes; returns its feature names."""
+    names = checkpoint.meta.get("features")
+    if not isinstance(names, (list, tuple)) or not names or any(n not in FEATURES for n in names):
+        raise CheckpointError(f"{path}: meta.features {names!r} is not a list of {list(FEATURES)}")
+    config = checkpoint.model.config
+    if config.in_dim != in_dim(names):
+        raise CheckpointError(f"{path}: in_dim {config.in_dim} does not match features {list(names)} "
+                              f"({in_dim(names)} inputs)")
+    if config.out_dim != len(OUTPUTS):
+        raise CheckpointError(f"{path}: out_dim {config.out_dim}, a local planner outputs {len(OUTPUTS)} (vx, vy)")
+    if isinstance(checkpoint.model, CNP):
+        u, y = checkpoint.meta.get("context_u"), checkpoint.meta.get("context_y")
+        try:
+            u, y = np.asarray(u, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{path}: meta.context_u/context_y are not numeric arrays") from None
+        if u.ndim != 2 or u.shape[1] != config.in_dim or y.shape != (len(u), config.out_dim) or not len(u):
+            raise CheckpointError(f"{path}: context set shapes {u.shape}, {y.shape} do not match the model")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+            raise CheckpointError(f"{path}: context set holds non-finite values")
+        if checkpoint.meta.get("context_sha256") != context_digest(u, y):
+            raise CheckpointError(f"{path}: context set checksum mismatch: the file is corrupted")
+    return tuple(names)
+
+
+class LearnedLocalPlanner:
+    """A learned local planner core (:class:`shared.planning.LocalPlanner`), CNP or FFNN."""
+
+    kind = ""
+    name = ""
+
+    def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
+        path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS[self.kind]
+        self.checkpoint = load_checkpoint(path, role=ROLE, kind=self.kind)
+        self.features = check_local(self.checkpoint, path)
+        self.max_speed = float(max_speed if max_speed is not None else self.checkpoint.meta.get("max_speed", MAX_SPEED))
+        norm = self.checkpoint.normaliser
+        self._u_mean, self._u_std = np.array(norm.u_mean), np.array(norm.u_std)
+        self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
+        layers = self._layers()
+        weight, bias = layers[0]
+        self._layers_np = [(weight / self._u_std, bias - (weight / self._u_std) @ self._u_mean), *layers[1:]]
+        self.reset()
+
+    def _layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The network as affine layers on the normalised input (ReLU between them)."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        self.last_sigma = np.full(2, math.nan)
+        self.last_input_z = math.nan
+
+    def predict(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raw model output for one input row: mean (vx, vy) and sigma (m/s; NaN for the FFNN)."""
+        h = u
+        last = len(self._layers_np) - 1
+        for i, (weight, bias) in enumerate(self._layers_np):
+            h = weight @ h + bias
+            if i < last:
+                np.maximum(h, 0.0, out=h)
+        return self._output(h)
+
+    def _output(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def step(self, view: WorldView) -> Twist:
+        """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
+        u = view_features(view, self.features)
+        if not np.all(np.isfinite(u)):
+            self.last_sigma, self.last_input_z = np.full(2, math.inf), math.inf
+            return Twist(0.0, 0.0, 0.0)
+        self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
+        mean, self.last_sigma = self.predict(u)
+        vx, vy = float(mean[0]), float(mean[1])
+        if not (math.isfinite(vx) and math.isfinite(vy)):
+            return Twist(0.0, 0.0, 0.0)
+        speed = math.hypot(vx, vy)
+        if speed > self.max_speed:
+            vx, vy = vx * self.max_speed / speed, vy * self.max_speed / speed
+        return Twist(vx, vy, 0.0)
+
+
+class CNPLocalPlanner(LearnedLocalPlanner):
+    """The local CNP conditioned on its stored context set; r is precomputed at load."""
+
+    kind = "cnp"
+    name = "cnp-local"
+
+    def _layers(self):
+        model: CNP = self.checkpoint.model
+        norm = self.checkpoint.normaliser
+        u = torch.tensor(self.checkpoint.meta["context_u"], dtype=torch.float32)
+        y = torch.tensor(self.checkpoint.meta["context_y"], dtype=torch.float32)
+        with torch.no_grad():
+            self.r = model.encode(norm.u(u)[None], norm.y(y)[None])[0].double().numpy()
+        layers = _linears(model.decoder)
+        weight, bias = layers[0]
+        latent = model.config.latent
+        self._sigma_floor = model.config.sigma_floor
+        return [(weight[:, latent:], bias + weight[:, :latent] @ self.r), *layers[1:]]
+
+    def _output(self, h):
+        mean, raw = h[:2], h[2:]
+        softplus = np.logaddexp(0.0, raw)
+        return mean * self._y_std + self._y_mean, (self._sigma_floor + softplus) * self._y_std
+
+
+class FFNNLocalPlanner(LearnedLocalPlanner):
+    """The paper's 5-layer FFNN baseline (no context, no sigma)."""
+
+    kind = "ffnn"
+    name = "ffnn-local"
+
+    def _layers(self):
+        model: FFNN = self.checkpoint.model
+        return _linears(model.net)
+
+    def _output(self, h):
+        return h * self._y_std + self._y_mean, np.full(2, math.nan)
