@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sys
 import threading
 import time
 
@@ -86,10 +85,10 @@ def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(processes
     assert recording_metadata(mcap_path) == {"scenario": scenario.name}
 
 
-def _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, chunk_seconds: str = "1.0"):
+def _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, *extra: str):
     mcap_path = tmp_path / "rec.mcap"
-    recorder = processes.socnav("--log-level", "WARNING", "recorder", "--out", str(mcap_path),
-                                "--chunk-seconds", chunk_seconds, *zenoh_cli_flags(zenoh_endpoint, "connect"))
+    recorder = processes.socnav("--log-level", "WARNING", "recorder", "--out", str(mcap_path), *extra,
+                                *zenoh_cli_flags(zenoh_endpoint, "connect"))
     bus = Bus.open(ZenohOptions(mode="peer", listen=[zenoh_endpoint], multicast=False))
     _wait_alive(bus, "recorder")
     return bus, recorder, mcap_path
@@ -147,6 +146,18 @@ def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh
     with open(mcap_path, "rb") as stream:
         summary = SeekingReader(stream, validate_crcs=True).get_summary()
     assert summary.statistics.message_count == len(sent)
+
+
+def test_keys_selects_what_is_recorded(processes, zenoh_endpoint, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, "--keys", "socnav/*/state")
+    with bus:
+        for key, message in example_messages():
+            bus.publisher(key, type(message), RELIABLE).put(message)
+        time.sleep(0.5)
+        os.killpg(recorder.pid, signal.SIGTERM)
+        report = _final_report(recorder)
+    assert report["keys"] == {ROBOT.state: 1}
+    assert [r.topic for r in read_recording(mcap_path)] == [ROBOT.state]
 
 
 def test_recorder_rejects_bad_flags(processes, tmp_path):

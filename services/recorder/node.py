@@ -36,7 +36,7 @@ log = logging.getLogger("socnav.recorder")
 SERVICE = "recorder"
 DEFAULT_QUEUE = 100_000
 IDLE_POLL = 0.1
-_STOP = None
+_STOP = object()
 
 
 class RecorderNode:

@@ -109,7 +109,7 @@ def bench_recorder(repeat: int) -> Figures:
     import zenoh
 
     from services.distributed import REPO, free_port
-    from services.recorder.core import NS, RecorderCore
+    from services.recorder.core import RecorderCore
     from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, ZenohOptions
 
     samples = _recorded_payloads()

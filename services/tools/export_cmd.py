@@ -26,7 +26,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import IO, Callable, Iterator
+from typing import IO, Iterator
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -39,7 +39,6 @@ from shared.messages import Goal, Message, Obstacles, Path as PathMessage, Pedes
 JSON_ENCODING = "json"
 CHUNK_BYTES = 1 << 20
 
-Converter = Callable[[Message], dict]
 FOXGLOVE_TOPICS: dict[str, tuple[str, type[Message]]] = {
     "/foxglove/scene/room": ("foxglove.SceneUpdate", Obstacles),
     "/foxglove/scene/obstacles": ("foxglove.SceneUpdate", Obstacles),
