@@ -30,6 +30,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("services.tools.export_cmd", "export a recording, e.g. with Foxglove channels (--foxglove)"),
     "demos-from-recordings": ("services.tools.demos_cmd", "turn recordings into a demonstration dataset (.npz)"),
     "goldens": ("services.recorder.goldens", "regenerate the golden recorded sessions in recordings/"),
+    "train": ("services.tools.train_cmd", "train a planner model (global, local, ffnn-global, ffnn-local) from demonstrations"),
+    "evaluate-global": ("services.tools.evaluate_global_cmd", "global planners on a suite: collision-free rate, endpoint error, figure"),
+    "models": ("services.tools.models_cmd", "rebuild the shipped model weights from scratch (collect + train)"),
 }
 
 

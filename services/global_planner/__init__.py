@@ -1,0 +1,1 @@
+"""Global planner: a whole start-to-goal path with per-point sigma (CNP, FFNN, straight line)."""

@@ -1,0 +1,318 @@
+"""Global planner cores: start, goal, obstacles, room in; a path with per-point sigma out. No I/O.
+
+Every planner has ``plan(start, goal, obstacles, room) -> (points (K, 2), sigmas (K, 2))`` in
+world metres, with ``obstacles`` (N, 5) rows x, y, radius, vx, vy (rows of radius <= 0 are
+padding; the global planner treats obstacles as static) and ``room`` (4,) x_min, x_max, y_min,
+y_max. Planners:
+
+- ``cnp``: the global CNP with mode selection. A CNP conditioned on start and goal alone averages
+  the two ways round an obstacle near the line; conditioning also on a via-point beside each
+  blocking obstacle picks a mode. Every side combination is decoded in one batch and the
+  collision-free candidate of lowest cost (length, sigma, clearance) wins.
+- ``cnp-plain``: the same CNP conditioned on start (t = 0) and goal (t = 1) only.
+- ``ffnn``: the 5-layer baseline, (t, gamma) -> (x, y); its sigma is its validation RMSE.
+- ``straight``: the straight line, sigma 0.
+
+Task parameters gamma: start, goal and the ``k`` obstacles nearest the start-goal segment
+(centre x, y and radius, nearest first, padded with zero rows), so one model serves one or many
+obstacles. Models and their feature layout come from checkpoints (``shared.model``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
+
+ROBOT_RADIUS = 0.225
+FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
+WEIGHTS = Path(__file__).resolve().parent / "weights"
+PLANNERS = ("cnp", "cnp-plain", "ffnn", "straight")
+DEFAULT_ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
+
+
+def feature_spec(k_obstacles: int) -> dict:
+    """The input layout a checkpoint must declare (checked on load)."""
+    return {"name": FEATURES, "k_obstacles": int(k_obstacles), "in_dim": 5 + 3 * int(k_obstacles)}
+
+
+def _real(obstacles: np.ndarray) -> np.ndarray:
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5)
+    return obstacles[obstacles[:, 2] > 0]
+
+
+def segment_distance(a: np.ndarray, b: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Distance from each segment a[i]-b[i] (S, 2) to each centre (N, 2): (S, N)."""
+    ab = (b - a)[:, None, :]
+    ac = centres[None, :, :] - a[:, None, :]
+    length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
+    s = np.clip((ac * ab).sum(-1) / length2, 0.0, 1.0)
+    return np.linalg.norm(ac - s[..., None] * ab, axis=-1)
+
+
+def task_parameters(start, goal, obstacles: np.ndarray, k: int) -> np.ndarray:
+    """gamma (4 + 3k,): start, goal, then the k obstacles nearest the segment (x, y, r), padded."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    real = _real(obstacles)
+    rows = np.zeros((k, 3))
+    if len(real):
+        gap = segment_distance(start[None], goal[None], real[:, :2])[0] - real[:, 2]
+        nearest = real[np.argsort(gap, kind="stable")[:k]]
+        rows[:len(nearest)] = nearest[:, :3]
+    return np.concatenate([start, goal, rows.ravel()])
+
+
+def clearance(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM) -> float:
+    """Smallest gap (m) between the robot disc swept along the polyline and any obstacle or wall.
+
+    Exact per segment (the limit of dense interpolation); negative means a collision.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    x_min, x_max, y_min, y_max = np.asarray(room, dtype=np.float64)
+    walls = min((points[:, 0] - x_min).min(), (x_max - points[:, 0]).min(),
+                (points[:, 1] - y_min).min(), (y_max - points[:, 1]).min()) - ROBOT_RADIUS
+    real = _real(obstacles)
+    if not len(real):
+        return float(walls)
+    a, b = points[:-1], points[1:]
+    if len(points) == 1:
+        a = b = points
+    gaps = segment_distance(a, b, real[:, :2]) - real[None, :, 2] - ROBOT_RADIUS
+    return float(min(walls, gaps.min()))
+
+
+def path_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+class StraightPlanner:
+    """The straight start-goal line (the no-learning reference); sigma 0."""
+
+    name = "straight"
+
+    def __init__(self, points: int = 101):
+        self.t = np.linspace(0.0, 1.0, points)
+
+    def plan(self, start, goal, obstacles, room=DEFAULT_ROOM) -> tuple[np.ndarray, np.ndarray]:
+        start, goal = np.asarray(start, float), np.asarray(goal, float)
+        points = start + self.t[:, None] * (goal - start)
+        return points, np.zeros_like(points)
+
+
+def _check(checkpoint: Checkpoint, kind: str, source: str) -> int:
+    """The checkpoint is a global model of this kind with a feature layout we know; returns k."""
+    if checkpoint.role != "global":
+        raise CheckpointError(f"{source}: is a {checkpoint.role!r} model, expected 'global'")
+    if checkpoint.model.kind != kind:
+        raise CheckpointError(f"{source}: model kind {checkpoint.model.kind!r}, expected {kind!r}")
+    spec = checkpoint.meta.get("features")
+    if not isinstance(spec, dict) or spec.get("name") != FEATURES or not isinstance(spec.get("k_obstacles"), int):
+        raise CheckpointError(f"{source}: meta.features {spec!r} is not the global planner's layout {FEATURES!r}")
+    if spec != feature_spec(spec["k_obstacles"]) or checkpoint.model.config.in_dim != spec["in_dim"]:
+        raise CheckpointError(f"{source}: in_dim {checkpoint.model.config.in_dim} does not match "
+                              f"meta.features {spec!r}")
+    if checkpoint.model.config.out_dim != 2:
+        raise CheckpointError(f"{source}: out_dim {checkpoint.model.config.out_dim}, expected 2 (x, y)")
+    return spec["k_obstacles"]
+
+
+def _as_checkpoint(source: str | Path | Checkpoint) -> tuple[Checkpoint, str]:
+    if isinstance(source, Checkpoint):
+        return source, "checkpoint"
+    return load_checkpoint(source), str(source)
+
+
+class FFNNPlanner:
+    """The paper's baseline: one deterministic path per (start, goal, obstacles)."""
+
+    name = "ffnn"
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, points: int = 101):
+        self.checkpoint, source = _as_checkpoint(checkpoint)
+        self.k = _check(self.checkpoint, "ffnn", source)
+        self.model: FFNN = self.checkpoint.model
+        self.norm = self.checkpoint.normaliser
+        self.t = torch.linspace(0.0, 1.0, points, dtype=torch.float32)
+        self.sigma = np.asarray(self.checkpoint.meta.get("metrics", {}).get("val_rmse_xy", [0.0, 0.0]), float)
+
+    @torch.inference_mode()
+    def plan(self, start, goal, obstacles, room=DEFAULT_ROOM) -> tuple[np.ndarray, np.ndarray]:
+        gamma = torch.as_tensor(task_parameters(start, goal, obstacles, self.k), dtype=torch.float32)
+        u = torch.cat([self.t[:, None], gamma.expand(len(self.t), -1)], dim=-1)
+        points = self.norm.y_back(self.model(self.norm.u(u))).double().numpy()
+        return points, np.broadcast_to(self.sigma, points.shape).copy()
+
+
+@dataclass
+class Candidate:
+    """One conditioned decoding: its via-points, path, sigma, and the figures that rank it."""
+
+    vias: list[tuple[float, float, float]]
+    points: np.ndarray
+    sigmas: np.ndarray
+    clearance: float
+    length: float
+    cost: float
+
+    @property
+    def collision_free(self) -> bool:
+        return self.clearance > 0.0
+
+
+class CNPPlanner:
+    """The global CNP; with ``mode_selection`` it conditions on via-points and picks a side.
+
+    Blocking obstacles are those within ``block_margin`` (m, beyond both radii) of the straight
+    line or of the plain (start + goal) path; at most ``max_blocking`` (nearest first), so at
+    most 2**max_blocking * len(via_clearances) candidates are decoded, in one batch. A via-point
+    sits beside the obstacle, perpendicular to the start-goal line, ``via_clearance`` beyond both
+    radii; its phase t is where the plain path reaches the obstacle's along-line position (the
+    expert's own timing). Cost = length + sigma_weight * mean |sigma| + clearance_weight *
+    max(0, preferred_clearance - clearance), all in metres; collision-free candidates first.
+    While no candidate is collision-free, each colliding one is refined (up to ``refine_rounds``
+    times): one more observation where it collides deepest, pushed clear on the side it passes.
+    """
+
+    def __init__(self, checkpoint: str | Path | Checkpoint, mode_selection: bool = True,
+                 points: int = 101, via_clearances: tuple[float, ...] = (0.45, 0.7),
+                 block_margin: float = 0.3, max_blocking: int = 3, sigma_weight: float = 5.0,
+                 clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 3):
+        self.checkpoint, source = _as_checkpoint(checkpoint)
+        self.k = _check(self.checkpoint, "cnp", source)
+        self.model: CNP = self.checkpoint.model
+        self.norm = self.checkpoint.normaliser
+        self.mode_selection = mode_selection
+        self.name = "cnp" if mode_selection else "cnp-plain"
+        self.t = torch.linspace(0.0, 1.0, points, dtype=torch.float32)
+        self.via_clearances = tuple(via_clearances)
+        self.block_margin, self.max_blocking = block_margin, max_blocking
+        self.sigma_weight, self.clearance_weight = sigma_weight, clearance_weight
+        self.preferred_clearance = preferred_clearance
+        self.refine_rounds = refine_rounds
+
+    @torch.inference_mode()
+    def decode(self, gamma: np.ndarray, contexts: list[list[tuple[float, float, float]]]
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Paths for several contexts of (t, x, y) observations, one batch: (C, K, 2) twice."""
+        count, width = len(contexts), max(len(c) for c in contexts)
+        obs = torch.zeros(count, width, 3)
+        mask = torch.zeros(count, width, dtype=torch.bool)
+        for i, context in enumerate(contexts):
+            obs[i, :len(context)] = torch.tensor(context, dtype=torch.float32)
+            mask[i, :len(context)] = True
+        g = torch.as_tensor(gamma, dtype=torch.float32)
+        context_u = self.norm.u(torch.cat([obs[..., :1], g.expand(count, width, -1)], dim=-1))
+        context_y = self.norm.y(obs[..., 1:])
+        query = self.norm.u(torch.cat([self.t[:, None], g.expand(len(self.t), -1)], dim=-1))
+        mean, sigma = self.model(context_u, context_y, query.expand(count, -1, -1), mask)
+        return self.norm.y_back(mean).double().numpy(), self.norm.sigma_back(sigma).double().numpy()
+
+    def _candidate(self, vias, points, sigmas, obstacles, room) -> Candidate:
+        gap, length = clearance(points, obstacles, room), path_length(points)
+        spread = float(np.linalg.norm(sigmas, axis=-1).mean())
+        cost = (length + self.sigma_weight * spread
+                + self.clearance_weight * max(0.0, self.preferred_clearance - gap))
+        return Candidate(vias, points, sigmas, gap, length, cost)
+
+    def candidates(self, start, goal, obstacles, room=DEFAULT_ROOM) -> list[Candidate]:
+        """The plain decoding first, then one per side combination and via clearance."""
+        start, goal = np.asarray(start, float), np.asarray(goal, float)
+        real = _real(obstacles)
+        gamma = task_parameters(start, goal, real, self.k)
+        ends = [(0.0, *start), (1.0, *goal)]
+        mean, sigma = self.decode(gamma, [ends])
+        plain = self._candidate([], mean[0], sigma[0], real, room)
+        if not self.mode_selection or not len(real):
+            return [plain]
+        span = np.linalg.norm(goal - start)
+        along_unit = (goal - start) / max(span, 1e-9)
+        normal = np.array([-along_unit[1], along_unit[0]])
+        line_gap = segment_distance(start[None], goal[None], real[:, :2])[0] - real[:, 2] - ROBOT_RADIUS
+        path_gap = segment_distance(plain.points[:-1], plain.points[1:], real[:, :2]).min(0) - real[:, 2] - ROBOT_RADIUS
+        gap = np.minimum(line_gap, path_gap)
+        blocking = [i for i in np.argsort(gap, kind="stable") if gap[i] < self.block_margin][:self.max_blocking]
+        if not blocking:
+            return [plain]
+        plain_along = (plain.points - start) @ along_unit
+        plain_along = np.maximum.accumulate(plain_along)
+        t = self.t.double().numpy()
+        x_min, x_max, y_min, y_max = room
+        contexts, vias_list = [], []
+        for sides in itertools.product((-1.0, 1.0), repeat=len(blocking)):
+            for via_clearance in self.via_clearances:
+                vias = []
+                for side, i in zip(sides, blocking):
+                    centre, radius = real[i, :2], real[i, 2]
+                    via = centre + side * (radius + ROBOT_RADIUS + via_clearance) * normal
+                    phase = float(np.interp((centre - start) @ along_unit, plain_along, t))
+                    vias.append((min(max(phase, 0.02), 0.98), float(via[0]), float(via[1])))
+                if all(x_min + ROBOT_RADIUS <= x <= x_max - ROBOT_RADIUS
+                       and y_min + ROBOT_RADIUS <= y <= y_max - ROBOT_RADIUS for _, x, y in vias):
+                    contexts.append(ends + vias)
+                    vias_list.append(vias)
+        if not contexts:
+            return [plain]
+        return [plain] + self._refine(gamma, contexts, vias_list, real, room)
+
+    def _refine(self, gamma, contexts, vias_list, real, room) -> list[Candidate]:
+        """Decode the candidates; a colliding one gets one more via-point per round, where it
+        collides deepest, pushed out to ``via_clearances[0]`` on the side it already passes."""
+        done: list[Candidate | None] = [None] * len(contexts)
+        t = self.t.double().numpy()
+        x_min, x_max, y_min, y_max = room
+        margin = ROBOT_RADIUS + self.via_clearances[0]
+        for round_ in range(self.refine_rounds + 1):
+            todo = [i for i, c in enumerate(done) if c is None]
+            if not todo:
+                break
+            found = any(c is not None and c.collision_free for c in done)
+            means, sigmas = self.decode(gamma, [contexts[i] for i in todo])
+            for i, mean, sigma in zip(todo, means, sigmas):
+                candidate = self._candidate(vias_list[i], mean, sigma, real, room)
+                if candidate.collision_free or round_ == self.refine_rounds or found:
+                    done[i] = candidate
+                    continue
+                offset = mean[:, None, :] - real[None, :, :2]
+                distance = np.linalg.norm(offset, axis=-1)
+                gap = distance - real[None, :, 2] - ROBOT_RADIUS
+                walls = np.minimum(np.minimum(mean[:, 0] - x_min, x_max - mean[:, 0]),
+                                   np.minimum(mean[:, 1] - y_min, y_max - mean[:, 1])) - ROBOT_RADIUS
+                k, n = np.unravel_index(np.argmin(gap), gap.shape)
+                if walls.min() < gap[k, n]:
+                    k = int(np.argmin(walls))
+                    push = mean[k]
+                else:
+                    push = real[n, :2] + offset[k, n] / max(distance[k, n], 1e-6) * (real[n, 2] + margin)
+                push = np.clip(push, [x_min + margin, y_min + margin], [x_max - margin, y_max - margin])
+                via = (float(t[k]), float(push[0]), float(push[1]))
+                contexts[i] = contexts[i] + [via]
+                vias_list[i] = vias_list[i] + [via]
+        return done
+
+    def choose(self, candidates: list[Candidate]) -> Candidate:
+        """Lowest cost among the collision-free; if none is, the one with the most clearance."""
+        free = [c for c in candidates if c.collision_free]
+        if free:
+            return min(free, key=lambda c: c.cost)
+        return max(candidates, key=lambda c: c.clearance)
+
+    def plan(self, start, goal, obstacles, room=DEFAULT_ROOM) -> tuple[np.ndarray, np.ndarray]:
+        best = self.choose(self.candidates(start, goal, obstacles, room))
+        return best.points, best.sigmas
+
+
+def load_planner(name: str, weights: str | Path | None = None, points: int = 101):
+    """A planner by name; CNP/FFNN weights default to the shipped ones."""
+    if name == "straight":
+        return StraightPlanner(points)
+    if name in ("cnp", "cnp-plain"):
+        return CNPPlanner(weights or WEIGHTS / "cnp.pt", mode_selection=name == "cnp", points=points)
+    if name == "ffnn":
+        return FFNNPlanner(weights or WEIGHTS / "ffnn.pt", points=points)
+    from shared.errors import ConfigError
+    raise ConfigError(f"--planner: unknown global planner {name!r} (known: {', '.join(PLANNERS)})")
