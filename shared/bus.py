@@ -194,6 +194,19 @@ class TypedPublisher(Generic[M]):
         """The sequence number the next message should carry."""
         return self._seq
 
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber matching this key is known (Zenoh matching status)."""
+        return bool(self._publisher.matching_status.matching)
+
+    def wait_for_subscribers(self, timeout: float) -> bool:
+        """Block until a matching subscriber is known, or timeout; returns whether one is."""
+        deadline = time.monotonic() + timeout
+        while not self.has_subscribers():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
     def put(self, message: M) -> None:
         if not isinstance(message, self.message_type):
             raise TypeError(f"{self.key} carries {self.message_type.__name__}, not {type(message).__name__}")

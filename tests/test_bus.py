@@ -57,7 +57,7 @@ def test_typed_messages_cross_processes(processes, zenoh_endpoint):
     _wait_for(echo.stderr, "# listening")
     with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
         publishers = {key: bus.publisher(key, type(m)) for key, m in messages}
-        time.sleep(0.5)
+        assert all(p.wait_for_subscribers(10.0) for p in publishers.values())
         for key, message in messages:
             publishers[key].put(message)
         received = [json.loads(_read_line(echo.stdout, 10.0)) for _ in messages]
@@ -79,6 +79,8 @@ with Bus.open(ZenohOptions(listen=[{endpoint!r}], multicast=False)) as bus:
     pubs = [(bus.publisher(k, type(m)), m) for k, m in sample_messages()]
     print("ready", flush=True)
     sys.stdin.readline()
+    for pub, _ in pubs:
+        pub.wait_for_subscribers(10.0)
     for pub, message in pubs:
         pub.put(message)
     bus.session.put("socnav/robotino/state", b"\\x93not a message")
@@ -106,11 +108,12 @@ def test_child_publishes_and_parent_decodes_with_drop_count(processes, zenoh_end
                 if len(sink) == len(expected):
                     done.set()
             subscribers.append(bus.subscribe(key, type(message), on_message))
-        time.sleep(0.5)
         child.stdin.write("go\n")
         child.stdin.flush()
         assert done.wait(10.0)
-        time.sleep(0.3)
+        deadline = time.monotonic() + 5
+        while subscribers[0].stats.dropped < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
     assert sorted(got, key=repr) == sorted((m for _, m in expected), key=repr)
     state_stats = subscribers[0].stats
     assert state_stats.dropped == 1 and state_stats.decoded == 1
@@ -159,7 +162,7 @@ def test_handler_exceptions_are_counted_not_raised(listener_options, connector_o
             raise RuntimeError("handler bug")
         subscriber = b.subscribe(ROBOT.cmd_vel, VelocityCommand, explode)
         publisher = a.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
-        time.sleep(0.5)
+        assert publisher.wait_for_subscribers(10.0)
         for seq in range(3):
             publisher.put(VelocityCommand(stamp=0.0, seq=seq, vx=0.0, vy=0.0, omega=0.0))
         deadline = time.monotonic() + 5
@@ -174,7 +177,7 @@ def test_latest_keeps_newest_and_its_age(listener_options, connector_options):
         latest = b.latest(ROBOT.goal, Goal)
         assert latest.get() == (None, float("inf"))
         publisher = a.publisher(ROBOT.goal, Goal)
-        time.sleep(0.5)
+        assert publisher.wait_for_subscribers(10.0)
         publisher.put(Goal(stamp=0.0, seq=0, x=1.0, y=2.0))
         publisher.put(Goal(stamp=1.0, seq=1, x=3.0, y=4.0))
         assert latest.wait(5.0) is not None

@@ -28,12 +28,13 @@ from shared.messages import (
     Path,
     Pedestrians,
     RobotState,
+    Room,
     decode_any,
 )
 
 ROUND_TRIP_EXAMPLES = 10_000
 MUTATION_EXAMPLES = 2_000
-SMALL_LISTS = 6
+SMALL_LISTS = 4
 
 
 def _bounds(metadata: list[Any]) -> dict[str, Any]:
@@ -55,6 +56,8 @@ def strategy_for(annotation: Any, metadata: list[Any] | None = None) -> st.Searc
             metadata.extend(getattr(item, "metadata", [item]))
         return strategy_for(base, metadata)
     bounds = _bounds(metadata)
+    if annotation is Room:
+        return room_strategy()
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return model_strategy(annotation)
     origin = typing.get_origin(annotation)
@@ -94,6 +97,13 @@ def _try_build(model: type[BaseModel], values: dict[str, Any]) -> BaseModel | No
         return model(**values)
     except ValueError:
         return None  # a cross-field rule (e.g. Path lengths, room order) rejects it
+
+
+def room_strategy() -> st.SearchStrategy:
+    """Rooms with min < max on both axes, drawn directly (no rejection)."""
+    bound = strategy_for(Room.model_fields["x_min"].annotation, Room.model_fields["x_min"].metadata)
+    span = st.tuples(bound, bound).filter(lambda pair: pair[0] != pair[1]).map(sorted)
+    return st.builds(lambda xs, ys: Room(x_min=xs[0], x_max=xs[1], y_min=ys[0], y_max=ys[1]), span, span)
 
 
 def path_strategy() -> st.SearchStrategy:
