@@ -169,10 +169,10 @@ class CNPPlanner:
 
     Blocking obstacles are those within ``block_margin`` (m, beyond both radii) of the straight
     line or of the plain (start + goal) path; at most ``max_blocking`` (nearest first), so at
-    most 2**max_blocking * len(via_clearances) candidates are decoded, in one batch. A via-point
-    sits beside the obstacle, perpendicular to the start-goal line, ``via_clearance`` beyond both
-    radii; its phase t is where the plain path reaches the obstacle's along-line position (the
-    expert's own timing). Cost = length + sigma_weight * mean |sigma| + clearance_weight *
+    most 2**max_blocking * len(via_clearances) candidates are decoded, in one batch. Via-points
+    sit beside the obstacle, ``via_clearance`` beyond both radii perpendicular to the start-goal
+    line, at along-line shifts ``via_along`` (m) from its centre; a via-point's phase t is where
+    the plain path reaches its along-line position (the expert's own timing). Cost = length + sigma_weight * mean |sigma| + clearance_weight *
     max(0, preferred_clearance - clearance), all in metres; collision-free candidates first.
     While no candidate is collision-free, each colliding one is refined (up to ``refine_rounds``
     times): one more observation where it collides deepest, pushed clear on the side it passes.
@@ -181,7 +181,8 @@ class CNPPlanner:
     def __init__(self, checkpoint: str | Path | Checkpoint, mode_selection: bool = True,
                  points: int = 101, via_clearances: tuple[float, ...] = (0.45, 0.7),
                  block_margin: float = 0.3, max_blocking: int = 3, sigma_weight: float = 5.0,
-                 clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 3):
+                 clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 3,
+                 via_along: tuple[float, ...] = (-0.5, 0.0, 0.5)):
         self.checkpoint, source = _as_checkpoint(checkpoint)
         self.k = _check(self.checkpoint, "cnp", source)
         self.model: CNP = self.checkpoint.model
@@ -194,6 +195,7 @@ class CNPPlanner:
         self.sigma_weight, self.clearance_weight = sigma_weight, clearance_weight
         self.preferred_clearance = preferred_clearance
         self.refine_rounds = refine_rounds
+        self.via_along = tuple(via_along)
 
     @torch.inference_mode()
     def decode(self, gamma: np.ndarray, contexts: list[list[tuple[float, float, float]]]
@@ -248,9 +250,10 @@ class CNPPlanner:
                 vias = []
                 for side, i in zip(sides, blocking):
                     centre, radius = real[i, :2], real[i, 2]
-                    via = centre + side * (radius + ROBOT_RADIUS + via_clearance) * normal
-                    phase = float(np.interp((centre - start) @ along_unit, plain_along, t))
-                    vias.append((min(max(phase, 0.02), 0.98), float(via[0]), float(via[1])))
+                    for shift in self.via_along:
+                        via = centre + side * (radius + ROBOT_RADIUS + via_clearance) * normal + shift * along_unit
+                        phase = float(np.interp((via - start) @ along_unit, plain_along, t))
+                        vias.append((min(max(phase, 0.02), 0.98), float(via[0]), float(via[1])))
                 if all(x_min + ROBOT_RADIUS <= x <= x_max - ROBOT_RADIUS
                        and y_min + ROBOT_RADIUS <= y <= y_max - ROBOT_RADIUS for _, x, y in vias):
                     contexts.append(ends + vias)

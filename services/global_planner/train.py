@@ -45,7 +45,7 @@ DEFAULT_DATA = (dict(family="paper", count=1000, seed=1, noise_std=0.15),
 class TrainConfig:
     """Hyper-parameters; ``train(..., **overrides)`` replaces any of them."""
 
-    steps: int = 6000
+    steps: int = 8000
     batch: int = 64
     targets: int = 32
     max_extra_context: int = 6
@@ -63,7 +63,7 @@ class TrainConfig:
 
 DEFAULTS = {
     "global": TrainConfig(),
-    "ffnn-global": TrainConfig(hidden=(256, 256, 256, 256)),
+    "ffnn-global": TrainConfig(steps=6000, hidden=(256, 256, 256, 256)),
 }
 
 

@@ -41,6 +41,9 @@ def _planner(name: str, args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(1)  # plans are small batches: threads only contend
     suite = scenarios.load(args.scenarios)
     names = list(dict.fromkeys(args.planner))
     planners = {name: _planner(name, args) for name in names}

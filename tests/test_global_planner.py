@@ -1,0 +1,153 @@
+"""Global planner cores: geometry, checkpoints in and out, the shipped weights, evaluate-global."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from services.global_planner import core
+from services.global_planner.train import train
+from services.tools import evaluate_global_cmd
+from shared import scenarios
+from shared.model import CNP, Checkpoint, CheckpointError, CNPConfig, Normaliser, load_checkpoint, save_checkpoint
+
+ROOM = core.DEFAULT_ROOM
+# Obstacles on (or within centimetres of) the start-goal line: either way round is as good.
+ON_THE_LINE = [((0.0, 0.0), (0.0, 13.0), (0.0, 6.5, 0.4)),
+               ((1.0, 0.0), (-1.0, 13.0), (0.02, 6.4, 0.45)),
+               ((-2.0, 0.0), (1.0, 13.0), (-0.85, 5.0, 0.35)),
+               ((2.0, 0.0), (2.0, 13.0), (2.03, 8.0, 0.5))]
+
+
+def _obstacles(*rows) -> np.ndarray:
+    return np.array([(x, y, r, 0.0, 0.0) for x, y, r in rows], float).reshape(-1, 5)
+
+
+def test_task_parameters_keep_the_nearest_obstacles_first_and_pad():
+    obstacles = _obstacles((3.0, 5.0, 0.3), (0.1, 6.0, 0.4))
+    gamma = core.task_parameters((0, 0), (0, 13), obstacles, 3)
+    assert gamma.shape == (13,)
+    np.testing.assert_allclose(gamma[4:], [0.1, 6.0, 0.4, 3.0, 5.0, 0.3, 0, 0, 0])
+    assert core.task_parameters((0, 0), (0, 13), np.zeros((0, 5)), 2).tolist() == [0, 0, 0, 13, 0, 0, 0, 0, 0, 0]
+
+
+def test_clearance_is_exact_between_path_points_and_counts_walls():
+    obstacle = _obstacles((0.0, 5.0, 0.4))
+    coarse = np.array([[0.0, 0.0], [0.0, 13.0]])  # two points, far from the obstacle; the segment is not
+    assert core.clearance(coarse, obstacle) == pytest.approx(-0.625)
+    assert core.clearance(coarse + [1.0, 0.0], obstacle) == pytest.approx(1.0 - 0.625)
+    assert core.clearance(np.array([[3.9, 0.0], [3.9, 1.0]]), np.zeros((0, 5))) == pytest.approx(0.1 - 0.225)
+
+
+def test_straight_planner_is_the_line():
+    points, sigmas = core.StraightPlanner(11).plan((0, 0), (1, 10), np.zeros((0, 5)))
+    np.testing.assert_allclose(points[5], [0.5, 5.0])
+    assert not sigmas.any()
+
+
+@pytest.fixture(scope="module")
+def shipped() -> dict:
+    return {name: core.load_planner(name) for name in ("cnp", "cnp-plain", "ffnn")}
+
+
+def test_shipped_weights_load_and_are_small(shipped):
+    for name, floor in (("cnp", 0.9), ("ffnn", 0.5)):
+        path = core.WEIGHTS / f"{name}.pt"
+        assert path.stat().st_size < 5e6
+        checkpoint = load_checkpoint(path, role="global")
+        assert checkpoint.meta["metrics"]["val_collision_free_rate"] > floor
+        assert checkpoint.meta["data"]["datasets"]
+
+
+def test_shipped_cnp_goes_round_where_plain_cnp_and_ffnn_average_into_the_obstacle(shipped):
+    """The paper's claim with our conditioning: a via-point picks a side; averaging collides."""
+    collided = {"cnp": 0, "cnp-plain": 0, "ffnn": 0}
+    for start, goal, obstacle in ON_THE_LINE:
+        obstacles = _obstacles(obstacle)
+        for name, planner in shipped.items():
+            points, sigmas = planner.plan(np.array(start, float), np.array(goal, float), obstacles, ROOM)
+            assert points.shape == sigmas.shape == (101, 2)
+            collided[name] += core.clearance(points, obstacles, ROOM) <= 0
+        points, _ = shipped["cnp"].plan(np.array(start, float), np.array(goal, float), obstacles, ROOM)
+        assert np.linalg.norm(points[-1] - goal) < 0.15
+    assert collided["cnp"] == 0
+    assert collided["cnp-plain"] >= 3 and collided["ffnn"] >= 3, collided
+
+
+def test_shipped_cnp_handles_several_obstacles_and_is_fast(shipped):
+    obstacles = _obstacles((0.0, 4.0, 0.4), (0.6, 7.5, 0.35), (-0.3, 10.0, 0.45))
+    torch.set_num_threads(1)  # a plan is small: one thread, no contention with other processes
+    planner = shipped["cnp"]
+    start, goal = np.array([0.0, 0.0]), np.array([0.5, 13.0])
+    planner.plan(start, goal, obstacles, ROOM)
+    began = time.perf_counter()
+    for _ in range(10):
+        points, sigmas = planner.plan(start, goal, obstacles, ROOM)
+    assert (time.perf_counter() - began) / 10 < 0.1
+    assert core.clearance(points, obstacles, ROOM) > 0
+    assert np.all(sigmas > 0)
+
+
+def _tiny_checkpoint(tmp_path, **meta_changes) -> tuple[Checkpoint, str]:
+    config = CNPConfig(in_dim=core.feature_spec(1)["in_dim"], out_dim=2, hidden=(8,), latent=8)
+    meta = {"features": core.feature_spec(1), **meta_changes}
+    norm = Normaliser([0.0] * config.in_dim, [1.0] * config.in_dim, [0.0, 0.0], [1.0, 1.0])
+    checkpoint = Checkpoint(role="global", model=CNP(config), normaliser=norm, meta=meta)
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, checkpoint)
+    return checkpoint, str(path)
+
+
+def test_checkpoint_round_trips_through_the_planner(tmp_path):
+    checkpoint, path = _tiny_checkpoint(tmp_path)
+    obstacles = _obstacles((0.0, 6.0, 0.4))
+    for mode_selection in (False, True):
+        direct = core.CNPPlanner(checkpoint, mode_selection).plan((0, 0), (0, 13), obstacles, ROOM)
+        loaded = core.CNPPlanner(path, mode_selection).plan((0, 0), (0, 13), obstacles, ROOM)
+        for a, b in zip(direct, loaded):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_corrupt_or_mismatched_checkpoints_are_clear_errors(tmp_path):
+    _, path = _tiny_checkpoint(tmp_path)
+    raw = bytearray(open(path, "rb").read())
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(bytes(raw[: len(raw) // 2]))
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        core.CNPPlanner(broken)
+    with pytest.raises(CheckpointError, match="model kind 'cnp', expected 'ffnn'"):
+        core.FFNNPlanner(path)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        core.CNPPlanner(tmp_path / "missing.pt")
+    _, wrong_layout = _tiny_checkpoint(tmp_path, features={"name": "goal,obstacle", "k_obstacles": 1})
+    with pytest.raises(CheckpointError, match="meta.features"):
+        core.CNPPlanner(wrong_layout)
+    checkpoint, _ = _tiny_checkpoint(tmp_path)
+    checkpoint.role = "local"
+    save_checkpoint(tmp_path / "local.pt", checkpoint)
+    with pytest.raises(CheckpointError, match="expected 'global'"):
+        core.CNPPlanner(tmp_path / "local.pt")
+
+
+def test_evaluate_global_writes_the_contract_json_and_the_figure(tmp_path, capsys):
+    suite = scenarios.generate("paper", 6, seed=4242)
+    suite_path = tmp_path / "suite.json"
+    scenarios.save(suite, suite_path)
+    out = tmp_path / "global.json"
+    args = evaluate_global_cmd.build_parser("socnav evaluate-global").parse_args(
+        ["--scenarios", str(suite_path), "--planner", "cnp", "--planner", "straight", "--out", str(out),
+         "--figure-scenes", "2", "--no-progress"])
+    assert evaluate_global_cmd.run(args) == 0
+    results = json.loads(out.read_text())
+    assert len(results["scenes"]) == 12
+    for name in ("cnp", "straight"):
+        summary = results["summary"][name]
+        assert summary["scenes"] == 6
+        assert {"collision_free_rate", "collision_free_rate_ambiguous", "endpoint_error_median"} <= set(summary)
+    assert results["summary"]["straight"]["endpoint_error_median"] == 0.0
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    assert "cnp: 6 scenes" in capsys.readouterr().out
