@@ -35,7 +35,7 @@ from shared.model import (
 )
 from shared.planning import WorldView
 
-ALL = ("goal", "goal_direction", "obstacle", "radius", "velocity")
+ALL = ("goal", "goal_direction", "obstacle", "radius", "velocity", "walls")
 TINY = dict(steps=300, eval_every=100, batch=512, lr=3e-3, hidden=(64, 64, 64), val_fraction=0.2)
 
 
@@ -74,7 +74,7 @@ def test_view_features_match_the_vectorised_features():
             rows = np.column_stack([rng.normal(size=(discs, 2)) * 3, rng.uniform(0.2, 0.5, discs),
                                     rng.normal(size=(discs, 2))])
             view = _view(robot, goal, rows[:1], rows[1:])
-            batch = features(robot[None], goal[None], rows[None], ALL)[0]
+            batch = features(robot[None], goal[None], rows[None], ALL, view.room)[0]
             np.testing.assert_allclose(view_features(view, ALL), batch, atol=1e-12)
 
 

@@ -10,7 +10,9 @@ global planner). The model input is a row of named features, listed in the check
   over obstacles and pedestrians; with none in view, a virtual disc ``NO_OBSTACLE_DISTANCE``
   behind the robot (where a passed obstacle ends up in the demonstrations);
 - ``radius``: that disc's radius, m;
-- ``velocity``: the robot's current world-frame velocity, m/s.
+- ``velocity``: the robot's current world-frame velocity, m/s;
+- ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
+  at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
 
 The CNP is conditioned on a fixed context set (random (input, velocity) pairs from the whole
 training set, stored in the checkpoint): context drawn from the same demonstration makes the
@@ -36,10 +38,11 @@ from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import Twist, WorldView
 
 ROLE = "local"
-FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "velocity": 2}
+FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "velocity": 2, "walls": 4}
 OUTPUTS = ("vx", "vy")
 NO_OBSTACLE_DISTANCE = 10.0
 NO_OBSTACLE_RADIUS = 0.4
+WALL_RANGE = 2.0
 MAX_SPEED = 0.8
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = {"cnp": WEIGHTS / "cnp.pt", "ffnn": WEIGHTS / "ffnn.pt"}
@@ -49,30 +52,38 @@ def in_dim(names: tuple[str, ...] | list[str]) -> int:
     return sum(FEATURES[n] for n in names)
 
 
+def wall_distances(x, y, room) -> np.ndarray:
+    """(..., 4) distances to the walls x_min, x_max, y_min, y_max, clipped to [0, WALL_RANGE]."""
+    x_min, x_max, y_min, y_max = (float(v) for v in room)
+    gaps = np.stack(np.broadcast_arrays(x - x_min, x_max - x, y - y_min, y_max - y), axis=-1)
+    return np.clip(np.nan_to_num(gaps, nan=WALL_RANGE), 0.0, WALL_RANGE)
+
+
 def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
-             names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5) -> (S, in_dim).
+             names: tuple[str, ...] | list[str], room=(-np.inf, np.inf, -np.inf, np.inf)) -> np.ndarray:
+    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5), room (4,) -> (S, in_dim).
 
     Disc rows with radius <= 0 are padding. Vectorised: used to build training sets.
     """
     robot = np.asarray(robot, dtype=np.float64)
     goal = np.asarray(goal, dtype=np.float64)
     discs = np.asarray(discs, dtype=np.float64).reshape(len(robot), -1, 5)
+    if not discs.shape[1]:
+        discs = np.zeros((len(robot), 1, 5))
     pos = robot[:, :2]
     to_goal = goal - pos
     offset = discs[:, :, :2] - pos[:, None, :]
     radius = discs[:, :, 2]
     gap = np.where(radius > 0, np.hypot(offset[..., 0], offset[..., 1]) - radius, np.inf)
-    nearest = np.argmin(gap, axis=1) if discs.shape[1] else np.zeros(len(robot), dtype=int)
-    rows = np.arange(len(robot))
-    present = np.isfinite(gap[rows, nearest]) if discs.shape[1] else np.zeros(len(robot), dtype=bool)
+    rows, nearest = np.arange(len(robot)), np.argmin(gap, axis=1)
+    present = np.isfinite(gap[rows, nearest])
     heading = to_goal / np.maximum(np.hypot(to_goal[:, 0], to_goal[:, 1]), 1e-9)[:, None]
-    obstacle = np.where(present[:, None], offset[rows, nearest] if discs.shape[1] else 0.0,
-                        -NO_OBSTACLE_DISTANCE * heading)
-    obstacle_radius = np.where(present, radius[rows, nearest] if discs.shape[1] else 0.0,
-                               NO_OBSTACLE_RADIUS)
-    parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle, "radius": obstacle_radius[:, None],
-             "velocity": robot[:, 3:5]}
+    obstacle = np.where(present[:, None], offset[rows, nearest], -NO_OBSTACLE_DISTANCE * heading)
+    obstacle_radius = np.where(present, radius[rows, nearest], NO_OBSTACLE_RADIUS)
+    parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle,
+             "radius": obstacle_radius[:, None], "velocity": robot[:, 3:5]}
+    if "walls" in names:
+        parts["walls"] = wall_distances(pos[:, 0], pos[:, 1], room)
     return np.concatenate([parts[n] for n in names], axis=1)
 
 
@@ -93,6 +104,8 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
         ox, oy, radius = -NO_OBSTACLE_DISTANCE * gx / norm, -NO_OBSTACLE_DISTANCE * gy / norm, NO_OBSTACLE_RADIUS
     parts = {"goal": (gx, gy), "goal_direction": (gx / norm, gy / norm), "obstacle": (ox, oy),
              "radius": (radius,), "velocity": (robot[3], robot[4])}
+    if "walls" in names:
+        parts["walls"] = wall_distances(x, y, view.room).tolist()
     return np.array([v for n in names for v in parts[n]], dtype=np.float64)
 
 
