@@ -70,7 +70,7 @@ def test_view_features_match_the_vectorised_features():
     for discs in (0, 1, 3):
         for _ in range(20):
             robot = rng.normal(size=6)
-            goal = rng.normal(size=2) * 5
+            goal = rng.normal(size=2) * 10
             rows = np.column_stack([rng.normal(size=(discs, 2)) * 3, rng.uniform(0.2, 0.5, discs),
                                     rng.normal(size=(discs, 2))])
             view = _view(robot, goal, rows[:1], rows[1:])

@@ -3,7 +3,9 @@
 Both map the robot's view to a world-frame velocity (vx, vy), driving straight at the goal (no
 global planner). The model input is a row of named features, listed in the checkpoint:
 
-- ``goal``: goal - robot position (X in the paper), m;
+- ``goal``: goal - robot position (X in the paper), m, its length capped at ``GOAL_RANGE`` (beyond
+  the longest offset in the demonstrations, 14.3 m, so training is unaffected and a far goal
+  reads as a goal at that range in its direction instead of an extrapolation);
 - ``goal_direction``: that offset as a unit vector (sharp near the goal, where the raw offset is
   tiny in normalised units);
 - ``obstacle``: nearest disc centre - robot position (gamma), m. "Nearest" is by surface distance
@@ -43,6 +45,7 @@ OUTPUTS = ("vx", "vy")
 NO_OBSTACLE_DISTANCE = 10.0
 NO_OBSTACLE_RADIUS = 0.4
 WALL_RANGE = 2.0
+GOAL_RANGE = 15.0
 MAX_SPEED = 0.8
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = {"cnp": WEIGHTS / "cnp.pt", "ffnn": WEIGHTS / "ffnn.pt"}
@@ -72,12 +75,14 @@ def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
         discs = np.zeros((len(robot), 1, 5))
     pos = robot[:, :2]
     to_goal = goal - pos
+    distance = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    heading = to_goal / np.maximum(distance, 1e-9)[:, None]
+    to_goal = heading * np.minimum(distance, GOAL_RANGE)[:, None]
     offset = discs[:, :, :2] - pos[:, None, :]
     radius = discs[:, :, 2]
     gap = np.where(radius > 0, np.hypot(offset[..., 0], offset[..., 1]) - radius, np.inf)
     rows, nearest = np.arange(len(robot)), np.argmin(gap, axis=1)
     present = np.isfinite(gap[rows, nearest])
-    heading = to_goal / np.maximum(np.hypot(to_goal[:, 0], to_goal[:, 1]), 1e-9)[:, None]
     obstacle = np.where(present[:, None], offset[rows, nearest], -NO_OBSTACLE_DISTANCE * heading)
     obstacle_radius = np.where(present, radius[rows, nearest], NO_OBSTACLE_RADIUS)
     parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle,
@@ -96,13 +101,16 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
                             np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)])
     discs = discs[discs[:, 2] > 0]
     norm = max(math.hypot(gx, gy), 1e-9)
+    ux, uy = gx / norm, gy / norm
+    if norm > GOAL_RANGE:
+        gx, gy = ux * GOAL_RANGE, uy * GOAL_RANGE
     if len(discs):
         dx, dy = discs[:, 0] - x, discs[:, 1] - y
         k = int(np.argmin(np.hypot(dx, dy) - discs[:, 2]))
         ox, oy, radius = dx[k], dy[k], discs[k, 2]
     else:
-        ox, oy, radius = -NO_OBSTACLE_DISTANCE * gx / norm, -NO_OBSTACLE_DISTANCE * gy / norm, NO_OBSTACLE_RADIUS
-    parts = {"goal": (gx, gy), "goal_direction": (gx / norm, gy / norm), "obstacle": (ox, oy),
+        ox, oy, radius = -NO_OBSTACLE_DISTANCE * ux, -NO_OBSTACLE_DISTANCE * uy, NO_OBSTACLE_RADIUS
+    parts = {"goal": (gx, gy), "goal_direction": (ux, uy), "obstacle": (ox, oy),
              "radius": (radius,), "velocity": (robot[3], robot[4])}
     if "walls" in names:
         parts["walls"] = wall_distances(x, y, view.room).tolist()
