@@ -48,6 +48,73 @@ def _tail(path: Path, lines: int = 15) -> str:
         return ""
 
 
+class ServiceGroup:
+    """The ``socnav`` service processes of one run.
+
+    Each child runs in its own process group with its output in ``DIR/<name>.log`` (stdout may be
+    captured instead); leaving the ``with`` block kills every child still alive and closes the logs,
+    so no process outlives the run, whatever happened.
+    """
+
+    def __init__(self, out: Path, log_level: str = "INFO"):
+        self.out, self.log_level = out, log_level
+        self.children: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+
+    def start(self, name: str, args: list[str], capture_stdout: bool = False) -> subprocess.Popen:
+        log_file = open(self.out / f"{name}.log", "w", encoding="utf-8")
+        self._logs.append(log_file)
+        child = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "--log-level", self.log_level, *args],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if capture_stdout else log_file,
+            stderr=log_file, env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=REPO,
+            start_new_session=True, text=True)
+        self.children[name] = child
+        return child
+
+    def wait_for(self, main: str, deadline: float) -> None:
+        """Wait until ``main`` exits with code 0; any other child exiting first is an error."""
+        child = self.children[main]
+        while child.poll() is None:
+            for name, other in self.children.items():
+                if name != main and other.poll() is not None:
+                    raise DistributedRunError(f"{name} exited with code {other.returncode} during the "
+                                              f"episode:\n{self.tail(name)}")
+            if time.monotonic() > deadline:
+                raise DistributedRunError("the episode did not finish in time")
+            time.sleep(0.05)
+        if child.returncode != 0:
+            raise DistributedRunError(f"{main} exited with code {child.returncode}:\n{self.tail(main)}")
+
+    def stop(self, names: list[str], deadline: float) -> None:
+        """SIGTERM the named children and wait (bounded) for them to finish cleanly."""
+        for name in names:
+            _kill(self.children[name], signal.SIGTERM)
+        for name in names:
+            try:
+                self.children[name].wait(timeout=max(1.0, min(10.0, deadline - time.monotonic())))
+            except subprocess.TimeoutExpired:
+                pass
+
+    def tail(self, name: str) -> str:
+        return _tail(self.out / f"{name}.log")
+
+    def __enter__(self) -> "ServiceGroup":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for child in self.children.values():
+            if child.poll() is None:
+                _kill(child, signal.SIGKILL)
+        for child in self.children.values():
+            try:
+                child.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
+        for log_file in self._logs:
+            log_file.close()
+
+
 def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_dir,
                     timeout: float = 300.0, log_level: str = "INFO", dt: float | None = None) -> dict[str, Any]:
     """Run one scenario distributed in lockstep; returns the sim's metrics.json as a dict.
@@ -70,52 +137,16 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
         "pedestrians": ["pedestrians", *scenario_args, *timing, *connect],
         "local-planner": ["local-planner", "--planner", planner, *timing, *connect],
     }
-    children: dict[str, subprocess.Popen] = {}
-    logs = []
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
     metrics_path = out / "metrics.json"
     if metrics_path.exists():
         metrics_path.unlink()
     deadline = time.monotonic() + timeout
-    try:
+    with ServiceGroup(out, log_level) as group:
         for name, args in commands.items():
-            log_file = open(out / f"{name}.log", "w", encoding="utf-8")
-            logs.append(log_file)
-            children[name] = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", "--log-level", log_level, *args],
-                stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT, env=env,
-                cwd=REPO, start_new_session=True)
-        sim = children["sim"]
-        while sim.poll() is None:
-            for name, child in children.items():
-                if name != "sim" and child.poll() is not None:
-                    raise DistributedRunError(f"{name} exited with code {child.returncode} during the episode:\n"
-                                              f"{_tail(out / f'{name}.log')}")
-            if time.monotonic() > deadline:
-                raise DistributedRunError(f"the episode did not finish within {timeout:.0f} s")
-            time.sleep(0.05)
-        if sim.returncode != 0:
-            raise DistributedRunError(f"sim exited with code {sim.returncode}:\n{_tail(out / 'sim.log')}")
-        for name, child in children.items():
-            if name != "sim":
-                _kill(child, signal.SIGTERM)
-        for name, child in children.items():
-            try:
-                child.wait(timeout=max(1.0, min(10.0, deadline - time.monotonic())))
-            except subprocess.TimeoutExpired:
-                pass
-        try:
-            return json.loads(metrics_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise DistributedRunError(f"sim wrote no readable {metrics_path}: {exc}") from None
-    finally:
-        for child in children.values():
-            if child.poll() is None:
-                _kill(child, signal.SIGKILL)
-        for child in children.values():
-            try:
-                child.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
-        for log_file in logs:
-            log_file.close()
+            group.start(name, args)
+        group.wait_for("sim", deadline)
+        group.stop(["pedestrians", "local-planner"], deadline)
+    try:
+        return json.loads(metrics_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise DistributedRunError(f"sim wrote no readable {metrics_path}: {exc}") from None

@@ -9,15 +9,12 @@ participants, so recording starts before tick 0. Used by ``socnav goldens`` and 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from services.distributed import REPO, DistributedRunError, _kill, _tail, free_port
+from services.distributed import DistributedRunError, ServiceGroup, _kill, free_port
 
 
 def service_commands(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
@@ -50,44 +47,17 @@ def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, s
     out.mkdir(parents=True, exist_ok=True)
     commands = service_commands(scenario_file, out, mcap_path, planner, scenario_name=scenario_name,
                                 metadata=metadata)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    children: dict[str, subprocess.Popen] = {}
-    logs = []
     deadline = time.monotonic() + timeout
-    try:
+    with ServiceGroup(out, log_level) as group:
         for name, args in commands.items():
-            log_file = open(out / f"{name}.log", "w", encoding="utf-8")
-            logs.append(log_file)
-            children[name] = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", "--log-level", log_level, *args],
-                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if name == "recorder" else log_file,
-                stderr=log_file, env=env, cwd=REPO, start_new_session=True, text=True)
-        sim = children["sim"]
-        while sim.poll() is None:
-            for name, child in children.items():
-                if name != "sim" and child.poll() is not None:
-                    raise DistributedRunError(f"{name} exited with code {child.returncode}:\n{_tail(out / f'{name}.log')}")
-            if time.monotonic() > deadline:
-                raise DistributedRunError(f"the episode did not finish within {timeout:.0f} s")
-            time.sleep(0.05)
-        if sim.returncode != 0:
-            raise DistributedRunError(f"sim exited with code {sim.returncode}:\n{_tail(out / 'sim.log')}")
-        for name in ("pedestrians", "local-planner", "recorder"):
-            _kill(children[name], signal.SIGTERM)
-        report_line, _ = children["recorder"].communicate(timeout=max(5.0, deadline - time.monotonic()))
-        if children["recorder"].returncode != 0:
-            raise DistributedRunError(f"recorder exited with code {children['recorder'].returncode}:\n"
-                                      f"{_tail(out / 'recorder.log')}")
-        metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-        return {"metrics": metrics, "recorder": json.loads(report_line.strip().splitlines()[-1])}
-    finally:
-        for child in children.values():
-            if child.poll() is None:
-                _kill(child, signal.SIGKILL)
-        for child in children.values():
-            try:
-                child.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
-        for log_file in logs:
-            log_file.close()
+            group.start(name, args, capture_stdout=name == "recorder")
+        group.wait_for("sim", deadline)
+        group.stop(["pedestrians", "local-planner"], deadline)
+        recorder = group.children["recorder"]
+        _kill(recorder, signal.SIGTERM)
+        report_line, _ = recorder.communicate(timeout=max(5.0, deadline - time.monotonic()))
+        if recorder.returncode != 0:
+            raise DistributedRunError(f"recorder exited with code {recorder.returncode}:\n"
+                                      f"{group.tail('recorder')}")
+    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    return {"metrics": metrics, "recorder": json.loads(report_line.strip().splitlines()[-1])}
