@@ -36,7 +36,11 @@ from shared.model import (
 from shared.planning import WorldView
 
 ALL = ("goal", "goal_direction", "obstacle", "radius", "velocity", "walls")
-TINY = dict(steps=300, eval_every=100, batch=512, lr=3e-3, hidden=(64, 64, 64), val_fraction=0.2)
+FIT = ("goal", "goal_direction", "obstacle", "velocity", "walls")
+TINY = dict(steps=300, eval_every=100, batch=512, lr=3e-3, hidden=(64, 64, 64), val_fraction=0.2, features=FIT)
+"""With the current velocity as an input the expert's next command is nearly determined, so a
+small model must fit it closely: a learning check of train() (the shipped models leave velocity
+out, see services.local_planner.learned)."""
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +114,7 @@ def test_train_overfits_a_tiny_dataset(tiny, tiny_models, kind):
 def test_train_records_provenance_and_is_seeded(tiny, tiny_models, tmp_path):
     path, meta = tiny_models["local"]
     assert meta["data"]["path"] == tiny and meta["data"]["episodes"] == 10
-    assert meta["train"]["seed"] == 0 and meta["features"] == list(ALL)
+    assert meta["train"]["seed"] == 0 and meta["features"] == list(FIT)
     assert meta["data"]["val_episodes"] == 2 and "val_rmse" in meta["metrics"]
     again = train("local", tiny, str(tmp_path / "again.pt"), seed=0, progress=False, **{**TINY, "steps": 20},
                   latent=64)
@@ -133,7 +137,7 @@ def test_checkpoint_round_trips_through_the_planner(tiny_models, tmp_path, kind)
     for _ in range(10):
         view = _view((rng.uniform(-3, 3), rng.uniform(0, 12), 0, *rng.normal(0, 0.3, 2), 0),
                      (rng.uniform(-3, 3), 13.0), ((rng.uniform(-3, 3), rng.uniform(2, 10), 0.4, 0, 0),))
-        u = torch.tensor(view_features(view, ALL))[None]
+        u = torch.tensor(view_features(view, planner.features))[None]
         with torch.no_grad():
             if kind == "local":
                 cu = torch.tensor(checkpoint.meta["context_u"], dtype=torch.float64)
@@ -144,7 +148,7 @@ def test_checkpoint_round_trips_through_the_planner(tiny_models, tmp_path, kind)
             else:
                 model.double()
                 expected = norm.y_back(model(norm.u(u)))[0]
-        mean, sigma = planner.predict(view_features(view, ALL))
+        mean, sigma = planner.predict(view_features(view, planner.features))
         np.testing.assert_allclose(mean, expected.numpy(), atol=1e-5)
         if kind == "local":
             np.testing.assert_allclose(sigma, expected_sigma.numpy(), rtol=1e-4)

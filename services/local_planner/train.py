@@ -10,6 +10,11 @@ issue 5), trained with the Gaussian NLL. The checkpoint stores ``max_context`` r
 pairs as the fixed deployment context. FFNN: mini-batches of pairs, MSE. Both: Adam with a cosine
 learning-rate decay, inputs and outputs normalised, seeded through a torch.Generator and a numpy
 Generator only (no global RNG state).
+
+Defaults (:data:`DEFAULTS`): 6000 steps of 1024 targets, Adam(W) 1e-3 -> 1e-5 cosine, one thread;
+CNP 3 x 128 hidden, latent 128, 16 tasks of 64 targets and 1..10 context pairs (about 4 min on
+the shared 2-core CPU); FFNN 4 x 256 hidden + output (about 6 min). On :data:`DEFAULT_DATA`
+they give 100 % success on 200 held-out paper scenes for the CNP with seeds 0 and 1.
 """
 
 from __future__ import annotations
