@@ -151,3 +151,15 @@ def test_evaluate_global_writes_the_contract_json_and_the_figure(tmp_path, capsy
     assert results["summary"]["straight"]["endpoint_error_median"] == 0.0
     assert out.with_suffix(".png").stat().st_size > 10_000
     assert "cnp: 6 scenes" in capsys.readouterr().out
+
+
+def test_push_outs_one_per_hit_obstacle_clear_of_it():
+    """Refinement pushes the deepest point of each hit obstacle out beyond its inflated disc."""
+    path = np.stack([np.zeros(21), np.linspace(0.0, 10.0, 21)], axis=1)
+    obstacles = np.array([[0.1, 3.0, 0.4, 0, 0], [-0.1, 7.0, 0.4, 0, 0], [3.0, 5.0, 0.4, 0, 0]])
+    margin = core.ROBOT_RADIUS + 0.45
+    pushes = core.CNPPlanner._push_outs(path, obstacles, core.DEFAULT_ROOM, margin)
+    assert [k for k, _ in pushes] == [6, 14]
+    for (_, point), obstacle in zip(pushes, obstacles):
+        assert np.linalg.norm(point - obstacle[:2]) == pytest.approx(obstacle[2] + margin)
+        assert np.sign(point[0]) == -np.sign(obstacle[0])

@@ -174,14 +174,18 @@ class CNPPlanner:
     line, at along-line shifts ``via_along`` (m) from its centre; a via-point's phase t is where
     the plain path reaches its along-line position (the expert's own timing). Cost = length + sigma_weight * mean |sigma| + clearance_weight *
     max(0, preferred_clearance - clearance), all in metres; collision-free candidates first.
-    While no candidate is collision-free, each colliding one is refined (up to ``refine_rounds``
-    times): one more observation where it collides deepest, pushed clear on the side it passes.
+    A via-point within ``via_free`` (m) of another obstacle's inflated disc is left out (it would
+    pull the path into that obstacle). While no candidate is collision-free, each colliding one
+    is refined (up to ``refine_rounds`` times): per obstacle it hits, one more observation where
+    it hits deepest, pushed clear on the side it passes, ``refine_growth`` further each round
+    and repeated ``refine_weight`` times (the CNP averages its context, so repetition weighs).
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, mode_selection: bool = True,
-                 points: int = 101, via_clearances: tuple[float, ...] = (0.45, 0.7),
+                 points: int = 101, via_clearances: tuple[float, ...] = (0.45, 0.7, 1.0, 1.3),
                  block_margin: float = 0.3, max_blocking: int = 3, sigma_weight: float = 5.0,
-                 clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 3,
+                 clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 4,
+                 refine_growth: float = 0.3, refine_weight: int = 4, via_free: float = 0.15,
                  via_along: tuple[float, ...] = (-0.5, 0.0, 0.5)):
         self.checkpoint, source = _as_checkpoint(checkpoint)
         self.k = _check(self.checkpoint, "cnp", source)
@@ -194,8 +198,9 @@ class CNPPlanner:
         self.block_margin, self.max_blocking = block_margin, max_blocking
         self.sigma_weight, self.clearance_weight = sigma_weight, clearance_weight
         self.preferred_clearance = preferred_clearance
-        self.refine_rounds = refine_rounds
+        self.refine_rounds, self.refine_growth, self.refine_weight = refine_rounds, refine_growth, refine_weight
         self.via_along = tuple(via_along)
+        self.via_free = via_free
 
     @torch.inference_mode()
     def decode(self, gamma: np.ndarray, contexts: list[list[tuple[float, float, float]]]
@@ -252,6 +257,9 @@ class CNPPlanner:
                     centre, radius = real[i, :2], real[i, 2]
                     for shift in self.via_along:
                         via = centre + side * (radius + ROBOT_RADIUS + via_clearance) * normal + shift * along_unit
+                        if self.via_free and (np.linalg.norm(real[:, :2] - via, axis=1) - real[:, 2]
+                                              - ROBOT_RADIUS).min() < self.via_free:
+                            continue
                         phase = float(np.interp((via - start) @ along_unit, plain_along, t))
                         vias.append((min(max(phase, 0.02), 0.98), float(via[0]), float(via[1])))
                 if all(x_min + ROBOT_RADIUS <= x <= x_max - ROBOT_RADIUS
@@ -263,39 +271,47 @@ class CNPPlanner:
         return [plain] + self._refine(gamma, contexts, vias_list, real, room)
 
     def _refine(self, gamma, contexts, vias_list, real, room) -> list[Candidate]:
-        """Decode the candidates; a colliding one gets one more via-point per round, where it
-        collides deepest, pushed out to ``via_clearances[0]`` on the side it already passes."""
+        """Decode the candidates; while none is collision-free, each colliding one gets, per round,
+        one more via-point for each obstacle (and wall) it hits, where it hits deepest, pushed out
+        on the side it already passes, ``refine_growth`` (m) further each round."""
         done: list[Candidate | None] = [None] * len(contexts)
         t = self.t.double().numpy()
-        x_min, x_max, y_min, y_max = room
-        margin = ROBOT_RADIUS + self.via_clearances[0]
         for round_ in range(self.refine_rounds + 1):
             todo = [i for i, c in enumerate(done) if c is None]
             if not todo:
                 break
             found = any(c is not None and c.collision_free for c in done)
             means, sigmas = self.decode(gamma, [contexts[i] for i in todo])
+            margin = ROBOT_RADIUS + self.via_clearances[0] + self.refine_growth * round_
             for i, mean, sigma in zip(todo, means, sigmas):
                 candidate = self._candidate(vias_list[i], mean, sigma, real, room)
                 if candidate.collision_free or round_ == self.refine_rounds or found:
                     done[i] = candidate
                     continue
-                offset = mean[:, None, :] - real[None, :, :2]
-                distance = np.linalg.norm(offset, axis=-1)
-                gap = distance - real[None, :, 2] - ROBOT_RADIUS
-                walls = np.minimum(np.minimum(mean[:, 0] - x_min, x_max - mean[:, 0]),
-                                   np.minimum(mean[:, 1] - y_min, y_max - mean[:, 1])) - ROBOT_RADIUS
-                k, n = np.unravel_index(np.argmin(gap), gap.shape)
-                if walls.min() < gap[k, n]:
-                    k = int(np.argmin(walls))
-                    push = mean[k]
-                else:
-                    push = real[n, :2] + offset[k, n] / max(distance[k, n], 1e-6) * (real[n, 2] + margin)
-                push = np.clip(push, [x_min + margin, y_min + margin], [x_max - margin, y_max - margin])
-                via = (float(t[k]), float(push[0]), float(push[1]))
-                contexts[i] = contexts[i] + [via]
-                vias_list[i] = vias_list[i] + [via]
+                vias = [(float(t[k]), float(x), float(y)) for k, (x, y) in self._push_outs(mean, real, room, margin)]
+                contexts[i] = contexts[i] + vias * self.refine_weight
+                vias_list[i] = vias_list[i] + vias
         return done
+
+    @staticmethod
+    def _push_outs(mean, real, room, margin) -> list[tuple[int, np.ndarray]]:
+        """(index, point) per obstacle or wall the path hits: its deepest point pushed ``margin``
+        beyond the obstacle's radius (radially) or off the wall, kept inside the room."""
+        x_min, x_max, y_min, y_max = room
+        offset = mean[:, None, :] - real[None, :, :2]
+        distance = np.linalg.norm(offset, axis=-1)
+        gap = distance - real[None, :, 2] - ROBOT_RADIUS
+        pushes = []
+        for n in np.where(gap.min(0) <= 0.0)[0]:
+            k = int(np.argmin(gap[:, n]))
+            pushes.append((k, real[n, :2] + offset[k, n] / max(distance[k, n], 1e-6) * (real[n, 2] + margin)))
+        walls = np.minimum(np.minimum(mean[:, 0] - x_min, x_max - mean[:, 0]),
+                           np.minimum(mean[:, 1] - y_min, y_max - mean[:, 1])) - ROBOT_RADIUS
+        if walls.min() <= 0.0:
+            k = int(np.argmin(walls))
+            pushes.append((k, mean[k]))
+        low, high = [x_min + margin, y_min + margin], [x_max - margin, y_max - margin]
+        return [(k, np.clip(point, low, high)) for k, point in pushes]
 
     def choose(self, candidates: list[Candidate]) -> Candidate:
         """Lowest cost among the collision-free; if none is, the one with the most clearance."""
