@@ -29,7 +29,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="results JSON file (the PNG goes beside it)")
     parser.add_argument("--cnp-weights", default=None, help="CNP checkpoint (default: the shipped one)")
     parser.add_argument("--ffnn-weights", default=None, help="FFNN checkpoint (default: the shipped one)")
-    parser.add_argument("--figure-scenes", type=int, default=8, help="scenes in the figure (default 8)")
+    parser.add_argument("--figure-scenes", type=int, default=8, help="scenes in the figure (default 8; 0: no figure)")
     parser.add_argument("--no-expert", action="store_true", help="leave the SFM expert out of the figure")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -53,17 +53,18 @@ def run(args: argparse.Namespace) -> int:
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
     os.replace(tmp, out)
-    shown = dict(planners)
-    for name in ("cnp", "ffnn"):
-        if name not in shown:
-            try:
-                shown[name] = _planner(name, args)
-            except CheckpointError:
-                pass
-    columns = 4
-    rows = max(1, -(-args.figure_scenes // columns))
-    plot_comparison(suite, shown, out.with_suffix(".png"), columns=min(columns, args.figure_scenes),
-                    rows=rows, expert=not args.no_expert)
+    if args.figure_scenes > 0:
+        shown = dict(planners)
+        for name in ("cnp", "ffnn"):
+            if name not in shown:
+                try:
+                    shown[name] = _planner(name, args)
+                except CheckpointError:
+                    pass
+        columns = 4
+        rows = max(1, -(-args.figure_scenes // columns))
+        plot_comparison(suite, shown, out.with_suffix(".png"), columns=min(columns, args.figure_scenes),
+                        rows=rows, expert=not args.no_expert)
     for name, s in results["summary"].items():
         amb = s["collision_free_rate_ambiguous"]
         blk = s["collision_free_rate_blocking"]
@@ -71,5 +72,5 @@ def run(args: argparse.Namespace) -> int:
               f"(ambiguous {s['ambiguous_scenes']}: {'-' if amb is None else f'{amb:.3f}'}, "
               f"blocking {s['blocking_scenes']}: {'-' if blk is None else f'{blk:.3f}'}), "
               f"endpoint error median {s['endpoint_error_median']:.3f} m, plan {s['plan_ms_median']:.1f} ms")
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    print(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if args.figure_scenes > 0 else ""))
     return 0
