@@ -27,7 +27,7 @@ import numpy as np
 from services.sim.core import DEFAULT_DT, Simulator
 from shared.metrics import episode_metrics
 from shared.outcomes import Outcome
-from shared.planning import LocalPlanner, world_to_base
+from shared.planning import ROBOT_RADIUS, LocalPlanner, world_to_base
 from shared.scenarios import Scenario
 
 CrowdFactory = Callable[[Scenario], Any]
@@ -212,7 +212,7 @@ def plot_episode(result: EpisodeResult, scenario: Scenario, out_png) -> None:
         lines.set_array(result.times[:-1])
         ax.add_collection(lines)
         fig.colorbar(lines, ax=ax, label="time (s)", shrink=0.7)
-    ax.add_patch(Circle(tuple(xy[-1]), 0.225, fc="none", ec="tab:blue"))
+    ax.add_patch(Circle(tuple(xy[-1]), ROBOT_RADIUS, fc="none", ec="tab:blue"))
     ax.plot(*scenario.robot.start, marker="o", ms=9, c="tab:green", ls="none", label="start")
     ax.plot(*scenario.robot.goal, marker="*", ms=14, c="tab:red", ls="none", label="goal")
     detail = f" ({result.collided_with})" if result.collided_with else ""

@@ -27,8 +27,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import ScenarioError
+from shared.planning import ROBOT_RADIUS
 
-ROBOT_RADIUS = 0.225
 DEFAULT_PEDESTRIAN_RADIUS = 0.3
 DEFAULT_PEDESTRIAN_SPEED = 1.2
 DEFAULT_TIME_LIMIT = 40.0

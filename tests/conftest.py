@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
+from services.distributed import free_port
 from shared.bus import ZenohOptions
 
 settings.register_profile("socnav", derandomize=True, deadline=None, database=None,
@@ -20,12 +20,6 @@ settings.register_profile("socnav", derandomize=True, deadline=None, database=No
 settings.load_profile("socnav")
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from services.global_planner import core
-from services.global_planner.train import train
 from services.tools import evaluate_global_cmd
 from shared import scenarios
 from shared.model import CNP, Checkpoint, CheckpointError, CNPConfig, Normaliser, load_checkpoint, save_checkpoint

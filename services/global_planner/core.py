@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
+from shared.planning import ROBOT_RADIUS
 
-ROBOT_RADIUS = 0.225
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 PLANNERS = ("cnp", "cnp-plain", "ffnn", "straight")
