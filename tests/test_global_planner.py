@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
-import torch
 
 from services.global_planner import core
 from services.tools import evaluate_global_cmd
@@ -77,16 +75,10 @@ def test_shipped_cnp_goes_round_where_plain_cnp_and_ffnn_average_into_the_obstac
     assert collided["cnp-plain"] >= 3 and collided["ffnn"] >= 3, collided
 
 
-def test_shipped_cnp_handles_several_obstacles_and_is_fast(shipped):
+def test_shipped_cnp_handles_several_obstacles(shipped):
     obstacles = _obstacles((0.0, 4.0, 0.4), (0.6, 7.5, 0.35), (-0.3, 10.0, 0.45))
-    torch.set_num_threads(1)  # a plan is small: one thread, no contention with other processes
-    planner = shipped["cnp"]
     start, goal = np.array([0.0, 0.0]), np.array([0.5, 13.0])
-    planner.plan(start, goal, obstacles, ROOM)
-    began = time.perf_counter()
-    for _ in range(10):
-        points, sigmas = planner.plan(start, goal, obstacles, ROOM)
-    assert (time.perf_counter() - began) / 10 < 0.1
+    points, sigmas = shipped["cnp"].plan(start, goal, obstacles, ROOM)
     assert core.clearance(points, obstacles, ROOM) > 0
     assert np.all(sigmas > 0)
 

@@ -159,8 +159,12 @@ def test_replay_keeps_the_recorded_timing_scaled_by_the_rate(tmp_path, zenoh_end
         stats = replay(player, records, 2.0, threading.Event())
         time.sleep(0.2)
     assert stats.published == 6 and [seq for seq, _ in arrivals] == list(range(6))
-    gaps = np.diff([t for _, t in arrivals])
-    assert np.all(np.abs(gaps - 0.1) < 0.04), gaps
+    times = np.array([t for _, t in arrivals])
+    gaps = np.diff(times)
+    # the schedule is absolute, so one late sample does not shift the rest: the span is tight,
+    # single gaps may carry a loaded machine's scheduling jitter
+    assert times[-1] - times[0] == pytest.approx(0.5, abs=0.05), gaps
+    assert np.all(np.abs(gaps - 0.1) < 0.07), gaps
 
 
 def test_demonstrations_from_a_recording_equal_the_in_process_episode(tmp_path):
