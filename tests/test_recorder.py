@@ -63,6 +63,22 @@ def test_summary_and_index_are_written():
     assert all(sum(1 for _ in c.message_index_offsets) for c in summary.chunk_indexes)
 
 
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_the_fast_chunk_builder_writes_the_same_bytes_as_the_librarys_own(compression):
+    """Several chunks, every message type, log times out of order within a chunk."""
+    samples = _examples(repeat=40, gap_ns=7_000_000)
+    samples[3], samples[4] = samples[4], samples[3]
+    samples.append(("socnav/late", samples[0][1], T0 - NS))
+    fast = RecorderCore(io.BytesIO(), compression=compression)
+    assert fast.fast_chunks
+    assert not RecorderCore(io.BytesIO(), fast_chunks=False).fast_chunks
+    with_fast = _record(samples, compression=compression)
+    stock = _record(samples, compression=compression, fast_chunks=False)
+    assert with_fast == stock
+    summary = make_reader(io.BytesIO(stock), validate_crcs=True).get_summary()
+    assert len(summary.chunk_indexes) >= 2 and summary.statistics.message_start_time == T0 - NS
+
+
 def test_fast_envelope_equals_full_parse_for_every_type():
     for _key, message in example_messages():
         payload = message.to_msgpack()

@@ -17,6 +17,7 @@ compares; anything else goes through a full msgpack parse.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import struct
@@ -24,8 +25,12 @@ from dataclasses import dataclass
 from typing import IO, Iterator, NamedTuple
 
 import msgpack
+from mcap._chunk_builder import ChunkBuilder
 from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.records import Message as McapMessage
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import DecodeError
@@ -129,6 +134,66 @@ def _slow_envelope(payload: bytes) -> Envelope:
     return Envelope(message_type, float(stamp), seq)
 
 
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED_BYTES = 22
+
+
+class _FastMessageIndex(MessageIndex):
+    """A MessageIndex whose entries are written with one struct call (same bytes)."""
+
+    def write(self, stream) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(self.records) * 16)
+        stream.write(struct.pack(f"<{2 * len(self.records)}Q", *itertools.chain.from_iterable(self.records)))
+        stream.finish_record()
+
+
+class FastChunkBuilder(ChunkBuilder):
+    """The mcap library's ChunkBuilder with ``add_message`` packing a record in one struct call.
+
+    The library writes a Message record with seven small buffer writes (and each message index
+    entry with two); that is most of its per-message cost. This subclass writes
+    the same bytes (tests compare whole files with the stock builder) and leaves everything else
+    to the library: chunk compression and CRCs, message indexes, statistics, summary, footer.
+    """
+
+    def add_message(self, message: McapMessage) -> None:
+        log_time = message.log_time
+        if self.num_messages == 0 or log_time < self.message_start_time:
+            self.message_start_time = log_time
+        if log_time > self.message_end_time:
+            self.message_end_time = log_time
+        index = self.message_indices.get(message.channel_id)
+        if index is None:
+            index = self.message_indices[message.channel_id] = _FastMessageIndex(message.channel_id, [])
+        buffer = self.record_writer._buffer
+        index.records.append((log_time, buffer.tell()))
+        self.num_messages += 1
+        data = message.data
+        buffer.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES + len(data), message.channel_id,
+                                          message.sequence, log_time, message.publish_time))
+        buffer.write(data)
+
+
+def install_fast_chunk_builder(writer: Writer) -> bool:
+    """Give a fresh (not yet started) Writer the FastChunkBuilder; False if its internals differ.
+
+    It relies on the writer's private chunk builder slot and the builder's BytesIO buffer (mcap
+    1.6); where those are not as expected the writer keeps the library's own, slower builder.
+    """
+    slot = "_Writer__chunk_builder"
+    current = getattr(writer, slot, None)
+    if type(current) is not ChunkBuilder or current.num_messages or current.count:
+        return False
+    fast = FastChunkBuilder()
+    if not hasattr(fast.record_writer, "_buffer"):
+        return False
+    setattr(writer, slot, fast)
+    return True
+
+
 @dataclass
 class RecorderStats:
     dropped: int = 0
@@ -140,11 +205,12 @@ class RecorderCore:
     """Writes samples into an MCAP stream. Not thread-safe: one writer thread owns it.
 
     ``stream`` is a binary file opened for writing (the core flushes it whenever a chunk closes).
+    ``fast_chunks`` uses :class:`FastChunkBuilder` (same bytes, faster) where the library allows.
     """
 
     def __init__(self, stream: IO[bytes], *, chunk_seconds: float = DEFAULT_CHUNK_SECONDS,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, compression: CompressionType = CompressionType.ZSTD,
-                 validate: bool = False, metadata: dict[str, str] | None = None):
+                 validate: bool = False, metadata: dict[str, str] | None = None, fast_chunks: bool = True):
         if not chunk_seconds > 0 or chunk_bytes <= 0:
             raise ValueError("chunk_seconds and chunk_bytes must be positive")
         self.validate = validate
@@ -153,6 +219,7 @@ class RecorderCore:
         self._chunk_bytes = chunk_bytes
         self._writer = Writer(stream, chunk_size=2 * chunk_bytes, compression=compression,
                               enable_crcs=True, use_chunking=True)
+        self.fast_chunks = fast_chunks and install_fast_chunk_builder(self._writer)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         if metadata:
             self._writer.add_metadata("socnav", dict(metadata))

@@ -1,7 +1,7 @@
 """``socnav recorder``: records the bus (``socnav/**`` or ``--keys``) into an MCAP file.
 
 The Zenoh callback only copies the sample (key, payload bytes, receive time) into a bounded
-queue; one writer thread owns the :class:`~services.recorder.core.RecorderCore` (so a slow disk
+deque (an append, no lock of ours); one writer thread drains it and owns the :class:`~services.recorder.core.RecorderCore` (so a slow disk
 never stalls Zenoh). A full queue drops the sample and counts it. Chunks close every ~1 s of data
 (also when idle), so after a SIGKILL the file holds everything up to the last closed chunk
 (readable with the non-seeking reader). SIGINT/SIGTERM drain the queue and finish the file
@@ -17,7 +17,7 @@ import argparse
 import json
 import logging
 import os
-import queue
+import collections
 import sys
 import threading
 import time
@@ -35,8 +35,7 @@ log = logging.getLogger("socnav.recorder")
 
 SERVICE = "recorder"
 DEFAULT_QUEUE = 100_000
-IDLE_POLL = 0.1
-_STOP = object()
+IDLE_POLL = 0.002
 
 
 class RecorderNode:
@@ -46,8 +45,10 @@ class RecorderNode:
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  validate: bool = False, metadata: dict[str, str] | None = None):
         self.bus, self.out, self.key_expr = bus, out, key_expr
-        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue: collections.deque = collections.deque()
+        self.queue_size = queue_size
         self.overflow = 0
+        self._stopping = threading.Event()
         self._overflow_lock = threading.Lock()
         self._limiter = _RateLimitedLog()
         self._stream = open(out, "wb")
@@ -63,9 +64,9 @@ class RecorderNode:
         """Zenoh thread: copy and enqueue, nothing else."""
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        try:
-            self.queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        except queue.Full:
+        if len(self.queue) < self.queue_size:
+            self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        else:
             with self._overflow_lock:
                 self.overflow += 1
                 count = self.overflow
@@ -73,17 +74,19 @@ class RecorderNode:
                 log.warning("queue full: dropped a sample on %s (%d so far)", sample.key_expr, count)
 
     def _write_loop(self) -> None:
-        core = self.core
+        """Writer thread: drain the deque; when it is empty, close an old chunk and poll again."""
+        core, pending = self.core, self.queue
         while True:
             try:
-                item = self.queue.get(timeout=IDLE_POLL)
-            except queue.Empty:
-                core.tick(time.time_ns())
-                continue
-            if item is _STOP:
+                while True:
+                    if not core.add(*pending.popleft()):
+                        self._log_dropped()
+            except IndexError:
+                pass
+            if self._stopping.is_set() and not pending:
                 return
-            if not core.add(*item):
-                self._log_dropped()
+            core.tick(time.time_ns())
+            time.sleep(IDLE_POLL)
 
     def _log_dropped(self) -> None:
         count = self.core.stats.dropped
@@ -106,7 +109,7 @@ class RecorderNode:
             self._subscriber.undeclare()
         except Exception:  # noqa: BLE001 - the session may already be closing
             pass
-        self.queue.put(_STOP)
+        self._stopping.set()
         self._writer.join()
         self.core.finish()
         self._stream.flush()

@@ -6,8 +6,10 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
 - ``sim``: in-process episode speed (simulator + SFM crowd + SFM expert) with 0, 10 and 20
   pedestrians, as a multiple of real time; target 200x with 10 pedestrians.
 - ``recorder``: recorder core throughput with a golden session's real message mix (target
-  100,000 msg/s), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s (several
-  times the lockstep stack's ~2,000 msg/s), which must drop nothing.
+  100,000 msg/s; also with the mcap library's stock chunk builder, and the library's bare
+  ``Writer.add_message``), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s
+  (several times the lockstep stack's ~2,000 msg/s), which must drop nothing, and flooded by
+  one Python publisher as fast as it can (reported).
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def _recorded_payloads() -> list[tuple[str, bytes]]:
 
 
 def _mcap_writer_rate(samples: list[tuple[str, bytes]], tmp: Path) -> float:
-    """The mcap library's own Writer.add_message rate on one channel: the recorder's ceiling."""
+    """The mcap library's bare Writer.add_message rate on one channel (stock chunk builder)."""
     from mcap.writer import Writer
 
     batch = [p for _, p in samples] * max(1, 100_000 // len(samples))
@@ -98,74 +100,86 @@ def _mcap_writer_rate(samples: list[tuple[str, bytes]], tmp: Path) -> float:
         return len(batch) / (time.perf_counter() - start)
 
 
-def bench_recorder(repeat: int) -> Figures:
-    """Recorder core throughput (real message mix into a real file) and a recorder process fed
-    over Zenoh at several times the lockstep stack's rate, which must drop nothing."""
+def _feed_recorder_process(samples: list[tuple[str, bytes]], out: Path, rate: float | None,
+                           seconds: float) -> tuple[int, float, dict]:
+    """Publish the sample mix to a ``socnav recorder`` process for ``seconds`` at ``rate`` msg/s
+    (None: as fast as this process can), SIGTERM it; (sent, offered msg/s, its final report)."""
     import signal
     import subprocess
     import sys
-    import tempfile
 
     import zenoh
 
     from services.distributed import REPO, free_port
-    from services.recorder.core import RecorderCore
     from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, ZenohOptions
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    child = subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "recorder",
+                              "--out", str(out), "--mode", "peer", "--connect", endpoint, "--no-multicast"],
+                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    try:
+        with Bus.open(ZenohOptions(mode="peer", listen=[endpoint], multicast=False)) as bus:
+            alive = threading.Event()
+            bus.watch_liveliness("socnav/alive/recorder", lambda _k, up: up and alive.set())
+            if not alive.wait(30.0):
+                raise SocnavError("bench recorder: the recorder process never came alive")
+            publishers = {key: bus.session.declare_publisher(
+                key, encoding=zenoh.Encoding(MSGPACK_ENCODING), congestion_control=RELIABLE.congestion,
+                priority=RELIABLE.priority) for key in dict.fromkeys(k for k, _ in samples)}
+            sent, start = 0, time.monotonic()
+            while time.monotonic() - start < seconds:
+                key, payload = samples[sent % len(samples)]
+                publishers[key].put(payload)
+                sent += 1
+                if rate is not None and sent % 100 == 0:
+                    time.sleep(max(0.0, start + sent / rate - time.monotonic()))
+            achieved = sent / (time.monotonic() - start)
+            time.sleep(1.0)
+            os.killpg(child.pid, signal.SIGTERM)
+            report_text, _ = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
+    return sent, achieved, json.loads(report_text.strip().splitlines()[-1])
+
+
+def bench_recorder(repeat: int) -> Figures:
+    """Recorder core throughput (real message mix into a real file) and a recorder process fed
+    over Zenoh at several times the lockstep stack's rate, which must drop nothing, and as fast
+    as one Python publisher can (a flood: what it loses there is reported, not a target)."""
+    import tempfile
+
+    from services.recorder.core import RecorderCore
 
     samples = _recorded_payloads()
     figures: Figures = {}
-    best = 0.0
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(max(1, repeat)):
-            batch = samples * max(1, 100_000 // len(samples))
-            with open(Path(tmp) / "core.mcap", "wb") as stream:
-                core = RecorderCore(stream)
-                t0 = time.time_ns()
-                start = time.perf_counter()
-                for i, (key, payload) in enumerate(batch):
-                    core.add(key, payload, t0 + i * 20_000)
-                core.finish()
-                best = max(best, len(batch) / (time.perf_counter() - start))
-        figures["recorder_msgs_per_s"] = figure(best, "msgs/s", 100_000.0)
-        figures["recorder_mcap_writer_ceiling_msgs_per_s"] = figure(_mcap_writer_rate(samples, Path(tmp)), "msgs/s")
+        for fast_chunks, name, floor in ((True, "recorder_msgs_per_s", 100_000.0),
+                                         (False, "recorder_stock_chunk_builder_msgs_per_s", None)):
+            best = 0.0
+            for _ in range(max(1, repeat)):
+                batch = samples * max(1, 100_000 // len(samples))
+                with open(Path(tmp) / "core.mcap", "wb") as stream:
+                    core = RecorderCore(stream, fast_chunks=fast_chunks)
+                    t0 = time.time_ns()
+                    start = time.perf_counter()
+                    for i, (key, payload) in enumerate(batch):
+                        core.add(key, payload, t0 + i * 20_000)
+                    core.finish()
+                    best = max(best, len(batch) / (time.perf_counter() - start))
+            figures[name] = figure(best, "msgs/s", floor)
+        figures["recorder_bare_mcap_writer_msgs_per_s"] = figure(_mcap_writer_rate(samples, Path(tmp)), "msgs/s")
         figures["recorder_mean_payload_bytes"] = figure(sum(len(p) for _, p in samples) / len(samples), "bytes")
 
-        rate, seconds = 10_000.0, 2.0
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        out = Path(tmp) / "e2e.mcap"
-        child = subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "recorder",
-                                  "--out", str(out), "--mode", "peer", "--connect", endpoint, "--no-multicast"],
-                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                 start_new_session=True)
-        try:
-            with Bus.open(ZenohOptions(mode="peer", listen=[endpoint], multicast=False)) as bus:
-                alive = threading.Event()
-                bus.watch_liveliness("socnav/alive/recorder", lambda _k, up: up and alive.set())
-                if not alive.wait(30.0):
-                    raise SocnavError("bench recorder: the recorder process never came alive")
-                publishers = {key: bus.session.declare_publisher(
-                    key, encoding=zenoh.Encoding(MSGPACK_ENCODING), congestion_control=RELIABLE.congestion,
-                    priority=RELIABLE.priority) for key in dict.fromkeys(k for k, _ in samples)}
-                sent, start = 0, time.monotonic()
-                while time.monotonic() - start < seconds:
-                    key, payload = samples[sent % len(samples)]
-                    publishers[key].put(payload)
-                    sent += 1
-                    if sent % 100 == 0:
-                        time.sleep(max(0.0, start + sent / rate - time.monotonic()))
-                achieved = sent / (time.monotonic() - start)
-                time.sleep(0.5)
-                os.killpg(child.pid, signal.SIGTERM)
-                report_text, _ = child.communicate(timeout=30)
-        finally:
-            if child.poll() is None:
-                os.killpg(child.pid, signal.SIGKILL)
-                child.wait()
-        report = json.loads(report_text.strip().splitlines()[-1])
-        lost = sent - report["written"]
-        figures["recorder_zenoh_offered_msgs_per_s"] = figure(achieved, "msgs/s")
-        figures["recorder_zenoh_dropped"] = figure(float(report["dropped"] + lost), "messages", None)
-        figures["recorder_zenoh_lost_fraction"] = figure((report["dropped"] + lost) / max(sent, 1), "fraction")
+        for label, rate in (("", 10_000.0), ("_flood", None)):
+            sent, achieved, report = _feed_recorder_process(samples, Path(tmp) / f"e2e{label}.mcap", rate, 2.0)
+            lost = sent - report["written"]
+            figures[f"recorder_zenoh{label}_offered_msgs_per_s"] = figure(achieved, "msgs/s")
+            figures[f"recorder_zenoh{label}_dropped"] = figure(float(report["dropped"] + lost), "messages", None)
+            figures[f"recorder_zenoh{label}_lost_fraction"] = figure((report["dropped"] + lost) / max(sent, 1),
+                                                                    "fraction")
     return figures
 
 
