@@ -151,47 +151,75 @@ class _FastMessageIndex(MessageIndex):
 
 
 class FastChunkBuilder(ChunkBuilder):
-    """The mcap library's ChunkBuilder with ``add_message`` packing a record in one struct call.
+    """The mcap library's ChunkBuilder with each Message record packed by one struct call.
 
     The library writes a Message record with seven small buffer writes (and each message index
-    entry with two); that is most of its per-message cost. This subclass writes
-    the same bytes (tests compare whole files with the stock builder) and leaves everything else
-    to the library: chunk compression and CRCs, message indexes, statistics, summary, footer.
+    entry with two); that is most of its per-message cost. This subclass writes the same bytes
+    (tests compare whole files with the stock builder) and leaves everything else to the
+    library: chunk compression and CRCs, message indexes, statistics, summary, footer.
     """
 
     def add_message(self, message: McapMessage) -> None:
-        log_time = message.log_time
+        self.append(message.channel_id, message.log_time, message.data, message.publish_time, message.sequence)
+
+    def append(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        """add_message without building a record object first."""
         if self.num_messages == 0 or log_time < self.message_start_time:
             self.message_start_time = log_time
         if log_time > self.message_end_time:
             self.message_end_time = log_time
-        index = self.message_indices.get(message.channel_id)
+        index = self.message_indices.get(channel_id)
         if index is None:
-            index = self.message_indices[message.channel_id] = _FastMessageIndex(message.channel_id, [])
+            index = self.message_indices[channel_id] = _FastMessageIndex(channel_id, [])
         buffer = self.record_writer._buffer
         index.records.append((log_time, buffer.tell()))
         self.num_messages += 1
-        data = message.data
-        buffer.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES + len(data), message.channel_id,
-                                          message.sequence, log_time, message.publish_time))
+        buffer.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES + len(data), channel_id,
+                                          sequence, log_time, publish_time))
         buffer.write(data)
 
 
-def install_fast_chunk_builder(writer: Writer) -> bool:
-    """Give a fresh (not yet started) Writer the FastChunkBuilder; False if its internals differ.
+class FastAppend:
+    """``Writer.add_message`` for a writer with a :class:`FastChunkBuilder`, minus its overhead.
 
-    It relies on the writer's private chunk builder slot and the builder's BytesIO buffer (mcap
-    1.6); where those are not as expected the writer keeps the library's own, slower builder.
+    Updates the writer's statistics exactly as ``add_message`` does and appends to the chunk.
+    It never closes a chunk by size: the caller must (``RecorderCore`` closes chunks at half the
+    writer's ``chunk_size``).
     """
-    slot = "_Writer__chunk_builder"
-    current = getattr(writer, slot, None)
-    if type(current) is not ChunkBuilder or current.num_messages or current.count:
-        return False
+
+    def __init__(self, statistics, builder: FastChunkBuilder):
+        self._statistics, self._per_channel, self._append = (statistics, statistics.channel_message_counts,
+                                                             builder.append)
+
+    def __call__(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        statistics = self._statistics
+        if statistics.message_count == 0 or log_time < statistics.message_start_time:
+            statistics.message_start_time = log_time
+        if log_time > statistics.message_end_time:
+            statistics.message_end_time = log_time
+        self._per_channel[channel_id] += 1
+        statistics.message_count += 1
+        self._append(channel_id, log_time, data, publish_time, sequence)
+
+
+def fast_append(writer: Writer) -> FastAppend | None:
+    """Give a fresh (not yet started) Writer a FastChunkBuilder and return its FastAppend.
+
+    None, leaving the library's own builder and ``add_message``, where the writer's private
+    slots (mcap 1.6: ``__chunk_builder``, ``__statistics``, a BytesIO record buffer) are not as
+    expected.
+    """
+    builder = getattr(writer, "_Writer__chunk_builder", None)
+    statistics = getattr(writer, "_Writer__statistics", None)
+    if type(builder) is not ChunkBuilder or builder.num_messages or builder.count or statistics is None:
+        return None
+    if statistics.message_count or not hasattr(statistics, "channel_message_counts"):
+        return None
     fast = FastChunkBuilder()
     if not hasattr(fast.record_writer, "_buffer"):
-        return False
-    setattr(writer, slot, fast)
-    return True
+        return None
+    writer._Writer__chunk_builder = fast
+    return FastAppend(statistics, fast)
 
 
 @dataclass
@@ -205,7 +233,8 @@ class RecorderCore:
     """Writes samples into an MCAP stream. Not thread-safe: one writer thread owns it.
 
     ``stream`` is a binary file opened for writing (the core flushes it whenever a chunk closes).
-    ``fast_chunks`` uses :class:`FastChunkBuilder` (same bytes, faster) where the library allows.
+    ``fast_chunks`` uses :class:`FastChunkBuilder` and :class:`FastAppend` (same bytes, faster)
+    where the library's internals allow.
     """
 
     def __init__(self, stream: IO[bytes], *, chunk_seconds: float = DEFAULT_CHUNK_SECONDS,
@@ -219,7 +248,9 @@ class RecorderCore:
         self._chunk_bytes = chunk_bytes
         self._writer = Writer(stream, chunk_size=2 * chunk_bytes, compression=compression,
                               enable_crcs=True, use_chunking=True)
-        self.fast_chunks = fast_chunks and install_fast_chunk_builder(self._writer)
+        fast = fast_append(self._writer) if fast_chunks else None
+        self.fast_chunks = fast is not None
+        self._add_message = fast or self._writer.add_message
         self._writer.start(profile=PROFILE, library=LIBRARY)
         if metadata:
             self._writer.add_metadata("socnav", dict(metadata))
@@ -242,8 +273,7 @@ class RecorderCore:
         channel = self._channels.get(key)
         if channel is None:
             channel = self._channel(key, envelope.message_type)
-        self._writer.add_message(channel, receive_ns, payload, int(envelope.stamp * NS),
-                                 envelope.seq & 0xFFFFFFFF)
+        self._add_message(channel, receive_ns, payload, int(envelope.stamp * NS), envelope.seq & 0xFFFFFFFF)
         self._counts[channel] += 1
         if self._open_since is None:
             self._open_since = receive_ns
