@@ -17,6 +17,10 @@ PEDESTRIANS = f"{ROOT}/world/pedestrians"
 OBSTACLES = f"{ROOT}/world/obstacles"
 CLOCK = f"{ROOT}/clock"
 ALIVE_ALL = f"{ROOT}/alive/*"
+DIAG_PING = f"{ROOT}-diag/ping"
+DIAG_PONG = f"{ROOT}-diag/pong"
+"""Round-trip probes (``socnav bus ping|pong``): raw bytes, outside ``socnav/**`` so recordings
+and decoders never see them."""
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 RESERVED_SEGMENTS = {"world", "clock", "alive"}

@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from services.tools.bus_cmd import measure_round_trips
 from shared import keys
 from shared.bus import (
     CONTROL,
@@ -276,3 +277,21 @@ def test_mode_realtime_or_lockstep_is_an_alias_of_timing():
     args = build_parser("socnav sim").parse_args(["--scenario", "s.json", "--mode", "client"])
     resolve_timing_alias(args)
     assert args.timing == "realtime" and args.mode == "client"
+
+
+def test_ping_measures_round_trips_to_a_pong_process(processes, zenoh_endpoint):
+    """`socnav bus pong` echoes probes; `socnav bus ping` (another process) times them."""
+    pong = processes.socnav("bus", "pong", *zenoh_cli_flags(zenoh_endpoint, "listen"))
+    _wait_for(pong.stderr, "# listening")
+    ping = processes.socnav("bus", "ping", "--count", "50", "--size", "128",
+                            *zenoh_cli_flags(zenoh_endpoint, "connect"))
+    out, err = ping.communicate(timeout=60)
+    assert ping.returncode == 0, err[-2000:]
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["probes"] == 50 and result["lost"] == 0
+    assert 0.0 < result["min_ms"] <= result["median_ms"] <= result["p99_ms"] <= result["max_ms"]
+
+
+def test_ping_without_a_pong_reports_every_probe_lost(zenoh_endpoint):
+    with Bus.open(ZenohOptions(listen=[zenoh_endpoint], multicast=False)) as bus:
+        assert measure_round_trips(bus, 3, timeout=0.05, warmup=0) == {"probes": 3, "lost": 3}

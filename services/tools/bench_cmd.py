@@ -10,6 +10,9 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
   ``Writer.add_message``), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s
   (several times the lockstep stack's ~2,000 msg/s), which must drop nothing, and flooded by
   one Python publisher as fast as it can (reported).
+- ``control``: a realtime sim + local planner (``cnp-local``, then ``sfm``) as processes: the
+  state -> command latency (median, p99) seen by an observer, and the Zenoh round trip to a
+  ``socnav bus pong`` process.
 """
 
 from __future__ import annotations
@@ -183,7 +186,84 @@ def bench_recorder(repeat: int) -> Figures:
     return figures
 
 
-GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "recorder": bench_recorder}
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q))
+
+
+def bench_control(repeat: int) -> Figures:
+    """A realtime stack as OS processes over Zenoh (loopback): the sim, a local planner and a
+    ``socnav bus pong``. Control latency = time from a robot state to the planner's command for
+    it (matched by seq), both seen by this observer process; Zenoh RTT = ping to the pong."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from services.distributed import REPO, free_port
+    from services.tools.bus_cmd import measure_round_trips
+    from shared import keys
+    from shared.bus import Bus, ZenohOptions
+    from shared.messages import RobotState, VelocityCommand
+
+    figures: Figures = {}
+    robot = keys.RobotKeys()
+    with tempfile.TemporaryDirectory() as tmp:
+        scenario_file = Path(tmp) / "scenario.json"
+        scenarios.save([scenarios.generate("paper", 1, 7)[0]], scenario_file)
+        latencies: dict[str, list[float]] = {}
+        for planner in ("cnp-local", "sfm"):
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            flags = ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
+            commands = {
+                "sim": ["sim", "--scenario", str(scenario_file), "--timing", "realtime", "--participants",
+                        "local-planner", "--max-ticks", str(200 * max(1, repeat)), "--mode", "peer",
+                        "--listen", endpoint, "--no-multicast"],
+                "local-planner": ["local-planner", "--planner", planner, *flags],
+                "pong": ["bus", "pong", *flags],
+            }
+            state_at: dict[int, float] = {}
+            command_at: dict[int, float] = {}
+            children = []
+            try:
+                with Bus.open(ZenohOptions(mode="peer", connect=[endpoint], multicast=False)) as bus:
+                    bus.subscribe(robot.state, RobotState,
+                                  lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
+                    bus.subscribe(robot.cmd_vel, VelocityCommand,
+                                  lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
+                    children = [subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING",
+                                                  *args], cwd=REPO, stdout=subprocess.DEVNULL,
+                                                 stderr=subprocess.DEVNULL, start_new_session=True)
+                                for args in commands.values()]
+                    if planner == "sfm":
+                        alive = threading.Event()
+                        bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
+                        if not alive.wait(30.0):
+                            raise SocnavError("bench control: the pong process never came alive")
+                        rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                        figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
+                        figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
+                    if children[0].wait(timeout=60 + 15 * repeat) != 0:
+                        raise SocnavError(f"bench control: the sim exited with {children[0].returncode}")
+            finally:
+                for child in children:
+                    if child.poll() is None:
+                        os.killpg(child.pid, 15)
+                for child in children:
+                    try:
+                        child.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        os.killpg(child.pid, 9)
+                        child.wait()
+            latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
+            if len(latencies[planner]) < 50:
+                raise SocnavError(f"bench control: only {len(latencies[planner])} commands matched a state")
+        figures["control_latency_median_ms"] = figure(_percentile(latencies["cnp-local"], 50), "ms")
+        figures["control_latency_p99_ms"] = figure(_percentile(latencies["cnp-local"], 99), "ms")
+        figures["control_latency_sfm_median_ms"] = figure(_percentile(latencies["sfm"], 50), "ms")
+    return figures
+
+
+GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "recorder": bench_recorder,
+                                               "control": bench_control}
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -210,5 +290,7 @@ def run(args: argparse.Namespace) -> int:
     os.replace(tmp, out)
     for name, entry in figures.items():
         target = f" (target {entry['floor']:g}, ratio {entry['ratio']:.2f})" if entry["floor"] else ""
-        print(f"{name}: {entry['value']:.1f} {entry['unit']}{target}")
+        value = entry["value"]
+        shown = f"{value:,.1f}" if abs(value) >= 100 else f"{value:.3g}"
+        print(f"{name}: {shown} {entry['unit']}{target}")
     return 0

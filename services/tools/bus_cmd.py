@@ -1,15 +1,18 @@
-"""``socnav bus echo|alive``: look at what is on the bus, decoded and validated."""
+"""``socnav bus echo|alive|ping|pong``: look at what is on the bus, decoded and validated, and
+measure round trips (``pong`` echoes ``ping``'s probes, as Zenoh's z_ping / z_pong do)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import signal
+import statistics
 import sys
 import threading
+import time
 
 from shared import keys
-from shared.bus import Bus, add_zenoh_arguments, options_from_args
+from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 from shared.errors import DecodeError
 
@@ -24,7 +27,43 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     alive = sub.add_parser("alive", help="print liveliness changes of services as JSON lines")
     alive.add_argument("--count", type=int, default=0, help="exit after this many changes (0: never)")
     add_zenoh_arguments(alive)
+    pong = sub.add_parser("pong", help=f"echo every probe on {keys.DIAG_PING} back on {keys.DIAG_PONG}")
+    add_zenoh_arguments(pong)
+    ping = sub.add_parser("ping", help="send probes to a 'socnav bus pong' and print round-trip times (JSON)")
+    ping.add_argument("--count", type=int, default=200, help="probes to send (default 200)")
+    ping.add_argument("--size", type=int, default=64, help="probe payload, bytes (default 64)")
+    ping.add_argument("--timeout", type=float, default=1.0, help="give up on one probe after this many s")
+    add_zenoh_arguments(ping)
     return parser
+
+
+def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1.0,
+                        warmup: int = 10) -> dict:
+    """Ping a ``socnav bus pong`` ``count`` times (one probe in flight); RTT stats in ms."""
+    import zenoh
+
+    answered = threading.Event()
+    expected = {"probe": b""}
+    bus.session.declare_subscriber(
+        keys.DIAG_PONG, lambda sample: sample.payload.to_bytes() == expected["probe"] and answered.set())
+    publisher = bus.session.declare_publisher(keys.DIAG_PING, congestion_control=CONTROL.congestion,
+                                              priority=CONTROL.priority, express=CONTROL.express)
+    rtts, lost = [], 0
+    for i in range(warmup + count):
+        expected["probe"] = i.to_bytes(8, "little") + bytes(max(0, size - 8))
+        answered.clear()
+        sent = time.perf_counter()
+        publisher.put(zenoh.ZBytes(expected["probe"]))
+        if not answered.wait(timeout):
+            lost += i >= warmup
+            continue
+        if i >= warmup:
+            rtts.append((time.perf_counter() - sent) * 1e3)
+    if not rtts:
+        return {"probes": count, "lost": lost}
+    rtts.sort()
+    return {"probes": count, "lost": lost, "median_ms": statistics.median(rtts),
+            "p99_ms": rtts[min(len(rtts) - 1, int(0.99 * len(rtts)))], "min_ms": rtts[0], "max_ms": rtts[-1]}
 
 
 def _print_line(record: dict) -> None:
@@ -45,8 +84,17 @@ def run(args: argparse.Namespace) -> int:
             if args.count and counter["n"] >= args.count:
                 done.set()
 
+    if args.action == "ping":
+        with Bus.open(options_from_args(args)) as bus:
+            _print_line(measure_round_trips(bus, args.count, args.size, args.timeout))
+        return 0
     with Bus.open(options_from_args(args)) as bus:
-        if args.action == "echo":
+        if args.action == "pong":
+            publisher = bus.session.declare_publisher(keys.DIAG_PONG, congestion_control=CONTROL.congestion,
+                                                      priority=CONTROL.priority, express=CONTROL.express)
+            bus.session.declare_subscriber(keys.DIAG_PING, lambda sample: publisher.put(sample.payload))
+            bus.liveliness_token(keys.alive("pong"))
+        elif args.action == "echo":
             def on_sample(sample) -> None:
                 try:
                     message: Message = decode_any(sample.payload.to_bytes())
