@@ -74,6 +74,17 @@ def test_bench_sim_writes_the_contract_format(tmp_path):
     assert socnav("bench", "nonsense").returncode != 0
 
 
+def test_bench_planners_times_the_shipped_planners(tmp_path):
+    out = tmp_path / "bench.json"
+    result = socnav("bench", "planners", "--repeat", "1", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(out.read_text())
+    for name, unit in (("local_step_median_us", "us"), ("local_step_sfm_median_us", "us"), ("global_path_ms", "ms")):
+        assert figures[name]["unit"] == unit and figures[name]["value"] > 0 and figures[name]["floor"] is None
+    # mode selection decodes and scores several candidates, so it costs more than one plain plan
+    assert figures["global_path_ms"]["value"] > figures["global_path_plain_ms"]["value"]
+
+
 def test_sfm_expert_is_a_good_teacher_on_200_paper_scenes():
     """The demonstrator's acceptance figure: success >= 0.98 and no collision."""
     results = evaluate(scenarios.generate("paper", 200, 2026), ["sfm"], progress=False)

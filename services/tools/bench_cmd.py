@@ -10,6 +10,10 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
   ``Writer.add_message``), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s
   (several times the lockstep stack's ~2,000 msg/s), which must drop nothing, and flooded by
   one Python publisher as fast as it can (reported).
+- ``lockstep``: ticks per second of a distributed lockstep episode (3 processes, 5 pedestrians),
+  from the first tick to the outcome.
+- ``planners``: median ``step`` time of the local planners and median plan time of the global
+  CNP (with and without mode selection), in process on one thread.
 - ``control``: a realtime sim + local planner (``cnp-local``, then ``sfm``) as processes: the
   state -> command latency (median, p99) seen by an observer, and the Zenoh round trip to a
   ``socnav bus pong`` process.
@@ -186,6 +190,74 @@ def bench_recorder(repeat: int) -> Figures:
     return figures
 
 
+def bench_planners(repeat: int) -> Figures:
+    """Planner cores in process, one thread: the local planners' ``step`` on the world views of
+    expert episodes, and a global plan (CNP with mode selection) per ``paper`` scene."""
+    import torch
+
+    from services.global_planner.core import load_planner
+    from services.global_planner.evaluate import scene_arrays
+    from services.local_planner import registry
+    from services.runner import run_episode
+
+    torch.set_num_threads(1)
+    suite = scenarios.generate("paper", 10 * max(1, repeat), 4242)
+    figures: Figures = {}
+    expert, views = registry.make("sfm"), []
+
+    class Capturing:
+        """The expert, keeping every world view it is given."""
+
+        name = "sfm"
+
+        def reset(self) -> None:
+            expert.reset()
+
+        def step(self, view):
+            views.append(view)
+            return expert.step(view)
+
+    for scenario in suite[:3]:
+        run_episode(scenario, Capturing())
+    for name, label in (("cnp-local", "local_step_median_us"), ("ffnn-local", "local_step_ffnn_median_us"),
+                        ("sfm", "local_step_sfm_median_us")):
+        planner = registry.make(name)
+        planner.reset()
+        timings = []
+        for view in views:
+            began = time.perf_counter()
+            planner.step(view)
+            timings.append((time.perf_counter() - began) * 1e6)
+        figures[label] = figure(_percentile(timings, 50), "us")
+    for name, label in (("cnp", "global_path_ms"), ("cnp-plain", "global_path_plain_ms")):
+        planner = load_planner(name)
+        timings = []
+        for scenario in suite:
+            start, goal, obstacles, room = scene_arrays(scenario)
+            began = time.perf_counter()
+            planner.plan(start, goal, obstacles, room)
+            timings.append((time.perf_counter() - began) * 1e3)
+        figures[label] = figure(_percentile(timings, 50), "ms")
+    return figures
+
+
+def bench_lockstep(repeat: int) -> Figures:
+    """A distributed lockstep episode (sim, pedestrians and SFM local planner as processes):
+    ticks per second of wall time from the first tick to the outcome (the sim's own count)."""
+    import tempfile
+
+    from services.distributed import run_distributed
+
+    best = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        scenario_file = Path(tmp) / "scenario.json"
+        scenarios.save([crowd_scenario(5, 0)], scenario_file)
+        for i in range(max(1, repeat)):
+            metrics = run_distributed(scenario_file, None, "sfm", Path(tmp) / f"run{i}", log_level="WARNING")
+            best = max(best, metrics["ticks_per_s"])
+    return {"lockstep_ticks_per_s": figure(best, "ticks/s")}
+
+
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q))
 
@@ -262,7 +334,8 @@ def bench_control(repeat: int) -> Figures:
     return figures
 
 
-GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "recorder": bench_recorder,
+GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "lockstep": bench_lockstep,
+                                               "planners": bench_planners, "recorder": bench_recorder,
                                                "control": bench_control}
 
 
