@@ -35,7 +35,7 @@ from shared.scenarios import RoomSpec
 from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, Normaliser, gaussian_nll, save_checkpoint
 
 DEFAULT_DATA = dict(family="paper", count=1000, seed=1, noise_std=0.15)
-"""The default demonstrations (``socnav collect --family paper --count 1000 --seed 1``)."""
+"""The default demonstrations (``socnav collect --family paper --count 1000 --seed 1 --engine sim``)."""
 
 
 @dataclass(frozen=True)
@@ -243,5 +243,5 @@ def collect_default(out: str | Path, progress: bool = True, workers: int | None 
     spec = DEFAULT_DATA
     suite = scenarios.generate(spec["family"], spec["count"], spec["seed"])
     meta = {"family": spec["family"], "count": spec["count"], "seed": spec["seed"]}
-    collect(suite, spec["noise_std"], workers, progress=progress, meta=meta).save(out)
+    collect(suite, spec["noise_std"], workers, progress=progress, meta=meta, engine="sim").save(out)
     return Path(out)

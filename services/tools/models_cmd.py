@@ -1,7 +1,8 @@
 """``socnav models rebuild [--only global|local]``: make the shipped weights again from scratch.
 
 Collects the documented demonstration datasets (families, counts and seeds below, SFM expert
-noise as in ``socnav collect``) into ``--work`` and trains every shipped model with its default
+noise as in ``socnav collect``, always with the simulator engine, ``--engine sim``, which the
+shipped weights were trained on) into ``--work`` and trains every shipped model with its default
 hyper-parameters and seed 0, writing ``services/global_planner/weights/{cnp,ffnn}.pt`` and
 ``services/local_planner/weights/{cnp,ffnn}.pt`` (or under ``--weights-root``).
 """
@@ -26,7 +27,7 @@ def dataset(spec: dict, work: Path, progress: bool) -> Path:
     if not path.exists():
         suite = scenarios.generate(spec["family"], spec["count"], spec["seed"])
         meta = {"family": spec["family"], "count": spec["count"], "seed": spec["seed"]}
-        collect(suite, spec["noise_std"], progress=progress, meta=meta).save(path)
+        collect(suite, spec["noise_std"], progress=progress, meta=meta, engine="sim").save(path)
     return path
 
 
