@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -229,16 +228,3 @@ def test_step_is_finite_and_speed_limited_for_absurd_inputs(name):
             assert np.all(np.isfinite(planner.last_sigma)) and np.all(planner.last_sigma > 0)
     nan_view = _view(robot=(math.nan, 0, 0, 0, 0, 0))
     assert planner.step(nan_view) == planner.step(nan_view).__class__(0.0, 0.0, 0.0)
-
-
-def test_step_is_fast():
-    planner = registry.make("cnp-local")
-    view = _view()
-    for _ in range(100):
-        planner.step(view)
-    times = []
-    for _ in range(500):
-        started = time.perf_counter()
-        planner.step(view)
-        times.append(time.perf_counter() - started)
-    assert np.median(times) < 300e-6

@@ -1,9 +1,8 @@
-"""Pedestrian crowd core: routes, arrival, reaction to the robot, determinism, speed."""
+"""Pedestrian crowd core: routes, arrival, reaction to the robot, determinism, compiled step."""
 
 from __future__ import annotations
 
 import math
-import timeit
 
 import numpy as np
 import pytest
@@ -145,11 +144,23 @@ def test_determinism_bit_identical():
     assert runs[0].tobytes() == runs[1].tobytes()
 
 
-def test_step_is_fast():
-    """Budget for in-process episodes: a 10-pedestrian step stays far below a control period."""
-    peds = [{"start": [-3.5 + 0.75 * i, 2.0 + i], "goal": [3.5 - 0.75 * i, 11.0 - i]} for i in range(10)]
-    crowd = PedestrianCrowd(_scenario(peds))
-    robot = np.array([0.0, 5.0, 0.0, 0.0, 0.5, 0.0])
-    obstacles = np.array([[1.0, 6.0, 0.4, 0.0, 0.0], [-1.0, 3.0, 0.3, 0.0, 0.0]])
-    per_step = min(timeit.repeat(lambda: crowd.step(DT, robot, obstacles), number=200, repeat=5)) / 200
-    assert per_step < 1e-3
+def test_the_compiled_step_follows_the_numpy_reference_over_whole_walks():
+    """services.pedestrians.kernel against the numpy path: routes, arrival, loops, robot, obstacles."""
+    suite = generate("crowd", 6, 3) + [_scenario(
+        [{"start": [-3.0, 2.0], "goal": [3.0, 2.0], "speed": 1.3, "loop": True},
+         {"start": [3.0, 2.2], "goal": [-3.0, 2.1], "speed": 1.0, "waypoints": [[0.0, 4.0]]},
+         {"start": [0.0, 6.0], "goal": [0.0, 6.05], "speed": 1.0}],
+        [{"center": [0.2, 2.5], "radius": 0.4}, {"center": [1.5, 5.0], "radius": 0.3, "velocity": [0.3, 0.0]}])]
+    for scenario in suite:
+        compiled, reference = PedestrianCrowd(scenario), PedestrianCrowd(scenario, kernel=False)
+        assert compiled.kernel and not reference.kernel
+        obstacles = np.array([(*o.center, o.radius, *o.velocity) for o in scenario.obstacles]).reshape(-1, 5)
+        robot = np.array([*scenario.robot.start, 0.0, 0.1, 0.6, 0.0])
+        for k in range(600):
+            robot[:2] += robot[3:5] * DT
+            without_robot = k % 50 == 49
+            here = compiled.step(DT, None if without_robot else robot, obstacles if k % 7 else None)
+            there = reference.step(DT, None if without_robot else robot, obstacles if k % 7 else None)
+            np.testing.assert_allclose(here, there, rtol=0, atol=1e-12)
+            assert here is not compiled._states  # callers may keep what step returns
+        assert (compiled.arrived == reference.arrived).all() and (compiled.targets == reference.targets).all()

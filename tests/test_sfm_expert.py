@@ -8,11 +8,12 @@ or pedestrian disc or a wall.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from services.local_planner.sfm_expert import SFMExpert
+from services.local_planner.sfm_expert import EXPERT_PARAMS, SFMExpert
 from services.pedestrians.core import PedestrianCrowd
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.scenarios import Scenario, generate, parse
@@ -205,3 +206,25 @@ def test_paper_family_200(seed):
 def test_crowd_family_100():
     outcomes = _family_outcomes("crowd", 100, 0)
     assert outcomes.count("success") >= 95
+
+
+def test_the_compiled_pedestrian_term_equals_the_python_reference():
+    """services.local_planner.expert_kernel against the scalar loop, coincident agents included."""
+    rng = np.random.default_rng(5)
+    for fov_lambda in (None, 0.3):
+        expert = SFMExpert(replace(EXPERT_PARAMS, fov_lambda=fov_lambda))
+        for trial in range(3000):
+            m = int(rng.integers(1, 12))
+            peds = np.column_stack([rng.uniform(-3, 3, (m, 2)), rng.uniform(0.2, 0.4, m), rng.normal(0, 1, (m, 2))])
+            z = complex(*rng.uniform(-0.5, 0.5, 2))
+            if trial % 50 == 0:
+                peds[0] = (z.real, z.imag, 0.3, 0.0, 0.0)
+            v, angle = complex(*rng.normal(0, 0.5, 2)), rng.uniform(-3, 3)
+            e_conj = complex(math.cos(angle), -math.sin(angle))
+            factor, force = expert._pedestrians(z, v, e_conj, np.ascontiguousarray(peds))
+            want_factor, want_force = expert._pedestrians_reference(z, v, e_conj, peds.tolist())
+            assert factor == pytest.approx(want_factor, abs=1e-12)
+            if math.isfinite(abs(want_force)):
+                assert abs(force - want_force) <= 1e-12 * max(1.0, abs(want_force))
+            else:
+                assert not math.isfinite(abs(force))

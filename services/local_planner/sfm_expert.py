@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from services.local_planner.expert_kernel import pedestrian_term
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.sfm import _TIE, _TINY, DEFAULT_PARAMS, SFMParams
 
@@ -125,7 +126,8 @@ class SFMExpert:
         """One control tick: the world-frame velocity command for ``view``.
 
         Single-agent maths in plain Python floats and complex numbers (x + iy): for one robot
-        numpy's per-call overhead would dominate.
+        numpy's per-call overhead would dominate. The sum over pedestrians, which grows with the
+        crowd, is one compiled call (:mod:`services.local_planner.expert_kernel`).
         """
         cfg, p = self.config, self.params
         x, y, _, vx, vy = np.asarray(view.robot, dtype=float).reshape(6)[:5].tolist()
@@ -148,8 +150,8 @@ class SFMExpert:
             force += complex(sx, sy)
         else:
             self._sides.clear()
-        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5).tolist()
-        if pedestrians:
+        pedestrians = np.ascontiguousarray(view.pedestrians, dtype=float).reshape(-1, 5)
+        if len(pedestrians):
             factor, repulsion = self._pedestrians(z, v, complex(ex, -ey), pedestrians)
             v_des *= factor
             force += repulsion
@@ -177,7 +179,18 @@ class SFMExpert:
         return total
 
     def _pedestrians(self, z: complex, v: complex, e_conj: complex,
-                     pedestrians: list) -> tuple[float, complex]:
+                     pedestrians: np.ndarray) -> tuple[float, complex]:
+        """The yield factor and repulsion of the pedestrians ((M, 5) rows x, y, radius, vx, vy),
+        by the compiled :func:`services.local_planner.expert_kernel.pedestrian_term`."""
+        cfg, p = self.config, self.params
+        factor, fx, fy = pedestrian_term(
+            z, v, e_conj, pedestrians, self._tie.real, self._agent_nid, p.max_exponent, p.prediction_horizon,
+            self._agent_amp, self._agent_behind, self._agent_front, self._agent_slope, self._fov_cos,
+            cfg.yield_time, cfg.yield_gap, p.fov_lambda is None, ROBOT_RADIUS, _TINY)
+        return factor, complex(fx, fy)
+
+    def _pedestrians_reference(self, z: complex, v: complex, e_conj: complex,
+                               pedestrians: list) -> tuple[float, complex]:
         """The yield factor and the agent repulsion of the pedestrians (rows x, y, radius, vx, vy).
 
         Yield factor in [0, 1]: the earliest predicted near-collision within ``yield_time``

@@ -7,24 +7,33 @@ still yields to others). Pedestrians repel each other and the robot repels them 
 agent (radius :data:`shared.planning.ROBOT_RADIUS`), so they react to it. Integration is
 semi-implicit Euler with the speed capped at ``max_speed_factor`` times each one's desired speed.
 The model has no randomness, so the same inputs give bit-identical states.
+
+Each tick runs as one compiled loop (:mod:`services.pedestrians.kernel`, numba); ``kernel=False``
+runs the same maths as numpy array operations (the reference; tests hold the two within 1e-12).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from services.pedestrians import kernel
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import Scenario
 from shared.sfm import DEFAULT_PARAMS, PairTerms, SFMParams, WallTerms, repulsion
 
 STATE_COLUMNS = ("x", "y", "radius", "vx", "vy")
+_EMPTY_ROBOT = np.zeros(0)
+_NO_OBSTACLES = np.zeros((0, 5))
 
 
 class PedestrianCrowd:
     """All pedestrians of one scenario; :meth:`step` advances them together (vectorised)."""
 
-    def __init__(self, scenario: Scenario, params: SFMParams = DEFAULT_PARAMS):
+    def __init__(self, scenario: Scenario, params: SFMParams = DEFAULT_PARAMS, *, kernel: bool = True):
         self.params = params
+        self.kernel = kernel
         peds = scenario.pedestrians
         m = len(peds)
         self._m = m
@@ -65,6 +74,14 @@ class PedestrianCrowd:
         self._inv_tau = 1.0 / params.tau
         self._walls = WallTerms.build(self._room, params)
         self._terms: dict[tuple[bool, bytes], PairTerms] = {}
+        self._force = np.zeros(m, dtype=np.complex128)
+        self._cos_half = math.cos(params.fov_half_angle)
+        self._agent = np.ascontiguousarray(np.stack([self._speed, self._max_speed, self._active, self._tol]))
+        walls = self._walls
+        self._wall_rows = np.ascontiguousarray(np.vstack([walls.gain, walls.offset[None], walls.push.T]))
+        self._states = np.zeros((m, 5))
+        self._states[:, 2] = self._radius
+        self._packed: dict[tuple[bool, bytes], tuple] = {}
 
     def _bind(self, z: np.ndarray, v: np.ndarray) -> None:
         """Use the complex arrays ``z``, ``v`` (M,) as the positions and velocities (float views too)."""
@@ -142,6 +159,8 @@ class PedestrianCrowd:
         has_robot = robot is not None
         count = 0 if obstacles is None else len(obstacles)
         centres, other_vel = self._layout(has_robot, count)
+        if self.kernel:
+            return self._kernel_step(dt, robot, obstacles, count)
         z, v = self._z, self._v
         delta = self._zt - z
         dist = np.abs(delta)
@@ -150,10 +169,6 @@ class PedestrianCrowd:
             self._advance(reached)
             delta = self._zt - z
             dist = np.abs(delta)
-        e = delta * (self._active / np.maximum(dist, 1e-12))
-        force = self._speed * e
-        force -= v
-        force *= self._inv_tau
 
         if has_robot:
             centres[m] = complex(robot[0], robot[1])
@@ -163,6 +178,11 @@ class PedestrianCrowd:
             terms = self._pair_terms(has_robot, obstacles[:, 2])
         else:
             terms = self._pair_terms(has_robot, np.zeros(0))
+
+        e = delta * (self._active / np.maximum(dist, 1e-12))
+        force = self._speed * e
+        force -= v
+        force *= self._inv_tau
         u = v[:, None] - other_vel if p.prediction_horizon > 0.0 else None
         force += repulsion(z, centres, terms, p, e, u)
         force += self._walls.force(self._pos, p).view(np.complex128)[:, 0]
@@ -176,6 +196,36 @@ class PedestrianCrowd:
         z += v * dt
         return self.states()
 
+    def _kernel_step(self, dt: float, robot, obstacles, count: int) -> np.ndarray:
+        """:meth:`step` as one compiled call (:mod:`services.pedestrians.kernel`)."""
+        robot = _EMPTY_ROBOT if robot is None else np.ascontiguousarray(robot, dtype=float)
+        obstacles = _NO_OBSTACLES if not count else np.ascontiguousarray(obstacles, dtype=float)
+        radii = obstacles[:, 2]
+        key = (len(robot) == 6, radii.tobytes())
+        packed = self._packed.get(key)
+        if packed is None:
+            terms = self._pair_terms(len(robot) == 6, radii)
+            p = self.params
+            pair = np.ascontiguousarray(np.stack([terms.rsum, terms.neg_inv_decay, terms.amplitude,
+                                                  terms.amplitude_behind, terms.fov_slope]))
+            scalars = np.zeros(kernel.SCALARS)
+            scalars[[kernel.SCALAR_INV_TAU, kernel.SCALAR_HORIZON, kernel.SCALAR_MAX_EXPONENT,
+                     kernel.SCALAR_COS_HALF, kernel.SCALAR_CLIP, kernel.SCALAR_STEP_FOV,
+                     kernel.SCALAR_ANISOTROPIC]] = (
+                self._inv_tau, p.prediction_horizon, p.max_exponent, self._cos_half,
+                float(terms.peak > p.max_exponent), float(p.fov_lambda is None), float(terms.anisotropic))
+            packed = self._packed[key] = (terms.tie, pair, scalars)
+            if len(self._packed) > 64:
+                self._packed.clear()
+        tie, pair, scalars = packed
+        scalars[kernel.SCALAR_DT] = dt
+        args = (self._z, self._v, self._zt, self._agent, self._centres, self._other_vel, tie, pair, scalars,
+                self._wall_rows, robot, obstacles, self._states, self._force)
+        if not kernel.crowd_step(*args, True):
+            self._advance(np.abs(self._zt - self._z) < self._tol)
+            kernel.crowd_step(*args, False)
+        return self._states.copy()
+
     def _advance(self, reached: np.ndarray) -> None:
         """Move the reached pedestrians' targets on; a non-looping one at its goal has arrived."""
         last = self._index == self._route_len - 1
@@ -186,3 +236,5 @@ class PedestrianCrowd:
         self._target[:] = self._route[self._rows, self._index]
         self._tol[:] = np.where(self._arrived, -1.0, self._route_tol[self._rows, self._index])
         self._active[:] = np.where(self._arrived, 0.0, 1.0)
+        self._agent[kernel.AGENT_ACTIVE] = self._active
+        self._agent[kernel.AGENT_TOLERANCE] = self._tol

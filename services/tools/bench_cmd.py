@@ -12,6 +12,8 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
   one Python publisher as fast as it can (reported).
 - ``lockstep``: ticks per second of a distributed lockstep episode (3 processes, 5 pedestrians),
   from the first tick to the outcome.
+- ``collect``: seconds for 1000 ``paper`` demonstrations with the batch engine (file writing
+  excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
 - ``control``: a realtime sim + local planner (``cnp-local``, then ``sfm``) as processes: the
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import threading
 import time
@@ -61,9 +64,11 @@ def crowd_scenario(pedestrians: int, seed: int) -> scenarios.Scenario:
 
 
 def bench_sim(repeat: int) -> Figures:
+    """Steady-state episode speed: one untimed warm-up episode first (imports, compiled kernels)."""
     from services.local_planner import registry
     from services.runner import run_episode
 
+    run_episode(crowd_scenario(2, 99).model_copy(update={"time_limit": 1.0}), registry.make("sfm"))
     figures: Figures = {}
     for count in (0, 10, 20):
         sim_time = wall = 0.0
@@ -258,6 +263,21 @@ def bench_lockstep(repeat: int) -> Figures:
     return {"lockstep_ticks_per_s": figure(best, "ticks/s")}
 
 
+def bench_collect(repeat: int) -> Figures:
+    """1000 ``paper`` demonstrations with the batch engine (numpy, in process), generation of
+    the scenarios and writing of the dataset file excluded; the target is the prototype's ~1 s."""
+    from services.tools.collect_cmd import collect
+
+    suite = scenarios.generate("paper", 1000, 0)
+    best = math.inf
+    for _ in range(max(1, repeat)):
+        began = time.perf_counter()
+        data = collect(suite, engine="batch", progress=False)
+        best = min(best, time.perf_counter() - began)
+    return {"collect_1000_s": figure(best, "s"),
+            "collect_1000_success_rate": figure(data.meta["episodes_kept"] / data.meta["episodes_run"], "fraction")}
+
+
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q))
 
@@ -334,9 +354,10 @@ def bench_control(repeat: int) -> Figures:
     return figures
 
 
-GROUPS: dict[str, Callable[[int], Figures]] = {"sim": bench_sim, "lockstep": bench_lockstep,
-                                               "planners": bench_planners, "recorder": bench_recorder,
-                                               "control": bench_control}
+GROUPS: dict[str, Callable[[int], Figures]] = {
+    "sim": bench_sim, "lockstep": bench_lockstep, "collect": bench_collect, "planners": bench_planners,
+    "recorder": bench_recorder, "control": bench_control,
+}
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
