@@ -9,4 +9,6 @@ COPY shared ./shared
 COPY services ./services
 COPY deploy ./deploy
 RUN pip install .
+# Compile the numba kernels into their on-disk cache now, so containers start without a compile pause.
+RUN python -c "import services.pedestrians.core, services.local_planner.sfm_expert"
 ENTRYPOINT ["socnav"]
