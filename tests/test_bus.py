@@ -155,6 +155,7 @@ def test_liveliness_delete_within_one_second_of_sigkill(processes, zenoh_endpoin
     key, alive, seen_at = events[-1]
     assert key == "socnav/alive/victim" and not alive
     assert seen_at - killed_at < 1.0
+    print(f"liveliness DELETE {1000 * (seen_at - killed_at):.1f} ms after SIGKILL")
 
 
 def test_handler_exceptions_are_counted_not_raised(listener_options, connector_options):
