@@ -85,7 +85,8 @@ class LocalPlannerNode(Participant):
         path, _ = self.store.newest("path")
         view = view_from_messages(state, goal, obstacles, pedestrians, path)
         twist = safe_twist(self.planner.step(view), self.max_speed, self.max_omega)
-        return twist_to_command(twist, state.theta, state.stamp, seq, self.planner.name)
+        source = getattr(self.planner, "last_source", self.planner.name)  # a guarded planner says who drove
+        return twist_to_command(twist, state.theta, state.stamp, seq, source)
 
     def _publisher(self):
         return self.publisher(self.keys.cmd_vel, VelocityCommand, CONTROL)

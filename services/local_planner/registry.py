@@ -1,7 +1,9 @@
 """Local planner registry: planner name -> factory of a pure core (shared.planning.LocalPlanner).
 
 ``sfm`` (the SFM expert), ``cnp-local`` and ``ffnn-local`` (the learned local models, shipped
-weights unless ``checkpoint=`` names another file); ``dwa`` registers here when its core lands.
+weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
+``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
+``fallback=FallbackConfig(...)`` sets its thresholds); ``dwa`` registers here when its core lands.
 Factories import lazily, so listing names costs nothing.
 """
 
@@ -30,7 +32,18 @@ def _ffnn_local(**options: Any) -> LocalPlanner:
     return FFNNLocalPlanner(**options)
 
 
-PLANNERS: dict[str, PlannerFactory] = {"sfm": _sfm, "cnp-local": _cnp_local, "ffnn-local": _ffnn_local}
+def _guarded(learned_factory: PlannerFactory) -> PlannerFactory:
+    def factory(**options: Any) -> LocalPlanner:
+        from services.local_planner.fallback import FallbackConfig, FallbackPlanner
+        config = options.pop("fallback", None) or FallbackConfig()
+        return FallbackPlanner(learned_factory(**options), _sfm(), config)
+    return factory
+
+
+PLANNERS: dict[str, PlannerFactory] = {
+    "sfm": _sfm, "cnp-local": _cnp_local, "ffnn-local": _ffnn_local,
+    "cnp-local-fallback": _guarded(_cnp_local), "ffnn-local-fallback": _guarded(_ffnn_local),
+}
 
 
 def register(name: str, factory: PlannerFactory) -> None:

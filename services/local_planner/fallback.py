@@ -1,0 +1,122 @@
+"""Safety fallback: a learned local planner that hands control to the SFM expert when it
+extrapolates or its command would hit something soon (the paper's future work). No I/O.
+
+Every tick the learned planner proposes a twist and three checks judge it:
+
+- input support: the largest normalised input |z| of the step (``last_input_z``) above
+  ``max_input_z`` means the view lies outside what the model was trained on;
+- confidence: the predicted |sigma| (``last_sigma``, m/s) above ``max_sigma`` (a CNP only; the
+  FFNN has no sigma and this check is skipped);
+- a short-horizon collision check: moving at the proposed velocity for ``horizon`` s while
+  obstacles and pedestrians keep their current velocities, the robot's disc comes closer than
+  ``margin`` m to one of them or to a wall it is approaching.
+
+Sigma alone is a weak signal (it collapses for inputs far outside the data), which is why the
+input-support and geometric checks sit beside it. When any check fails the expert's command is
+used, and the expert keeps control for ``hold`` s after the last failed check, so the two do not
+chatter. The expert is stepped every tick, also while the learned planner drives, so its side
+memory and heading noise stay current. ``last_source`` names who drove the last tick and
+``reasons`` counts why control was handed over.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.planning import ROBOT_RADIUS, LocalPlanner, Twist, WorldView
+
+
+@dataclass(frozen=True)
+class FallbackConfig:
+    """Thresholds of the checks (SI units; see the module docstring)."""
+
+    max_input_z: float = 6.0
+    max_sigma: float = 0.3
+    horizon: float = 1.0
+    margin: float = 0.05
+    hold: float = 0.5
+
+
+def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margin: float) -> str | None:
+    """What the robot would come within ``margin`` of, moving at (vx, vy) for ``horizon`` s, or None.
+
+    Discs (obstacles, pedestrians) move at their own velocities; the closest approach of two
+    linear motions is exact. Only approaches count: a disc or wall already close that the motion
+    does not bring closer is not a collision ahead.
+    """
+    x, y = float(view.robot[0]), float(view.robot[1])
+    for kind, discs in (("obstacle", view.obstacles), ("pedestrian", view.pedestrians)):
+        discs = np.asarray(discs, dtype=float).reshape(-1, 5)
+        if not len(discs):
+            continue
+        dx, dy = x - discs[:, 0], y - discs[:, 1]
+        ux, uy = vx - discs[:, 3], vy - discs[:, 4]
+        speed_sq = ux * ux + uy * uy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(np.where(speed_sq > 1e-12, -(dx * ux + dy * uy) / speed_sq, 0.0), 0.0, horizon)
+        gap = np.hypot(dx + ux * t, dy + uy * t) - discs[:, 2] - ROBOT_RADIUS
+        hit = (gap < margin) & (t > 0.0)
+        if hit.any():
+            return f"{kind}:{int(np.flatnonzero(hit)[0])}"
+    x_min, x_max, y_min, y_max = (float(v) for v in view.room)
+    end_x, end_y = x + vx * horizon, y + vy * horizon
+    for gap_now, gap_end in ((x - x_min, end_x - x_min), (x_max - x, x_max - end_x),
+                             (y - y_min, end_y - y_min), (y_max - y, y_max - end_y)):
+        if gap_end < gap_now and gap_end - ROBOT_RADIUS < margin:
+            return "wall"
+    return None
+
+
+class FallbackPlanner:
+    """A learned local planner guarded by the SFM expert (:class:`shared.planning.LocalPlanner`)."""
+
+    def __init__(self, learned: LocalPlanner, expert: LocalPlanner, config: FallbackConfig | None = None):
+        self.learned, self.expert = learned, expert
+        self.config = config or FallbackConfig()
+        self.name = f"{learned.name}+{expert.name}"
+        self.max_speed = min(getattr(learned, "max_speed", math.inf), getattr(expert, "max_speed", math.inf))
+        self.reset()
+
+    def reset(self) -> None:
+        self.learned.reset()
+        self.expert.reset()
+        self.last_source = self.learned.name
+        self.last_reason: str | None = None
+        self.reasons: Counter[str] = Counter()
+        self.ticks = self.fallback_ticks = 0
+        self._held_until = -math.inf
+
+    def check(self, view: WorldView, twist: Twist) -> str | None:
+        """Why the learned ``twist`` for ``view`` is not trusted (the failed check), or None."""
+        cfg = self.config
+        input_z = getattr(self.learned, "last_input_z", math.nan)
+        if not math.isnan(input_z) and input_z > cfg.max_input_z:
+            return "input_support"
+        sigma = np.asarray(getattr(self.learned, "last_sigma", (math.nan, math.nan)), dtype=float)
+        if np.all(np.isfinite(sigma)) and float(np.hypot(*sigma[:2])) > cfg.max_sigma:
+            return "sigma"
+        if not twist.is_finite():
+            return "non_finite"
+        if collision_ahead(view, twist.vx, twist.vy, cfg.horizon, cfg.margin) is not None:
+            return "collision_ahead"
+        return None
+
+    def step(self, view: WorldView) -> Twist:
+        proposal = self.learned.step(view)
+        fallback = self.expert.step(view)
+        reason = self.check(view, proposal)
+        self.ticks += 1
+        self.last_reason = reason
+        if reason is not None:
+            self.reasons[reason] += 1
+            self._held_until = view.time + self.config.hold
+        if view.time < self._held_until or reason is not None:
+            self.last_source = self.expert.name
+            self.fallback_ticks += 1
+            return fallback
+        self.last_source = self.learned.name
+        return proposal
