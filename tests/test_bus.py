@@ -284,7 +284,7 @@ def test_ping_measures_round_trips_to_a_pong_process(processes, zenoh_endpoint):
     """`socnav bus pong` echoes probes; `socnav bus ping` (another process) times them."""
     pong = processes.socnav("bus", "pong", *zenoh_cli_flags(zenoh_endpoint, "listen"))
     _wait_for(pong.stderr, "# listening")
-    ping = processes.socnav("bus", "ping", "--count", "50", "--size", "128",
+    ping = processes.socnav("bus", "ping", "--count", "50", "--size", "128", "--timeout", "5",
                             *zenoh_cli_flags(zenoh_endpoint, "connect"))
     out, err = ping.communicate(timeout=60)
     assert ping.returncode == 0, err[-2000:]
