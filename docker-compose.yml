@@ -1,7 +1,8 @@
 # socnav as services on one Zenoh network. `docker compose up` runs the SFM expert in realtime on
-# the example scenario. Services are Zenoh clients of one router (eclipse/zenoh); any planner can
-# be swapped by replacing its service (same keys), or run on another host that connects to the
-# router's port 7447.
+# the example scenario, following the global CNP's path; `docker compose --profile record up` also
+# records the session to recordings/session.mcap. Services are Zenoh clients of one router
+# (eclipse/zenoh); any planner can be swapped by replacing its service (same keys), or run on
+# another host that connects to the router's port 7447.
 x-socnav: &socnav
   build:
     context: .
@@ -35,3 +36,13 @@ services:
   local-planner:
     <<: *socnav
     command: ["local-planner", "--planner", "sfm"]
+
+  global-planner:
+    <<: *socnav
+    command: ["global-planner", "--planner", "cnp"]
+
+  recorder:
+    <<: *socnav
+    profiles: ["record"]
+    restart: "no"
+    command: ["recorder", "--out", "/recordings/session.mcap"]
