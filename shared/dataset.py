@@ -16,6 +16,8 @@ array               shape, dtype    meaning
 ``goal``            (E, 2) float32  robot goal
 ``outcome``         (E,) str        success / collision / timeout
 ``scenario``        (E,) str        scenario names
+``room``            (E, 4) float32  x_min, x_max, y_min, y_max of each episode's room (optional
+                                    in files: older ones without it get the default room)
 ``meta``            () str          JSON: format version, source, family, seed, generator, ...
 ==================  ==============  =========================================================
 
@@ -34,8 +36,12 @@ from typing import Any, Iterable
 import numpy as np
 
 from shared.errors import SocnavError
+from shared.scenarios import RoomSpec
 
 FORMAT_VERSION = 1
+_ROOM = RoomSpec()
+DEFAULT_ROOM = (_ROOM.x_min, _ROOM.x_max, _ROOM.y_min, _ROOM.y_max)
+"""The scenarios' default room, for datasets written without one."""
 _SAMPLE_ARRAYS = {"times": 1, "robot": 2, "commands": 2, "obstacles": 3, "pedestrians": 3}
 _WIDTHS = {"robot": 6, "commands": 3, "obstacles": 5, "pedestrians": 5}
 
@@ -59,8 +65,11 @@ class Demonstrations:
     outcome: np.ndarray
     scenario: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    room: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.room is None:
+            self.room = np.tile(np.asarray(DEFAULT_ROOM, dtype=np.float64), (len(self.offsets) - 1, 1))
         self.validate()
 
     def __len__(self) -> int:
@@ -97,7 +106,7 @@ class Demonstrations:
             offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
             **{name: getattr(self, name)[rows] for name in _SAMPLE_ARRAYS},
             start=self.start[chosen], goal=self.goal[chosen], outcome=self.outcome[chosen],
-            scenario=self.scenario[chosen], meta=dict(self.meta),
+            scenario=self.scenario[chosen], meta=dict(self.meta), room=self.room[chosen],
         )
 
     def validate(self) -> None:
@@ -124,6 +133,11 @@ class Demonstrations:
         for name in ("outcome", "scenario"):
             if getattr(self, name).shape != (episodes,):
                 raise DatasetError(f"{name}: expected ({episodes},), got {getattr(self, name).shape}")
+        room = np.asarray(self.room)
+        if room.shape != (episodes, 4) or room.dtype.kind != "f" or not np.all(np.isfinite(room)):
+            raise DatasetError(f"room: expected ({episodes}, 4) finite floats, got {room.shape}")
+        if np.any(room[:, 1] <= room[:, 0]) or np.any(room[:, 3] <= room[:, 2]):
+            raise DatasetError("room: each row must have x_min < x_max and y_min < y_max")
 
     def save(self, path: str | Path) -> None:
         """Write atomically (temp file + os.replace)."""
@@ -136,7 +150,7 @@ class Demonstrations:
             **{name: getattr(self, name).astype(np.float32) for name in _SAMPLE_ARRAYS},
             start=self.start.astype(np.float32), goal=self.goal.astype(np.float32),
             outcome=self.outcome.astype(str), scenario=self.scenario.astype(str),
-            meta=np.array(json.dumps(meta)),
+            room=self.room.astype(np.float32), meta=np.array(json.dumps(meta)),
         )
         os.replace(tmp, path)
 
@@ -161,8 +175,9 @@ class Demonstrations:
         if meta.get("format_version") != FORMAT_VERSION:
             raise DatasetError(f"{path}: meta.format_version: unsupported {meta.get('format_version')!r} "
                                f"(supported: {FORMAT_VERSION})")
+        room = arrays.get("room")
         try:
-            return cls(**{name: arrays[name] for name in required if name != "meta"}, meta=meta)
+            return cls(**{name: arrays[name] for name in required if name != "meta"}, meta=meta, room=room)
         except DatasetError as exc:
             raise DatasetError(f"{path}: {exc}") from None
 
@@ -186,6 +201,7 @@ class Demonstrations:
             outcome=np.concatenate([p.outcome for p in parts]),
             scenario=np.concatenate([p.scenario for p in parts]),
             meta=meta if meta is not None else dict(parts[0].meta),
+            room=np.concatenate([p.room for p in parts]),
         )
 
 
@@ -199,7 +215,7 @@ def _pad(tracks: np.ndarray, width: int) -> np.ndarray:
 
 def from_episode(times: np.ndarray, robot: np.ndarray, commands: np.ndarray, obstacles: np.ndarray,
                  pedestrians: np.ndarray, start, goal, outcome: str, scenario: str,
-                 meta: dict[str, Any] | None = None) -> Demonstrations:
+                 meta: dict[str, Any] | None = None, room=DEFAULT_ROOM) -> Demonstrations:
     """One episode's arrays (as recorded by the runner or read from a recording) as a dataset.
 
     ``commands`` may have NaN in the last row (no command after the final state): it is replaced
@@ -219,4 +235,5 @@ def from_episode(times: np.ndarray, robot: np.ndarray, commands: np.ndarray, obs
         start=np.asarray(start, dtype=np.float64).reshape(1, 2),
         goal=np.asarray(goal, dtype=np.float64).reshape(1, 2),
         outcome=np.array([outcome]), scenario=np.array([scenario]), meta=dict(meta or {}),
+        room=np.asarray(room, dtype=np.float64).reshape(1, 4),
     )

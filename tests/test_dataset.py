@@ -74,3 +74,27 @@ def test_bad_files_are_refused_by_array_name(tmp_path):
     np.savez(future, **meta)
     with pytest.raises(DatasetError, match="format_version"):
         Demonstrations.load(future)
+
+
+def test_the_room_is_kept_per_episode_and_older_files_get_the_default(tmp_path):
+    from services.local_planner.train import pairs
+    from services.tools.collect_cmd import collect
+
+    suite = scenarios.generate("paper", 2, 31)
+    small = suite[1].model_copy(update={"room": suite[1].room.model_copy(update={"x_min": -3.0, "x_max": 3.5})})
+    data = collect([suite[0], small], engine="batch", progress=False, keep_failures=True)
+    assert data.room.tolist() == [[-4.0, 4.0, -1.0, 14.0], [-3.0, 3.5, -1.0, 14.0]]
+    data.save(tmp_path / "d.npz")
+    loaded = Demonstrations.load(tmp_path / "d.npz")
+    assert loaded.room.tolist() == data.room.tolist() and loaded.select([1]).room.tolist() == [[-3.0, 3.5, -1.0, 14.0]]
+    u, _ = pairs(loaded, ("walls",))
+    second = loaded.offsets[1]
+    x = loaded.robot[second:, 0].astype(np.float64)
+    np.testing.assert_allclose(u[second:, 0], np.clip(x + 3.0, 0.0, 2.0), atol=1e-6)   # wall at x = -3 there
+    np.testing.assert_allclose(u[:second, 0], np.clip(loaded.robot[:second, 0] + 4.0, 0.0, 2.0), atol=1e-6)
+    with np.load(tmp_path / "d.npz") as npz:
+        arrays = {name: npz[name] for name in npz.files if name != "room"}
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert Demonstrations.load(tmp_path / "old.npz").room.tolist() == [[-4.0, 4.0, -1.0, 14.0]] * 2
+    with pytest.raises(DatasetError, match="room"):
+        Demonstrations(**{**loaded.__dict__, "room": np.array([[1.0, 0.0, 0.0, 1.0]] * 2)})

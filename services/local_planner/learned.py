@@ -79,15 +79,20 @@ def in_dim(names: tuple[str, ...] | list[str]) -> int:
 
 
 def wall_distances(x, y, room) -> np.ndarray:
-    """(..., 4) distances to the walls x_min, x_max, y_min, y_max, clipped to [0, WALL_RANGE]."""
-    x_min, x_max, y_min, y_max = (float(v) for v in room)
+    """(..., 4) distances to the walls x_min, x_max, y_min, y_max, clipped to [0, WALL_RANGE].
+
+    ``room`` is (4,) for all points, or (..., 4) one room per point.
+    """
+    room = np.asarray(room, dtype=np.float64)
+    x_min, x_max, y_min, y_max = (room[..., i] for i in range(4))
     gaps = np.stack(np.broadcast_arrays(x - x_min, x_max - x, y - y_min, y_max - y), axis=-1)
     return np.clip(np.nan_to_num(gaps, nan=WALL_RANGE), 0.0, WALL_RANGE)
 
 
 def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
              names: tuple[str, ...] | list[str], room=(-np.inf, np.inf, -np.inf, np.inf)) -> np.ndarray:
-    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5), room (4,) -> (S, in_dim).
+    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5), room (4,) or (S, 4)
+    -> (S, in_dim).
 
     Disc rows with radius <= 0 are padding. Vectorised: used to build training sets.
     """

@@ -31,7 +31,6 @@ from tqdm import tqdm
 
 from services.local_planner.learned import FEATURES, MAX_SPEED, ROLE, context_digest, features, in_dim
 from shared.dataset import Demonstrations
-from shared.scenarios import RoomSpec
 from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, Normaliser, gaussian_nll, save_checkpoint
 
 DEFAULT_DATA = dict(family="paper", count=1000, seed=1, noise_std=0.15)
@@ -62,18 +61,14 @@ DEFAULTS: dict[str, TrainConfig] = {
     "ffnn-local": TrainConfig(hidden=(256, 256, 256, 256)),
 }
 KINDS = tuple(DEFAULTS)
-_ROOM = RoomSpec()
-DEFAULT_ROOM = (_ROOM.x_min, _ROOM.x_max, _ROOM.y_min, _ROOM.y_max)
 
 
 def pairs(data: Demonstrations, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """All (input, velocity) pairs of a dataset: (S, in_dim), (S, 2).
-
-    Datasets do not store the room: generated families all use the default room.
-    """
-    goal = data.goal[data.episode_index()]
+    """All (input, velocity) pairs of a dataset: (S, in_dim), (S, 2), each sample in its episode's room."""
+    episode = data.episode_index()
     discs = np.concatenate([data.obstacles, data.pedestrians], axis=1)
-    return features(data.robot, goal, discs, names, DEFAULT_ROOM), data.commands[:, :2].astype(np.float64)
+    return (features(data.robot, data.goal[episode], discs, names, data.room[episode]),
+            data.commands[:, :2].astype(np.float64))
 
 
 def split(episodes: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ import numpy as np
 
 from services.recorder.core import Recorded
 from shared import keys
-from shared.dataset import Demonstrations, from_episode
+from shared.dataset import DEFAULT_ROOM, Demonstrations, from_episode
 from shared.errors import SocnavError
 from shared.messages import (
     ClockTick,
@@ -157,9 +157,13 @@ def to_demonstrations(episodes: list[RecordedEpisode], meta: dict | None = None,
         if len(arrays["times"]) < 2 or not np.isfinite(arrays["commands"][0]).all():
             continue
         goal = episode.goal_at(episode.seqs[0])
+        world = episode.obstacles_at(episode.seqs[0])
+        room = DEFAULT_ROOM if world is None else (world.room.x_min, world.room.x_max, world.room.y_min,
+                                                    world.room.y_max)
         parts.append(from_episode(arrays["times"], arrays["robot"], _fill_commands(arrays["commands"]),
                                   arrays["obstacles"], arrays["pedestrians"], start=arrays["robot"][0, :2],
-                                  goal=(goal.x, goal.y), outcome=episode.outcome, scenario=episode.scenario))
+                                  goal=(goal.x, goal.y), outcome=episode.outcome, scenario=episode.scenario,
+                                  room=room))
     if not parts:
         raise RecordingError("no episode with commands (and the wanted outcome) in the recordings")
     return Demonstrations.concatenate(parts, meta=dict(meta or {}))

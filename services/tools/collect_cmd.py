@@ -37,6 +37,12 @@ DEFAULT_NOISE_STD = 0.15
 ENGINES = ("batch", "sim")
 
 
+def room_of(scenario: scenarios.Scenario) -> tuple[float, float, float, float]:
+    """x_min, x_max, y_min, y_max of a scenario's room."""
+    room = scenario.room
+    return (room.x_min, room.x_max, room.y_min, room.y_max)
+
+
 def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_STD) -> Demonstrations:
     """One expert episode of a scenario as a one-episode dataset (seeded by the scenario)."""
     from services.local_planner.sfm_expert import SFMExpert
@@ -46,7 +52,7 @@ def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_S
     result = run_episode(scenario, expert)
     return from_episode(result.times, result.robot, result.twists, result.obstacles,
                         result.pedestrians, scenario.robot.start, scenario.robot.goal,
-                        result.outcome.value, scenario.name)
+                        result.outcome.value, scenario.name, room=room_of(scenario))
 
 
 def _demonstrate(job: tuple[scenarios.Scenario, float]) -> Demonstrations:
@@ -107,7 +113,7 @@ def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: 
     with tqdm(total=len(suite), desc="demonstrations", unit="ep", disable=not progress) as bar:
         episodes = rollout(suite, BatchSFMExpert(noise_std=noise_std), progress=bar.update)
     return [from_episode(e.times, e.robot, e.commands, e.obstacles, e.pedestrians, s.robot.start,
-                         s.robot.goal, e.outcome.value, s.name) for s, e in zip(suite, episodes)]
+                         s.robot.goal, e.outcome.value, s.name, room=room_of(s)) for s, e in zip(suite, episodes)]
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
