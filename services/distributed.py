@@ -116,8 +116,12 @@ class ServiceGroup:
 
 
 def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_dir,
-                    timeout: float = 300.0, log_level: str = "INFO", dt: float | None = None) -> dict[str, Any]:
+                    timeout: float = 300.0, log_level: str = "INFO", dt: float | None = None,
+                    global_planner: str | None = None) -> dict[str, Any]:
     """Run one scenario distributed in lockstep; returns the sim's metrics.json as a dict.
+
+    With ``global_planner`` a ``socnav global-planner`` process joins and the local planner
+    waits for its path of every tick (``--path``).
 
     Raises DistributedRunError when a service fails, the scenario is bad or ``timeout`` (s,
     wall clock for the whole run) passes; no child process outlives the call.
@@ -131,12 +135,15 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
     timing = ["--timing", "lockstep"] + (["--dt", repr(dt)] if dt is not None else [])
     listen = ["--mode", "peer", "--listen", endpoint, "--no-multicast"]
     connect = ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
+    participants = "pedestrians,local-planner" + (",global-planner" if global_planner else "")
     commands = {
-        "sim": ["sim", *scenario_args, *timing, "--participants", "pedestrians,local-planner",
-                "--out", str(out), *listen],
+        "sim": ["sim", *scenario_args, *timing, "--participants", participants, "--out", str(out), *listen],
         "pedestrians": ["pedestrians", *scenario_args, *timing, *connect],
-        "local-planner": ["local-planner", "--planner", planner, *timing, *connect],
+        "local-planner": ["local-planner", "--planner", planner, *timing, *connect,
+                          *(["--path"] if global_planner else [])],
     }
+    if global_planner:
+        commands["global-planner"] = ["global-planner", "--planner", global_planner, *timing, *connect]
     metrics_path = out / "metrics.json"
     if metrics_path.exists():
         metrics_path.unlink()
@@ -145,7 +152,7 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
         for name, args in commands.items():
             group.start(name, args)
         group.wait_for("sim", deadline)
-        group.stop(["pedestrians", "local-planner"], deadline)
+        group.stop([name for name in commands if name != "sim"], deadline)
     try:
         return json.loads(metrics_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:

@@ -129,14 +129,20 @@ def tick_limit(scenario: Scenario, dt: float) -> int:
 
 
 def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
-                dt: float = DEFAULT_DT, substeps: int | None = None) -> EpisodeResult:
-    """Run one episode to its outcome and return the record with its metrics."""
+                dt: float = DEFAULT_DT, substeps: int | None = None, global_planner=None) -> EpisodeResult:
+    """Run one episode to its outcome and return the record with its metrics.
+
+    ``global_planner`` (a services.global_planner.node.Replanner) gives the local planner a path,
+    planned from view_k exactly as the lockstep global-planner service does.
+    """
     sim = Simulator(scenario, dt=dt) if substeps is None else Simulator(scenario, dt=dt, substeps=substeps)
     crowd = None
     if scenario.pedestrians or crowd_factory is not None:
         crowd = (crowd_factory or default_crowd)(scenario)
         sim.place_pedestrians(crowd.states())
     planner.reset()
+    if global_planner is not None:
+        global_planner.reset()
 
     limit = tick_limit(scenario, dt)
     recorder = EpisodeRecorder(scenario, limit + 1)
@@ -146,6 +152,9 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
         recorder.add(view)
         if sim.done or k >= limit:
             break
+        if global_planner is not None:
+            global_planner.update(view)
+            view = global_planner.with_path(view)
         twist = planner.step(view)
         vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
         command = (vx, vy, float(twist.omega))

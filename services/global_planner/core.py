@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.global_planner import PLANNERS
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import ROBOT_RADIUS
 
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
-PLANNERS = ("cnp", "cnp-plain", "ffnn", "straight")
 DEFAULT_ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
 
 

@@ -1,37 +1,39 @@
 """``socnav global-planner``: a global planner core (cnp, cnp-plain, ffnn, straight) as a Zenoh service.
 
 Reads the robot's ``goal``, ``state`` and ``obstacles``; writes ``path`` (points with per-point
-sigma, RELIABLE: a path is rare and must not be lost). :class:`Replanner` is the pure part: it
-plans from the robot's newest position when a goal arrives that differs from the one planned
-for (by more than ``GOAL_MOVED`` m), and again every ``--replan`` s if that is set. Planning runs
-on the node's own thread, not in Zenoh's callbacks. A goal before any robot state waits for the
-first state.
+sigma). :class:`Replanner` is the pure part, shared with the in-process runner: it plans from
+the robot's position when a goal arrives that differs from the one planned for (by more than
+``GOAL_MOVED`` m), and again every ``--replan`` s of sim time if that is set.
 
 A learned planner asked about a start or goal far from its training data can return a path
 that leaves the room or misses its ends (the shipped CNP does for a start mid-room). A plan is
 used only if it is finite, stays in the room and starts and ends within ``END_TOLERANCE`` of the
-robot and the goal; otherwise the straight line is published instead (``Path.planner`` says
-which), and ``rejected`` counts it.
+robot and the goal; otherwise the straight line is used instead (``Path.planner`` says which),
+and ``rejected`` counts it.
 
-Runs on the newest data (realtime); it is not a lockstep participant, so in lockstep a local
-planner sees the path from the tick it arrives at.
+Timing (services.lockstep): in realtime each new state may trigger a plan, and only new plans
+are published (RELIABLE: a path is rare and must not be lost). In lockstep the service is a
+participant: it answers tick k with ``Path`` seq k (a new plan or the current one again) from
+exactly ``goal_k``, ``state_k`` and ``obstacles_k``, and a local planner started with ``--path``
+waits for it, so a distributed run with a global planner is as reproducible as the in-process
+one (``socnav run --global-planner NAME``).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import threading
-import time
+from dataclasses import replace
 
 import numpy as np
 
 from services.global_planner import core
-from services.lockstep import obstacles_array, stop_event
+from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, obstacles_array, stop_event
 from shared import keys
-from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args
+from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.errors import ConfigError
-from shared.messages import Goal, Obstacles, Path, RobotState
+from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
+from shared.planning import WorldView
 
 log = logging.getLogger("socnav.global_planner")
 
@@ -53,81 +55,108 @@ def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.n
 
 
 class Replanner:
-    """When to plan and what to publish; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``."""
+    """When to plan, and the current plan; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``."""
 
     def __init__(self, planner, replan_period: float = 0.0, fallback=None):
         self.planner, self.replan_period = planner, replan_period
         self.fallback = fallback or core.StraightPlanner()
+        self.reset()
+
+    def reset(self) -> None:
         self.planned_goal: np.ndarray | None = None
         self.planned_at = -np.inf
-        self.seq = 0
-        self.rejected = 0
+        self.points: np.ndarray | None = None
+        self.sigmas: np.ndarray | None = None
+        self.source = ""
+        self.plans = self.rejected = 0
 
-    def due(self, goal: Goal | None, state: RobotState | None, now: float) -> bool:
-        """Whether to plan now: a new goal (and a known robot), or the replan period passed."""
-        if goal is None or state is None:
-            return False
-        target = np.array([goal.x, goal.y])
-        if self.planned_goal is None or np.hypot(*(target - self.planned_goal)) > GOAL_MOVED:
+    def due(self, goal, now: float) -> bool:
+        """Whether to plan at sim time ``now`` for ``goal`` (x, y)."""
+        goal = np.asarray(goal, dtype=float)
+        if self.planned_goal is None or np.hypot(*(goal - self.planned_goal)) > GOAL_MOVED:
             return True
         return self.replan_period > 0.0 and now - self.planned_at >= self.replan_period
 
-    def plan(self, goal: Goal, state: RobotState, obstacles: Obstacles | None, now: float) -> Path | None:
-        """The path from the robot to the goal around the obstacles, or None if the plan is unusable."""
-        self.planned_goal, self.planned_at = np.array([goal.x, goal.y]), now
-        obstacle_rows = obstacles_array(obstacles) if obstacles is not None else np.zeros((0, 5))
-        room = (np.array([obstacles.room.x_min, obstacles.room.x_max, obstacles.room.y_min, obstacles.room.y_max])
-                if obstacles is not None else core.DEFAULT_ROOM)
-        start = np.array([state.x, state.y])
+    def update(self, view: WorldView) -> bool:
+        """Plan for ``view`` (robot, goal, obstacles, room, time) if due; True if a plan was made."""
+        goal = np.asarray(view.goal, dtype=float)
+        if not self.due(goal, view.time):
+            return False
+        self.planned_goal, self.planned_at = goal.copy(), view.time
+        start = np.asarray(view.robot[:2], dtype=float)
         for planner in (self.planner, self.fallback):
-            points, sigmas = planner.plan(start, self.planned_goal, obstacle_rows, room)
-            points, sigmas = np.asarray(points, dtype=float), np.asarray(sigmas, dtype=float)
-            if usable(points, sigmas, start, self.planned_goal, room):
-                break
+            points, sigmas = planner.plan(start, goal, view.obstacles, view.room)
+            points, sigmas = np.asarray(points, dtype=float), np.abs(np.asarray(sigmas, dtype=float))
+            if usable(points, sigmas, start, goal, view.room):
+                self.points, self.sigmas, self.source = points, sigmas, planner.name
+                self.plans += 1
+                return True
             self.rejected += 1
-        else:
+        return False
+
+    def message(self, stamp: float, seq: int) -> Path | None:
+        """The current plan as a Path message (None before the first usable plan)."""
+        if self.points is None:
             return None
-        message = Path(stamp=state.stamp, seq=self.seq, points=tuple(map(tuple, points.tolist())),
-                       sigmas=tuple(map(tuple, np.abs(sigmas).tolist())), planner=planner.name)
-        self.seq += 1
-        return message
+        return Path(stamp=stamp, seq=seq, points=tuple(map(tuple, self.points.tolist())),
+                    sigmas=tuple(map(tuple, self.sigmas.tolist())), planner=self.source)
+
+    def with_path(self, view: WorldView) -> WorldView:
+        """``view`` with the current plan as its path (after :meth:`update`): what a local planner sees."""
+        return replace(view, path=self.points, path_sigma=self.sigmas)
 
 
-class GlobalPlannerNode:
-    """Wires a :class:`Replanner` to the bus; ``run`` plans on this thread until ``stop`` is set."""
+def _view(state: RobotState, goal: Goal, obstacles: Obstacles | None) -> WorldView:
+    room = (np.array([obstacles.room.x_min, obstacles.room.x_max, obstacles.room.y_min, obstacles.room.y_max])
+            if obstacles is not None else core.DEFAULT_ROOM)
+    rows = obstacles_array(obstacles) if obstacles is not None else np.zeros((0, 5))
+    return WorldView(time=state.stamp, robot=np.array([state.x, state.y, state.theta, state.vx, state.vy,
+                                                       state.omega]),
+                     goal=np.array([goal.x, goal.y]), obstacles=rows, pedestrians=np.zeros((0, 5)), room=room)
 
-    def __init__(self, bus: Bus, replanner: Replanner, robot: str, stop: threading.Event, poll: float = 0.02):
-        robot_keys = keys.RobotKeys(robot)
-        self.replanner, self.stop, self.poll = replanner, stop, poll
-        self._wake = threading.Event()
-        self.goal = bus.latest(robot_keys.goal, Goal)
-        self.state = bus.latest(robot_keys.state, RobotState)
-        self.obstacles = bus.latest(keys.OBSTACLES, Obstacles)
-        bus.subscribe(robot_keys.goal, Goal, lambda _k, _m: self._wake.set())
-        self.publisher = bus.publisher(robot_keys.path, Path, RELIABLE)
+
+class GlobalPlannerNode(Participant):
+    """Runs a :class:`Replanner` against the simulator's ticks (lockstep) or states (realtime)."""
+
+    service = SERVICE
+
+    def __init__(self, bus: Bus, replanner: Replanner, robot: str, timing: str, dt: float, stop):
+        robot_keys = self.keys = keys.RobotKeys(robot)
+        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
+                               "goal": Input(robot_keys.goal, Goal),
+                               "obstacles": Input(keys.OBSTACLES, Obstacles),
+                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+        self.replanner = replanner
         self.published = 0
-        bus.liveliness_token(keys.alive(SERVICE))
 
-    def run(self) -> int:
-        while not self.stop.is_set():
-            self._wake.wait(self.poll)
-            self._wake.clear()
-            goal, state = self.goal.get()[0], self.state.get()[0]
-            now = time.monotonic()
-            if not self.replanner.due(goal, state, now):
-                continue
-            rejected = self.replanner.rejected
-            path = self.replanner.plan(goal, state, self.obstacles.get()[0], now)
-            if self.replanner.rejected > rejected:
-                log.warning("unusable plan for goal (%.2f, %.2f) from (%.2f, %.2f): %s (%d so far)", goal.x, goal.y,
-                            state.x, state.y, "not published" if path is None else f"sent {path.planner}'s",
-                            self.replanner.rejected)
-            if path is None:
-                continue
-            self.publisher.put(path)
-            self.published += 1
-            log.info("path %d to (%.2f, %.2f): %d points", path.seq, goal.x, goal.y, len(path.points))
-        return 0
+    def reset(self) -> None:
+        self.replanner.reset()
+
+    def needs(self, k: int) -> list[tuple[str, int]]:
+        return [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
+
+    def _plan(self, state: RobotState, goal: Goal, obstacles: Obstacles | None) -> bool:
+        rejected = self.replanner.rejected
+        planned = self.replanner.update(_view(state, goal, obstacles))
+        if self.replanner.rejected > rejected:
+            log.warning("unusable plan for goal (%.2f, %.2f) from (%.2f, %.2f): %s (%d so far)", goal.x, goal.y,
+                        state.x, state.y, f"used {self.replanner.source}'s" if planned else "no path",
+                        self.replanner.rejected)
+        return planned
+
+    def answer_tick(self, k: int, inputs) -> list:
+        self._plan(inputs["state"], inputs["goal"], inputs["obstacles"])
+        path = self.replanner.message(inputs["state"].stamp, k)
+        return [] if path is None else [(self.publisher(self.keys.path, Path, RELIABLE), path)]
+
+    def answer_state(self, state: RobotState) -> list:
+        goal, _ = self.store.newest("goal")
+        if goal is None or not self._plan(state, goal, self.store.newest("obstacles")[0]):
+            return []
+        self.published += 1
+        log.info("path %d to (%.2f, %.2f) by %s", self.published - 1, goal.x, goal.y, self.replanner.source)
+        return [(self.publisher(self.keys.path, Path, RELIABLE), self.replanner.message(state.stamp,
+                                                                                        self.published - 1))]
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -137,17 +166,25 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--weights", default=None, help="checkpoint for cnp/cnp-plain/ffnn (default: shipped)")
     parser.add_argument("--points", type=int, default=101, help="path points (default 101)")
     parser.add_argument("--replan", type=float, default=0.0, metavar="S",
-                        help="also re-plan every S seconds (default 0: only for a new goal)")
-    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
-    add_zenoh_arguments(parser)
+                        help="also re-plan every S seconds of sim time (default 0: only for a new goal)")
+    add_timing_arguments(parser, participant=True)
+    add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
-    if not 2 <= args.points <= 2048 or args.replan < 0:
+def make_replanner(name: str, weights: str | None = None, points: int = 101, replan: float = 0.0) -> Replanner:
+    """The Replanner of a named global planner (one torch thread: plans are small and reproducible)."""
+    import torch
+
+    if not 2 <= points <= 2048 or replan < 0:
         raise ConfigError("--points must be in [2, 2048] and --replan >= 0")
-    replanner = Replanner(core.load_planner(args.planner, args.weights, args.points), args.replan,
-                          core.StraightPlanner(args.points))
+    torch.set_num_threads(1)
+    return Replanner(core.load_planner(name, weights, points), replan, core.StraightPlanner(points))
+
+
+def run(args: argparse.Namespace) -> int:
+    resolve_timing_alias(args)
+    replanner = make_replanner(args.planner, args.weights, args.points, args.replan)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
-        return GlobalPlannerNode(bus, replanner, args.robot, stop).run()
+        return GlobalPlannerNode(bus, replanner, args.robot, args.timing, args.dt, stop).run()

@@ -4,7 +4,8 @@ Zenoh service.
 Reads ``state``, ``goal``, ``obstacles``, ``pedestrians`` (and ``path`` when a global planner
 publishes one), writes ``cmd_vel`` (CONTROL QoS; RELIABLE in lockstep). Lockstep: answers tick k
 with VelocityCommand seq k computed from ``view_from_messages(state_k, goal_k, obstacles_k,
-pedestrians_k)``, exactly the in-process runner's view_k (see services.lockstep). Realtime: each
+pedestrians_k[, path_k])``, exactly the in-process runner's view_k (see services.lockstep);
+``path_k`` only with ``--path`` (a lockstep global planner runs), else the newest path if any. Realtime: each
 new state gives a command from the newest goal, obstacles and pedestrians; no goal, no command.
 
 Every command is finite and within ``--max-speed`` / ``--max-omega`` (a non-finite twist becomes
@@ -52,7 +53,7 @@ class LocalPlannerNode(Participant):
 
     def __init__(self, bus: Bus, planner, robot: str, timing: str, dt: float, stop, *,
                  wait_for_pedestrians: bool = True, max_speed: float = DEFAULT_MAX_SPEED,
-                 max_omega: float = DEFAULT_MAX_OMEGA):
+                 max_omega: float = DEFAULT_MAX_OMEGA, wait_for_path: bool = False):
         robot_keys = self.keys = keys.RobotKeys(robot)
         super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
                                "goal": Input(robot_keys.goal, Goal),
@@ -62,6 +63,7 @@ class LocalPlannerNode(Participant):
                                "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
         self.planner = planner
         self.wait_for_pedestrians = wait_for_pedestrians
+        self.wait_for_path = wait_for_path
         self.max_speed, self.max_omega = max_speed, max_omega
         self._warned_no_goal = False
         planner.reset()
@@ -79,10 +81,14 @@ class LocalPlannerNode(Participant):
         wanted = [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
         if self.wait_for_pedestrians:
             wanted.append(("pedestrians", k))
+        if self.wait_for_path:
+            wanted.append(("path", k))
         return wanted
 
-    def _command(self, state: RobotState, goal: Goal, obstacles, pedestrians, seq: int) -> VelocityCommand:
-        path, _ = self.store.newest("path")
+    def _command(self, state: RobotState, goal: Goal, obstacles, pedestrians, seq: int,
+                 path: Path | None = None) -> VelocityCommand:
+        if path is None:
+            path, _ = self.store.newest("path")
         view = view_from_messages(state, goal, obstacles, pedestrians, path)
         twist = safe_twist(self.planner.step(view), self.max_speed, self.max_omega)
         source = getattr(self.planner, "last_source", self.planner.name)  # a guarded planner says who drove
@@ -93,7 +99,7 @@ class LocalPlannerNode(Participant):
 
     def answer_tick(self, k: int, inputs) -> list:
         command = self._command(inputs["state"], inputs["goal"], inputs["obstacles"],
-                                inputs.get("pedestrians"), k)
+                                inputs.get("pedestrians"), k, inputs.get("path"))
         return [(self._publisher(), command)]
 
     def answer_state(self, state: RobotState) -> list:
@@ -114,6 +120,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--planner", default="sfm", help=f"planner core (known: {', '.join(registry.names())})")
     parser.add_argument("--no-pedestrians", action="store_true",
                         help="lockstep: do not wait for pedestrians (no pedestrians service runs)")
+    parser.add_argument("--path", action="store_true",
+                        help="lockstep: wait for the global planner's path of each tick (a global planner runs)")
     parser.add_argument("--max-speed", type=float, default=DEFAULT_MAX_SPEED,
                         help=f"command speed limit, m/s (default {DEFAULT_MAX_SPEED})")
     parser.add_argument("--max-omega", type=float, default=DEFAULT_MAX_OMEGA,
@@ -130,5 +138,5 @@ def run(args: argparse.Namespace) -> int:
     with Bus.open(options_from_args(args)) as bus:
         node = LocalPlannerNode(bus, planner, args.robot, args.timing, args.dt, stop,
                                 wait_for_pedestrians=not args.no_pedestrians,
-                                max_speed=args.max_speed, max_omega=args.max_omega)
+                                max_speed=args.max_speed, max_omega=args.max_omega, wait_for_path=args.path)
         return node.run()

@@ -12,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+from services.global_planner import PLANNERS
 from services.local_planner import registry
 from services.runner import run_episode, write_episode
 from shared import scenarios
@@ -24,6 +25,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="sfm", choices=registry.names())
+    parser.add_argument("--global-planner", default=None, choices=PLANNERS,
+                        help="also run a global planner whose path the local planner gets (the SFM expert follows it)")
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
     parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
@@ -48,9 +51,15 @@ def run(args: argparse.Namespace) -> int:
     if args.distributed:
         from services.distributed import run_distributed
 
-        metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout)
+        metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout,
+                                  global_planner=args.global_planner)
     else:
-        result = run_episode(scenario, registry.make(args.planner))
+        replanner = None
+        if args.global_planner:
+            from services.global_planner.node import make_replanner
+
+            replanner = make_replanner(args.global_planner)
+        result = run_episode(scenario, registry.make(args.planner), global_planner=replanner)
         metrics = write_episode(result, scenario, out, args.planner)
     print(json.dumps(metrics))
     print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
