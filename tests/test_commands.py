@@ -49,6 +49,22 @@ def test_evaluate_writes_the_design_results(tmp_path):
     assert summary["episodes"] == 6
     assert summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"] == pytest.approx(1.0)
     assert out.with_suffix(".csv").read_text().count("\n") == 7
+
+
+def test_evaluate_with_a_global_planner_gives_the_expert_its_path(tmp_path):
+    suite = tmp_path / "suite.json"
+    scenarios.save(scenarios.generate("paper", 3, 7), suite)
+    runs = {}
+    for extra in ([], ["--global-planner", "cnp"]):
+        out = tmp_path / f"r{len(extra)}.json"
+        result = socnav("evaluate", "--scenarios", str(suite), "--planner", "sfm", "--out", str(out),
+                        "--no-progress", *extra)
+        assert result.returncode == 0, result.stderr
+        runs[len(extra)] = [e["path_length"] for e in json.loads(out.read_text())["episodes"]]
+    assert runs[0] != runs[2], "following the CNP's path must change the expert's runs"
+    bad = socnav("evaluate", "--scenarios", str(suite), "--planner", "sfm", "--global-planner", "nope",
+                 "--out", str(tmp_path / "x.json"))
+    assert bad.returncode != 0 and "nope" in bad.stderr
     assert out.with_suffix(".png").stat().st_size > 5_000
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from services.global_planner import PLANNERS
 from services.local_planner import registry
 from services.runner import run_episode
 from shared import scenarios
@@ -26,21 +27,32 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True,
                         help=f"planner name (repeatable): {', '.join(registry.names())}")
+    parser.add_argument("--global-planner", default=None, choices=PLANNERS,
+                        help="give every planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
-             progress: bool = True) -> dict:
-    """Run every scenario with every planner; the DESIGN's results dictionary."""
+             progress: bool = True, global_planner: str | None = None) -> dict:
+    """Run every scenario with every planner; the DESIGN's results dictionary.
+
+    With ``global_planner`` each episode's local planner gets that planner's path (planned at the
+    first tick, as the lockstep service does).
+    """
+    replanner = None
+    if global_planner is not None:
+        from services.global_planner.node import make_replanner
+
+        replanner = make_replanner(global_planner)
     planners = {name: registry.make(name) for name in planner_names}
     episodes = []
     total = len(suite) * len(planner_names)
     with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
         for name, planner in planners.items():
             for scenario in suite:
-                result = run_episode(scenario, planner)
+                result = run_episode(scenario, planner, global_planner=replanner)
                 episodes.append({"scenario": scenario.name, "planner": name, **result.metrics,
                                  "collided_with": result.collided_with})
                 bar.update(1)
@@ -95,7 +107,7 @@ def plot_summary(summary: dict, out_png: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     suite = scenarios.load(args.scenarios)
-    results = evaluate(suite, args.planner, progress=not args.no_progress)
+    results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner)
     out = Path(args.out)
     write_results(results, out)
     for name, figures in results["summary"].items():
