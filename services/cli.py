@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pedestrians": ("services.pedestrians.node", "Social Force Model pedestrian service"),
     "local-planner": ("services.local_planner.node", "local planner service (sfm expert, ...)"),
     "global-planner": ("services.global_planner.node", "global planner service (CNP with mode selection, ...)"),
+    "demo": ("services.tools.demo_cmd", "the whole stack as services (CNP planners, SFM fallback, recorder) on one scenario"),
     "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
     "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
     "bench": ("services.tools.bench_cmd", "benchmarks (sim speed, ...)"),

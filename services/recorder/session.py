@@ -1,4 +1,5 @@
-"""A recorded lockstep session: sim + pedestrians + local planner + recorder as OS processes.
+"""A recorded lockstep session: sim + pedestrians + local planner (+ global planner) + recorder as
+OS processes.
 
 Topology (loopback, multicast off): the recorder listens on its own endpoint and every service
 connects to it directly, so no message reaches the recorder second-hand; the sim listens on a
@@ -19,26 +20,31 @@ from services.distributed import DistributedRunError, ServiceGroup, _kill, free_
 
 def service_commands(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
                      scenario_name: str | None = None, metadata: dict[str, str] | None = None,
-                     sim_args: list[str] | None = None) -> dict[str, list[str]]:
-    """The ``socnav`` argument lists of the four services, recorder first."""
+                     sim_args: list[str] | None = None, global_planner: str | None = None) -> dict[str, list[str]]:
+    """The ``socnav`` argument lists of the services, recorder first (a global planner too if named)."""
     sim_endpoint, rec_endpoint = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     scenario = ["--scenario", str(scenario_file)] + (["--scenario-name", scenario_name] if scenario_name else [])
     base = ["--mode", "peer", "--no-multicast"]
     peer = [*base, "--connect", sim_endpoint, "--connect", rec_endpoint]
     meta = [f"--metadata={name}={value}" for name, value in (metadata or {}).items()]
-    return {
+    participants = "pedestrians,local-planner,recorder" + (",global-planner" if global_planner else "")
+    commands = {
         "recorder": ["recorder", "--out", str(mcap_path), *meta, *base, "--listen", rec_endpoint],
-        "sim": ["sim", *scenario, "--timing", timing, "--participants", "pedestrians,local-planner,recorder",
+        "sim": ["sim", *scenario, "--timing", timing, "--participants", participants,
                 "--out", str(out_dir), *(sim_args or []), *base, "--listen", sim_endpoint,
                 "--connect", rec_endpoint],
         "pedestrians": ["pedestrians", *scenario, "--timing", timing, *peer],
-        "local-planner": ["local-planner", "--planner", planner, "--timing", timing, *peer],
+        "local-planner": ["local-planner", "--planner", planner, "--timing", timing, *peer,
+                          *(["--path"] if global_planner else [])],
     }
+    if global_planner:
+        commands["global-planner"] = ["global-planner", "--planner", global_planner, "--timing", timing, *peer]
+    return commands
 
 
 def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, scenario_name: str | None = None,
                    metadata: dict[str, str] | None = None, timeout: float = 120.0,
-                   log_level: str = "WARNING") -> dict[str, Any]:
+                   log_level: str = "WARNING", global_planner: str | None = None) -> dict[str, Any]:
     """Run one lockstep episode with the recorder; returns {"metrics": sim metrics, "recorder": report}.
 
     No child outlives the call; a failure raises DistributedRunError with the log's tail.
@@ -46,13 +52,13 @@ def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, s
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     commands = service_commands(scenario_file, out, mcap_path, planner, scenario_name=scenario_name,
-                                metadata=metadata)
+                                metadata=metadata, global_planner=global_planner)
     deadline = time.monotonic() + timeout
     with ServiceGroup(out, log_level) as group:
         for name, args in commands.items():
             group.start(name, args, capture_stdout=name == "recorder")
         group.wait_for("sim", deadline)
-        group.stop(["pedestrians", "local-planner"], deadline)
+        group.stop([name for name in commands if name not in ("sim", "recorder")], deadline)
         recorder = group.children["recorder"]
         _kill(recorder, signal.SIGTERM)
         report_line, _ = recorder.communicate(timeout=max(5.0, deadline - time.monotonic()))

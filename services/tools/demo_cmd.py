@@ -1,0 +1,90 @@
+"""``socnav demo``: the whole stack on one machine, recorded, in one command.
+
+Starts the simulator, the pedestrians, the global planner (``--global-planner``, default the CNP
+with mode selection), the local planner (``--planner``, default ``cnp-local-fallback``: the local
+CNP guarded by the SFM expert) and the recorder as separate processes over Zenoh on loopback, in
+lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``). Writes to ``--out``:
+
+- ``session.mcap``: every message of the run (``socnav replay`` plays it back);
+- ``session.foxglove.mcap``: the same plus Foxglove channels, to watch the run in Foxglove;
+- ``metrics.json``, ``trajectory.npz``, ``trajectory.png``: the episode (the sim writes them);
+- ``summary.json``: outcome, metrics, message counts and who drove how many ticks (the
+  ``source`` of each recorded velocity command: the learned planner or its SFM fallback);
+- one ``<service>.log`` per process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections import Counter
+from pathlib import Path
+
+from services.global_planner import PLANNERS
+from services.local_planner import registry
+from services.recorder.core import read_recording
+from services.recorder.session import record_session
+from services.tools.export_cmd import export_foxglove
+from shared import keys, scenarios
+from shared.messages import VelocityCommand, decode_any
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario or suite file (default: %(default)s)")
+    parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
+    parser.add_argument("--planner", default="cnp-local-fallback", choices=registry.names(),
+                        help="local planner (default %(default)s)")
+    parser.add_argument("--global-planner", default="cnp", choices=[*PLANNERS, "none"],
+                        help="global planner, or none (default %(default)s)")
+    parser.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
+    parser.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
+    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=argparse.SUPPRESS)
+    return parser
+
+
+def drivers(records, robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
+    """Ticks per command source (who drove) among the recorded velocity commands."""
+    cmd_key = keys.RobotKeys(robot).cmd_vel
+    counts: Counter[str] = Counter()
+    for record in records:
+        if record.topic == cmd_key:
+            message = decode_any(record.payload)
+            if isinstance(message, VelocityCommand):
+                counts[message.source] += 1
+    return dict(counts)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = scenarios.load(args.scenario)
+    name = args.name or scenario[0].name
+    if name not in {s.name for s in scenario}:
+        raise scenarios.ScenarioError(f"{args.scenario}: --name: no scenario named {name!r}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mcap = out / "session.mcap"
+    global_planner = None if args.global_planner == "none" else args.global_planner
+    session = record_session(args.scenario, out, mcap, args.planner, scenario_name=name, timeout=args.timeout,
+                             global_planner=global_planner,
+                             metadata={"scenario": name, "planner": args.planner,
+                                       "global_planner": args.global_planner})
+    foxglove = out / "session.foxglove.mcap"
+    tmp = foxglove.with_name(foxglove.name + ".tmp")
+    with open(mcap, "rb") as source, open(tmp, "wb") as target:
+        exported = export_foxglove(source, target, args.robot)
+    os.replace(tmp, foxglove)
+    metrics = session["metrics"]
+    summary = {"scenario": name, "planner": args.planner, "global_planner": args.global_planner,
+               "outcome": metrics["outcome"], "metrics": metrics, "recorder": session["recorder"],
+               "drivers": drivers(read_recording(mcap), args.robot), "foxglove": exported}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    driven = ", ".join(f"{source} {ticks}" for source, ticks in sorted(summary["drivers"].items()))
+    print(f"{name}: {metrics['outcome']} after {metrics['time']:.2f} s with {args.planner}"
+          f" (global: {args.global_planner}); ticks driven by: {driven}")
+    print(f"wrote {mcap}, {foxglove}, {out / 'summary.json'}, {out / 'trajectory.png'}")
+    return 0

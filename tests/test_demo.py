@@ -1,0 +1,40 @@
+"""`socnav demo`: the whole stack as processes, recorded, with a summary of who drove."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from mcap.reader import make_reader
+
+from services.recorder.core import read_recording
+from services.tools.export_cmd import FOXGLOVE_TOPICS
+from shared import scenarios
+
+from conftest import REPO
+
+
+def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
+    scenario = scenarios.load(REPO / "deploy" / "scenarios" / "one-obstacle.json")[0]
+    scenarios.save([scenario.model_copy(update={"time_limit": 9.0})], tmp_path / "s.json")
+    out = tmp_path / "demo"
+    done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
+                           "--scenario", str(tmp_path / "s.json"), "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    metrics = summary["metrics"]
+    assert summary["planner"] == "cnp-local-fallback" and summary["global_planner"] == "cnp"
+    assert summary["outcome"] == metrics["outcome"] in ("success", "timeout")  # past the moving obstacle, no hit
+    assert sum(summary["drivers"].values()) == metrics["ticks"]
+    assert set(summary["drivers"]) <= {"cnp-local", "sfm"} and summary["drivers"].get("cnp-local", 0) > 0
+    topics = {record.topic for record in read_recording(out / "session.mcap")}
+    assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics
+    with open(out / "session.foxglove.mcap", "rb") as stream:
+        fox_topics = {channel.topic for channel in make_reader(stream).get_summary().channels.values()}
+    assert set(FOXGLOVE_TOPICS) <= fox_topics  # the path channels too: the global planner ran
+    assert summary["foxglove"]["foxglove"] > 0 and summary["recorder"]["dropped"] == 0
+    for name in ("trajectory.png", "metrics.json", "trajectory.npz"):
+        assert (out / name).stat().st_size > 0
+    assert "ticks driven by" in done.stdout
