@@ -241,3 +241,28 @@ def test_lockstep_sim_republishes_an_unanswered_tick(processes, zenoh_endpoint, 
     assert ticks == [0, 1, 2, 2, 3, 4]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["ticks"] == 5 and metrics["stats"]["resends"] == 1 and metrics["planner"] == "fake"
+
+
+def test_the_local_planner_is_hot_swapped_while_the_sim_runs(processes, zenoh_endpoint, tmp_path):
+    """Realtime: kill the SFM planner, the robot stops; start the guarded CNP, the robot drives again."""
+    scenario = _scenario_file(tmp_path)
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(scenario), "--timing", "realtime",
+                           "--participants", "local-planner", "--max-ticks", "1200",
+                           *zenoh_cli_flags(zenoh_endpoint, "listen"))
+    first = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *zenoh_cli_flags(zenoh_endpoint, "connect"))
+    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
+        states = Recorder(bus, ROBOT.state, RobotState)
+        commands = Recorder(bus, ROBOT.cmd_vel, VelocityCommand)
+        assert states.wait_for(lambda item: _speed(item[1]) > 0.5, 30.0), "the first planner never drove"
+        os.killpg(first.pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        assert states.wait_for(lambda item: item[0] > killed_at and _speed(item[1]) == 0.0, 3.0), "no stop"
+        swapped_at = time.monotonic()
+        processes.socnav(*QUIET, "local-planner", "--planner", "cnp-local-fallback",
+                         *zenoh_cli_flags(zenoh_endpoint, "connect"))
+        resumed = states.wait_for(lambda item: item[0] > swapped_at and _speed(item[1]) > 0.3, 30.0)
+        assert resumed is not None, "the swapped-in planner never drove"
+        sources = {m.source for t, m in commands.items if t > swapped_at}
+        assert sources and sources <= {"cnp-local", "sfm"} and "cnp-local" in sources
+        assert {m.source for t, m in commands.items if t < killed_at} == {"sfm"}
+    assert sim.poll() is None, "the sim runs through the swap"
