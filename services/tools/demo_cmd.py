@@ -27,6 +27,7 @@ from services.recorder.core import read_recording
 from services.recorder.session import record_session
 from services.tools.export_cmd import export_foxglove
 from shared import keys, scenarios
+from shared.errors import ConfigError
 from shared.messages import VelocityCommand, decode_any
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,7 +37,8 @@ DEFAULT_SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario or suite file (default: %(default)s)")
+    parser.add_argument("--scenario", default=None,
+                        help="scenario or suite file (default: deploy/scenarios/one-obstacle.json of the checkout)")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="cnp-local-fallback", choices=registry.names(),
                         help="local planner (default %(default)s)")
@@ -61,6 +63,11 @@ def drivers(records, robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.scenario is None:
+        if not DEFAULT_SCENARIO.is_file():
+            raise ConfigError(f"--scenario: the default {DEFAULT_SCENARIO} is not here (an installed copy "
+                              "without the checkout); name a scenario file")
+        args.scenario = str(DEFAULT_SCENARIO)
     scenario = scenarios.load(args.scenario)
     name = args.name or scenario[0].name
     if name not in {s.name for s in scenario}:
