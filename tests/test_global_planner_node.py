@@ -111,22 +111,34 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
         for publisher in (state, goal, obstacles):
             assert publisher.wait_for_subscribers(10.0)
         obstacles.put(BLOCKING)
-        goal.put(_goal())
-        state.put(_state(0.0, 0.0, stamp=1.5))
+
+        def drive(robot_xy, stamp: float, new_goal: Goal, plans: int) -> None:
+            """Publish the goal and then states at 20 Hz, as a sim would, until plan ``plans`` arrives
+            (messages on different keys are not ordered, so the first state may beat the goal)."""
+            goal.put(new_goal)
+            deadline = stamp + 15.0
+            while stamp < deadline:
+                state.put(_state(*robot_xy, stamp=stamp))
+                with arrived:
+                    if arrived.wait_for(lambda: len({p.seq for p in paths}) >= plans, 0.05):
+                        return
+                stamp += 0.05
+            pytest.fail(f"no path {plans - 1}")
+
+        drive((0.0, 0.0), 1.5, _goal(), 1)
+        drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0), 2)
+        drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0), 3)  # mid-room: outside the CNP's training starts
+        bus.subscribe(ROBOT.path, Path, on_path)  # a late subscriber gets the current path again
+        state.put(_state(-1.0, 5.0, stamp=45.0))
         with arrived:
-            assert arrived.wait_for(lambda: len(paths) >= 1, 15.0), "no path"
-        state.put(_state(0.1, 0.1, stamp=1.6))  # the same goal: no new plan
-        goal.put(_goal(-2.0, 13.0))
-        state.put(_state(1.0, 0.0, stamp=2.0))
-        with arrived:
-            assert arrived.wait_for(lambda: len(paths) >= 2, 15.0), "no path for the new goal"
-        goal.put(_goal(2.5, 12.0))
-        state.put(_state(-1.0, 5.0, stamp=9.0))  # mid-room: outside the CNP's training starts
-        with arrived:
-            assert arrived.wait_for(lambda: len(paths) >= 3, 15.0), "no path from mid-room"
-    assert [p.seq for p in paths] == [0, 1, 2] and paths[0].stamp == 1.5
-    assert [p.planner for p in paths[:2]] == ["cnp", "cnp"]
-    for path, start, end in zip(paths, ([0.0, 0.0], [1.0, 0.0], [-1.0, 5.0]), ([0.0, 13.0], [-2.0, 13.0], [2.5, 12.0])):
+            assert arrived.wait_for(lambda: paths[-1].stamp == 45.0, 10.0), "the current path is not re-sent"
+    first_of = {}
+    for path in paths:
+        first_of.setdefault(path.seq, path)
+    assert sorted(first_of) == [0, 1, 2] and 1.5 <= first_of[0].stamp < 3.0
+    assert [first_of[k].planner for k in (0, 1)] == ["cnp", "cnp"]
+    for path, start, end in zip([first_of[k] for k in (0, 1, 2)], ([0.0, 0.0], [1.0, 0.0], [-1.0, 5.0]),
+                                ([0.0, 13.0], [-2.0, 13.0], [2.5, 12.0])):
         points = np.array(path.points)
         assert np.hypot(*(points[0] - start)) <= 0.5 and np.hypot(*(points[-1] - end)) <= 0.5
         assert np.all(np.abs(points[:, 0]) <= 4.0) and np.all((points[:, 1] >= -1.0) & (points[:, 1] <= 14.0))

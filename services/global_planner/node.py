@@ -11,8 +11,9 @@ used only if it is finite, stays in the room and starts and ends within ``END_TO
 robot and the goal; otherwise the straight line is used instead (``Path.planner`` says which),
 and ``rejected`` counts it.
 
-Timing (services.lockstep): in realtime each new state may trigger a plan, and only new plans
-are published (RELIABLE: a path is rare and must not be lost). In lockstep the service is a
+Timing (services.lockstep): in realtime each new state may trigger a plan; a new plan is
+published at once (RELIABLE) and the current one again every ``REPUBLISH`` s of sim time with the
+same seq, so a local planner that joins late (a hot swap) or missed it gets it. In lockstep the service is a
 participant: it answers tick k with ``Path`` seq k (a new plan or the current one again) from
 exactly ``goal_k``, ``state_k`` and ``obstacles_k``, and a local planner started with ``--path``
 waits for it, so a distributed run with a global planner is as reproducible as the in-process
@@ -40,6 +41,7 @@ log = logging.getLogger("socnav.global_planner")
 SERVICE = "global-planner"
 GOAL_MOVED = 0.05
 END_TOLERANCE = 0.5
+REPUBLISH = 1.0
 
 
 def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.ndarray, room) -> bool:
@@ -128,6 +130,7 @@ class GlobalPlannerNode(Participant):
                                "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
         self.replanner = replanner
         self.published = 0
+        self._sent_at = -np.inf
 
     def reset(self) -> None:
         self.replanner.reset()
@@ -151,10 +154,14 @@ class GlobalPlannerNode(Participant):
 
     def answer_state(self, state: RobotState) -> list:
         goal, _ = self.store.newest("goal")
-        if goal is None or not self._plan(state, goal, self.store.newest("obstacles")[0]):
+        if goal is None:
             return []
-        self.published += 1
-        log.info("path %d to (%.2f, %.2f) by %s", self.published - 1, goal.x, goal.y, self.replanner.source)
+        if self._plan(state, goal, self.store.newest("obstacles")[0]):
+            self.published += 1
+            log.info("path %d to (%.2f, %.2f) by %s", self.published - 1, goal.x, goal.y, self.replanner.source)
+        elif self.replanner.points is None or state.stamp - self._sent_at < REPUBLISH:
+            return []
+        self._sent_at = state.stamp
         return [(self.publisher(self.keys.path, Path, RELIABLE), self.replanner.message(state.stamp,
                                                                                         self.published - 1))]
 
