@@ -29,12 +29,12 @@ from dataclasses import replace
 import numpy as np
 
 from services.global_planner import core
-from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, obstacles_array, stop_event
+from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.errors import ConfigError
 from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
-from shared.planning import WorldView
+from shared.planning import WorldView, view_from_messages
 
 log = logging.getLogger("socnav.global_planner")
 
@@ -109,12 +109,9 @@ class Replanner:
 
 
 def _view(state: RobotState, goal: Goal, obstacles: Obstacles | None) -> WorldView:
-    room = (np.array([obstacles.room.x_min, obstacles.room.x_max, obstacles.room.y_min, obstacles.room.y_max])
-            if obstacles is not None else core.DEFAULT_ROOM)
-    rows = obstacles_array(obstacles) if obstacles is not None else np.zeros((0, 5))
-    return WorldView(time=state.stamp, robot=np.array([state.x, state.y, state.theta, state.vx, state.vy,
-                                                       state.omega]),
-                     goal=np.array([goal.x, goal.y]), obstacles=rows, pedestrians=np.zeros((0, 5)), room=room)
+    """The planner's view of the newest messages; the default room until obstacles (and a room) arrive."""
+    view = view_from_messages(state, goal, obstacles, None)
+    return view if obstacles is not None else replace(view, room=core.DEFAULT_ROOM)
 
 
 class GlobalPlannerNode(Participant):

@@ -78,7 +78,6 @@ class FallbackPlanner:
         self.learned, self.expert = learned, expert
         self.config = config or FallbackConfig()
         self.name = f"{learned.name}+{expert.name}"
-        self.max_speed = min(getattr(learned, "max_speed", math.inf), getattr(expert, "max_speed", math.inf))
         self.reset()
 
     def reset(self) -> None:

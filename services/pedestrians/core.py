@@ -169,6 +169,10 @@ class PedestrianCrowd:
             self._advance(reached)
             delta = self._zt - z
             dist = np.abs(delta)
+        e = delta * (self._active / np.maximum(dist, 1e-12))
+        force = self._speed * e
+        force -= v
+        force *= self._inv_tau
 
         if has_robot:
             centres[m] = complex(robot[0], robot[1])
@@ -178,11 +182,6 @@ class PedestrianCrowd:
             terms = self._pair_terms(has_robot, obstacles[:, 2])
         else:
             terms = self._pair_terms(has_robot, np.zeros(0))
-
-        e = delta * (self._active / np.maximum(dist, 1e-12))
-        force = self._speed * e
-        force -= v
-        force *= self._inv_tau
         u = v[:, None] - other_vel if p.prediction_horizon > 0.0 else None
         force += repulsion(z, centres, terms, p, e, u)
         force += self._walls.force(self._pos, p).view(np.complex128)[:, 0]

@@ -286,11 +286,9 @@ def bench_control(repeat: int) -> Figures:
     """A realtime stack as OS processes over Zenoh (loopback): the sim, a local planner and a
     ``socnav bus pong``. Control latency = time from a robot state to the planner's command for
     it (matched by seq), both seen by this observer process; Zenoh RTT = ping to the pong."""
-    import subprocess
-    import sys
     import tempfile
 
-    from services.distributed import REPO, free_port
+    from services.distributed import ServiceGroup, free_port
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
     from shared.bus import Bus, ZenohOptions
@@ -314,37 +312,26 @@ def bench_control(repeat: int) -> Figures:
             }
             state_at: dict[int, float] = {}
             command_at: dict[int, float] = {}
-            children = []
-            try:
-                with Bus.open(ZenohOptions(mode="peer", connect=[endpoint], multicast=False)) as bus:
-                    bus.subscribe(robot.state, RobotState,
-                                  lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
-                    bus.subscribe(robot.cmd_vel, VelocityCommand,
-                                  lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
-                    children = [subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING",
-                                                  *args], cwd=REPO, stdout=subprocess.DEVNULL,
-                                                 stderr=subprocess.DEVNULL, start_new_session=True)
-                                for args in commands.values()]
-                    if planner == "sfm":
-                        alive = threading.Event()
-                        bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
-                        if not alive.wait(30.0):
-                            raise SocnavError("bench control: the pong process never came alive")
-                        rtt = measure_round_trips(bus, 500 * max(1, repeat))
-                        figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
-                        figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
-                    if children[0].wait(timeout=60 + 15 * repeat) != 0:
-                        raise SocnavError(f"bench control: the sim exited with {children[0].returncode}")
-            finally:
-                for child in children:
-                    if child.poll() is None:
-                        os.killpg(child.pid, 15)
-                for child in children:
-                    try:
-                        child.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        os.killpg(child.pid, 9)
-                        child.wait()
+            run_dir = Path(tmp) / planner
+            run_dir.mkdir()
+            with Bus.open(ZenohOptions(mode="peer", connect=[endpoint], multicast=False)) as bus, \
+                    ServiceGroup(run_dir, "WARNING") as group:
+                bus.subscribe(robot.state, RobotState, lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
+                bus.subscribe(robot.cmd_vel, VelocityCommand,
+                              lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
+                for name, args in commands.items():
+                    group.start(name, args)
+                if planner == "sfm":
+                    alive = threading.Event()
+                    bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
+                    if not alive.wait(30.0):
+                        raise SocnavError("bench control: the pong process never came alive")
+                    rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                    figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
+                    figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
+                deadline = time.monotonic() + 60 + 15 * repeat
+                group.wait_for("sim", deadline)
+                group.stop(["local-planner", "pong"], deadline)
             latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
             if len(latencies[planner]) < 50:
                 raise SocnavError(f"bench control: only {len(latencies[planner])} commands matched a state")

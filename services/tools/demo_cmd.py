@@ -21,6 +21,7 @@ import os
 from collections import Counter
 from pathlib import Path
 
+from services.distributed import REPO
 from services.global_planner import PLANNERS
 from services.local_planner import registry
 from services.recorder.core import read_recording
@@ -30,7 +31,6 @@ from shared import keys, scenarios
 from shared.errors import ConfigError
 from shared.messages import VelocityCommand, decode_any
 
-REPO = Path(__file__).resolve().parents[2]
 DEFAULT_SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
 
 
