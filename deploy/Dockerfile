@@ -10,5 +10,5 @@ COPY services ./services
 COPY deploy ./deploy
 RUN pip install .
 # Compile the numba kernels into their on-disk cache now, so containers start without a compile pause.
-RUN python -c "import services.pedestrians.core, services.local_planner.sfm_expert"
+RUN python -c "import services.pedestrians.core, services.local_planner.expert.scalar"
 ENTRYPOINT ["socnav"]

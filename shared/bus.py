@@ -156,7 +156,7 @@ def open_session(options: ZenohOptions) -> zenoh.Session:
         raise ConfigError(f"cannot open Zenoh session: {exc}") from None
 
 
-class _RateLimitedLog:
+class RateLimitedLog:
     """Logs the first few events, then one in every `every`."""
 
     def __init__(self, first: int = 5, every: int = 1000):
@@ -230,7 +230,7 @@ class TypedSubscriber(Generic[M]):
         self.stats = SubscriberStats()
         self._callback = callback
         self._lock = threading.Lock()
-        self._limiter = _RateLimitedLog()
+        self._limiter = RateLimitedLog()
         self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -1,4 +1,4 @@
-"""Per-episode metrics and their summary over a planner's episodes (DESIGN evaluation contract).
+"""Per-episode metrics and their summary over a planner's episodes (the evaluation contract of ARCHITECTURE.md).
 
 Distances are edge to edge: robot disc (radius 0.225 m) to the other disc, clamped at 0 (touching
 or overlapping). Time-weighted quantities use each sample's interval to the next sample.
@@ -60,7 +60,7 @@ def _mean_jerk(times: np.ndarray, xy: np.ndarray) -> float:
 
 
 def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | str, goal) -> dict[str, Any]:
-    """The DESIGN's per-episode metrics from sampled tracks.
+    """The per-episode metrics from sampled tracks.
 
     times (T,) s; robot_xy (T, 2) (extra columns are ignored); pedestrians (T, M, 5) or a list of
     (M, 5); obstacles (T, N, 5) or a list; outcome; goal (2,). ``time`` is the episode's end, and
@@ -110,7 +110,7 @@ def _mean(values: Iterable[Any]) -> float | None:
 
 
 def summarize(episodes: list[dict], planner: str) -> dict[str, dict[str, Any]]:
-    """``{planner: {...}}``, the DESIGN's summary entry, over the episodes of that planner.
+    """``{planner: {...}}``, the summary entry, over the episodes of that planner.
 
     Episodes carrying a ``planner`` field for another planner are left out. Rates are fractions
     of the episodes; ``mean_time`` is over successes only; ``mean_<metric>`` averages the other

@@ -1,4 +1,4 @@
-"""Named episode outcomes (DESIGN contract)."""
+"""Named episode outcomes (the contract in ARCHITECTURE.md)."""
 
 from __future__ import annotations
 

@@ -79,6 +79,26 @@ def twist_to_command(twist: Twist, theta: float, stamp: float, seq: int, source:
     return VelocityCommand(stamp=stamp, seq=seq, vx=vx, vy=vy, omega=twist.omega, source=source)
 
 
+DEFAULT_MAX_SPEED = 1.2
+"""m/s: the local planner node's default speed limit on every command."""
+DEFAULT_MAX_OMEGA = 4.0
+"""rad/s: its default turn-rate limit."""
+
+
+def safe_twist(twist: Twist, max_speed: float, max_omega: float) -> Twist:
+    """A finite twist with |v| <= max_speed and |omega| <= max_omega (scaled, direction kept)."""
+    if not twist.is_finite():
+        return Twist(0.0, 0.0, 0.0)
+    vx, vy, omega = twist.vx, twist.vy, twist.omega
+    speed = math.hypot(vx, vy)
+    if speed > max_speed:
+        vx, vy = vx * (max_speed / speed), vy * (max_speed / speed)
+    omega = max(-max_omega, min(max_omega, omega))
+    if (vx, vy, omega) == (twist.vx, twist.vy, twist.omega):
+        return twist
+    return Twist(vx, vy, omega)
+
+
 def view_from_messages(state: RobotState, goal: Goal, obstacles: Obstacles | None,
                        pedestrians: Pedestrians | None, path: Path | None = None) -> WorldView:
     """Build the planner's view from the latest bus messages."""

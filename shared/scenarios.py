@@ -1,4 +1,4 @@
-"""Scenario files: load, validate and generate (the DESIGN's JSON contract).
+"""Scenario files: load, validate and generate (the JSON contract of ARCHITECTURE.md).
 
 A file holds one scenario or a suite ``{"scenarios": [...]}``. Unknown fields and bad values are
 errors that name the file and the field path (``suite.json: scenarios[2].obstacles[0].radius:

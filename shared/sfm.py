@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_TINY = 1e-12
-_TIE = 1e-9
+TINY = 1e-12
+TIE = 1e-9
 """m: coincident agents are treated as this far apart along x (sign by index) to pick a direction."""
 
 
@@ -119,7 +119,7 @@ def unit_towards(pos: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.nd
     """Unit vectors (N, 2) from ``pos`` to ``target`` (zero where they coincide) and distances (N,)."""
     delta = np.asarray(target, dtype=float) - pos
     dist = np.hypot(delta[:, 0], delta[:, 1])
-    return delta / np.maximum(dist, _TINY)[:, None], dist
+    return delta / np.maximum(dist, TINY)[:, None], dist
 
 
 def desired_force(pos: np.ndarray, vel: np.ndarray, target: np.ndarray, speed: np.ndarray | float,
@@ -150,7 +150,7 @@ class PairTerms:
     rsum: r_a + r_k (just r_k for columns where the agent's body does not count). neg_inv_decay: -1 / decay_k. amplitude: force at contact (0 for self
     pairs). amplitude_behind: amplitude times ``fov_outside_weight`` on anisotropic columns (1995
     step form). fov_slope: amplitude (1 - lambda) / 2 on anisotropic columns (lambda form). tie:
-    complex offset that separates coincident centres along x by :data:`_TIE`, sign by index.
+    complex offset that separates coincident centres along x by :data:`TIE`, sign by index.
     peak: the largest exponent ``(d - rsum) / -decay`` can reach (d >= 0); when it is at most
     ``params.max_exponent`` the exponent clip is a no-op and :func:`repulsion` skips it.
     """
@@ -193,7 +193,7 @@ class PairTerms:
                    amplitude=amp,
                    amplitude_behind=np.where(aniso, amp * params.fov_outside_weight, amp),
                    fov_slope=np.where(aniso, amp * 0.5 * (1.0 - lam), 0.0),
-                   tie=np.where(rows > cols, _TIE, -_TIE).astype(np.complex128),
+                   tie=np.where(rows > cols, TIE, -TIE).astype(np.complex128),
                    anisotropic=bool(aniso.any()), peak=peak)
 
 
@@ -211,7 +211,7 @@ def repulsion(z: np.ndarray, zc: np.ndarray, terms: PairTerms, params: SFMParams
         u = relative_velocity
         speed_sq = np.abs(u)
         speed_sq *= speed_sq
-        t = (dz * u.conj()).real / np.maximum(speed_sq, _TINY, out=speed_sq)
+        t = (dz * u.conj()).real / np.maximum(speed_sq, TINY, out=speed_sq)
         np.maximum(t, -params.prediction_horizon, out=t)
         np.minimum(t, 0.0, out=t)
         dz -= u * t
@@ -350,5 +350,5 @@ def total_force(pos: np.ndarray, vel: np.ndarray, radius: np.ndarray, target: np
 def cap_speed(vel: np.ndarray, max_speed: np.ndarray | float) -> np.ndarray:
     """Velocities (N, 2) scaled down to at most ``max_speed`` (scalar or (N,)), direction kept (HM1995 eq. 6)."""
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    scale = np.minimum(1.0, np.asarray(max_speed, dtype=float) / np.maximum(speed, _TINY))
+    scale = np.minimum(1.0, np.asarray(max_speed, dtype=float) / np.maximum(speed, TINY))
     return vel * scale[:, None]

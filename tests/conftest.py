@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from services.distributed import free_port
+from services.stack.launch import free_port
 from shared.bus import ZenohOptions
 
 settings.register_profile("socnav", derandomize=True, deadline=None, database=None,

@@ -10,11 +10,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.local_planner.sfm_batch import BatchSFMExpert
-from services.local_planner.sfm_expert import EXPERT_PARAMS, SFMExpert
-from services.runner import run_episode
-from services.tools.batch_rollout import rollout
-from services.tools.collect_cmd import collect
+from services.local_planner.expert.batch import BatchSFMExpert
+from services.local_planner.expert.scalar import EXPERT_PARAMS, SFMExpert
+from services.stack.inprocess import run_episode
+from services.sim.batch import rollout
+from services.learning.collect import collect
 from shared import scenarios
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError

@@ -5,17 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.distributed import DistributedRunError, run_distributed
+from services.stack.launch import DistributedRunError, run_distributed
 from services.local_planner.registry import make
-from services.lockstep import (
-    obstacles_array,
-    obstacles_message,
-    pedestrians_array,
-    pedestrians_message,
-    robot_message,
-)
+from shared.wire import obstacles_array, obstacles_message, pedestrians_array, pedestrians_message, robot_message
 from services.pedestrians.core import PedestrianCrowd
-from services.runner import run_episode
+from services.stack.inprocess import run_episode
 from services.sim.core import Simulator
 from shared.messages import Goal, Obstacles, Pedestrians, RobotState
 from shared.planning import view_from_messages

@@ -9,7 +9,7 @@ import pytest
 
 from services.local_planner import registry
 from services.local_planner.fallback import FallbackConfig, FallbackPlanner, collision_ahead
-from services.runner import run_episode
+from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.planning import WorldView
 

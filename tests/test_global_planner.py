@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from services.global_planner import core
+from services.global_planner import core, registry
 from services.tools import evaluate_global_cmd
 from shared import scenarios
 from shared.model import CNP, Checkpoint, CheckpointError, CNPConfig, Normaliser, load_checkpoint, save_checkpoint
@@ -48,7 +48,7 @@ def test_straight_planner_is_the_line():
 
 @pytest.fixture(scope="module")
 def shipped() -> dict:
-    return {name: core.load_planner(name) for name in ("cnp", "cnp-plain", "ffnn")}
+    return {name: registry.make(name) for name in ("cnp", "cnp-plain", "ffnn")}
 
 
 def test_shipped_weights_load_and_are_small(shipped):

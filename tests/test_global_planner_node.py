@@ -8,11 +8,12 @@ import threading
 import numpy as np
 import pytest
 
-from services.distributed import run_distributed
-from services.global_planner import core
-from services.global_planner.node import Replanner, make_replanner
+from services.stack.launch import run_distributed
+from services.global_planner import core, registry
+from services.global_planner.core import Replanner
+from services.global_planner.registry import make_replanner
 from services.local_planner.registry import make
-from services.runner import run_episode
+from services.stack.inprocess import run_episode
 from shared import keys
 from shared.bus import RELIABLE, Bus, ZenohOptions
 from shared.messages import Goal, ObstacleState, Obstacles, Path, Room, RobotState
@@ -49,7 +50,7 @@ def test_replanner_plans_for_a_new_goal_and_not_again_for_the_same():
 
 
 def test_replanner_replans_on_its_period():
-    replanner = Replanner(core.load_planner("straight"), replan_period=1.0)
+    replanner = Replanner(registry.make("straight"), replan_period=1.0)
     assert replanner.update(_view(time=0.0))
     assert not replanner.update(_view(time=0.5)) and replanner.update(_view(time=1.0))
 

@@ -16,9 +16,9 @@ from services.local_planner.learned import (
     features,
     view_features,
 )
-from services.local_planner.train import pairs, train
-from services.runner import run_episode
-from services.tools.collect_cmd import collect
+from services.learning.train_local import pairs, train
+from services.stack.inprocess import run_episode
+from services.learning.collect import collect
 from shared import scenarios
 from shared.dataset import Demonstrations
 from shared.model import (

@@ -15,7 +15,7 @@ import zenoh
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
-from services.recorder.session import service_commands
+from services.stack.session import service_commands
 from shared import keys
 from shared.bus import RELIABLE, Bus, ZenohOptions
 from shared.examples import example_messages

@@ -19,8 +19,8 @@ import pytest
 from services.local_planner.registry import make
 from services.recorder.core import NS, RecorderCore, read_recording
 from services.recorder.episodes import episode_arrays, planner_commands, split_episodes
-from services.replay import replay, schedule, select
-from services.runner import run_episode
+from services.recorder.replay import replay, schedule, select
+from services.stack.inprocess import run_episode
 from services.tools.demos_cmd import demonstrations_from_recordings
 from shared import keys
 from shared.bus import Bus, ZenohOptions

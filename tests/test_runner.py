@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.runner import EpisodeResult, plot_episode, run_episode
+from services.stack.inprocess import run_episode
+from shared.episode import EpisodeResult, plot_episode
 from shared.metrics import EPISODE_KEYS, episode_metrics, summarize
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, Twist, WorldView

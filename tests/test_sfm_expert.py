@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.local_planner.sfm_expert import EXPERT_PARAMS, SFMExpert
+from services.local_planner.expert.scalar import EXPERT_PARAMS, SFMExpert
 from services.pedestrians.core import PedestrianCrowd
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.scenarios import Scenario, generate, parse
@@ -209,7 +209,7 @@ def test_crowd_family_100():
 
 
 def test_the_compiled_pedestrian_term_equals_the_python_reference():
-    """services.local_planner.expert_kernel against the scalar loop, coincident agents included."""
+    """services.local_planner.expert.kernel against the scalar loop, coincident agents included."""
     rng = np.random.default_rng(5)
     for fov_lambda in (None, 0.3):
         expert = SFMExpert(replace(EXPERT_PARAMS, fov_lambda=fov_lambda))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from services.global_planner import core
-from services.global_planner.train import train
+from services.learning.train_global import train
 from services.tools import train_cmd
 from shared.dataset import Demonstrations, from_episode
 from shared.errors import ConfigError

@@ -21,15 +21,15 @@ obstacles. Models and their feature layout come from checkpoints (``shared.model
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from services.global_planner import PLANNERS
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
-from shared.planning import ROBOT_RADIUS
+from shared.messages import Path as PathMessage
+from shared.planning import ROBOT_RADIUS, WorldView
 
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -325,13 +325,69 @@ class CNPPlanner:
         return best.points, best.sigmas
 
 
-def load_planner(name: str, weights: str | Path | None = None, points: int = 101):
-    """A planner by name; CNP/FFNN weights default to the shipped ones."""
-    if name == "straight":
-        return StraightPlanner(points)
-    if name in ("cnp", "cnp-plain"):
-        return CNPPlanner(weights or WEIGHTS / "cnp.pt", mode_selection=name == "cnp", points=points)
-    if name == "ffnn":
-        return FFNNPlanner(weights or WEIGHTS / "ffnn.pt", points=points)
-    from shared.errors import ConfigError
-    raise ConfigError(f"--planner: unknown global planner {name!r} (known: {', '.join(PLANNERS)})")
+GOAL_MOVED = 0.05
+END_TOLERANCE = 0.5
+
+
+def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.ndarray, room) -> bool:
+    """Finite, inside the room, and from within END_TOLERANCE of start to within it of goal."""
+    if not len(points) or points.shape != sigmas.shape:
+        return False
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(sigmas))):
+        return False
+    x_min, x_max, y_min, y_max = room
+    inside = (points[:, 0] >= x_min) & (points[:, 0] <= x_max) & (points[:, 1] >= y_min) & (points[:, 1] <= y_max)
+    return bool(inside.all() and np.hypot(*(points[0] - start)) <= END_TOLERANCE
+                and np.hypot(*(points[-1] - goal)) <= END_TOLERANCE)
+
+
+class Replanner:
+    """When to plan, and the current plan; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``."""
+
+    def __init__(self, planner, replan_period: float = 0.0, fallback=None):
+        self.planner, self.replan_period = planner, replan_period
+        self.fallback = fallback or StraightPlanner()
+        self.reset()
+
+    def reset(self) -> None:
+        self.planned_goal: np.ndarray | None = None
+        self.planned_at = -np.inf
+        self.points: np.ndarray | None = None
+        self.sigmas: np.ndarray | None = None
+        self.source = ""
+        self.plans = self.rejected = 0
+
+    def due(self, goal, now: float) -> bool:
+        """Whether to plan at sim time ``now`` for ``goal`` (x, y)."""
+        goal = np.asarray(goal, dtype=float)
+        if self.planned_goal is None or np.hypot(*(goal - self.planned_goal)) > GOAL_MOVED:
+            return True
+        return self.replan_period > 0.0 and now - self.planned_at >= self.replan_period
+
+    def update(self, view: WorldView) -> bool:
+        """Plan for ``view`` (robot, goal, obstacles, room, time) if due; True if a plan was made."""
+        goal = np.asarray(view.goal, dtype=float)
+        if not self.due(goal, view.time):
+            return False
+        self.planned_goal, self.planned_at = goal.copy(), view.time
+        start = np.asarray(view.robot[:2], dtype=float)
+        for planner in (self.planner, self.fallback):
+            points, sigmas = planner.plan(start, goal, view.obstacles, view.room)
+            points, sigmas = np.asarray(points, dtype=float), np.abs(np.asarray(sigmas, dtype=float))
+            if usable(points, sigmas, start, goal, view.room):
+                self.points, self.sigmas, self.source = points, sigmas, planner.name
+                self.plans += 1
+                return True
+            self.rejected += 1
+        return False
+
+    def message(self, stamp: float, seq: int) -> PathMessage | None:
+        """The current plan as a Path message (None before the first usable plan)."""
+        if self.points is None:
+            return None
+        return PathMessage(stamp=stamp, seq=seq, points=tuple(map(tuple, self.points.tolist())),
+                    sigmas=tuple(map(tuple, self.sigmas.tolist())), planner=self.source)
+
+    def with_path(self, view: WorldView) -> WorldView:
+        """``view`` with the current plan as its path (after :meth:`update`): what a local planner sees."""
+        return replace(view, path=self.points, path_sigma=self.sigmas)

@@ -11,7 +11,7 @@ used only if it is finite, stays in the room and starts and ends within ``END_TO
 robot and the goal; otherwise the straight line is used instead (``Path.planner`` says which),
 and ``rejected`` counts it.
 
-Timing (services.lockstep): in realtime each new state may trigger a plan; a new plan is
+Timing (shared.node): in realtime each new state may trigger a plan; a new plan is
 published at once (RELIABLE) and the current one again every ``REPUBLISH`` s of sim time with the
 same seq, so a local planner that joins late (a hot swap) or missed it gets it. In lockstep the service is a
 participant: it answers tick k with ``Path`` seq k (a new plan or the current one again) from
@@ -28,8 +28,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from services.global_planner import core
-from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, stop_event
+from services.global_planner import core, registry
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.errors import ConfigError
@@ -39,73 +39,7 @@ from shared.planning import WorldView, view_from_messages
 log = logging.getLogger("socnav.global_planner")
 
 SERVICE = "global-planner"
-GOAL_MOVED = 0.05
-END_TOLERANCE = 0.5
 REPUBLISH = 1.0
-
-
-def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.ndarray, room) -> bool:
-    """Finite, inside the room, and from within END_TOLERANCE of start to within it of goal."""
-    if not len(points) or points.shape != sigmas.shape:
-        return False
-    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(sigmas))):
-        return False
-    x_min, x_max, y_min, y_max = room
-    inside = (points[:, 0] >= x_min) & (points[:, 0] <= x_max) & (points[:, 1] >= y_min) & (points[:, 1] <= y_max)
-    return bool(inside.all() and np.hypot(*(points[0] - start)) <= END_TOLERANCE
-                and np.hypot(*(points[-1] - goal)) <= END_TOLERANCE)
-
-
-class Replanner:
-    """When to plan, and the current plan; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``."""
-
-    def __init__(self, planner, replan_period: float = 0.0, fallback=None):
-        self.planner, self.replan_period = planner, replan_period
-        self.fallback = fallback or core.StraightPlanner()
-        self.reset()
-
-    def reset(self) -> None:
-        self.planned_goal: np.ndarray | None = None
-        self.planned_at = -np.inf
-        self.points: np.ndarray | None = None
-        self.sigmas: np.ndarray | None = None
-        self.source = ""
-        self.plans = self.rejected = 0
-
-    def due(self, goal, now: float) -> bool:
-        """Whether to plan at sim time ``now`` for ``goal`` (x, y)."""
-        goal = np.asarray(goal, dtype=float)
-        if self.planned_goal is None or np.hypot(*(goal - self.planned_goal)) > GOAL_MOVED:
-            return True
-        return self.replan_period > 0.0 and now - self.planned_at >= self.replan_period
-
-    def update(self, view: WorldView) -> bool:
-        """Plan for ``view`` (robot, goal, obstacles, room, time) if due; True if a plan was made."""
-        goal = np.asarray(view.goal, dtype=float)
-        if not self.due(goal, view.time):
-            return False
-        self.planned_goal, self.planned_at = goal.copy(), view.time
-        start = np.asarray(view.robot[:2], dtype=float)
-        for planner in (self.planner, self.fallback):
-            points, sigmas = planner.plan(start, goal, view.obstacles, view.room)
-            points, sigmas = np.asarray(points, dtype=float), np.abs(np.asarray(sigmas, dtype=float))
-            if usable(points, sigmas, start, goal, view.room):
-                self.points, self.sigmas, self.source = points, sigmas, planner.name
-                self.plans += 1
-                return True
-            self.rejected += 1
-        return False
-
-    def message(self, stamp: float, seq: int) -> Path | None:
-        """The current plan as a Path message (None before the first usable plan)."""
-        if self.points is None:
-            return None
-        return Path(stamp=stamp, seq=seq, points=tuple(map(tuple, self.points.tolist())),
-                    sigmas=tuple(map(tuple, self.sigmas.tolist())), planner=self.source)
-
-    def with_path(self, view: WorldView) -> WorldView:
-        """``view`` with the current plan as its path (after :meth:`update`): what a local planner sees."""
-        return replace(view, path=self.points, path_sigma=self.sigmas)
 
 
 def _view(state: RobotState, goal: Goal, obstacles: Obstacles | None) -> WorldView:
@@ -166,7 +100,7 @@ class GlobalPlannerNode(Participant):
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--planner", default="cnp", choices=core.PLANNERS, help="global planner (default cnp)")
+    parser.add_argument("--planner", default="cnp", choices=registry.names(), help="global planner (default cnp)")
     parser.add_argument("--weights", default=None, help="checkpoint for cnp/cnp-plain/ffnn (default: shipped)")
     parser.add_argument("--points", type=int, default=101, help="path points (default 101)")
     parser.add_argument("--replan", type=float, default=0.0, metavar="S",
@@ -176,19 +110,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def make_replanner(name: str, weights: str | None = None, points: int = 101, replan: float = 0.0) -> Replanner:
-    """The Replanner of a named global planner (one torch thread: plans are small and reproducible)."""
-    import torch
-
-    if not 2 <= points <= 2048 or replan < 0:
-        raise ConfigError("--points must be in [2, 2048] and --replan >= 0")
-    torch.set_num_threads(1)
-    return Replanner(core.load_planner(name, weights, points), replan, core.StraightPlanner(points))
-
-
 def run(args: argparse.Namespace) -> int:
     resolve_timing_alias(args)
-    replanner = make_replanner(args.planner, args.weights, args.points, args.replan)
+    replanner = registry.make_replanner(args.planner, args.weights, args.points, args.replan)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
         return GlobalPlannerNode(bus, replanner, args.robot, args.timing, args.dt, stop).run()

@@ -4,7 +4,7 @@ Zenoh service.
 Reads ``state``, ``goal``, ``obstacles``, ``pedestrians`` (and ``path`` when a global planner
 publishes one), writes ``cmd_vel`` (CONTROL QoS; RELIABLE in lockstep). Lockstep: answers tick k
 with VelocityCommand seq k computed from ``view_from_messages(state_k, goal_k, obstacles_k,
-pedestrians_k[, path_k])``, exactly the in-process runner's view_k (see services.lockstep);
+pedestrians_k[, path_k])``, exactly the in-process runner's view_k (see shared.node);
 ``path_k`` only with ``--path`` (a lockstep global planner runs), else the newest path if any. Realtime: each
 new state gives a command from the newest goal, obstacles and pedestrians; no goal, no command.
 
@@ -17,34 +17,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 
 from services.local_planner import registry
-from services.lockstep import TIMINGS, Input, Participant, add_timing_arguments, stop_event
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.messages import ClockTick, Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
-from shared.planning import Twist, twist_to_command, view_from_messages
+from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
 log = logging.getLogger("socnav.local_planner")
-
-DEFAULT_MAX_SPEED = 1.2
-DEFAULT_MAX_OMEGA = 4.0
-
-
-def safe_twist(twist: Twist, max_speed: float, max_omega: float) -> Twist:
-    """A finite twist with |v| <= max_speed and |omega| <= max_omega (scaled, direction kept)."""
-    if not twist.is_finite():
-        return Twist(0.0, 0.0, 0.0)
-    vx, vy, omega = twist.vx, twist.vy, twist.omega
-    speed = math.hypot(vx, vy)
-    if speed > max_speed:
-        vx, vy = vx * (max_speed / speed), vy * (max_speed / speed)
-    omega = max(-max_omega, min(max_omega, omega))
-    if (vx, vy, omega) == (twist.vx, twist.vy, twist.omega):
-        return twist
-    return Twist(vx, vy, omega)
-
 
 class LocalPlannerNode(Participant):
     """Runs one planner core; the world view is rebuilt from bus messages at every answer."""

@@ -18,7 +18,7 @@ PlannerFactory = Callable[..., LocalPlanner]
 
 
 def _sfm(**options: Any) -> LocalPlanner:
-    from services.local_planner.sfm_expert import SFMExpert
+    from services.local_planner.expert.scalar import SFMExpert
     return SFMExpert(**options)
 
 

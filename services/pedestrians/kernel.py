@@ -20,7 +20,7 @@ import math
 
 from numba import njit
 
-from shared.sfm import _TINY
+from shared.sfm import TINY
 
 AGENT_SPEED, AGENT_MAX_SPEED, AGENT_ACTIVE, AGENT_TOLERANCE = range(4)
 """Rows of the (4, M) per-agent array: desired speed, speed cap, 1/0 walking, target tolerance."""
@@ -76,7 +76,7 @@ def crowd_step(z, v, targets, agent, centres, other_vel, tie, pair, scalars, wal
                 u = va - other_vel[b]
                 speed_sq = abs(u)
                 speed_sq *= speed_sq
-                t = (dz * u.conjugate()).real / max(speed_sq, _TINY)
+                t = (dz * u.conjugate()).real / max(speed_sq, TINY)
                 t = min(max(t, -horizon), 0.0)
                 dz -= u * t
             d = abs(dz)

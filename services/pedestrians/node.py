@@ -2,7 +2,7 @@
 
 Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``. Lockstep: answers
 tick k with Pedestrians seq k (a re-send of its current states) and seq k+1 =
-``crowd.step(dt, robot_k, obstacles_k)``; see services.lockstep for the protocol. Realtime: each
+``crowd.step(dt, robot_k, obstacles_k)``; see shared.node for the protocol. Realtime: each
 new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
 (seq 0) at startup, every 0.1 s until the first ClockTick.
 """
@@ -15,19 +15,9 @@ import time
 
 import numpy as np
 
-from services.lockstep import (
-    TIMINGS,
-    ANNOUNCE_PERIOD,
-    Input,
-    Participant,
-    add_timing_arguments,
-    load_scenario,
-    obstacles_array,
-    pedestrians_message,
-    robot_array,
-    stamp_of,
-    stop_event,
-)
+from shared.episode import stamp_of
+from shared.node import TIMINGS, ANNOUNCE_PERIOD, Input, Participant, add_timing_arguments, load_scenario, stop_event
+from shared.wire import obstacles_array, pedestrians_message, robot_array
 from shared import keys
 from shared.bus import Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState

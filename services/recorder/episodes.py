@@ -2,7 +2,7 @@
 
 A recording may hold several episodes; one ends at the sim's outcome event (anything but
 ``started``), and everything after it belongs to the next. Within an episode every message of
-tick k carries seq k (DESIGN, services.lockstep), so the view of tick k is rebuilt from
+tick k carries seq k (shared.node), so the view of tick k is rebuilt from
 ``state_k``, ``goal_k``, ``obstacles_k`` and ``pedestrians_k`` and the planner's answer is
 ``cmd_vel`` seq k. Sample k of an episode is the sim's state_k; the last one is the final state
 (published after the last step, with no command). Realtime recordings use the same seqs; a
@@ -32,7 +32,8 @@ from shared.messages import (
     RobotState,
     VelocityCommand,
 )
-from shared.planning import LocalPlanner, base_to_world, twist_to_command, view_from_messages
+from shared.planning import (DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, LocalPlanner, base_to_world, safe_twist,
+                             twist_to_command, view_from_messages)
 
 
 class RecordingError(SocnavError):
@@ -120,7 +121,7 @@ def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> 
 
 def episode_arrays(episode: RecordedEpisode) -> dict[str, np.ndarray]:
     """times (T,), robot (T, 6), commands (T, 3) world-frame twist (last row NaN when no command),
-    obstacles (T, K, 5) and pedestrians (T, M, 5): the layout of services.runner.EpisodeResult."""
+    obstacles (T, K, 5) and pedestrians (T, M, 5): the layout of services.stack.inprocess.EpisodeResult."""
     seqs = episode.seqs
     times = np.array([episode.states[k].stamp for k in seqs])
     robot = np.array([[s.x, s.y, s.theta, s.vx, s.vy, s.omega] for s in (episode.states[k] for k in seqs)])
@@ -183,9 +184,8 @@ def planner_commands(episode: RecordedEpisode, planner: LocalPlanner, max_speed:
     """Feed the recorded inputs of every tick with a command to a planner core (reset first).
 
     Returns the base-frame (vx, vy, omega) the local-planner node would publish for each tick,
-    with its safety limits (services.local_planner.node.safe_twist; default: the node's) applied.
+    with its safety limits (``shared.planning.safe_twist``; default: the local planner node's) applied.
     """
-    from services.local_planner.node import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist
 
     max_speed = DEFAULT_MAX_SPEED if max_speed is None else max_speed
     max_omega = DEFAULT_MAX_OMEGA if max_omega is None else max_omega

@@ -25,10 +25,10 @@ from pathlib import Path
 
 import zenoh
 
-from services.lockstep import stop_event
+from shared.node import stop_event
 from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
 from shared import keys
-from shared.bus import Bus, _RateLimitedLog, add_zenoh_arguments, options_from_args
+from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
 from shared.errors import ConfigError
 
 log = logging.getLogger("socnav.recorder")
@@ -50,7 +50,7 @@ class RecorderNode:
         self.overflow = 0
         self._stopping = threading.Event()
         self._overflow_lock = threading.Lock()
-        self._limiter = _RateLimitedLog()
+        self._limiter = RateLimitedLog()
         self._stream = open(out, "wb")
         self.core = RecorderCore(self._stream, chunk_seconds=chunk_seconds, chunk_bytes=chunk_bytes,
                                  validate=validate, metadata=metadata)

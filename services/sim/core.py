@@ -16,7 +16,7 @@ tick each pedestrian body moves in a straight line from its current position to 
 body velocity is the displacement over ``dt``); afterwards :meth:`pedestrians` returns the target
 exactly. Without a new target a pedestrian keeps its last velocity (dead reckoning).
 
-Outcomes (DESIGN contract), checked after every substep:
+Outcomes (the contract in ARCHITECTURE.md), checked after every substep:
 
 - collision: the robot disc touches an obstacle, a pedestrian or a wall. An exact geometric test
   finds the minimum distance over each substep of the robot and each nearby disc (both move in a
@@ -47,9 +47,9 @@ from services.sim.kinematics import RobotinoKinematics
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
 from shared.scenarios import GOAL_TOLERANCE, Scenario
+from shared.episode import DEFAULT_DT
 
 ROBOT_MASS = 20.0
-DEFAULT_DT = 0.05
 DEFAULT_SUBSTEPS = 2
 
 _ROBOT, _WALL, _OBSTACLE, _PEDESTRIAN = 1, 2, 3, 4

@@ -15,7 +15,7 @@ Timing (``--timing``; ``--mode`` is the Zenoh session mode):
   younger than 0.5 s (by receive time) at the tick's end; otherwise, or with no command, the
   robot brakes to a stop at once (wheel speeds zeroed: an emergency stop, not the acceleration
   ramp), so no stale command ever moves the robot.
-- ``lockstep``: see services.lockstep for the protocol; reproduces services.runner.run_episode's
+- ``lockstep``: see shared.node for the protocol; reproduces services.stack.inprocess.run_episode's
   tick order exactly, so a distributed run gives the in-process trajectory bit for bit.
 
 Both modes first wait (``--start-timeout``) for the liveliness tokens of ``--participants``.
@@ -30,22 +30,13 @@ import threading
 import time
 from pathlib import Path
 
-from services.lockstep import (
-    TIMINGS,
-    RESEND_TIMEOUT,
-    SeqStore,
-    add_timing_arguments,
-    load_scenario,
-    obstacles_message,
-    pedestrians_array,
-    robot_message,
-    stop_event,
-)
-from services.runner import EpisodeRecorder, tick_limit, write_episode
+from shared.node import TIMINGS, RESEND_TIMEOUT, SeqStore, add_timing_arguments, load_scenario, stop_event
+from shared.wire import obstacles_message, pedestrians_array, robot_message
+from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from services.sim.core import Simulator
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SocnavError
 from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
@@ -58,7 +49,7 @@ START_TIMEOUT = 30.0
 KNOWN_PARTICIPANTS = ("pedestrians", "local-planner")
 
 
-class LockstepAborted(RuntimeError):
+class LockstepAborted(SocnavError):
     """A participant did not answer a tick within the answer timeout."""
 
 
@@ -310,6 +301,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="comma-separated services to wait for (liveliness) and, in lockstep, for "
                              f"answers (default {','.join(KNOWN_PARTICIPANTS)}; '' for none)")
     parser.add_argument("--out", default=None, metavar="DIR", help="write trajectory.npz, metrics.json, trajectory.png")
+    parser.add_argument("--planner", default=None, metavar="NAME",
+                        help="the driving planner's name for metrics.json (default: the newest command's source)")
     parser.add_argument("--max-ticks", type=int, default=None, metavar="N", help="stop after N ticks")
     parser.add_argument("--resend-timeout", type=float, default=RESEND_TIMEOUT,
                         help=f"lockstep: re-publish a tick not answered within this, s (default {RESEND_TIMEOUT})")
@@ -338,6 +331,8 @@ def run(args: argparse.Namespace) -> int:
                        resend_timeout=args.resend_timeout, answer_timeout=args.answer_timeout,
                        start_timeout=args.start_timeout)
         code = node.run()
+        if args.planner:
+            node.planner_name = args.planner
         if args.out:
             metrics = node.write(Path(args.out))
             log.info("wrote %s (%s)", args.out, metrics["outcome"])

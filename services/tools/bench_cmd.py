@@ -66,7 +66,7 @@ def crowd_scenario(pedestrians: int, seed: int) -> scenarios.Scenario:
 def bench_sim(repeat: int) -> Figures:
     """Steady-state episode speed: one untimed warm-up episode first (imports, compiled kernels)."""
     from services.local_planner import registry
-    from services.runner import run_episode
+    from services.stack.inprocess import run_episode
 
     run_episode(crowd_scenario(2, 99).model_copy(update={"time_limit": 1.0}), registry.make("sfm"))
     figures: Figures = {}
@@ -122,7 +122,7 @@ def _feed_recorder_process(samples: list[tuple[str, bytes]], out: Path, rate: fl
 
     import zenoh
 
-    from services.distributed import REPO, free_port
+    from services.stack.launch import REPO, free_port
     from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, ZenohOptions
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -200,10 +200,10 @@ def bench_planners(repeat: int) -> Figures:
     expert episodes, and a global plan (CNP with mode selection) per ``paper`` scene."""
     import torch
 
-    from services.global_planner.core import load_planner
-    from services.global_planner.evaluate import scene_arrays
+    from services.global_planner import registry as global_registry
+    from services.learning.evaluate_global import scene_arrays
     from services.local_planner import registry
-    from services.runner import run_episode
+    from services.stack.inprocess import run_episode
 
     torch.set_num_threads(1)
     suite = scenarios.generate("paper", 10 * max(1, repeat), 4242)
@@ -235,7 +235,7 @@ def bench_planners(repeat: int) -> Figures:
             timings.append((time.perf_counter() - began) * 1e6)
         figures[label] = figure(_percentile(timings, 50), "us")
     for name, label in (("cnp", "global_path_ms"), ("cnp-plain", "global_path_plain_ms")):
-        planner = load_planner(name)
+        planner = global_registry.make(name)
         timings = []
         for scenario in suite:
             start, goal, obstacles, room = scene_arrays(scenario)
@@ -251,7 +251,7 @@ def bench_lockstep(repeat: int) -> Figures:
     ticks per second of wall time from the first tick to the outcome (the sim's own count)."""
     import tempfile
 
-    from services.distributed import run_distributed
+    from services.stack.launch import run_distributed
 
     best = 0.0
     with tempfile.TemporaryDirectory() as tmp:
@@ -266,7 +266,7 @@ def bench_lockstep(repeat: int) -> Figures:
 def bench_collect(repeat: int) -> Figures:
     """1000 ``paper`` demonstrations with the batch engine (numpy, in process), generation of
     the scenarios and writing of the dataset file excluded; the target is the prototype's ~1 s."""
-    from services.tools.collect_cmd import collect
+    from services.learning.collect import collect
 
     suite = scenarios.generate("paper", 1000, 0)
     best = math.inf
@@ -288,7 +288,7 @@ def bench_control(repeat: int) -> Figures:
     it (matched by seq), both seen by this observer process; Zenoh RTT = ping to the pong."""
     import tempfile
 
-    from services.distributed import ServiceGroup, free_port
+    from services.stack.launch import ServiceGroup, free_port
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
     from shared.bus import Bus, ZenohOptions

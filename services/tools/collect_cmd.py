@@ -1,120 +1,15 @@
 """``socnav collect``: SFM expert demonstrations for a scenario family, as a dataset file.
 
-The expert's desired direction gets small seeded noise (``--noise-std``, rad) so the side it
-takes round an obstacle near the start-goal line is genuinely two-modal. Only successful
-episodes are kept unless ``--keep-failures``. Output: the format of ``shared.dataset``.
-
-Two engines (``--engine``) drive the expert through the same world rules:
-
-- ``batch`` (the default for suites without pedestrians): every episode at once in numpy
-  (``services.local_planner.sfm_batch.BatchSFMExpert`` in ``services.tools.batch_rollout``),
-  the expert's and the simulator's maths vectorised over episodes, with each episode's noise
-  drawn from its own generator seeded by the scenario, as the scalar expert draws it. 1000
-  ``paper`` episodes take about 1 s (the whole command about 3 s with imports, scenario
-  generation and 1.3 s compressing the file; ``sim`` about 31 s on 2 cores). Outcomes and
-  sample counts are the simulator's and the trajectories match it to rounding (at most ~2e-14
-  m, m/s; the saved float32 positions and velocities are identical). The dataset's meta
-  records ``"engine": "batch"``. Pedestrians are not modelled, so a suite with any is refused.
-- ``sim``: each scenario in the pymunk simulator with the scalar expert and the pedestrian crowd
-  (all cores in one process, as in ``socnav run``), episodes in parallel worker processes
-  (``--workers``). The reference, and what ``socnav models rebuild`` uses, so the shipped
-  weights stay reproducible; the default for suites with pedestrians.
+The expert's desired direction gets small seeded noise (``--noise-std``, rad); only successful
+episodes are kept unless ``--keep-failures``. Engines and output: ``services.learning.collect``.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-from concurrent.futures import ProcessPoolExecutor
 
-from tqdm import tqdm
-
+from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
 from shared import scenarios
-from shared.dataset import Demonstrations, from_episode
-from shared.errors import ConfigError
-
-DEFAULT_NOISE_STD = 0.15
-ENGINES = ("batch", "sim")
-
-
-def room_of(scenario: scenarios.Scenario) -> tuple[float, float, float, float]:
-    """x_min, x_max, y_min, y_max of a scenario's room."""
-    room = scenario.room
-    return (room.x_min, room.x_max, room.y_min, room.y_max)
-
-
-def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_STD) -> Demonstrations:
-    """One expert episode of a scenario as a one-episode dataset (seeded by the scenario)."""
-    from services.local_planner.sfm_expert import SFMExpert
-    from services.runner import run_episode
-
-    expert = SFMExpert(seed=scenario.seed, noise_std=noise_std)
-    result = run_episode(scenario, expert)
-    return from_episode(result.times, result.robot, result.twists, result.obstacles,
-                        result.pedestrians, scenario.robot.start, scenario.robot.goal,
-                        result.outcome.value, scenario.name, room=room_of(scenario))
-
-
-def _demonstrate(job: tuple[scenarios.Scenario, float]) -> Demonstrations:
-    return demonstrate(*job)
-
-
-def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,
-            workers: int | None = None, keep_failures: bool = False, progress: bool = True,
-            meta: dict | None = None, engine: str = "sim") -> Demonstrations:
-    """Demonstrations of every scenario, in suite order (deterministic for any worker count).
-
-    ``engine`` "sim" runs each episode in the simulator (``workers`` processes); "batch" runs
-    them all in numpy and refuses a suite with pedestrians (ConfigError naming ``--engine``).
-    """
-    if engine == "batch":
-        parts = _collect_batch(suite, noise_std, progress)
-        engine_meta = {"engine": "batch"}
-    elif engine == "sim":
-        parts = _collect_sim(suite, noise_std, workers, progress)
-        engine_meta = {}
-    else:
-        raise ConfigError(f"--engine: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
-    kept = [p for p in parts if keep_failures or p.outcome[0] == "success"]
-    info = {"source": "collect", "expert": "sfm", **engine_meta, "noise_std": noise_std,
-            "episodes_run": len(parts), "episodes_kept": len(kept), **(meta or {})}
-    return Demonstrations.concatenate(kept, meta=info)
-
-
-def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int | None,
-                 progress: bool) -> list[Demonstrations]:
-    """One simulator episode per scenario, in worker processes."""
-    workers = workers or min(len(suite), os.cpu_count() or 1)
-    jobs = [(scenario, noise_std) for scenario in suite]
-    with tqdm(total=len(jobs), desc="demonstrations", unit="ep", disable=not progress) as bar:
-        if workers <= 1:
-            parts = []
-            for job in jobs:
-                parts.append(_demonstrate(job))
-                bar.update(1)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                parts = []
-                for part in pool.map(_demonstrate, jobs, chunksize=8):
-                    parts.append(part)
-                    bar.update(1)
-    return parts
-
-
-def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: bool) -> list[Demonstrations]:
-    """Every scenario's episode in one numpy batch rollout (no pedestrians)."""
-    from services.local_planner.sfm_batch import BatchSFMExpert
-    from services.tools.batch_rollout import rollout
-
-    crowded = next((s for s in suite if s.pedestrians), None)
-    if crowded is not None:
-        raise ConfigError(f"--engine batch: scenario {crowded.name!r} has pedestrians, which the batch "
-                          "engine does not simulate; use --engine sim")
-    with tqdm(total=len(suite), desc="demonstrations", unit="ep", disable=not progress) as bar:
-        episodes = rollout(suite, BatchSFMExpert(noise_std=noise_std), progress=bar.update)
-    return [from_episode(e.times, e.robot, e.commands, e.obstacles, e.pedestrians, s.robot.start,
-                         s.robot.goal, e.outcome.value, s.name, room=room_of(s)) for s, e in zip(suite, episodes)]
-
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,

@@ -21,11 +21,11 @@ import os
 from collections import Counter
 from pathlib import Path
 
-from services.distributed import REPO
-from services.global_planner import PLANNERS
+from services.stack.launch import REPO
+from services.global_planner import registry as global_registry
 from services.local_planner import registry
 from services.recorder.core import read_recording
-from services.recorder.session import record_session
+from services.stack.session import record_session
 from services.tools.export_cmd import export_foxglove
 from shared import keys, scenarios
 from shared.errors import ConfigError
@@ -42,7 +42,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="cnp-local-fallback", choices=registry.names(),
                         help="local planner (default %(default)s)")
-    parser.add_argument("--global-planner", default="cnp", choices=[*PLANNERS, "none"],
+    parser.add_argument("--global-planner", default="cnp", choices=[*global_registry.names(), "none"],
                         help="global planner, or none (default %(default)s)")
     parser.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
     parser.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")

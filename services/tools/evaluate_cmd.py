@@ -1,6 +1,6 @@
 """``socnav evaluate``: run a scenario suite with one or more planners, in one process.
 
-Writes the DESIGN's results file (``episodes`` and per-planner ``summary``), a CSV of the episodes
+Writes the results file (ARCHITECTURE.md) (``episodes`` and per-planner ``summary``), a CSV of the episodes
 and a PNG of the outcome rates next to it. Exits 0 when the run completed, whatever the outcomes.
 """
 
@@ -14,9 +14,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from services.global_planner import PLANNERS
+from services.global_planner import registry as global_registry
 from services.local_planner import registry
-from services.runner import run_episode
+from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.metrics import EPISODE_KEYS, summarize
 
@@ -27,7 +27,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True,
                         help=f"planner name (repeatable): {', '.join(registry.names())}")
-    parser.add_argument("--global-planner", default=None, choices=PLANNERS,
+    parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="give every planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -36,16 +36,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
              progress: bool = True, global_planner: str | None = None) -> dict:
-    """Run every scenario with every planner; the DESIGN's results dictionary.
+    """Run every scenario with every planner; the results dictionary of ARCHITECTURE.md.
 
     With ``global_planner`` each episode's local planner gets that planner's path (planned at the
     first tick, as the lockstep service does).
     """
     replanner = None
     if global_planner is not None:
-        from services.global_planner.node import make_replanner
 
-        replanner = make_replanner(global_planner)
+        replanner = global_registry.make_replanner(global_planner)
     planners = {name: registry.make(name) for name in planner_names}
     episodes = []
     total = len(suite) * len(planner_names)

@@ -1,6 +1,6 @@
 """``socnav evaluate-global``: global planners on a scenario suite, offline (no simulation).
 
-Writes the DESIGN's results file ``{"scenes": [...], "summary": {NAME: {...}}}`` (collision-free
+Writes the results file (ARCHITECTURE.md) ``{"scenes": [...], "summary": {NAME: {...}}}`` (collision-free
 rate overall, on ambiguous scenes (an obstacle centre within 0.1 m of the start-goal line) and on
 blocking scenes (the straight line collides), endpoint error median, plan time) and, beside it,
 a PNG in the manner of the paper's comparison: a grid of scenes with the expert's, the CNP's and
@@ -14,8 +14,8 @@ import json
 import os
 from pathlib import Path
 
-from services.global_planner import core
-from services.global_planner.evaluate import evaluate, plot_comparison
+from services.global_planner import core, registry
+from services.learning.evaluate_global import evaluate, plot_comparison
 from shared import scenarios
 from shared.model import CheckpointError
 
@@ -24,7 +24,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
-    parser.add_argument("--planner", action="append", required=True, choices=core.PLANNERS,
+    parser.add_argument("--planner", action="append", required=True, choices=registry.names(),
                         help="global planner (repeatable)")
     parser.add_argument("--out", required=True, help="results JSON file (the PNG goes beside it)")
     parser.add_argument("--cnp-weights", default=None, help="CNP checkpoint (default: the shipped one)")
@@ -37,7 +37,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 def _planner(name: str, args: argparse.Namespace):
     weights = args.ffnn_weights if name == "ffnn" else args.cnp_weights
-    return core.load_planner(name, weights)
+    return registry.make(name, weights)
 
 
 def run(args: argparse.Namespace) -> int:

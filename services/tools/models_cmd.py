@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 
 from shared import scenarios
+from services.stack.launch import REPO
 
-REPO = Path(__file__).resolve().parents[2]
 
 
 def dataset(spec: dict, work: Path, progress: bool) -> Path:
     """The dataset of a (family, count, seed, noise_std) spec, collected once into ``work``."""
-    from services.tools.collect_cmd import collect
+    from services.learning.collect import collect
 
     path = work / f"{spec['family']}-{spec['count']}-s{spec['seed']}-n{spec['noise_std']}.npz"
     if not path.exists():
@@ -36,14 +36,14 @@ def rebuild(only: str | None, work: Path, weights_root: Path, seed: int = 0, pro
     work.mkdir(parents=True, exist_ok=True)
     jobs = []
     if only in (None, "global"):
-        from services.global_planner.train import DEFAULT_DATA, train as train_global
+        from services.learning.train_global import DEFAULT_DATA, train as train_global
 
         data = [str(dataset(spec, work, progress)) for spec in DEFAULT_DATA]
         target = weights_root / "services/global_planner/weights"
         jobs += [(train_global, "global", data, target / "cnp.pt"),
                  (train_global, "ffnn-global", data, target / "ffnn.pt")]
     if only in (None, "local"):
-        from services.local_planner.train import DEFAULT_DATA as LOCAL_DATA, train as train_local
+        from services.learning.train_local import DEFAULT_DATA as LOCAL_DATA, train as train_local
 
         data = str(dataset(LOCAL_DATA, work, progress))
         target = weights_root / "services/local_planner/weights"

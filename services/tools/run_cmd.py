@@ -1,6 +1,6 @@
 """``socnav run``: one episode, all cores in one process (fast) or each service as its own process.
 
-Writes ``metrics.json`` (the DESIGN's per-episode metrics), ``trajectory.npz`` and
+Writes ``metrics.json`` (the per-episode metrics of ARCHITECTURE.md), ``trajectory.npz`` and
 ``trajectory.png`` (room, obstacles, pedestrians' tracks, the robot's track coloured by time) to
 ``--out``. ``--distributed`` starts the sim, pedestrians and local planner as separate OS
 processes talking over Zenoh on loopback in lockstep, which gives the same trajectory.
@@ -12,9 +12,10 @@ import argparse
 import json
 from pathlib import Path
 
-from services.global_planner import PLANNERS
+from services.global_planner import registry as global_registry
 from services.local_planner import registry
-from services.runner import run_episode, write_episode
+from services.stack.inprocess import run_episode
+from shared.episode import write_episode
 from shared import scenarios
 from shared.errors import ScenarioError
 
@@ -25,7 +26,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="sfm", choices=registry.names())
-    parser.add_argument("--global-planner", default=None, choices=PLANNERS,
+    parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="also run a global planner whose path the local planner gets (the SFM expert follows it)")
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
@@ -49,16 +50,15 @@ def run(args: argparse.Namespace) -> int:
     scenario = pick_scenario(args.scenario, args.name)
     out = Path(args.out)
     if args.distributed:
-        from services.distributed import run_distributed
+        from services.stack.launch import run_distributed
 
         metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout,
                                   global_planner=args.global_planner)
     else:
         replanner = None
         if args.global_planner:
-            from services.global_planner.node import make_replanner
 
-            replanner = make_replanner(args.global_planner)
+            replanner = global_registry.make_replanner(args.global_planner)
         result = run_episode(scenario, registry.make(args.planner), global_planner=replanner)
         metrics = write_episode(result, scenario, out, args.planner)
     print(json.dumps(metrics))

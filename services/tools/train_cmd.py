@@ -4,7 +4,7 @@ Trains one model from demonstration datasets (``socnav collect``): seeded, with 
 validation on held-out demonstrations, and an atomically written checkpoint holding the config,
 normalisation, data provenance and metrics. Global kinds accept several datasets (joined, e.g.
 paper + multi-static); ``--set NAME=VALUE`` overrides any training option (e.g. ``--set
-steps=2000``). Local kinds are trained by ``services.local_planner.train``.
+steps=2000``). Local kinds are trained by ``services.learning.train_local``.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ KINDS = ("global", "local", "ffnn-global", "ffnn-local")
 def trainer(kind: str):
     """The train function owning ``kind`` (imported lazily: torch is heavy)."""
     if kind in ("global", "ffnn-global"):
-        from services.global_planner.train import train
+        from services.learning.train_global import train
     else:
         try:
-            from services.local_planner.train import train
+            from services.learning.train_local import train
         except ModuleNotFoundError as exc:
             raise ConfigError(f"{kind}: the local planner training is not available ({exc.name})") from None
     return train

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.distributed import DistributedRunError, ServiceGroup, _kill, free_port
+from services.stack.launch import DistributedRunError, ServiceGroup, kill_group, free_port
 
 
 def service_commands(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
@@ -30,7 +30,7 @@ def service_commands(scenario_file, out_dir, mcap_path, planner: str = "sfm", *,
     participants = "pedestrians,local-planner,recorder" + (",global-planner" if global_planner else "")
     commands = {
         "recorder": ["recorder", "--out", str(mcap_path), *meta, *base, "--listen", rec_endpoint],
-        "sim": ["sim", *scenario, "--timing", timing, "--participants", participants,
+        "sim": ["sim", *scenario, "--timing", timing, "--participants", participants, "--planner", planner,
                 "--out", str(out_dir), *(sim_args or []), *base, "--listen", sim_endpoint,
                 "--connect", rec_endpoint],
         "pedestrians": ["pedestrians", *scenario, "--timing", timing, *peer],
@@ -60,7 +60,7 @@ def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, s
         group.wait_for("sim", deadline)
         group.stop([name for name in commands if name not in ("sim", "recorder")], deadline)
         recorder = group.children["recorder"]
-        _kill(recorder, signal.SIGTERM)
+        kill_group(recorder, signal.SIGTERM)
         report_line, _ = recorder.communicate(timeout=max(5.0, deadline - time.monotonic()))
         if recorder.returncode != 0:
             raise DistributedRunError(f"recorder exited with code {recorder.returncode}:\n"

@@ -32,9 +32,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.local_planner.expert_kernel import pedestrian_term
+from services.local_planner.expert.kernel import pedestrian_term
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
-from shared.sfm import _TIE, _TINY, DEFAULT_PARAMS, SFMParams
+from shared.sfm import TIE, TINY, DEFAULT_PARAMS, SFMParams
 
 EXPERT_PARAMS = DEFAULT_PARAMS
 """The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
@@ -111,7 +111,7 @@ class SFMExpert:
     def _constants(self) -> None:
         """Per-episode scalars of the robot's force terms (the same values PairTerms would hold)."""
         p = self.params
-        self._tie = complex(-_TIE, 0.0)
+        self._tie = complex(-TIE, 0.0)
         self._obstacle_amp = p.obstacle_amplitude
         self._obstacle_nid = -1.0 / p.obstacle_range
         self._agent_amp = p.agent_strength
@@ -127,7 +127,7 @@ class SFMExpert:
 
         Single-agent maths in plain Python floats and complex numbers (x + iy): for one robot
         numpy's per-call overhead would dominate. The sum over pedestrians, which grows with the
-        crowd, is one compiled call (:mod:`services.local_planner.expert_kernel`).
+        crowd, is one compiled call (:mod:`services.local_planner.expert.kernel`).
         """
         cfg, p = self.config, self.params
         x, y, _, vx, vy = np.asarray(view.robot, dtype=float).reshape(6)[:5].tolist()
@@ -181,12 +181,12 @@ class SFMExpert:
     def _pedestrians(self, z: complex, v: complex, e_conj: complex,
                      pedestrians: np.ndarray) -> tuple[float, complex]:
         """The yield factor and repulsion of the pedestrians ((M, 5) rows x, y, radius, vx, vy),
-        by the compiled :func:`services.local_planner.expert_kernel.pedestrian_term`."""
+        by the compiled :func:`services.local_planner.expert.kernel.pedestrian_term`."""
         cfg, p = self.config, self.params
         factor, fx, fy = pedestrian_term(
             z, v, e_conj, pedestrians, self._tie.real, self._agent_nid, p.max_exponent, p.prediction_horizon,
             self._agent_amp, self._agent_behind, self._agent_front, self._agent_slope, self._fov_cos,
-            cfg.yield_time, cfg.yield_gap, p.fov_lambda is None, ROBOT_RADIUS, _TINY)
+            cfg.yield_time, cfg.yield_gap, p.fov_lambda is None, ROBOT_RADIUS, TINY)
         return factor, complex(fx, fy)
 
     def _pedestrians_reference(self, z: complex, v: complex, e_conj: complex,
@@ -204,7 +204,7 @@ class SFMExpert:
         amp, behind, front, slope, fov_cos = (self._agent_amp, self._agent_behind, self._agent_front,
                                               self._agent_slope, self._fov_cos)
         step_fov = p.fov_lambda is None
-        robot_radius, tiny, exp = ROBOT_RADIUS, _TINY, math.exp
+        robot_radius, tiny, exp = ROBOT_RADIUS, TINY, math.exp
         first, total = math.inf, 0j
         for qx, qy, r, qvx, qvy in pedestrians:
             q = complex(qx, qy)

@@ -21,7 +21,8 @@ from typing import Any
 
 from shared.errors import SocnavError
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
+"""The checkout (or installed tree) holding ``services/``, ``shared/`` and ``deploy/``."""
 
 
 class DistributedRunError(SocnavError):
@@ -34,7 +35,8 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _kill(child: subprocess.Popen, sig: int) -> None:
+def kill_group(child: subprocess.Popen, sig: int) -> None:
+    """Send ``sig`` to a child's whole process group (it runs in a session of its own)."""
     try:
         os.killpg(child.pid, sig)
     except (ProcessLookupError, PermissionError):
@@ -89,7 +91,7 @@ class ServiceGroup:
     def stop(self, names: list[str], deadline: float) -> None:
         """SIGTERM the named children and wait (bounded) for them to finish cleanly."""
         for name in names:
-            _kill(self.children[name], signal.SIGTERM)
+            kill_group(self.children[name], signal.SIGTERM)
         for name in names:
             try:
                 self.children[name].wait(timeout=max(1.0, min(10.0, deadline - time.monotonic())))
@@ -105,7 +107,7 @@ class ServiceGroup:
     def __exit__(self, *exc: object) -> None:
         for child in self.children.values():
             if child.poll() is None:
-                _kill(child, signal.SIGKILL)
+                kill_group(child, signal.SIGKILL)
         for child in self.children.values():
             try:
                 child.wait(timeout=5.0)
@@ -137,7 +139,7 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
     connect = ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
     participants = "pedestrians,local-planner" + (",global-planner" if global_planner else "")
     commands = {
-        "sim": ["sim", *scenario_args, *timing, "--participants", participants, "--out", str(out), *listen],
+        "sim": ["sim", *scenario_args, *timing, "--participants", participants, "--planner", planner, "--out", str(out), *listen],
         "pedestrians": ["pedestrians", *scenario_args, *timing, *connect],
         "local-planner": ["local-planner", "--planner", planner, *timing, *connect,
                           *(["--path"] if global_planner else [])],

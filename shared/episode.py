@@ -1,17 +1,8 @@
-"""The in-process episode runner: simulator, crowd and a local planner in one loop, no Zenoh.
+"""One episode's record: tick timing, the samples of every tick, metrics, and the files an
+episode writes (trajectory.npz, metrics.json, trajectory.png).
 
-Tick order (a distributed lockstep run reproduces it exactly). At tick k the simulator holds
-state_k (robot_k, obstacles_k, peds_k, time t_k = k dt):
-
-1. ``view_k = sim.view()``
-2. ``twist_k = planner.step(view_k)``: a world-frame twist, turned into the base-frame
-   ``command_k`` with ``world_to_base`` at robot_k's heading;
-3. ``peds_{k+1} = crowd.step(dt, robot_k, obstacles_k)``;
-4. ``sim.set_pedestrians(peds_{k+1})`` then ``sim.step(command_k)``, which moves the pedestrians
-   to peds_{k+1} over the tick and gives state_{k+1}.
-
-The loop ends when the simulator reports an outcome. At the start the simulator's pedestrians
-are placed at the crowd's initial states.
+The in-process runner and the sim node both record through :class:`EpisodeRecorder`, so they
+record and score episodes the same way.
 """
 
 from __future__ import annotations
@@ -20,17 +11,22 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from services.sim.core import DEFAULT_DT, Simulator
 from shared.metrics import episode_metrics
 from shared.outcomes import Outcome
-from shared.planning import ROBOT_RADIUS, LocalPlanner, world_to_base
+from shared.planning import ROBOT_RADIUS
 from shared.scenarios import Scenario
 
-CrowdFactory = Callable[[Scenario], Any]
+DEFAULT_DT = 0.05
+"""s: the tick period (control at 20 Hz) unless a command says otherwise."""
+
+
+def stamp_of(k: int, dt: float) -> float:
+    """Sim time of tick k, as the simulator core computes it (``tick * dt``)."""
+    return k * dt
 
 
 @dataclass
@@ -54,12 +50,6 @@ class EpisodeResult:
     collided_with: str | None = None
     rejected_commands: int = 0
     info: dict[str, Any] = field(default_factory=dict)
-
-
-def default_crowd(scenario: Scenario):
-    """The Social Force crowd of services.pedestrians (imported lazily)."""
-    from services.pedestrians.core import PedestrianCrowd
-    return PedestrianCrowd(scenario)
 
 
 class EpisodeRecorder:
@@ -128,50 +118,11 @@ def tick_limit(scenario: Scenario, dt: float) -> int:
     return int(math.ceil(scenario.time_limit / dt)) + 2
 
 
-def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
-                dt: float = DEFAULT_DT, substeps: int | None = None, global_planner=None) -> EpisodeResult:
-    """Run one episode to its outcome and return the record with its metrics.
-
-    ``global_planner`` (a services.global_planner.node.Replanner) gives the local planner a path,
-    planned from view_k exactly as the lockstep global-planner service does.
-    """
-    sim = Simulator(scenario, dt=dt) if substeps is None else Simulator(scenario, dt=dt, substeps=substeps)
-    crowd = None
-    if scenario.pedestrians or crowd_factory is not None:
-        crowd = (crowd_factory or default_crowd)(scenario)
-        sim.place_pedestrians(crowd.states())
-    planner.reset()
-    if global_planner is not None:
-        global_planner.reset()
-
-    limit = tick_limit(scenario, dt)
-    recorder = EpisodeRecorder(scenario, limit + 1)
-    k = 0
-    while True:
-        view = sim.view()
-        recorder.add(view)
-        if sim.done or k >= limit:
-            break
-        if global_planner is not None:
-            global_planner.update(view)
-            view = global_planner.with_path(view)
-        twist = planner.step(view)
-        vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
-        command = (vx, vy, float(twist.omega))
-        recorder.command(k, command, (twist.vx, twist.vy, twist.omega))
-        if crowd is not None:
-            sim.set_pedestrians(crowd.step(dt, view.robot, view.obstacles))
-        sim.step(command)
-        k += 1
-    outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
-    return recorder.result(outcome, sim.collided_with, sim.rejected_commands)
-
-
 def write_episode(result: EpisodeResult, scenario: Scenario, out_dir, planner: str,
                   extra: dict[str, Any] | None = None, plot: bool = True) -> dict[str, Any]:
     """Write trajectory.npz, metrics.json and (optionally) trajectory.png into ``out_dir``.
 
-    metrics.json holds the DESIGN's per-episode fields plus scenario, planner, outcome, ticks and
+    metrics.json holds the per-episode metric fields plus scenario, planner, outcome, ticks and
     ``extra``; the same dict is returned.
     """
     out = FilePath(out_dir)

@@ -54,7 +54,7 @@ def _rate(rows: list[dict]) -> float | None:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """The DESIGN summary for one planner, plus the blocking-only and remaining splits."""
+    """The summary entry for one planner, plus the blocking-only and remaining splits."""
     ambiguous = [r for r in rows if r["ambiguous"]]
     blocking = [r for r in rows if r["blocking"]]
     return {"scenes": len(rows), "collision_free_rate": _rate(rows),
@@ -90,7 +90,7 @@ def figure_scenes(suite: list[scenarios.Scenario], count: int) -> list[scenarios
 
 def expert_path(scenario: scenarios.Scenario) -> np.ndarray | None:
     """The SFM expert's driven path in the simulator (as in the demonstrations)."""
-    from services.tools.collect_cmd import demonstrate
+    from services.learning.collect import demonstrate
 
     demo = demonstrate(scenario)
     return demo.robot[:, :2] if demo.outcome[0] == "success" else None

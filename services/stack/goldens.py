@@ -1,7 +1,7 @@
 """``socnav goldens --out recordings/``: regenerate the golden recorded sessions.
 
 Each golden is one lockstep episode of sim + pedestrians + local planner recorded by the
-recorder (services.recorder.session): ``NAME.mcap`` plus ``NAME.expected.json`` holding the
+recorder (services.stack.session): ``NAME.mcap`` plus ``NAME.expected.json`` holding the
 scenario, the planner, the sim's episode metrics, the planner's ``cmd_vel`` per tick, the message
 counts per key and the tolerances the replay tests (tests/test_replay.py) compare with.
 Regenerate them deliberately, when a planner's behaviour is meant to change, and review the diff
@@ -19,7 +19,7 @@ from pathlib import Path
 
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
-from services.recorder.session import record_session
+from services.stack.session import record_session
 from shared import scenarios
 from shared.metrics import EPISODE_KEYS
 

@@ -28,7 +28,7 @@ from typing import Iterable
 import zenoh
 from mcap.exceptions import McapError
 
-from services.lockstep import stop_event
+from shared.node import stop_event
 from services.recorder.core import NS, Recorded, read_envelope, read_recording
 from shared import keys
 from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args

@@ -232,7 +232,7 @@ def _u_back(normaliser: Normaliser, u: torch.Tensor) -> torch.Tensor:
 
 def collect_default(out: str | Path, progress: bool = True, workers: int | None = None) -> Path:
     """Collect :data:`DEFAULT_DATA` into ``out`` (the dataset the shipped weights were trained on)."""
-    from services.tools.collect_cmd import collect
+    from services.learning.collect import collect
     from shared import scenarios
 
     spec = DEFAULT_DATA

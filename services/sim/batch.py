@@ -1,9 +1,9 @@
 """Batch rollout: many scenarios' worlds stepped together in numpy, by the simulator's rules.
 
-``socnav collect --engine batch`` uses it to drive the SFM expert (:class:`BatchSFMExpert`) in B
+``socnav collect --engine batch`` uses it to drive the SFM expert (``services.local_planner.expert.batch.BatchSFMExpert``) in B
 episodes at once instead of one pymunk world per episode. Per tick of ``dt`` (``substeps``
 physics steps), for every episode still running, exactly as :class:`services.sim.core.Simulator`
-and :func:`services.runner.run_episode` do:
+and :func:`services.stack.inprocess.run_episode` do:
 
 - the expert's world-frame twist at state_k is turned into a base-frame command at the robot's
   heading; its wheel targets are speed-limited, and each substep moves the wheels towards them
@@ -25,17 +25,27 @@ the exact test has already reported.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from services.local_planner.sfm_batch import BatchSFMExpert
-from services.runner import tick_limit
+from shared.episode import tick_limit
 from services.sim.core import DEFAULT_DT, DEFAULT_SUBSTEPS
 from services.sim.kinematics import RobotinoKinematics
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import GOAL_TOLERANCE, Scenario
+
+
+class BatchPlanner(Protocol):
+    """A planner of B episodes at once, episodes along the last axis (the batch SFM expert is one)."""
+
+    def reset(self, seeds: Sequence[int], slots: int, horizon: int = 1024) -> None: ...
+
+    def keep(self, rows: np.ndarray) -> None: ...
+
+    def step_columns(self, x, y, vx, vy, gx, gy, obstacles, mask, room) -> tuple[np.ndarray, np.ndarray]: ...
+
 
 _NONE, _SUCCESS, _COLLISION, _TIMEOUT = 0, 1, 2, 3
 _REACH_MARGIN = 0.05
@@ -219,7 +229,7 @@ def _closest_sq(dx0, dy0, dx1, dy1):
     return dx0 * dx0 + dy0 * dy0
 
 
-def rollout(suite: list[Scenario], expert: BatchSFMExpert, dt: float = DEFAULT_DT,
+def rollout(suite: list[Scenario], expert: BatchPlanner, dt: float = DEFAULT_DT,
             substeps: int = DEFAULT_SUBSTEPS, kinematics: RobotinoKinematics | None = None,
             chunk: int = 1024, progress: Callable[[int], object] | None = None) -> list[RolloutEpisode]:
     """Every scenario's episode driven by ``expert`` (seeded per scenario), in suite order.

@@ -1,6 +1,6 @@
 """The SFM expert for B robots at once, in numpy: the maths of :class:`SFMExpert.step` per episode.
 
-:class:`services.local_planner.sfm_expert.SFMExpert` is the reference; this class evaluates the
+:class:`services.local_planner.expert.scalar.SFMExpert` is the reference; this class evaluates the
 same terms, in the same order, for B independent episodes with no Python loop over episodes:
 
 - the driving term towards the goal with the square-root arrival profile;
@@ -27,9 +27,9 @@ from typing import Sequence
 
 import numpy as np
 
-from services.local_planner.sfm_expert import EXPERT_PARAMS, ExpertConfig
+from services.local_planner.expert.scalar import EXPERT_PARAMS, ExpertConfig
 from shared.planning import ROBOT_RADIUS
-from shared.sfm import _TIE, SFMParams
+from shared.sfm import TIE, SFMParams
 
 
 class BatchSFMExpert:
@@ -154,7 +154,7 @@ class BatchSFMExpert:
         """1995 border repulsion from the obstacle discs, summed in row order."""
         p = self.params
         amp, nid, cap = p.obstacle_amplitude, -1.0 / p.obstacle_range, p.max_exponent
-        dzx, dzy = (x + (-_TIE)) - obstacles[0], (y + 0.0) - obstacles[1]
+        dzx, dzy = (x + (-TIE)) - obstacles[0], (y + 0.0) - obstacles[1]
         dist = np.hypot(dzx, dzy)
         mag = np.exp(np.minimum((dist - obstacles[2]) * nid, cap)) * amp
         over = np.where(mask, np.where(dist != 0.0, mag / dist, np.inf), 0.0)

@@ -1,5 +1,6 @@
-"""Shared machinery of the service nodes: timing flags, wire <-> array conversion, and the
-participant loop that answers the simulator in realtime or lockstep.
+"""The node runtime every service node is built on: timing flags, scenario loading, signals,
+the per-seq input store, and the participant loop that answers the simulator in realtime or
+lockstep (array <-> message conversions are in ``shared.wire``).
 
 Lockstep protocol (like CARLA's synchronous mode; deterministic, as fast as the slowest service)
 ------------------------------------------------------------------------------------------------
@@ -47,36 +48,21 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
 
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher
 from shared.errors import ConfigError
-from shared.messages import (
-    ClockTick,
-    Message,
-    ObstacleState,
-    Obstacles,
-    Pedestrians,
-    PedestrianState,
-    RobotState,
-    Room,
-)
+from shared.episode import DEFAULT_DT
+from shared.messages import ClockTick, Message
 from shared.scenarios import Scenario, load
 
 TIMINGS = ("realtime", "lockstep")
-DEFAULT_DT = 0.05
 RESEND_TIMEOUT = 2.0
 KEEP_SEQS = 16
 READY_TIMEOUT = 10.0
 ANNOUNCE_PERIOD = 0.1
 
 log = logging.getLogger("socnav.lockstep")
-
-
-def stamp_of(k: int, dt: float) -> float:
-    """Sim time of tick k, as the simulator core computes it (``tick * dt``)."""
-    return k * dt
 
 
 def add_timing_arguments(parser: argparse.ArgumentParser, participant: bool) -> None:
@@ -117,44 +103,6 @@ def stop_event() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return event
-
-
-# ----------------------------------------------------------------------------------------------
-# Wire <-> arrays (exact float64 both ways: msgpack carries doubles unchanged)
-
-
-def robot_message(robot: np.ndarray, wheels, stamp: float, seq: int) -> RobotState:
-    x, y, theta, vx, vy, omega = (float(v) for v in robot)
-    return RobotState(stamp=stamp, seq=seq, x=x, y=y, theta=theta, vx=vx, vy=vy, omega=omega,
-                      wheel_speeds=tuple(float(w) for w in wheels))
-
-
-def robot_array(state: RobotState) -> np.ndarray:
-    """(6,) x, y, theta, vx, vy, omega: the layout of WorldView.robot."""
-    return np.array([state.x, state.y, state.theta, state.vx, state.vy, state.omega])
-
-
-def obstacles_message(obstacles: np.ndarray, room: np.ndarray, stamp: float, seq: int) -> Obstacles:
-    x_min, x_max, y_min, y_max = (float(v) for v in room)
-    return Obstacles(stamp=stamp, seq=seq, room=Room(x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max),
-                     obstacles=tuple(ObstacleState(id=i, x=x, y=y, radius=r, vx=vx, vy=vy)
-                                     for i, (x, y, r, vx, vy) in enumerate(np.asarray(obstacles).tolist())))
-
-
-def obstacles_array(message: Obstacles) -> np.ndarray:
-    """(N, 5) x, y, radius, vx, vy: the layout of WorldView.obstacles."""
-    return np.array([(o.x, o.y, o.radius, o.vx, o.vy) for o in message.obstacles], dtype=float).reshape(-1, 5)
-
-
-def pedestrians_message(states: np.ndarray, stamp: float, seq: int) -> Pedestrians:
-    return Pedestrians(stamp=stamp, seq=seq, pedestrians=tuple(
-        PedestrianState(id=j, x=x, y=y, vx=vx, vy=vy, radius=r)
-        for j, (x, y, r, vx, vy) in enumerate(np.asarray(states).tolist())))
-
-
-def pedestrians_array(message: Pedestrians) -> np.ndarray:
-    """(M, 5) x, y, radius, vx, vy: the layout of WorldView.pedestrians and the crowd's states."""
-    return np.array([(p.x, p.y, p.radius, p.vx, p.vy) for p in message.pedestrians], dtype=float).reshape(-1, 5)
 
 
 # ----------------------------------------------------------------------------------------------

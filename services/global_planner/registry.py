@@ -1,0 +1,70 @@
+"""Global planner registry: planner name -> factory of a pure core (``plan(start, goal, obstacles,
+room) -> (points, sigmas)``), and the :class:`~services.global_planner.core.Replanner` around one.
+
+``cnp`` (mode selection), ``cnp-plain``, ``ffnn`` (shipped weights unless ``weights=`` names
+another checkpoint) and ``straight``. Factories import torch lazily, so listing names is cheap.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+from shared.errors import ConfigError
+
+WEIGHTS = Path(__file__).resolve().parent / "weights"
+
+PlannerFactory = Callable[..., Any]
+
+
+def _straight(points: int = 101, **_: Any):
+    from services.global_planner.core import StraightPlanner
+    return StraightPlanner(points)
+
+
+def _cnp(mode_selection: bool) -> PlannerFactory:
+    def factory(points: int = 101, weights: str | Path | None = None):
+        from services.global_planner.core import CNPPlanner
+        return CNPPlanner(weights or WEIGHTS / "cnp.pt", mode_selection=mode_selection, points=points)
+    return factory
+
+
+def _ffnn(points: int = 101, weights: str | Path | None = None):
+    from services.global_planner.core import FFNNPlanner
+    return FFNNPlanner(weights or WEIGHTS / "ffnn.pt", points=points)
+
+
+PLANNERS: dict[str, PlannerFactory] = {
+    "cnp": _cnp(True), "cnp-plain": _cnp(False), "ffnn": _ffnn, "straight": _straight,
+}
+
+
+def register(name: str, factory: PlannerFactory) -> None:
+    """Add (or replace) a global planner factory under ``name``."""
+    PLANNERS[name] = factory
+
+
+def names() -> list[str]:
+    return list(PLANNERS)
+
+
+def make(name: str, weights: str | Path | None = None, points: int = 101, **options: Any):
+    """A fresh planner core by name; an unknown name is a ConfigError listing the known ones."""
+    factory = PLANNERS.get(name)
+    if factory is None:
+        raise ConfigError(f"--planner: unknown global planner {name!r} (known: {', '.join(names())})")
+    if weights is not None:
+        options["weights"] = weights
+    return factory(points=points, **options)
+
+
+def make_replanner(name: str, weights: str | None = None, points: int = 101, replan: float = 0.0) -> Replanner:
+    """The Replanner of a named global planner (one torch thread: plans are small and reproducible)."""
+    import torch
+
+    from services.global_planner.core import Replanner, StraightPlanner
+
+    if not 2 <= points <= 2048 or replan < 0:
+        raise ConfigError("--points must be in [2, 2048] and --replan >= 0")
+    torch.set_num_threads(1)
+    return Replanner(make(name, weights, points), replan, StraightPlanner(points))

@@ -1,0 +1,1 @@
+"""Learning from demonstrations: collection, the training loop, global-planner evaluation."""

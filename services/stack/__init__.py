@@ -1,0 +1,1 @@
+"""Orchestration: the in-process runner, process launch from stack files, recorded sessions."""
