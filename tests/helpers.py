@@ -1,0 +1,215 @@
+"""Helpers shared by the test files: the CLI runner, a Zenoh hub, message collection, child processes.
+
+Every Zenoh test uses the same topology: the test's own session is a router listening on a port
+the OS picks (no free-port race), and every child process connects to it. The test therefore
+sees every message directly, and a router forwards between the children from their first
+connection on (peers do not forward, so two children linked only through a peer would depend
+on gossip).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import zenoh
+
+from services.stack.launch import REPO, kill_group
+from shared import keys
+from shared.bus import Bus, ZenohOptions
+
+QUIET = ("--log-level", "WARNING")
+
+
+def socnav(*args: str, timeout: float = 300, cwd: Path | str = REPO,
+           env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """Run ``socnav ARGS`` to completion with its output captured (text)."""
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL,
+                          env=dict(os.environ, **(env or {})))
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float, interval: float = 0.02) -> Any:
+    """Poll ``predicate`` until it returns something truthy (returned) or ``timeout`` s pass (None)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(interval)
+
+
+def connect_flags(endpoint: str) -> list[str]:
+    """The CLI flags for a child that connects to ``endpoint`` (peer, multicast off)."""
+    return ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
+
+
+def listen_flags(endpoint: str) -> list[str]:
+    return ["--mode", "peer", "--listen", endpoint, "--no-multicast"]
+
+
+def bound_endpoint(session: zenoh.Session) -> str:
+    """The tcp endpoint a session with admin space enabled actually listens on."""
+    zid = str(session.info.zid())
+    for reply in session.get(f"@/{zid}/*", timeout=10.0):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_string())
+        except (ValueError, UnicodeDecodeError):
+            continue
+        for locator in info.get("locators", []):
+            if locator.startswith("tcp/"):
+                return locator
+    raise RuntimeError("the session reports no tcp locator")
+
+
+@contextlib.contextmanager
+def hub(mode: str = "router") -> Iterator[tuple[Bus, str]]:
+    """A test session listening on tcp/127.0.0.1 (OS-chosen port); yields (bus, endpoint)."""
+    config = ZenohOptions(mode=mode, listen=["tcp/127.0.0.1:0"], multicast=False).to_config()
+    config.insert_json5("adminspace", json.dumps({"enabled": True,
+                                                  "permissions": {"read": True, "write": False}}))
+    with Bus(zenoh.open(config)) as bus:
+        yield bus, bound_endpoint(bus.session)
+
+
+class Collector:
+    """Keeps every decoded message on some keys as (receive time, key, message)."""
+
+    def __init__(self, bus: Bus, key_expr: str, message_type) -> None:
+        self.items: list[tuple[float, str, Any]] = []
+        self._cond = threading.Condition()
+        bus.subscribe(key_expr, message_type, self._on)
+
+    def _on(self, key: str, message) -> None:
+        with self._cond:
+            self.items.append((time.monotonic(), key, message))
+            self._cond.notify_all()
+
+    def messages(self, since: float = -math.inf, until: float = math.inf) -> list:
+        with self._cond:
+            return [m for t, _, m in self.items if since < t < until]
+
+    def wait_for(self, predicate: Callable[[Any], bool], timeout: float, since: float = -math.inf):
+        """The first (time, message) received after ``since`` whose message satisfies
+        ``predicate``, waiting up to ``timeout`` s; None if none came."""
+        deadline = time.monotonic() + timeout
+        seen = 0
+        with self._cond:
+            while True:
+                for t, _, message in self.items[seen:]:
+                    if t > since and predicate(message):
+                        return t, message
+                seen = len(self.items)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+
+def wait_alive(bus: Bus, service: str, timeout: float = 30.0) -> None:
+    """Assert that ``socnav/alive/<service>`` appears within ``timeout`` s."""
+    seen = threading.Event()
+    bus.watch_liveliness(keys.alive(service), lambda _k, alive: alive and seen.set())
+    assert seen.wait(timeout), f"{service} never came alive"
+
+
+def speed(state) -> float:
+    return math.hypot(state.vx, state.vy)
+
+
+class Processes:
+    """Child processes with stdout and stderr in files (a chatty child never blocks on a full
+    pipe), each in its own process group, all killed at teardown.
+
+    ``child.stdout`` / ``child.stderr`` are readers of those files, so ``.read()`` gives the
+    output so far.
+    """
+
+    def __init__(self) -> None:
+        self.children: list[subprocess.Popen] = []
+        self._dir = tempfile.TemporaryDirectory(prefix="socnav-test-")
+        self._files: list = []
+
+    def start(self, args: list[str], **kwargs) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **kwargs.pop("env", {}))
+        kwargs.setdefault("stdin", subprocess.DEVNULL)
+        index = len(self.children)
+        paths = [Path(self._dir.name) / f"{index}.{name}" for name in ("out", "err")]
+        writers = [open(path, "w", encoding="utf-8") for path in paths]
+        child = subprocess.Popen(args, stdout=writers[0], stderr=writers[1], text=True, env=env,
+                                 cwd=REPO, start_new_session=True, **kwargs)
+        for writer in writers:
+            writer.close()
+        child.stdout, child.stderr = (open(path, encoding="utf-8", errors="replace") for path in paths)
+        child.output_paths = paths
+        self._files += [child.stdout, child.stderr]
+        self.children.append(child)
+        return child
+
+    def socnav(self, *args: str, **kwargs) -> subprocess.Popen:
+        return self.start([sys.executable, "-m", "services.cli", *args], **kwargs)
+
+    @staticmethod
+    def text(child: subprocess.Popen, stream: str = "stderr") -> str:
+        path = child.output_paths[0 if stream == "stdout" else 1]
+        return path.read_text(encoding="utf-8", errors="replace")
+
+    def wait_text(self, child: subprocess.Popen, text: str, stream: str = "stderr",
+                  timeout: float = 30.0) -> None:
+        """Assert that ``text`` appears in the child's output within ``timeout`` s."""
+        def seen() -> bool:
+            if text in self.text(child, stream):
+                return True
+            assert child.poll() is None, (f"exited ({child.returncode}) before printing {text!r}:\n"
+                                          f"{self.text(child)[-2000:]}")
+            return False
+        assert wait_until(seen, timeout, 0.05), f"{text!r} not printed within {timeout} s"
+
+    def lines(self, child: subprocess.Popen, count: int, timeout: float = 30.0) -> list[str]:
+        """The first ``count`` complete stdout lines, waiting up to ``timeout`` s for them."""
+        def complete() -> list[str] | None:
+            text = self.text(child, "stdout")
+            lines = text.split("\n")[:-1]
+            return lines[:count] if len(lines) >= count else None
+        got = wait_until(complete, timeout, 0.05)
+        assert got is not None, f"fewer than {count} lines within {timeout} s:\n{self.text(child)[-2000:]}"
+        return got
+
+    def exit_code(self, child: subprocess.Popen, timeout: float = 30.0) -> int:
+        """Wait for the child to exit; fail the test (with its stderr) if it does not."""
+        try:
+            return child.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"did not exit within {timeout} s: {child.args}\n"
+                                 f"{self.text(child)[-2000:]}") from None
+
+    def kill(self, child: subprocess.Popen) -> None:
+        kill_group(child, signal.SIGKILL)
+        child.wait(timeout=10)
+
+    def stop_all(self) -> None:
+        for child in self.children:
+            if child.poll() is None:
+                kill_group(child, signal.SIGKILL)
+        for child in self.children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+        for reader in self._files:
+            reader.close()
+        self._dir.cleanup()
