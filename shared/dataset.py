@@ -36,12 +36,9 @@ from typing import Any, Iterable
 import numpy as np
 
 from shared.errors import SocnavError
-from shared.scenarios import RoomSpec
+from shared.scenarios import DEFAULT_ROOM
 
 FORMAT_VERSION = 1
-_ROOM = RoomSpec()
-DEFAULT_ROOM = (_ROOM.x_min, _ROOM.x_max, _ROOM.y_min, _ROOM.y_max)
-"""The scenarios' default room, for datasets written without one."""
 _SAMPLE_ARRAYS = {"times": 1, "robot": 2, "commands": 2, "obstacles": 3, "pedestrians": 3}
 _WIDTHS = {"robot": 6, "commands": 3, "obstacles": 5, "pedestrians": 5}
 

@@ -17,12 +17,13 @@ from shared.messages import (
     Room,
     VelocityCommand,
 )
+from shared.scenarios import RoomSpec
 
 
 def example_messages(robot: str = keys.DEFAULT_ROBOT) -> list[tuple[str, Message]]:
     """(key, message) pairs covering every message type once."""
     robot_keys = keys.RobotKeys(robot)
-    room = Room(x_min=-4.0, x_max=4.0, y_min=-1.0, y_max=14.0)
+    room = Room(**RoomSpec().model_dump())
     return [
         (robot_keys.state, RobotState(stamp=0.05, seq=1, x=0.5, y=0.1, theta=0.01, vx=0.3, vy=0.7,
                                       omega=0.0, wheel_speeds=(1.0, -2.0, 1.0))),

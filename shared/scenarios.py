@@ -64,6 +64,14 @@ class RoomSpec(BaseModel):
         return (self.x_min + margin <= x <= self.x_max - margin
                 and self.y_min + margin <= y <= self.y_max - margin)
 
+    def bounds(self) -> tuple[float, float, float, float]:
+        """x_min, x_max, y_min, y_max: the layout of ``WorldView.room``."""
+        return (self.x_min, self.x_max, self.y_min, self.y_max)
+
+
+DEFAULT_ROOM = RoomSpec().bounds()
+"""The default room's bounds (x_min, x_max, y_min, y_max), for data and views that carry none."""
+
 
 class RobotSpec(BaseModel):
     model_config = _CONFIG

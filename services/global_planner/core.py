@@ -27,13 +27,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared import scenarios
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.messages import Path as PathMessage
 from shared.planning import ROBOT_RADIUS, WorldView
 
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
-DEFAULT_ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
+DEFAULT_ROOM = np.array(scenarios.DEFAULT_ROOM)
 
 
 def feature_spec(k_obstacles: int) -> dict:
