@@ -10,8 +10,8 @@ from __future__ import annotations
 import json
 import math
 import threading
-import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,18 +19,18 @@ import pytest
 from services.local_planner.registry import make
 from services.recorder.core import NS, RecorderCore, read_recording
 from services.recorder.episodes import episode_arrays, planner_commands, split_episodes
+from services.recorder import replay as replay_module
 from services.recorder.replay import replay, schedule, select
 from services.stack.inprocess import run_episode
 from services.tools.demos_cmd import demonstrations_from_recordings
 from shared import keys
-from shared.bus import Bus, ZenohOptions
 from shared.dataset import Demonstrations
 from shared.metrics import episode_metrics
-from shared.messages import RobotState
+from shared.messages import RobotState, VelocityCommand
 from shared.outcomes import Outcome
 from shared.scenarios import parse
 
-from conftest import REPO, free_port
+from helpers import QUIET, REPO, Collector, connect_flags, wait_until
 
 RECORDINGS = REPO / "recordings"
 GOLDENS = sorted(p.name.removesuffix(".expected.json") for p in RECORDINGS.glob("*.expected.json"))
@@ -74,10 +74,12 @@ def test_goldens_exist_and_are_small():
 
 @pytest.mark.parametrize("name", GOLDENS)
 def test_planner_core_on_recorded_inputs_gives_the_golden_commands(name):
+    """The planner fed the recorded inputs, and the whole episode re-run in process (its own
+    simulated inputs), both give the golden commands."""
     expected, episode = _golden(name)
     assert_commands(planner_commands(episode, make(expected["planner"])), expected)
-    recorded = {k: (c.vx, c.vy, c.omega) for k, c in episode.commands.items()}
-    assert_commands(recorded, expected)
+    rerun = run_episode(parse(expected["scenario"])[0], make(expected["planner"]), dt=expected["dt"])
+    assert_commands({k: tuple(c) for k, c in enumerate(rerun.commands[:-1])}, expected)
 
 
 @pytest.mark.parametrize("name", GOLDENS)
@@ -95,35 +97,29 @@ def test_episode_metrics_match_the_golden(name):
     assert_metrics(rerun.metrics, expected)
 
 
-def test_replay_over_zenoh_to_a_local_planner_process(processes):
+def test_replay_over_zenoh_to_a_local_planner_process(processes, zenoh_hub):
     """``socnav replay`` drives a real local-planner process through the recorded ticks."""
     name = "crowd-3" if "crowd-3" in GOLDENS else GOLDENS[0]
     expected, _ = _golden(name)
-    test_endpoint, replay_endpoint = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    base = ["--mode", "peer", "--no-multicast"]
-    got: dict[int, tuple] = {}
-    lock = threading.Lock()
-    with Bus.open(ZenohOptions(mode="peer", listen=[test_endpoint], multicast=False)) as bus:
-        from shared.messages import VelocityCommand
+    bus, endpoint = zenoh_hub
+    commands = Collector(bus, ROBOT.cmd_vel, VelocityCommand)
+    planner = processes.socnav(*QUIET, "local-planner", "--planner", expected["planner"], "--timing", "auto",
+                               *connect_flags(endpoint))
+    player = processes.socnav(*QUIET, "replay", str(RECORDINGS / f"{name}.mcap"), "--max-rate",
+                              "--exclude", ROBOT.cmd_vel, "--await-key", ROBOT.cmd_vel, "--wait-for",
+                              "local-planner", *connect_flags(endpoint))
+    assert processes.exit_code(player, 300) == 0, player.stderr.read()[-2000:]
+    report = json.loads(player.stdout.read().strip().splitlines()[-1])
+    assert report["ticks_awaited"] == expected["ticks"]
 
-        def on_command(_key, message):
-            with lock:
-                got.setdefault(message.seq, (message.vx, message.vy, message.omega))
-
-        bus.subscribe(ROBOT.cmd_vel, VelocityCommand, on_command)
-        planner = processes.socnav("--log-level", "WARNING", "local-planner", "--planner", expected["planner"],
-                                   "--timing", "auto", *base, "--connect", test_endpoint, "--connect", replay_endpoint)
-        player = processes.socnav("--log-level", "WARNING", "replay", str(RECORDINGS / f"{name}.mcap"), "--max-rate",
-                                  "--exclude", ROBOT.cmd_vel, "--await-key", ROBOT.cmd_vel, "--wait-for",
-                                  "local-planner", *base, "--listen", replay_endpoint, "--connect", test_endpoint)
-        out, err = player.communicate(timeout=60)
-        assert player.returncode == 0, err[-2000:]
-        report = json.loads(out.strip().splitlines()[-1])
-        assert report["ticks_awaited"] == expected["ticks"]
-        time.sleep(0.2)
-        assert planner.poll() is None
-    with lock:
-        assert_commands(dict(got), expected)
+    def first_per_seq() -> dict[int, tuple]:
+        got: dict[int, tuple] = {}
+        for message in commands.messages():
+            got.setdefault(message.seq, (message.vx, message.vy, message.omega))
+        return got
+    assert wait_until(lambda: len(first_per_seq()) >= expected["ticks"], 30.0)
+    assert planner.poll() is None
+    assert_commands(first_per_seq(), expected)
 
 
 def _timed_recording(tmp_path, gaps_s: list[float]) -> Path:
@@ -149,22 +145,43 @@ def test_schedule_scales_log_time_gaps_and_select_filters_keys(tmp_path):
     assert len(select(records)) == 8
 
 
-def test_replay_keeps_the_recorded_timing_scaled_by_the_rate(tmp_path, zenoh_endpoint):
+class _FakeClock:
+    """Stands in for the replay module's clock and stop event: waiting advances the time."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def wait(self, delay: float) -> bool:
+        self.now += delay
+        return False
+
+    def is_set(self) -> bool:
+        return False
+
+
+def _fake_bus(clock: _FakeClock, published: list, late: dict[int, float]):
+    """A bus whose publishers log (clock time, payload); publish number i takes late[i] s."""
+    def put(payload) -> None:
+        published.append((clock.now, payload))
+        clock.now += late.get(len(published) - 1, 0.0)
+    publisher = SimpleNamespace(put=put, undeclare=lambda: None)
+    return SimpleNamespace(session=SimpleNamespace(declare_publisher=lambda *a, **k: publisher))
+
+
+def test_replay_keeps_the_recorded_timing_scaled_by_the_rate(tmp_path, monkeypatch):
+    """Rate 2 halves the recorded 0.2 s gaps; the schedule is absolute, so a publish that takes
+    0.25 s delays only the samples due during it, not the rest."""
     records = select(read_recording(_timed_recording(tmp_path, [0.2] * 5)), ROBOT.state)
-    arrivals = []
-    with Bus.open(ZenohOptions(mode="peer", listen=[zenoh_endpoint], multicast=False)) as listener, \
-            Bus.open(ZenohOptions(mode="peer", connect=[zenoh_endpoint], multicast=False)) as player:
-        listener.subscribe(ROBOT.state, RobotState, lambda _k, m: arrivals.append((m.seq, time.monotonic())))
-        time.sleep(0.5)
-        stats = replay(player, records, 2.0, threading.Event())
-        time.sleep(0.2)
-    assert stats.published == 6 and [seq for seq, _ in arrivals] == list(range(6))
-    times = np.array([t for _, t in arrivals])
-    gaps = np.diff(times)
-    # the schedule is absolute, so one late sample does not shift the rest: the span is tight,
-    # single gaps may carry a loaded machine's scheduling jitter
-    assert times[-1] - times[0] == pytest.approx(0.5, abs=0.05), gaps
-    assert np.all(np.abs(gaps - 0.1) < 0.07), gaps
+    clock = _FakeClock()
+    monkeypatch.setattr(replay_module, "time", clock)
+    published: list = []
+    stats = replay(_fake_bus(clock, published, {1: 0.25}), records, 2.0, clock)
+    assert stats.published == 6 and [p for _, p in published] == [r.payload for r in records]
+    offsets = [t - published[0][0] for t, _ in published]
+    assert offsets == pytest.approx([0.0, 0.1, 0.35, 0.35, 0.4, 0.5], abs=1e-9)
 
 
 def test_demonstrations_from_a_recording_equal_the_in_process_episode(tmp_path):
