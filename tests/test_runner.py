@@ -161,15 +161,14 @@ def test_episode_is_bit_identical_twice():
     assert len(first.times) > 100
 
 
-def test_with_the_sfm_crowd_if_present():
-    core = pytest.importorskip("services.pedestrians.core")
-    if not hasattr(core, "PedestrianCrowd"):
-        pytest.skip("PedestrianCrowd not written yet")
+def test_with_the_sfm_crowd():
     first = run_episode(crowd_scenario(), StraightPlanner(0.8))
     second = run_episode(crowd_scenario(), StraightPlanner(0.8))
     assert first.pedestrians.shape[1] == 2
     assert first.robot.tobytes() == second.robot.tobytes()
     assert first.pedestrians.tobytes() == second.pedestrians.tobytes()
+    walked = np.hypot(*(first.pedestrians[-1, :, :2] - first.pedestrians[0, :, :2]).T)
+    assert walked.min() > 1.0, "the crowd does not walk"
 
 
 def test_plot_episode_writes_a_png(tmp_path):
@@ -249,8 +248,33 @@ def test_summarize():
 
 
 def test_run_episode_metrics_match_the_recorded_tracks():
-    sc = crowd_scenario()
+    """The runner's metrics against a per-sample loop over its tracks, written independently of
+    shared.metrics."""
+    sc = make(time_limit=20.0, robot={"start": [0.0, 0.0], "goal": [0.0, 12.0]},
+              obstacles=[{"center": [2.0, 5.0], "radius": 0.4},
+                         {"center": [3.0, 2.0], "radius": 0.3, "velocity": [0.0, 0.6]}],
+              pedestrians=[{"start": [0.9, 10.0], "goal": [0.9, 0.0], "speed": 1.0},
+                           {"start": [-3.0, 11.0], "goal": [-3.0, 2.0], "speed": 1.2}])
     result = run_episode(sc, StraightPlanner(0.8), crowd_factory=StraightCrowd)
-    again = episode_metrics(result.times, result.robot, result.pedestrians, result.obstacles,
-                            result.outcome, sc.robot.goal)
-    assert again == result.metrics
+    assert result.outcome is Outcome.SUCCESS and result.pedestrians.shape[1] == 2
+    assert result.metrics["personal_space_time"] > 0.2, "the scene must pass a pedestrian closely"
+    path = personal = 0.0
+    min_ped = min_obs = math.inf
+    goal_time = None
+    for k, t in enumerate(result.times):
+        x, y = result.robot[k, :2]
+        if k:
+            path += math.dist((x, y), result.robot[k - 1, :2])
+        gaps = [math.dist((x, y), p[:2]) - p[2] - ROBOT_RADIUS for p in result.pedestrians[k]]
+        min_ped = min(min_ped, *gaps)
+        min_obs = min(min_obs, *(math.dist((x, y), o[:2]) - o[2] - ROBOT_RADIUS for o in result.obstacles[k]))
+        if min(gaps) < 0.5 and k + 1 < len(result.times):
+            personal += result.times[k + 1] - t
+        if goal_time is None and math.dist((x, y), sc.robot.goal) <= 0.2 + 1e-9:
+            goal_time = t
+    m = result.metrics
+    assert m["outcome"] == "success" and m["time"] == pytest.approx(goal_time, abs=1e-12)
+    assert m["path_length"] == pytest.approx(path, rel=1e-12)
+    assert m["min_pedestrian_distance"] == pytest.approx(max(0.0, min_ped), abs=1e-12)
+    assert m["min_obstacle_distance"] == pytest.approx(max(0.0, min_obs), abs=1e-12)
+    assert m["personal_space_time"] == pytest.approx(personal, abs=1e-12)
