@@ -35,6 +35,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("services.tools.train_cmd", "train a planner model (global, local, ffnn-global, ffnn-local) from demonstrations"),
     "evaluate-global": ("services.tools.evaluate_global_cmd", "global planners on a suite: collision-free rate, endpoint error, figure"),
     "models": ("services.tools.models_cmd", "rebuild the shipped model weights from scratch (collect + train)"),
+    "router": ("services.tools.router_cmd", "a Zenoh router (the hub every node of a stack connects to)"),
+    "stack": ("services.tools.stack_cmd", "stack files (deploy/stacks): check one, draw its dataflow, generate docker compose"),
 }
 
 

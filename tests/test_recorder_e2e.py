@@ -15,7 +15,8 @@ import zenoh
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
-from services.stack.session import service_commands
+from services.stack.launch import StackLauncher, kill_group, load_stack
+from services.stack.session import session_params
 from shared import keys
 from shared.bus import RELIABLE, Bus, ZenohOptions
 from shared.examples import example_messages
@@ -33,23 +34,26 @@ def _wait_alive(bus: Bus, service: str, timeout: float = 20.0) -> None:
     assert seen.wait(timeout), f"{service} never came alive"
 
 
-def _final_report(child, timeout: float = 20.0) -> dict:
-    out, err = child.communicate(timeout=timeout)
-    assert child.returncode == 0, err[-2000:]
-    return json.loads(out.strip().splitlines()[-1])
+def _final_report(processes, child, timeout: float = 20.0) -> dict:
+    assert processes.exit_code(child, timeout) == 0, processes.text(child)[-2000:]
+    return json.loads(processes.text(child, "stdout").strip().splitlines()[-1])
 
 
-def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(processes, tmp_path):
+def _session(tmp_path, mcap_path, metadata=None, extra=None) -> StackLauncher:
+    """The recorded episode stack of ``tmp_path/scenario.json`` (sfm, lockstep), not yet started."""
+    params = session_params(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm", metadata=metadata)
+    return StackLauncher(load_stack("episode"), params, tmp_path / "run", "WARNING", extra)
+
+
+def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path):
     scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 6.0})
     save([scenario], tmp_path / "scenario.json")
     mcap_path = tmp_path / "session.mcap"
-    commands = service_commands(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm",
-                                metadata={"scenario": scenario.name})
-    children = {name: processes.socnav("--log-level", "WARNING", *args) for name, args in commands.items()}
-    assert children["sim"].wait(timeout=60) == 0, children["sim"].stderr.read()[-2000:]
-    for name in ("pedestrians", "local-planner", "recorder"):
-        os.killpg(children[name].pid, signal.SIGTERM)
-    report = _final_report(children["recorder"])
+    with _session(tmp_path, mcap_path, {"scenario": scenario.name}) as run:
+        deadline = time.monotonic() + 60
+        run.start(deadline)
+        assert run.nodes == ["router", "recorder", "sim", "pedestrians", "local-planner"]
+        report = run.finish(deadline)["recorder"]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     ticks, resends = metrics["ticks"], metrics["stats"]["resends"]
     assert ticks == 120 and resends == 0 and report["dropped"] == 0
@@ -140,7 +144,7 @@ def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh
         sent = _publish_for(bus, 0.5, 200.0)
         time.sleep(0.3)
         os.killpg(recorder.pid, signal.SIGTERM)
-        report = _final_report(recorder)
+        report = _final_report(processes, recorder)
     assert report["written"] == len(sent) and report["undecodable"] == 3 and report["dropped"] == 3
     records = read_recording(mcap_path, seeking=True, validate_crcs=True)
     assert [decode_any(r.payload).seq for r in records] == [seq for seq, _ in sent]
@@ -156,7 +160,7 @@ def test_keys_selects_what_is_recorded(processes, zenoh_endpoint, tmp_path):
             bus.publisher(key, type(message), RELIABLE).put(message)
         time.sleep(0.5)
         os.killpg(recorder.pid, signal.SIGTERM)
-        report = _final_report(recorder)
+        report = _final_report(processes, recorder)
     assert report["keys"] == {ROBOT.state: 1}
     assert [r.topic for r in read_recording(mcap_path)] == [ROBOT.state]
 
@@ -166,22 +170,23 @@ def test_recorder_rejects_bad_flags(processes, tmp_path):
     assert child.wait(timeout=20) == 2 and "--keys" in child.stderr.read()
 
 
-def test_sigkill_of_the_recorder_mid_run_of_the_stack(processes, tmp_path):
+def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
     """The sim, pedestrians and planner go on; the file keeps a gap-free prefix of every key."""
     scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 40.0})
     save([scenario], tmp_path / "scenario.json")
     mcap_path = tmp_path / "session.mcap"
-    commands = service_commands(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm")
-    commands["recorder"] += ["--chunk-seconds", "0.25"]  # the episode lasts only ~1-2 s of wall time
-    children = {name: processes.socnav("--log-level", "WARNING", *args) for name, args in commands.items()}
-    deadline = time.monotonic() + 30
-    while (not mcap_path.exists() or mcap_path.stat().st_size < 20_000) and time.monotonic() < deadline:
-        assert children["sim"].poll() is None, "the episode ended before a few chunks were written"
-        time.sleep(0.05)
-    time.sleep(0.15)  # into the next, open chunk
-    os.killpg(children["recorder"].pid, signal.SIGKILL)
-    killed_at = time.time()
-    assert children["sim"].wait(timeout=90) == 0
+    # the episode lasts only ~1-2 s of wall time: chunks of 0.25 s
+    with _session(tmp_path, mcap_path, extra={"recorder": ["--chunk-seconds", "0.25"]}) as run:
+        run.start(time.monotonic() + 30)
+        sim = run.group.children["sim"]
+        deadline = time.monotonic() + 30
+        while (not mcap_path.exists() or mcap_path.stat().st_size < 20_000) and time.monotonic() < deadline:
+            assert sim.poll() is None, "the episode ended before a few chunks were written"
+            time.sleep(0.05)
+        time.sleep(0.15)  # into the next, open chunk
+        kill_group(run.group.children["recorder"], signal.SIGKILL)
+        killed_at = time.time()
+        assert sim.wait(timeout=90) == 0
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     stats = {}
     with open(mcap_path, "rb") as stream:

@@ -1,28 +1,41 @@
-"""One episode as separate services over Zenoh (lockstep), for ``socnav run --distributed``.
+"""A stack file (``deploy/stacks/*.yaml``) started as OS processes, and ``socnav run --distributed``.
 
-Starts three OS processes on loopback: the sim (peer, listening on a free tcp/127.0.0.1 port,
-multicast off, ``--timing lockstep``, ``--out DIR``), the pedestrians service and the local
-planner (both connecting to the sim). Waits for the sim to finish the episode and exit, then
-stops the others with SIGTERM. Children run in their own process groups and are always killed
-on any error or timeout. Each child's output goes to ``DIR/<service>.log``.
+:class:`StackLauncher` starts the router of the stack on a free tcp/127.0.0.1 port (multicast
+off) and waits until it listens, then every other node that runs with the given parameters, in
+file order, as a client of the router. When the clock node (the sim) has finished the episode and
+exited, the other nodes get SIGTERM, the reporting ones (the recorder) after the rest, the router
+last. Children run in their own process groups and are always killed on any error or timeout.
+Each child's output goes to ``DIR/<node>.log``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
+from shared import stack as stacks
 from shared.errors import SocnavError
 
 REPO = Path(__file__).resolve().parents[2]
 """The checkout (or installed tree) holding ``services/``, ``shared/`` and ``deploy/``."""
+STACKS = REPO / "deploy" / "stacks"
+"""The stack files."""
+
+
+def load_stack(name: str) -> stacks.Stack:
+    """``deploy/stacks/<name>.yaml`` of the checkout."""
+    path = STACKS / f"{name}.yaml"
+    if not path.is_file():
+        raise stacks.StackError(f"{path}: no such stack file (an installed copy without the checkout?)")
+    return stacks.load(path)
 
 
 class DistributedRunError(SocnavError):
@@ -117,10 +130,108 @@ class ServiceGroup:
             log_file.close()
 
 
+def wait_listening(router: subprocess.Popen, deadline: float, name: str = "router",
+                   tail: Callable[[], str] = lambda: "") -> list[str]:
+    """Wait for a ``socnav router`` child's ready line on its stdout (a pipe); returns the
+    endpoints it listens on, which clients started from now on reach at once."""
+    while True:
+        ready, _, _ = select.select([router.stdout], [], [], 0.05)
+        line = router.stdout.readline().strip() if ready else ""
+        if line:
+            try:
+                return list(json.loads(line)["router"])
+            except (ValueError, KeyError, TypeError):
+                raise DistributedRunError(f"{name} printed {line!r}, not its endpoints") from None
+        if router.poll() is not None:
+            raise DistributedRunError(f"{name} exited with code {router.returncode}:\n{tail()}")
+        if time.monotonic() > deadline:
+            raise DistributedRunError(f"{name} did not start listening in time")
+
+
+class StackLauncher:
+    """One run of a stack as processes: ``with StackLauncher(...) as run: run.start(d); run.finish(d)``.
+
+    ``extra`` appends arguments to a node's command (e.g. a test's ``--chunk-seconds``). When
+    ``params`` leave ``listen`` unset the router listens on a loopback port the OS picks, and
+    ``connect`` becomes the endpoint it reports.
+    """
+
+    def __init__(self, stack: stacks.Stack, params: dict[str, Any], out: Path, log_level: str = "INFO",
+                 extra: dict[str, list[str]] | None = None):
+        self.stack, self.out, self.extra = stack, Path(out), extra or {}
+        self.params = dict(params)
+        if self.params.get("listen") is None:
+            self.params["listen"] = "tcp/127.0.0.1:0"
+        self.nodes = stack.active(self.params)
+        self.group = ServiceGroup(self.out, log_level)
+
+    @property
+    def connect(self) -> str:
+        """The router's endpoint, for an observer joining as a client (once :meth:`start` ran)."""
+        return str(self.params["connect"])
+
+    def command(self, name: str) -> list[str]:
+        return self.stack.argv(name, self.params) + list(self.extra.get(name, []))
+
+    def start(self, deadline: float, nodes: list[str] | None = None) -> None:
+        """Start the router (if not yet) and wait until it listens, then ``nodes`` (default: the rest)."""
+        router = self.stack.zenoh.router
+        if router not in self.group.children:
+            child = self.group.start(router, self.command(router), capture_stdout=True)
+            endpoints = wait_listening(child, deadline, router, lambda: self.group.tail(router))
+            if self.params.get("connect") is None:
+                self.params["connect"] = endpoints[0]
+        for name in nodes if nodes is not None else self.nodes:
+            if name not in self.group.children:
+                self.group.start(name, self.command(name), capture_stdout=self.stack.nodes[name].report)
+
+    def finish(self, deadline: float) -> dict[str, Any]:
+        """Wait for the clock node, stop the rest; returns each reporting node's JSON report."""
+        stack, group = self.stack, self.group
+        group.wait_for(stack.clock, deadline)
+        last = [name for name in self.nodes if stack.nodes[name].report]
+        group.stop([name for name in self.nodes if name not in (stack.clock, stack.zenoh.router, *last)],
+                   deadline)
+        reports = {}
+        for name in last:
+            child = group.children[name]
+            kill_group(child, signal.SIGTERM)
+            report, _ = child.communicate(timeout=max(5.0, deadline - time.monotonic()))
+            if child.returncode != 0:
+                raise DistributedRunError(f"{name} exited with code {child.returncode}:\n{group.tail(name)}")
+            try:
+                reports[name] = json.loads(report.strip().splitlines()[-1])
+            except (IndexError, ValueError):
+                raise DistributedRunError(f"{name} printed no JSON report:\n{group.tail(name)}") from None
+        group.stop([stack.zenoh.router], deadline)
+        return reports
+
+    def __enter__(self) -> "StackLauncher":
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.group.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.group.__exit__(*exc)
+
+
+def run_stack(stack: stacks.Stack, params: dict[str, Any], out_dir, timeout: float = 300.0,
+              log_level: str = "INFO", extra: dict[str, list[str]] | None = None) -> dict[str, Any]:
+    """Run a stack until its clock node exits; returns the reporting nodes' reports.
+
+    Raises DistributedRunError when a node fails or ``timeout`` (s, wall clock) passes; no child
+    process outlives the call.
+    """
+    deadline = time.monotonic() + timeout
+    with StackLauncher(stack, params, Path(out_dir), log_level, extra) as run:
+        run.start(deadline)
+        return run.finish(deadline)
+
+
 def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_dir,
                     timeout: float = 300.0, log_level: str = "INFO", dt: float | None = None,
                     global_planner: str | None = None) -> dict[str, Any]:
-    """Run one scenario distributed in lockstep; returns the sim's metrics.json as a dict.
+    """Run one scenario as the ``episode`` stack in lockstep; returns the sim's metrics.json as a dict.
 
     With ``global_planner`` a ``socnav global-planner`` process joins and the local planner
     waits for its path of every tick (``--path``).
@@ -129,32 +240,12 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
     wall clock for the whole run) passes; no child process outlives the call.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    scenario_args = ["--scenario", str(scenario_file)]
-    if scenario_name is not None:
-        scenario_args += ["--scenario-name", scenario_name]
-    timing = ["--timing", "lockstep"] + (["--dt", repr(dt)] if dt is not None else [])
-    listen = ["--mode", "peer", "--listen", endpoint, "--no-multicast"]
-    connect = ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
-    participants = "pedestrians,local-planner" + (",global-planner" if global_planner else "")
-    commands = {
-        "sim": ["sim", *scenario_args, *timing, "--participants", participants, "--planner", planner, "--out", str(out), *listen],
-        "pedestrians": ["pedestrians", *scenario_args, *timing, *connect],
-        "local-planner": ["local-planner", "--planner", planner, *timing, *connect,
-                          *(["--path"] if global_planner else [])],
-    }
-    if global_planner:
-        commands["global-planner"] = ["global-planner", "--planner", global_planner, *timing, *connect]
     metrics_path = out / "metrics.json"
     if metrics_path.exists():
         metrics_path.unlink()
-    deadline = time.monotonic() + timeout
-    with ServiceGroup(out, log_level) as group:
-        for name, args in commands.items():
-            group.start(name, args)
-        group.wait_for("sim", deadline)
-        group.stop([name for name in commands if name != "sim"], deadline)
+    run_stack(load_stack("episode"),
+              {"scenario": scenario_file, "scenario_name": scenario_name, "planner": planner, "timing": "lockstep",
+               "dt": dt, "out": out, "global_planner": global_planner}, out, timeout, log_level)
     try:
         return json.loads(metrics_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:

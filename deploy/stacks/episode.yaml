@@ -1,0 +1,106 @@
+# One episode of the robot among people: the simulator, the pedestrians, a local planner, and
+# optionally a global planner (its path goes to the local planner) and the recorder.
+# Used by `socnav run --distributed` (lockstep), `socnav demo` and `socnav goldens` (with the
+# recorder), the tests, and docker-compose.yml (`socnav stack compose deploy/stacks/episode.yaml`).
+# `socnav stack graph deploy/stacks/episode.yaml` draws the dataflow.
+name: episode
+summary: sim + pedestrians + local planner (+ global planner) (+ recorder)
+
+# Every node but the router is a Zenoh client of the router, multicast off: each message goes
+# node -> router -> node, so every node reaches every other one from its start.
+zenoh:
+  router: router
+  multicast: false
+
+# The node that runs the episode: it waits for the lockstep nodes (their liveliness, and in
+# lockstep timing their answers to every tick) and its exit ends the run.
+clock: sim
+
+# Every parameter the commands use, with its default; ~ means unset: a `when` node or an `options`
+# entry naming an unset parameter is left out, a command naming one is an error.
+params:
+  listen: ~          # the router's endpoint (the launcher: a free tcp/127.0.0.1 port)
+  connect: ~         # where the other nodes reach it
+  scenario: ~        # scenario or suite file
+  scenario_name: ~   # the scenario in a suite
+  planner: sfm       # local planner
+  global_planner: ~  # global planner; unset: none
+  timing: lockstep   # lockstep (deterministic) or realtime
+  dt: ~              # tick period, s (unset: the sim's default)
+  out: ~             # where the sim writes metrics.json, trajectory.npz, trajectory.png
+  recording: ~       # the recorder's MCAP file; unset: no recorder
+  metadata: []       # NAME=VALUE pairs the recorder stores in the file
+
+nodes:
+  router:
+    command: [router, --listen, "{listen}"]
+    restart: unless-stopped
+
+  recorder:
+    when: recording
+    command: [recorder, --out, "{recording}", "--metadata={metadata}"]
+    reads: ["**"]
+    lockstep: true     # the sim waits for it, so recording starts before tick 0
+    report: true       # its last stdout line is a JSON report; stopped after the others
+    restart: "no"
+
+  sim:
+    command: [sim, --scenario, "{scenario}", --timing, "{timing}", --participants, "{participants}",
+              --planner, "{planner}"]
+    options:
+      scenario_name: [--scenario-name, "{scenario_name}"]
+      dt: [--dt, "{dt}"]
+      out: [--out, "{out}"]
+    reads: [cmd_vel, world/pedestrians]
+    writes: [state, goal, world/obstacles, clock, events]
+    restart: unless-stopped
+
+  pedestrians:
+    command: [pedestrians, --scenario, "{scenario}", --timing, "{timing}"]
+    options:
+      scenario_name: [--scenario-name, "{scenario_name}"]
+      dt: [--dt, "{dt}"]
+    reads: [state, world/obstacles, clock]
+    writes: [world/pedestrians]
+    lockstep: true
+    restart: unless-stopped
+
+  local-planner:
+    command: [local-planner, --planner, "{planner}", --timing, "{timing}"]
+    options:
+      dt: [--dt, "{dt}"]
+      global_planner: [--path]   # wait for the global planner's path of every tick
+    reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
+    writes: [cmd_vel]
+    lockstep: true
+    restart: unless-stopped
+
+  global-planner:
+    when: global_planner
+    command: [global-planner, --planner, "{global_planner}", --timing, "{timing}"]
+    options:
+      dt: [--dt, "{dt}"]
+    reads: [state, goal, world/obstacles, clock]
+    writes: [path]
+    lockstep: true
+    restart: unless-stopped
+
+# docker-compose.yml is generated from this file: the values below, one image, the router's port
+# published, the scenarios and recordings mounted; nodes with a profile start only with
+# `docker compose --profile NAME up` and the sim does not wait for them.
+compose:
+  params:
+    listen: tcp/0.0.0.0:7447
+    connect: tcp/router:7447
+    scenario: /scenarios/one-obstacle.json
+    planner: sfm
+    global_planner: cnp
+    timing: realtime
+    recording: /recordings/session.mcap
+  profiles:
+    recorder: record
+  ports:
+    router: ["7447:7447"]
+  volumes:
+    - ./deploy/scenarios:/scenarios:ro
+    - ./recordings:/recordings
