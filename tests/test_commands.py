@@ -1,24 +1,21 @@
-"""`socnav run`, `socnav evaluate` and `socnav bench` end to end, and the SFM expert's figures."""
+"""`socnav run` and `socnav evaluate` end to end, and the SFM expert as a teacher."""
 
 from __future__ import annotations
 
+import csv
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import socnav
+from services.local_planner.registry import make
+from services.stack.inprocess import run_episode
 from services.tools.evaluate_cmd import evaluate
 from shared import scenarios
 from shared.metrics import EPISODE_KEYS
 
 EXAMPLE = "deploy/scenarios/one-obstacle.json"
-
-
-def socnav(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
-                          text=True, timeout=timeout)
 
 
 def test_run_in_process_writes_metrics_trajectory_and_plot(tmp_path):
@@ -34,21 +31,34 @@ def test_run_in_process_writes_metrics_trajectory_and_plot(tmp_path):
     assert (tmp_path / "trajectory.png").stat().st_size > 10_000
 
 
-def test_evaluate_writes_the_design_results(tmp_path):
+def test_evaluate_writes_the_results_of_each_episode_and_their_summary(tmp_path):
+    """Each episode row is what ``run_episode`` gives for that scenario alone, and the summary
+    counts those rows."""
+    suite_scenarios = scenarios.generate("multi", 6, 42)
     suite = tmp_path / "suite.json"
-    scenarios.save(scenarios.generate("multi", 6, 42), suite)
+    scenarios.save(suite_scenarios, suite)
     out = tmp_path / "results.json"
     result = socnav("evaluate", "--scenarios", str(suite), "--planner", "sfm", "--out", str(out),
                     "--no-progress")
     assert result.returncode == 0, result.stderr
     results = json.loads(out.read_text())
-    assert len(results["episodes"]) == 6
-    episode = results["episodes"][0]
-    assert episode["planner"] == "sfm" and set(EPISODE_KEYS) <= set(episode)
+    episodes = results["episodes"]
+    assert [e["scenario"] for e in episodes] == [sc.name for sc in suite_scenarios]
+    for episode, scenario in zip(episodes, suite_scenarios):
+        alone = run_episode(scenario, make("sfm")).metrics
+        assert episode["planner"] == "sfm" and set(EPISODE_KEYS) <= set(episode)
+        assert episode["outcome"] == alone["outcome"], scenario.name
+        assert episode["path_length"] == pytest.approx(alone["path_length"], rel=1e-9), scenario.name
     summary = results["summary"]["sfm"]
+    outcomes = [e["outcome"] for e in episodes]
     assert summary["episodes"] == 6
-    assert summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"] == pytest.approx(1.0)
-    assert out.with_suffix(".csv").read_text().count("\n") == 7
+    for kind in ("success", "collision", "timeout"):
+        assert summary[f"{kind}_rate"] == pytest.approx(outcomes.count(kind) / 6), kind
+    successes = [e["time"] for e in episodes if e["outcome"] == "success"]
+    assert successes and summary["mean_time"] == pytest.approx(np.mean(successes))
+    with open(out.with_suffix(".csv"), newline="") as rows:
+        table = list(csv.DictReader(rows))
+    assert [(r["scenario"], r["outcome"]) for r in table] == [(e["scenario"], e["outcome"]) for e in episodes]
 
 
 def test_evaluate_with_a_global_planner_gives_the_expert_its_path(tmp_path):
@@ -79,26 +89,22 @@ def test_bad_input_gives_a_clear_error(tmp_path):
     assert result.returncode != 0 and "no scenario named 'missing'" in result.stderr
 
 
-def test_bench_sim_writes_the_contract_format(tmp_path):
-    out = tmp_path / "bench.json"
-    result = socnav("bench", "sim", "--repeat", "1", "--out", str(out))
-    assert result.returncode == 0, result.stderr
-    figures = json.loads(out.read_text())
-    entry = figures["sim_realtime_factor_10ped"]
-    assert set(entry) == {"value", "unit", "floor", "ratio"} and entry["floor"] == 200.0
-    assert entry["value"] > 0 and entry["ratio"] == pytest.approx(entry["value"] / 200.0)
-    assert socnav("bench", "nonsense").returncode != 0
-
-
-def test_bench_planners_times_the_shipped_planners(tmp_path):
-    out = tmp_path / "bench.json"
-    result = socnav("bench", "planners", "--repeat", "1", "--out", str(out))
-    assert result.returncode == 0, result.stderr
-    figures = json.loads(out.read_text())
-    for name, unit in (("local_step_median_us", "us"), ("local_step_sfm_median_us", "us"), ("global_path_ms", "ms")):
-        assert figures[name]["unit"] == unit and figures[name]["value"] > 0 and figures[name]["floor"] is None
-    # mode selection decodes and scores several candidates, so it costs more than one plain plan
-    assert figures["global_path_ms"]["value"] > figures["global_path_plain_ms"]["value"]
+def test_run_with_a_global_planner_in_process(tmp_path):
+    """``socnav run --global-planner cnp``: the expert follows the CNP's path to the goal."""
+    suite = tmp_path / "paper.json"
+    scenario = scenarios.generate("paper", 1, 7)[0]
+    scenarios.save([scenario], suite)
+    runs = {}
+    for extra in ([], ["--global-planner", "cnp"]):
+        out = tmp_path / ("cnp" if extra else "alone")
+        result = socnav("run", "--scenario", str(suite), "--planner", "sfm", *extra, "--out", str(out))
+        assert result.returncode == 0, result.stderr
+        runs[bool(extra)] = json.loads((out / "metrics.json").read_text())
+        assert (out / "trajectory.png").stat().st_size > 5_000
+    assert runs[True]["outcome"] == "success" and set(EPISODE_KEYS) <= set(runs[True])
+    assert runs[True]["path_length"] != runs[False]["path_length"], "the path must change the run"
+    bad = socnav("run", "--scenario", str(suite), "--global-planner", "nope", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "--global-planner" in bad.stderr
 
 
 def test_sfm_expert_is_a_good_teacher_on_200_paper_scenes():
