@@ -1,6 +1,9 @@
-"""What a planner sees and returns: the pure-core interface shared by every planner.
+"""What a planner sees and returns: the pure-core interfaces of both planner kinds.
 
-A planner core never does I/O. The in-process runner builds a :class:`WorldView` from the
+A :class:`LocalPlanner` turns one tick's :class:`WorldView` into a world-frame :class:`Twist`; a
+:class:`GlobalPlanner` turns start, goal, obstacles and room into a path with per-point sigma.
+Both are plugged in by name through a registry (``shared.registry``) and checked by
+``shared.checks``. A planner core never does I/O. The in-process runner builds a :class:`WorldView` from the
 simulator's state; a planner node builds the same view from bus messages
 (:func:`view_from_messages`), so a planner behaves identically in both.
 """
@@ -16,6 +19,8 @@ import numpy as np
 from shared.messages import Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
 
 ROBOT_RADIUS = 0.225
+PATH_END_TOLERANCE = 0.5
+"""m: a global path must start and end within this of the start and the goal."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +64,25 @@ class LocalPlanner(Protocol):
 
     def reset(self) -> None: ...
 
-    def step(self, view: WorldView) -> Twist: ...
+    def step(self, view: WorldView) -> Twist:
+        """The command for ``view``: finite, |v| <= DEFAULT_MAX_SPEED, the same for the same views
+        after a reset. Anything integrated over time uses the period between consecutive
+        ``view.time`` values (the rate is the caller's choice, not assumed)."""
+        ...
+
+
+class GlobalPlanner(Protocol):
+    """A global planner core: a path from start to goal around static discs, no I/O.
+
+    ``plan(start (2,), goal (2,), obstacles (N, 5) x, y, radius, vx, vy (rows of radius <= 0 are
+    padding), room (4,) x_min, x_max, y_min, y_max)`` -> ``(points (K, 2), sigmas (K, 2))`` in
+    world metres: finite, from start to goal, inside the room, sigmas >= 0, and the same for the
+    same inputs.
+    """
+
+    name: str
+
+    def plan(self, start, goal, obstacles, room) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def world_to_base(vx: float, vy: float, theta: float) -> tuple[float, float]:

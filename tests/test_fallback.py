@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from services.local_planner import registry
-from services.local_planner.fallback import FallbackConfig, FallbackPlanner, collision_ahead
+from services.local_planner.expert.scalar import SFMExpert
+from services.local_planner.fallback import (FallbackConfig, FallbackPlanner, FallbackReason,
+                                             collision_ahead)
 from services.stack.inprocess import run_episode
 from shared import scenarios
-from shared.planning import WorldView
+from shared.planning import ROBOT_RADIUS, Twist, WorldView
 
 ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "one-obstacle.json"
@@ -85,3 +88,68 @@ def test_the_fallback_turns_the_moving_obstacle_collision_into_a_success():
     assert alone.outcome.value == "collision"
     assert result.outcome.value == "success"
     assert 0 < guarded.fallback_ticks < guarded.ticks // 2  # the learned planner still drives most of it
+
+
+class Proposer:
+    """A learned planner stand-in whose proposal, input |z| and sigma the test sets."""
+
+    name = "proposer"
+
+    def __init__(self, twist=Twist(0.0, 0.5), input_z=1.0, sigma=(0.1, 0.0)):
+        self.twist, self.input_z, self.sigma = twist, input_z, sigma
+
+    def reset(self):
+        pass
+
+    def step(self, view):
+        self.last_input_z, self.last_sigma = self.input_z, self.sigma
+        return self.twist
+
+
+def _reason(learned: Proposer, view: WorldView) -> FallbackReason | None:
+    planner = FallbackPlanner(learned, SFMExpert())
+    planner.step(view)
+    assert planner.last_source == ("sfm" if planner.last_reason else "proposer")
+    return planner.last_reason
+
+
+EMPTY = _view(obstacles=())
+AT_6 = FallbackConfig().max_input_z
+AT_SIGMA = FallbackConfig().max_sigma
+
+
+@pytest.mark.parametrize("input_z, reason", [
+    (AT_6, None), (np.nextafter(AT_6, 0.0), None), (np.nextafter(AT_6, np.inf), FallbackReason.INPUT_SUPPORT),
+])
+def test_input_support_switches_exactly_above_its_threshold(input_z, reason):
+    assert AT_6 == 6.0
+    assert _reason(Proposer(input_z=input_z), EMPTY) == reason
+
+
+@pytest.mark.parametrize("sigma, reason", [
+    ((AT_SIGMA, 0.0), None), ((0.18, 0.24 - 1e-9), None), ((0.18, 0.24 + 1e-9), FallbackReason.SIGMA),
+    ((np.nextafter(AT_SIGMA, np.inf), 0.0), FallbackReason.SIGMA),
+])
+def test_sigma_switches_exactly_above_its_threshold(sigma, reason):
+    assert AT_SIGMA == 0.3                   # |(0.18, 0.24)| = 0.3: the norm of both components counts
+    assert _reason(Proposer(sigma=sigma), EMPTY) == reason
+
+
+@pytest.mark.parametrize("offset, reason", [
+    (1e-6, None), (-1e-6, FallbackReason.COLLISION_AHEAD),
+])
+def test_collision_ahead_switches_at_the_margin(offset, reason):
+    """Straight at an obstacle whose closest approach within the horizon is margin + offset."""
+    config = FallbackConfig()
+    robot_y, speed, radius = 3.0, 0.5, 0.4
+    centre = robot_y + speed * config.horizon + radius + ROBOT_RADIUS + config.margin + offset
+    view = _view(robot=(0.0, robot_y), obstacles=((0.0, centre, radius, 0.0, 0.0),))
+    assert _reason(Proposer(twist=Twist(0.0, speed)), view) == reason
+
+
+def test_reasons_are_counted_and_serialised_as_their_strings():
+    planner = FallbackPlanner(Proposer(input_z=50.0), SFMExpert())
+    planner.step(EMPTY)
+    assert planner.reasons == {"input_support": 1}
+    assert json.dumps(planner.reasons) == '{"input_support": 1}'
+    assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead"]

@@ -228,3 +228,35 @@ def test_the_compiled_pedestrian_term_equals_the_python_reference():
                 assert abs(force - want_force) <= 1e-12 * max(1.0, abs(want_force))
             else:
                 assert not math.isfinite(abs(force))
+
+
+def _commands_at(planner: SFMExpert, times) -> np.ndarray:
+    """Commands of a closed loop in an empty room (the robot moves at the last command) at ``times``."""
+    planner.reset()
+    velocity, out = np.zeros(2), []
+    for t in times:
+        view = WorldView(time=t, robot=np.array([0.0, 0.0, 0.0, *velocity, 0.0]), goal=np.array([0.0, 10.0]),
+                         obstacles=np.zeros((0, 5)), pedestrians=np.zeros((0, 5)),
+                         room=np.array([-4.0, 4.0, -1.0, 14.0]))
+        twist = planner.step(view)
+        velocity = np.array([twist.vx, twist.vy])
+        out.append(velocity)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("hz", [20, 10, 4])
+def test_the_control_period_comes_from_the_view_time_stamps(hz):
+    """Stepped at k / hz, the expert integrates bit for bit as one whose every step uses
+    dt_control = 1 / hz (a view that does not advance in time uses dt_control): measured periods are
+    rounded to the nanosecond, so k dt - (k - 1) dt gives back dt exactly."""
+    dt = 1.0 / hz
+    measured = _commands_at(SFMExpert(dt_control=dt), [k * dt for k in range(400)])
+    told = _commands_at(SFMExpert(dt_control=dt), [0.0] * 400)
+    assert np.array_equal(measured, told)
+
+
+def test_the_period_changes_the_integration():
+    at_20hz = _commands_at(SFMExpert(), [0.05 * k for k in range(3)])
+    at_4hz = _commands_at(SFMExpert(), [0.25 * k for k in range(3)])
+    assert np.array_equal(at_20hz[0], at_4hz[0])                    # first step: dt_control
+    assert np.hypot(*at_4hz[1]) > 2 * np.hypot(*at_20hz[1])         # then 0.25 s of acceleration, not 0.05 s

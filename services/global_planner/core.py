@@ -30,7 +30,7 @@ import torch
 from shared import scenarios
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.messages import Path as PathMessage
-from shared.planning import ROBOT_RADIUS, WorldView
+from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
 
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -327,7 +327,7 @@ class CNPPlanner:
 
 
 GOAL_MOVED = 0.05
-END_TOLERANCE = 0.5
+END_TOLERANCE = PATH_END_TOLERANCE
 
 
 def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.ndarray, room) -> bool:

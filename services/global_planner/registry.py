@@ -1,61 +1,66 @@
-"""Global planner registry: planner name -> factory of a pure core (``plan(start, goal, obstacles,
-room) -> (points, sigmas)``), and the :class:`~services.global_planner.core.Replanner` around one.
+"""Global planner registry: planner name -> factory of a pure core (shared.planning.GlobalPlanner:
+``plan(start, goal, obstacles, room) -> (points, sigmas)``), and the
+:class:`~services.global_planner.core.Replanner` around one.
 
 ``cnp`` (mode selection), ``cnp-plain``, ``ffnn`` (shipped weights unless ``weights=`` names
-another checkpoint) and ``straight``. Factories import torch lazily, so listing names is cheap.
+another checkpoint) and ``straight``. A factory takes ``points=`` (path length) and may take
+``weights=``. A new planner is one module with its core plus one ``register(name, factory)`` line
+at the end of this file. Factories import torch lazily, so listing names is cheap.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from shared.errors import ConfigError
+from shared.planning import GlobalPlanner
+from shared.registry import Registry
+
+if TYPE_CHECKING:
+    from services.global_planner.core import Replanner
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 
-PlannerFactory = Callable[..., Any]
+PlannerFactory = Callable[..., GlobalPlanner]
 
 
-def _straight(points: int = 101, **_: Any):
+def _straight(points: int = 101, **_: Any) -> GlobalPlanner:
     from services.global_planner.core import StraightPlanner
     return StraightPlanner(points)
 
 
 def _cnp(mode_selection: bool) -> PlannerFactory:
-    def factory(points: int = 101, weights: str | Path | None = None):
+    def factory(points: int = 101, weights: str | Path | None = None) -> GlobalPlanner:
         from services.global_planner.core import CNPPlanner
         return CNPPlanner(weights or WEIGHTS / "cnp.pt", mode_selection=mode_selection, points=points)
     return factory
 
 
-def _ffnn(points: int = 101, weights: str | Path | None = None):
+def _ffnn(points: int = 101, weights: str | Path | None = None) -> GlobalPlanner:
     from services.global_planner.core import FFNNPlanner
     return FFNNPlanner(weights or WEIGHTS / "ffnn.pt", points=points)
 
 
-PLANNERS: dict[str, PlannerFactory] = {
-    "cnp": _cnp(True), "cnp-plain": _cnp(False), "ffnn": _ffnn, "straight": _straight,
-}
+REGISTRY: Registry[GlobalPlanner] = Registry("global planner")
+PLANNERS = REGISTRY.factories
+"""name -> factory (the registry's table)."""
 
 
 def register(name: str, factory: PlannerFactory) -> None:
     """Add (or replace) a global planner factory under ``name``."""
-    PLANNERS[name] = factory
+    REGISTRY.register(name, factory)
 
 
 def names() -> list[str]:
-    return list(PLANNERS)
+    return REGISTRY.names()
 
 
-def make(name: str, weights: str | Path | None = None, points: int = 101, **options: Any):
+def make(name: str, weights: str | Path | None = None, points: int = 101, **options: Any) -> GlobalPlanner:
     """A fresh planner core by name; an unknown name is a ConfigError listing the known ones."""
-    factory = PLANNERS.get(name)
-    if factory is None:
-        raise ConfigError(f"--planner: unknown global planner {name!r} (known: {', '.join(names())})")
     if weights is not None:
         options["weights"] = weights
-    return factory(points=points, **options)
+    return REGISTRY.make(name, points=points, **options)
 
 
 def make_replanner(name: str, weights: str | None = None, points: int = 101, replan: float = 0.0) -> Replanner:
@@ -68,3 +73,9 @@ def make_replanner(name: str, weights: str | None = None, points: int = 101, rep
         raise ConfigError("--points must be in [2, 2048] and --replan >= 0")
     torch.set_num_threads(1)
     return Replanner(make(name, weights, points), replan, StraightPlanner(points))
+
+
+register("cnp", _cnp(True))
+register("cnp-plain", _cnp(False))
+register("ffnn", _ffnn)
+register("straight", _straight)

@@ -16,7 +16,8 @@ input-support and geometric checks sit beside it. When any check fails the exper
 used, and the expert keeps control for ``hold`` s after the last failed check, so the two do not
 chatter. The expert is stepped every tick, also while the learned planner drives, so its side
 memory and heading noise stay current. ``last_source`` names who drove the last tick and
-``reasons`` counts why control was handed over.
+``reasons`` counts why control was handed over (by :class:`FallbackReason`, whose values are the
+strings that appear in counters and JSON).
 """
 
 from __future__ import annotations
@@ -24,10 +25,23 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
 from shared.planning import ROBOT_RADIUS, LocalPlanner, Twist, WorldView
+
+
+class FallbackReason(str, Enum):
+    """Why the expert took over a tick; equal to (and serialised as) its string value."""
+
+    INPUT_SUPPORT = "input_support"
+    SIGMA = "sigma"
+    NON_FINITE = "non_finite"
+    COLLISION_AHEAD = "collision_ahead"
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True)
@@ -84,24 +98,24 @@ class FallbackPlanner:
         self.learned.reset()
         self.expert.reset()
         self.last_source = self.learned.name
-        self.last_reason: str | None = None
-        self.reasons: Counter[str] = Counter()
+        self.last_reason: FallbackReason | None = None
+        self.reasons: Counter[FallbackReason] = Counter()
         self.ticks = self.fallback_ticks = 0
         self._held_until = -math.inf
 
-    def check(self, view: WorldView, twist: Twist) -> str | None:
+    def check(self, view: WorldView, twist: Twist) -> FallbackReason | None:
         """Why the learned ``twist`` for ``view`` is not trusted (the failed check), or None."""
         cfg = self.config
         input_z = getattr(self.learned, "last_input_z", math.nan)
         if not math.isnan(input_z) and input_z > cfg.max_input_z:
-            return "input_support"
+            return FallbackReason.INPUT_SUPPORT
         sigma = np.asarray(getattr(self.learned, "last_sigma", (math.nan, math.nan)), dtype=float)
         if np.all(np.isfinite(sigma)) and float(np.hypot(*sigma[:2])) > cfg.max_sigma:
-            return "sigma"
+            return FallbackReason.SIGMA
         if not twist.is_finite():
-            return "non_finite"
+            return FallbackReason.NON_FINITE
         if collision_ahead(view, twist.vx, twist.vy, cfg.horizon, cfg.margin) is not None:
-            return "collision_ahead"
+            return FallbackReason.COLLISION_AHEAD
         return None
 
     def step(self, view: WorldView) -> Twist:

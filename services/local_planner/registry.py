@@ -3,16 +3,17 @@
 ``sfm`` (the SFM expert), ``cnp-local`` and ``ffnn-local`` (the learned local models, shipped
 weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
-``fallback=FallbackConfig(...)`` sets its thresholds); ``dwa`` registers here when its core lands.
-Factories import lazily, so listing names costs nothing.
+``fallback=FallbackConfig(...)`` sets its thresholds). A new planner is one module with its core
+plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
+it keeps the contract. Factories import lazily, so listing names costs nothing.
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable
 
-from shared.errors import ConfigError
 from shared.planning import LocalPlanner
+from shared.registry import Registry
 
 PlannerFactory = Callable[..., LocalPlanner]
 
@@ -40,24 +41,27 @@ def _guarded(learned_factory: PlannerFactory) -> PlannerFactory:
     return factory
 
 
-PLANNERS: dict[str, PlannerFactory] = {
-    "sfm": _sfm, "cnp-local": _cnp_local, "ffnn-local": _ffnn_local,
-    "cnp-local-fallback": _guarded(_cnp_local), "ffnn-local-fallback": _guarded(_ffnn_local),
-}
+REGISTRY: Registry[LocalPlanner] = Registry("local planner")
+PLANNERS = REGISTRY.factories
+"""name -> factory (the registry's table)."""
 
 
 def register(name: str, factory: PlannerFactory) -> None:
     """Add (or replace) a planner factory under ``name``."""
-    PLANNERS[name] = factory
+    REGISTRY.register(name, factory)
 
 
 def names() -> list[str]:
-    return sorted(PLANNERS)
+    return REGISTRY.names()
 
 
 def make(name: str, **options: Any) -> LocalPlanner:
     """A fresh planner core by name; an unknown name is a ConfigError listing the known ones."""
-    factory = PLANNERS.get(name)
-    if factory is None:
-        raise ConfigError(f"--planner: unknown local planner {name!r} (known: {', '.join(names())})")
-    return factory(**options)
+    return REGISTRY.make(name, **options)
+
+
+register("sfm", _sfm)
+register("cnp-local", _cnp_local)
+register("ffnn-local", _ffnn_local)
+register("cnp-local-fallback", _guarded(_cnp_local))
+register("ffnn-local-fallback", _guarded(_ffnn_local))

@@ -18,7 +18,10 @@ It is the demonstrator for learning, the fallback when the learned planner is un
   room) and is kept until the obstacle is no longer ahead, so the choice does not chatter;
 
 and integrates it into a velocity command ``v + a dt`` with |a| <= max_accel and
-|v| <= max_speed. Omega is 0: the holonomic robot keeps its heading.
+|v| <= max_speed. The period dt is the time since the previous view (``view.time`` deltas,
+rounded to the nanosecond so a 20 Hz run integrates with exactly 0.05 s); the first step after a
+reset, or a view whose time does not advance, uses ``dt_control``. Omega is 0: the holonomic robot
+keeps its heading.
 
 With ``noise_std`` > 0 the desired direction is rotated by a slowly varying random angle (an AR(1)
 process with time constant ``noise_time``), drawn from a seeded numpy Generator; near-symmetric
@@ -36,6 +39,10 @@ from services.local_planner.expert.kernel import pedestrian_term
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.sfm import TIE, TINY, DEFAULT_PARAMS, SFMParams
 
+PERIOD_DIGITS = 9
+"""Measured control periods are rounded to 1e-9 s (time stamps are nanoseconds on a robot), so
+``k dt - (k - 1) dt`` gives back exactly ``dt``."""
+
 EXPERT_PARAMS = DEFAULT_PARAMS
 """The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
 prediction over 2 s, so it reacts to where a walker is going)."""
@@ -46,7 +53,8 @@ class ExpertConfig:
     """Controller settings of the SFM expert (SI units).
 
     max_speed: m/s, speed limit and cruise speed. max_accel: m/s^2, limit on |a|.
-    dt_control: s, control period the acceleration is integrated over.
+    dt_control: s, control period of the first step after a reset (later steps measure it from
+        the views' time stamps).
     goal_tolerance: m, the robot counts as arrived inside this radius.
     stop_decel: m/s^2, deceleration of the arrival profile v_des = sqrt(2 stop_decel d).
     lookahead: m, distance of the followed point along a global path.
@@ -104,6 +112,7 @@ class SFMExpert:
             self._seed = seed
         self._rng = np.random.default_rng(self._seed)
         self._sides: dict[int, float] = {}
+        self._last_time: float | None = None
         self._noise = (float(self._rng.normal(0.0, self.config.noise_std))
                        if self.config.noise_std > 0.0 else 0.0)
         self._constants()
@@ -130,6 +139,7 @@ class SFMExpert:
         crowd, is one compiled call (:mod:`services.local_planner.expert.kernel`).
         """
         cfg, p = self.config, self.params
+        dt = self._period(float(view.time))
         x, y, _, vx, vy = np.asarray(view.robot, dtype=float).reshape(6)[:5].tolist()
         gx, gy = np.asarray(view.goal, dtype=float).reshape(2).tolist()
         goal_dist = math.hypot(gx - x, gy - y)
@@ -138,7 +148,7 @@ class SFMExpert:
         norm = math.hypot(hx, hy)
         ex, ey = (hx / norm, hy / norm) if norm > 1e-9 else (0.0, 0.0)
         if cfg.noise_std > 0.0:
-            ex, ey = _rotate(ex, ey, self._advance_noise())
+            ex, ey = _rotate(ex, ey, self._advance_noise(dt))
         v_des = min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
         z, v = complex(x, y), complex(vx, vy)
         room = np.asarray(view.room, dtype=float).reshape(4).tolist()
@@ -160,7 +170,7 @@ class SFMExpert:
         accel = abs(force)
         if accel > cfg.max_accel:
             force *= cfg.max_accel / accel
-        cmd = v + force * cfg.dt_control
+        cmd = v + force * dt
         speed = abs(cmd)
         if speed > cfg.max_speed:
             cmd *= cfg.max_speed / speed
@@ -248,9 +258,17 @@ class SFMExpert:
         tx, ty = path[nearest + 1 + ahead[0]].tolist()
         return tx, ty
 
-    def _advance_noise(self) -> float:
+    def _period(self, time: float) -> float:
+        """Seconds since the previous view, to the nanosecond; ``dt_control`` when there is none."""
+        last, self._last_time = self._last_time, time
+        if last is None:
+            return self.config.dt_control
+        dt = round(time - last, PERIOD_DIGITS)
+        return dt if dt > 0.0 and math.isfinite(dt) else self.config.dt_control
+
+    def _advance_noise(self, dt: float) -> float:
         cfg = self.config
-        rho = math.exp(-cfg.dt_control / cfg.noise_time)
+        rho = math.exp(-dt / cfg.noise_time)
         self._noise = rho * self._noise + math.sqrt(1.0 - rho * rho) * cfg.noise_std * float(
             self._rng.standard_normal())
         return self._noise
