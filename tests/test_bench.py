@@ -1,0 +1,92 @@
+"""``socnav bench GROUP --out FILE``: every group writes the contract format with sane values.
+
+Speeds are not asserted here (they depend on the machine); each figure must be present, finite,
+positive where it is a measurement and consistent with its floor.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from helpers import socnav
+
+FIELDS = {"value", "unit", "floor", "ratio"}
+
+
+def _bench(tmp_path, group: str) -> dict:
+    out = tmp_path / f"{group}.json"
+    result = socnav("bench", group, "--repeat", "1", "--out", str(out), timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    for name, entry in figures.items():
+        assert set(entry) == FIELDS, name
+        assert isinstance(entry["value"], (int, float)) and math.isfinite(entry["value"]), name
+        assert entry["unit"], name
+        if entry["floor"] is None:
+            assert entry["ratio"] is None, name
+        else:
+            assert entry["ratio"] == pytest.approx(entry["value"] / entry["floor"]), name
+    return figures
+
+
+def _positive(figures: dict, *names: str) -> None:
+    for name in names:
+        assert figures[name]["value"] > 0, name
+
+
+def test_bench_sim(tmp_path):
+    figures = _bench(tmp_path, "sim")
+    assert figures["sim_realtime_factor_10ped"]["floor"] == 200.0
+    _positive(figures, "sim_realtime_factor_10ped")
+
+
+def test_bench_planners(tmp_path):
+    figures = _bench(tmp_path, "planners")
+    for name, unit in (("local_step_median_us", "us"), ("local_step_sfm_median_us", "us"),
+                       ("global_path_ms", "ms"), ("global_path_plain_ms", "ms")):
+        assert figures[name]["unit"] == unit and figures[name]["floor"] is None
+        _positive(figures, name)
+    # mode selection decodes and scores several candidates, so it costs more than one plain plan
+    assert figures["global_path_ms"]["value"] > figures["global_path_plain_ms"]["value"]
+
+
+def test_bench_collect(tmp_path):
+    figures = _bench(tmp_path, "collect")
+    _positive(figures, "collect_1000_s")
+    assert figures["collect_1000_s"]["unit"] == "s"
+    assert 0.9 <= figures["collect_1000_success_rate"]["value"] <= 1.0
+
+
+def test_bench_recorder(tmp_path):
+    figures = _bench(tmp_path, "recorder")
+    assert figures["recorder_msgs_per_s"]["floor"] == 100_000.0
+    _positive(figures, "recorder_msgs_per_s", "recorder_stock_chunk_builder_msgs_per_s",
+              "recorder_bare_mcap_writer_msgs_per_s", "recorder_mean_payload_bytes",
+              "recorder_zenoh_offered_msgs_per_s", "recorder_zenoh_flood_offered_msgs_per_s")
+    # the paced feed is well inside a recorder's capacity: nothing may be lost
+    assert figures["recorder_zenoh_dropped"]["value"] == 0
+    assert figures["recorder_zenoh_lost_fraction"]["value"] == 0
+    assert 0.0 <= figures["recorder_zenoh_flood_lost_fraction"]["value"] <= 1.0
+
+
+def test_bench_lockstep(tmp_path):
+    figures = _bench(tmp_path, "lockstep")
+    assert figures["lockstep_ticks_per_s"]["unit"] == "ticks/s"
+    _positive(figures, "lockstep_ticks_per_s")
+
+
+@pytest.mark.slow
+def test_bench_control(tmp_path):
+    figures = _bench(tmp_path, "control")
+    _positive(figures, "zenoh_rtt_median_ms", "zenoh_rtt_p99_ms", "control_latency_median_ms",
+              "control_latency_p99_ms", "control_latency_sfm_median_ms")
+    assert figures["zenoh_rtt_median_ms"]["value"] <= figures["zenoh_rtt_p99_ms"]["value"]
+    assert figures["control_latency_median_ms"]["value"] <= figures["control_latency_p99_ms"]["value"]
+
+
+def test_bench_refuses_an_unknown_group():
+    result = socnav("bench", "nonsense")
+    assert result.returncode == 2 and "nonsense" in result.stderr
