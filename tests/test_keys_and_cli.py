@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import re
 
 import pytest
 
-from services.cli import COMMANDS
+from helpers import socnav
+from services.cli import COMMANDS, main
 from shared import keys
 from shared.errors import ConfigError
 
@@ -32,12 +32,19 @@ def test_bad_segments_are_refused(bad):
 
 
 def test_help_lists_every_command():
-    result = subprocess.run([sys.executable, "-m", "services.cli", "--help"], capture_output=True,
-                            text=True, timeout=60)
-    assert result.returncode == 0
-    for name in COMMANDS:
-        assert name in result.stdout
-    for name in COMMANDS:
-        sub = subprocess.run([sys.executable, "-m", "services.cli", name, "--help"],
-                             capture_output=True, text=True, timeout=60)
-        assert sub.returncode == 0 and "usage: socnav" in sub.stdout, sub.stderr
+    """The listing under ``commands:`` names exactly the registered commands, each with its
+    summary, and every command's own ``--help`` is its usage."""
+    result = socnav("--help", timeout=120)
+    assert result.returncode == 0, result.stderr
+    listing = result.stdout.split("\ncommands:\n", 1)[1].split("\n\n", 1)[0]
+    rows = [re.fullmatch(r"  (\S+) +(.+)", line) for line in listing.splitlines()]
+    assert all(rows), listing
+    assert [(m[1], m[2]) for m in rows] == [(name, summary) for name, (_, summary) in COMMANDS.items()]
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_command_has_its_own_help(name, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        main([name, "--help"])
+    assert stopped.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: socnav {name} ")
