@@ -1,14 +1,22 @@
-"""Global planner training: it learns a tiny dataset, is seeded, refuses bad options, and the CLI works."""
+"""The one training loop: every kind trains and saves a loadable checkpoint, runs are seeded, the
+schedule and split are as documented, the global CNP learns, bad options are clear errors, and
+``socnav train`` and ``socnav models rebuild`` work."""
 
 from __future__ import annotations
+
+import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from services.global_planner import core
-from services.learning.train_global import train
-from services.tools import train_cmd
+from services.learning.collect import DEFAULT_DATA, collect
+from services.learning.train import KINDS, TrainConfig, learning_rate, split, train
+from services.local_planner.learned import CNPLocalPlanner, FFNNLocalPlanner
+from services.tools import models_cmd, train_cmd
+from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
 from shared.errors import ConfigError
 from shared.model import load_checkpoint
@@ -44,6 +52,81 @@ def tiny_data(tmp_path_factory) -> str:
     return str(path)
 
 
+@pytest.fixture(scope="module")
+def expert_data(tmp_path_factory) -> str:
+    """Ten real SFM expert demonstrations of paper scenes (the batch engine: a fraction of a second)."""
+    path = tmp_path_factory.mktemp("expert") / "paper.npz"
+    collect(scenarios.generate("paper", 10, 4), engine="batch", progress=False).save(path)
+    return str(path)
+
+
+FEW = {"global": dict(steps=12, batch=8, hidden=(16, 16), latent=16, phase_points=21, eval_every=5),
+       "ffnn-global": dict(steps=12, batch=8, hidden=(16, 16), phase_points=21, eval_every=5),
+       "local": dict(steps=12, batch=64, tasks=4, hidden=(16, 16), latent=16, eval_every=5),
+       "ffnn-local": dict(steps=12, batch=64, hidden=(16, 16), eval_every=5)}
+"""A few steps of small models, per kind."""
+
+
+def _weights(path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path).model.state_dict()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_kind_trains_and_saves_a_loadable_checkpoint(expert_data, tmp_path, kind):
+    out = tmp_path / f"{kind}.pt"
+    meta = train(kind, expert_data, out, seed=2, progress=False, **FEW[kind])
+    role = "global" if "global" in kind else "local"
+    checkpoint = load_checkpoint(out, role=role, kind="ffnn" if kind.startswith("ffnn") else "cnp")
+    assert checkpoint.meta["kind"] == kind and checkpoint.meta["train"]["seed"] == 2
+    assert checkpoint.meta["metrics"] == meta["metrics"]
+    assert [h["step"] for h in meta["history"]] == [5, 10, 12]
+    assert all(math.isfinite(h["val_rmse"]) for h in meta["history"])
+    assert meta["data"]["train_episodes"] + meta["data"]["val_episodes"] == meta["data"]["episodes"] == 10
+    assert meta["data"]["datasets"][0]["path"] == expert_data
+    if role == "global":
+        (core.CNPPlanner if kind == "global" else core.FFNNPlanner)(out)
+        assert "val_collision_free_rate" in meta["metrics"]
+    else:
+        (CNPLocalPlanner if kind == "local" else FFNNLocalPlanner)(checkpoint=out)
+        assert "train_rmse" in meta["metrics"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_loop_is_deterministic_under_a_seed(expert_data, tmp_path, kind):
+    for name, seed in (("a", 7), ("b", 7), ("c", 8)):
+        train(kind, expert_data, tmp_path / f"{name}.pt", seed=seed, progress=False, **FEW[kind])
+    a, b, c = (_weights(tmp_path / f"{n}.pt") for n in "abc")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_the_learning_rate_warms_up_then_decays_on_a_cosine_to_the_floor():
+    config = replace(TrainConfig(), steps=110, warmup=10, lr=1e-3, lr_min=1e-5)
+    rates = [learning_rate(step, config) for step in range(config.steps)]
+    assert rates[0] == pytest.approx(1e-4) and rates[9] == pytest.approx(1e-3)
+    assert rates[10] == pytest.approx(1e-3)
+    assert rates[60] == pytest.approx((1e-3 + 1e-5) / 2)
+    assert all(later < earlier for earlier, later in zip(rates[10:], rates[11:]))
+    assert 1e-5 < rates[-1] < 1.05e-5 and learning_rate(config.steps, config) == pytest.approx(1e-5)
+    no_warmup = replace(config, warmup=0)
+    assert learning_rate(0, no_warmup) == 1e-3
+
+
+def test_split_holds_out_the_fraction_and_keeps_something_to_train_on():
+    for episodes, fraction, held in ((40, 0.1, 4), (5, 0.1, 1), (5, 0.0, 0), (2, 0.9, 1), (1, 0.5, 0)):
+        fit, val = split(episodes, fraction, np.random.default_rng(0))
+        assert len(val) == held, (episodes, fraction)
+        assert sorted([*fit, *val]) == list(range(episodes))
+
+
+def test_keep_best_saves_the_weights_of_the_lowest_validation_rmse(expert_data, tmp_path):
+    options = dict(FEW["ffnn-local"], steps=30, eval_every=3, lr=0.3)
+    meta = train("ffnn-local", expert_data, tmp_path / "best.pt", seed=0, progress=False, keep_best=True, **options)
+    best = min(meta["history"], key=lambda h: h["val_rmse"])
+    assert meta["metrics"]["best_step"] == best["step"]
+    assert meta["metrics"]["val_rmse"] == pytest.approx(best["val_rmse"], rel=1e-6)
+
+
 def _fit_error(planner, data: Demonstrations, via: bool) -> float:
     """Mean distance (m) between the planned path and each demonstration, on its phase grid."""
     errors = []
@@ -67,7 +150,7 @@ def test_cnp_overfits_tiny_dataset_and_reads_the_side_from_a_via_point(tiny_data
     out = tmp_path / "cnp.pt"
     result = train("global", tiny_data, out, seed=0, progress=False, val_fraction=0.0, **TINY)
     metrics = result["metrics"]
-    assert metrics["loss_final"] < metrics["loss_first"] - 2.0
+    assert metrics["final_loss"] < metrics["first_loss"] - 2.0
     planner = core.CNPPlanner(out)
     data = Demonstrations.load(tiny_data)
     with_via, without = _fit_error(planner, data, via=True), _fit_error(planner, data, via=False)
@@ -83,7 +166,7 @@ def test_ffnn_overfits_the_average_of_a_tiny_dataset(tiny_data, tmp_path):
     out = tmp_path / "ffnn.pt"
     options = dict(TINY, steps=300, hidden=(64, 64, 64, 64))
     result = train("ffnn-global", tiny_data, out, seed=0, progress=False, val_fraction=0.0, **options)
-    assert result["metrics"]["loss_final"] < 0.5 * result["metrics"]["loss_first"]
+    assert result["metrics"]["final_loss"] < 0.5 * result["metrics"]["first_loss"]
     planner = core.FFNNPlanner(out)
     data = Demonstrations.load(tiny_data)
     start, goal = data.start[0].astype(float), data.goal[0].astype(float)
@@ -92,22 +175,15 @@ def test_ffnn_overfits_the_average_of_a_tiny_dataset(tiny_data, tmp_path):
     assert sigmas.shape == points.shape
 
 
-def test_training_is_seeded(tiny_data, tmp_path):
-    options = dict(TINY, steps=20)
-    for name in ("a", "b"):
-        train("global", tiny_data, tmp_path / f"{name}.pt", seed=5, progress=False, **options)
-    a, b = (load_checkpoint(tmp_path / f"{n}.pt").model.state_dict() for n in ("a", "b"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    train("global", tiny_data, tmp_path / "c.pt", seed=6, progress=False, **options)
-    c = load_checkpoint(tmp_path / "c.pt").model.state_dict()
-    assert not all(torch.equal(a[k], c[k]) for k in a)
-
-
 def test_bad_options_are_clear_errors(tiny_data, tmp_path):
     with pytest.raises(ConfigError, match="unknown training option 'stepz'"):
         train("global", tiny_data, tmp_path / "x.pt", progress=False, stepz=3)
-    with pytest.raises(ConfigError, match="not a global model"):
+    with pytest.raises(ConfigError, match="not a model kind"):
         train("local-ish", tiny_data, tmp_path / "x.pt", progress=False)
+    with pytest.raises(ConfigError, match="unknown training option 'phase_points'"):
+        train("local", tiny_data, tmp_path / "x.pt", progress=False, phase_points=3)
+    with pytest.raises(ConfigError, match="features: unknown feature 'smell'"):
+        train("local", tiny_data, tmp_path / "x.pt", progress=False, features=("goal", "smell"))
 
 
 def test_train_command_writes_a_checkpoint_with_provenance(tiny_data, tmp_path, capsys):
@@ -121,3 +197,22 @@ def test_train_command_writes_a_checkpoint_with_provenance(tiny_data, tmp_path, 
     assert [d["path"] for d in checkpoint.meta["data"]["datasets"]] == [tiny_data, tiny_data]
     assert {"val_collision_free_rate", "val_endpoint_error_median", "train_seconds"} <= set(checkpoint.meta["metrics"])
     assert "val_collision_free_rate" in capsys.readouterr().out
+
+
+def test_models_rebuild_trains_every_shipped_model_from_the_datasets_in_its_work_directory(expert_data, tmp_path):
+    work, root = tmp_path / "work", tmp_path / "root"
+    work.mkdir()
+    specs = {spec for specs in DEFAULT_DATA.values() for spec in specs}
+    for spec in specs:
+        (work / spec.file_name).write_bytes(open(expert_data, "rb").read())
+    parser = models_cmd.build_parser("socnav models")
+    args = parser.parse_args(["rebuild", "--work", str(work), "--weights-root", str(root), "--no-progress",
+                              "--set", "steps=3", "--set", "hidden=(8, 8)", "--set", "latent=8",
+                              "--set", "batch=16"])
+    assert models_cmd.run(args) == 0
+    assert sorted(p.name for p in work.iterdir()) == sorted(spec.file_name for spec in specs)
+    for kind, role, target in models_cmd.SHIPPED:
+        checkpoint = load_checkpoint(root / target, role=role)
+        assert checkpoint.meta["kind"] == kind and checkpoint.model.config.hidden == (8, 8)
+        assert [d["path"] for d in checkpoint.meta["data"]["datasets"]] == [
+            str(work / spec.file_name) for spec in DEFAULT_DATA[role]]

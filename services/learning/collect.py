@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -34,6 +36,26 @@ from shared.errors import ConfigError
 
 DEFAULT_NOISE_STD = 0.15
 ENGINES = ("batch", "sim")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """A generated suite's demonstrations: ``count`` ``family`` scenes from ``seed``, expert noise ``noise_std``."""
+
+    family: str
+    count: int
+    seed: int
+    noise_std: float = DEFAULT_NOISE_STD
+
+    @property
+    def file_name(self) -> str:
+        return f"{self.family}-{self.count}-s{self.seed}-n{self.noise_std}.npz"
+
+
+PAPER = DataSpec("paper", 1000, 1)
+MULTI_STATIC = DataSpec("multi-static", 1000, 2)
+DEFAULT_DATA: dict[str, tuple[DataSpec, ...]] = {"local": (PAPER,), "global": (PAPER, MULTI_STATIC)}
+"""The datasets the shipped weights are trained on, per planner (``socnav models rebuild``)."""
 
 
 def room_of(scenario: scenarios.Scenario) -> tuple[float, float, float, float]:
@@ -113,3 +135,25 @@ def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: 
         episodes = rollout(suite, BatchSFMExpert(noise_std=noise_std), progress=bar.update)
     return [from_episode(e.times, e.robot, e.commands, e.obstacles, e.pedestrians, s.robot.start,
                          s.robot.goal, e.outcome.value, s.name, room=room_of(s)) for s, e in zip(suite, episodes)]
+
+
+def collect_spec(spec: DataSpec, out: str | Path, progress: bool = True, workers: int | None = None,
+                 engine: str = "sim") -> Path:
+    """Collect a spec's demonstrations into ``out`` (the simulator engine by default, as the shipped weights)."""
+    suite = scenarios.generate(spec.family, spec.count, spec.seed)
+    meta = {"family": spec.family, "count": spec.count, "seed": spec.seed}
+    collect(suite, spec.noise_std, workers, progress=progress, meta=meta, engine=engine).save(out)
+    return Path(out)
+
+
+def default_datasets(planner: str, work: str | Path, progress: bool = True) -> list[Path]:
+    """The ``planner``'s (``local`` or ``global``) default datasets in ``work``, each collected once."""
+    if planner not in DEFAULT_DATA:
+        raise ConfigError(f"planner: {planner!r} has no default datasets (known: {', '.join(DEFAULT_DATA)})")
+    paths = []
+    for spec in DEFAULT_DATA[planner]:
+        path = Path(work) / spec.file_name
+        if not path.exists():
+            collect_spec(spec, path, progress)
+        paths.append(path)
+    return paths

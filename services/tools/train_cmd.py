@@ -2,9 +2,10 @@
 
 Trains one model from demonstration datasets (``socnav collect``): seeded, with a progress bar,
 validation on held-out demonstrations, and an atomically written checkpoint holding the config,
-normalisation, data provenance and metrics. Global kinds accept several datasets (joined, e.g.
-paper + multi-static); ``--set NAME=VALUE`` overrides any training option (e.g. ``--set
-steps=2000``). Local kinds are trained by ``services.learning.train_local``.
+normalisation, data provenance and metrics. Several datasets are joined (e.g. paper +
+multi-static); ``--set NAME=VALUE`` overrides any training option (e.g. ``--set steps=2000``;
+the options: ``services.learning.train.TrainConfig`` and each kind's config). The one training
+loop of every kind is ``services.learning.train``.
 """
 
 from __future__ import annotations
@@ -13,24 +14,11 @@ import argparse
 import ast
 import json
 
-from shared.errors import ConfigError
-
 KINDS = ("global", "local", "ffnn-global", "ffnn-local")
 
 
-def trainer(kind: str):
-    """The train function owning ``kind`` (imported lazily: torch is heavy)."""
-    if kind in ("global", "ffnn-global"):
-        from services.learning.train_global import train
-    else:
-        try:
-            from services.learning.train_local import train
-        except ModuleNotFoundError as exc:
-            raise ConfigError(f"{kind}: the local planner training is not available ({exc.name})") from None
-    return train
-
-
-def _override(text: str) -> tuple[str, object]:
+def train_option(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--set``: the value as a Python literal, else as text."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
@@ -48,21 +36,20 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="checkpoint file to write (.pt)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the kind's)")
-    parser.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
+    parser.add_argument("--set", dest="overrides", action="append", type=train_option, default=[],
                         metavar="NAME=VALUE", help="override a training option (repeatable)")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.learning.train import train
+
     overrides = dict(args.overrides)
     if args.steps is not None:
         overrides["steps"] = args.steps
     data = args.data[0] if len(args.data) == 1 else list(args.data)
-    if isinstance(data, list) and args.kind in ("local", "ffnn-local"):
-        raise ConfigError("--data: local kinds take one dataset")
-    result = trainer(args.kind)(args.kind, data, args.out, seed=args.seed, progress=not args.no_progress,
-                                **overrides)
-    print(json.dumps(result.get("metrics", result), indent=1, default=str))
+    meta = train(args.kind, data, args.out, seed=args.seed, progress=not args.no_progress, **overrides)
+    print(json.dumps(meta["metrics"], indent=1, default=str))
     print(f"wrote {args.out}")
     return 0
