@@ -16,38 +16,24 @@ global planner). The model input is a row of named features, listed in the check
 - ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
   at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
 
-Shipped models use ``goal, goal_direction, obstacle, walls`` (train.TrainConfig.features). The
-ablation (CNP, training defaults, seed 0, closed loop; success / collision / timeout, mean time
-to goal; the SFM expert: 100 / 0 / 0 %, 17.0 s):
-
-- goal, obstacle (the paper's inputs): 98 / 0 / 2 %, 17.6 s (100 dev scenes, seed 4242);
-  trained twice as long: 97 / 0 / 3 %;
-- + radius: 98 / 0 / 2 %, 17.7 s; + velocity: 56 / 40 / 4 %; + radius, velocity: 30 / 66 / 4 %;
-- goal, goal_direction, obstacle: 99.5 / 0.5 / 0 % (200 dev scenes), 98 / 1.5 / 0.5 %, 17.4 s
-  (200 evaluation scenes, seed 777);
-- goal, goal_direction, obstacle, walls: 100 / 0 / 0 %, 17.5 s (200 evaluation scenes, seed 777;
-  training seeds 0 and 1).
-
-The current velocity makes the offline fit far better (validation RMSE 0.008 vs 0.12 m/s: the
-next command is nearly the current velocity) and the closed loop far worse: the model copies its
-own velocity (the copycat problem) and drives into the obstacle. The radius (0.3-0.5 m in these
-scenes) changes nothing. Timeouts come from overshooting the goal into states never
-demonstrated (the robot past the goal); ``goal_direction`` removes most of them. The remaining failures
-were wall contacts on scenes whose obstacle sits near a wall, which the expert's wall repulsion
-handles and a model without ``walls`` cannot see.
+Shipped models use ``goal, goal_direction, obstacle, walls`` (the training default of services.learning.train_local). The
+current velocity is left out although it makes the offline fit far better: the next command is
+nearly the current velocity, so a model given it copies its own velocity in closed loop (the
+copycat problem) and drives into the obstacle. ``goal_direction`` keeps the robot from
+overshooting the goal into states never demonstrated; ``walls`` lets it see a wall beside an
+obstacle, which the expert's wall repulsion handles. ARCHITECTURE.md has the measured comparison.
 
 The CNP is conditioned on a fixed context set (random (input, velocity) pairs from the whole
 training set, stored in the checkpoint): context drawn from the same demonstration makes the
-decoder lean on it and fail in closed loop (issue 5). With a fixed context the representation r
-is a constant, so at load time r, the input normalisation and the decoder's first layer are
-folded into one affine map and ``step()`` is a small numpy MLP (tens of microseconds).
+decoder lean on it and fail in closed loop. With a fixed context the representation r is a
+constant, so at load time r, the input normalisation and the decoder's first layer are folded
+into one affine map and ``step()`` is a small numpy MLP.
 
-``step()`` always returns a finite twist with speed <= ``max_speed``; the model's sigma (m/s)
-and the largest normalised input |z| of the last step are kept in ``last_sigma`` and
-``last_input_z`` for extrapolation detection (the fallback issue). Measured on the shipped CNP,
-sigma alone is a weak signal (|sigma| median 0.10, p99 0.30 m/s in closed loop on paper scenes):
-it rises for an obstacle on top of the robot (0.39) but falls for a goal 1 km behind (0.003) and
-for inputs scaled by 100 (0.003); |z| flags those (34 and 68 against a closed-loop p99 of 5.6).
+``step()`` always returns a finite twist with speed <= ``max_speed`` and keeps no state between
+steps (so it assumes no control period); the model's sigma (m/s) and the largest normalised input
+|z| of the last step are kept in ``last_sigma`` and ``last_input_z`` for extrapolation detection
+(services.local_planner.fallback). Sigma alone is a weak signal: it collapses for inputs far
+outside the data, which |z| flags.
 """
 
 from __future__ import annotations
