@@ -16,7 +16,8 @@ from services.local_planner.learned import (
     features,
     view_features,
 )
-from services.learning.train_local import pairs, train
+from services.learning.train import train
+from services.learning.train_local import pairs
 from services.stack.inprocess import run_episode
 from services.learning.collect import collect
 from shared import scenarios
