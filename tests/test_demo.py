@@ -6,29 +6,30 @@ import json
 import subprocess
 import sys
 
+import pytest
 from mcap.reader import make_reader
 
 from services.recorder.core import read_recording
 from services.tools.export_cmd import FOXGLOVE_TOPICS
-from shared import scenarios
 
 from conftest import REPO
 
 
 def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
-    scenario = scenarios.load(REPO / "deploy" / "scenarios" / "one-obstacle.json")[0]
-    scenarios.save([scenario.model_copy(update={"time_limit": 9.0})], tmp_path / "s.json")
+    """The default demo (one-obstacle, global CNP, local CNP guarded by the SFM fallback): the
+    learned planner drives most ticks, the fallback a few, and the robot reaches the goal."""
     out = tmp_path / "demo"
     done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
-                           "--scenario", str(tmp_path / "s.json"), "--out", str(out)],
+                           "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
     assert summary["planner"] == "cnp-local-fallback" and summary["global_planner"] == "cnp"
-    assert summary["outcome"] == metrics["outcome"] in ("success", "timeout")  # past the moving obstacle, no hit
+    assert summary["outcome"] == metrics["outcome"] == "success"
+    assert metrics["time"] == pytest.approx(19.175, abs=1e-9) and metrics["collided_with"] is None
+    assert summary["drivers"] == {"cnp-local": 369, "sfm": 15}
     assert sum(summary["drivers"].values()) == metrics["ticks"]
-    assert set(summary["drivers"]) <= {"cnp-local", "sfm"} and summary["drivers"].get("cnp-local", 0) > 0
     topics = {record.topic for record in read_recording(out / "session.mcap")}
     assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics
     with open(out / "session.foxglove.mcap", "rb") as stream:

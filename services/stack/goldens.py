@@ -1,7 +1,7 @@
 """``socnav goldens --out recordings/``: regenerate the golden recorded sessions.
 
 Each golden is one lockstep episode of sim + pedestrians + local planner recorded by the
-recorder (services.stack.session): ``NAME.mcap`` plus ``NAME.expected.json`` holding the
+recorder (the ``episode`` stack with its recorder, services.stack.session): ``NAME.mcap`` plus ``NAME.expected.json`` holding the
 scenario, the planner, the sim's episode metrics, the planner's ``cmd_vel`` per tick, the message
 counts per key and the tolerances the replay tests (tests/test_replay.py) compare with.
 Regenerate them deliberately, when a planner's behaviour is meant to change, and review the diff

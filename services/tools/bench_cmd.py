@@ -16,9 +16,9 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
-- ``control``: a realtime sim + local planner (``cnp-local``, then ``sfm``) as processes: the
-  state -> command latency (median, p99) seen by an observer, and the Zenoh round trip to a
-  ``socnav bus pong`` process.
+- ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, then
+  ``sfm``) as processes: the state -> command latency (median, p99) seen by an observer, and the
+  Zenoh round trip to a ``socnav bus pong`` process.
 """
 
 from __future__ import annotations
@@ -283,12 +283,13 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def bench_control(repeat: int) -> Figures:
-    """A realtime stack as OS processes over Zenoh (loopback): the sim, a local planner and a
-    ``socnav bus pong``. Control latency = time from a robot state to the planner's command for
-    it (matched by seq), both seen by this observer process; Zenoh RTT = ping to the pong."""
+    """The ``control`` stack (deploy/stacks/control.yaml) as OS processes over Zenoh (loopback):
+    a realtime sim, a local planner and a ``socnav bus pong``, clients of the stack's router, as
+    is this observer process. Control latency = time from a robot state to the planner's command
+    for it (matched by seq), both seen here; Zenoh RTT = ping to the pong (through the router)."""
     import tempfile
 
-    from services.stack.launch import ServiceGroup, free_port
+    from services.stack.launch import StackLauncher, load_stack
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
     from shared.bus import Bus, ZenohOptions
@@ -296,42 +297,33 @@ def bench_control(repeat: int) -> Figures:
 
     figures: Figures = {}
     robot = keys.RobotKeys()
+    stack = load_stack("control")
     with tempfile.TemporaryDirectory() as tmp:
         scenario_file = Path(tmp) / "scenario.json"
         scenarios.save([scenarios.generate("paper", 1, 7)[0]], scenario_file)
         latencies: dict[str, list[float]] = {}
         for planner in ("cnp-local", "sfm"):
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            flags = ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
-            commands = {
-                "sim": ["sim", "--scenario", str(scenario_file), "--timing", "realtime", "--participants",
-                        "local-planner", "--max-ticks", str(200 * max(1, repeat)), "--mode", "peer",
-                        "--listen", endpoint, "--no-multicast"],
-                "local-planner": ["local-planner", "--planner", planner, *flags],
-                "pong": ["bus", "pong", *flags],
-            }
             state_at: dict[int, float] = {}
             command_at: dict[int, float] = {}
-            run_dir = Path(tmp) / planner
-            run_dir.mkdir()
-            with Bus.open(ZenohOptions(mode="peer", connect=[endpoint], multicast=False)) as bus, \
-                    ServiceGroup(run_dir, "WARNING") as group:
-                bus.subscribe(robot.state, RobotState, lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
-                bus.subscribe(robot.cmd_vel, VelocityCommand,
-                              lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
-                for name, args in commands.items():
-                    group.start(name, args)
-                if planner == "sfm":
-                    alive = threading.Event()
-                    bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
-                    if not alive.wait(30.0):
-                        raise SocnavError("bench control: the pong process never came alive")
-                    rtt = measure_round_trips(bus, 500 * max(1, repeat))
-                    figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
-                    figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
-                deadline = time.monotonic() + 60 + 15 * repeat
-                group.wait_for("sim", deadline)
-                group.stop(["local-planner", "pong"], deadline)
+            params = {"scenario": scenario_file, "planner": planner, "max_ticks": 200 * max(1, repeat)}
+            deadline = time.monotonic() + 60 + 15 * repeat
+            with StackLauncher(stack, params, Path(tmp) / planner, "WARNING") as run:
+                run.start(deadline, nodes=[])
+                with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
+                    bus.subscribe(robot.state, RobotState,
+                                  lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
+                    bus.subscribe(robot.cmd_vel, VelocityCommand,
+                                  lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
+                    run.start(deadline)
+                    if planner == "sfm":
+                        alive = threading.Event()
+                        bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
+                        if not alive.wait(30.0):
+                            raise SocnavError("bench control: the pong process never came alive")
+                        rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                        figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
+                        figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
+                    run.finish(deadline)
             latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
             if len(latencies[planner]) < 50:
                 raise SocnavError(f"bench control: only {len(latencies[planner])} commands matched a state")

@@ -3,7 +3,8 @@
 Starts the simulator, the pedestrians, the global planner (``--global-planner``, default the CNP
 with mode selection), the local planner (``--planner``, default ``cnp-local-fallback``: the local
 CNP guarded by the SFM expert) and the recorder as separate processes over Zenoh on loopback, in
-lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``). Writes to ``--out``:
+lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``): the ``episode`` stack
+of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 
 - ``session.mcap``: every message of the run (``socnav replay`` plays it back);
 - ``session.foxglove.mcap``: the same plus Foxglove channels, to watch the run in Foxglove;

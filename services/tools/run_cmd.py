@@ -2,7 +2,8 @@
 
 Writes ``metrics.json`` (the per-episode metrics of ARCHITECTURE.md), ``trajectory.npz`` and
 ``trajectory.png`` (room, obstacles, pedestrians' tracks, the robot's track coloured by time) to
-``--out``. ``--distributed`` starts the sim, pedestrians and local planner as separate OS
+``--out``. ``--distributed`` starts the ``episode`` stack (``deploy/stacks/episode.yaml``: the sim,
+pedestrians, local planner and, with ``--global-planner``, the global planner) as separate OS
 processes talking over Zenoh on loopback in lockstep, which gives the same trajectory.
 """
 
