@@ -157,7 +157,7 @@ class Suite(BaseModel):
         return self
 
 
-class _FieldError(ValueError):
+class _FieldError(ScenarioError):
     """Raised inside validators to name a field path relative to the model."""
 
     def __init__(self, path: str, reason: str):

@@ -60,3 +60,23 @@ def test_docstrings_cite_only_what_the_repository_holds():
                  for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
                  if pattern.search(line)]
     assert offenders == []
+
+
+def test_every_error_class_is_a_socnav_error():
+    """Callers can catch everything socnav raises on purpose with one except clause."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    from shared.errors import SocnavError
+
+    errors = {}
+    for package in ("shared", "services"):
+        root = importlib.import_module(package)
+        for info in pkgutil.walk_packages(root.__path__, f"{package}."):
+            module = importlib.import_module(info.name)
+            for name, value in vars(module).items():
+                if inspect.isclass(value) and issubclass(value, BaseException) and value.__module__ == info.name:
+                    errors[f"{info.name}.{name}"] = value
+    assert len(errors) >= 5
+    assert {name for name, cls in errors.items() if not issubclass(cls, SocnavError)} == set()
