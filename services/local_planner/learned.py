@@ -21,7 +21,7 @@ current velocity is left out although it makes the offline fit far better: the n
 nearly the current velocity, so a model given it copies its own velocity in closed loop (the
 copycat problem) and drives into the obstacle. ``goal_direction`` keeps the robot from
 overshooting the goal into states never demonstrated; ``walls`` lets it see a wall beside an
-obstacle, which the expert's wall repulsion handles. ARCHITECTURE.md has the measured comparison.
+obstacle, which the expert's wall repulsion handles. The README says how the shipped features were chosen.
 
 The CNP is conditioned on a fixed context set (random (input, velocity) pairs from the whole
 training set, stored in the checkpoint): context drawn from the same demonstration makes the
