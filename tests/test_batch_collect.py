@@ -73,7 +73,7 @@ def _random_views(rng: np.random.Generator, count: int, slots: int = 3):
 
 
 @pytest.mark.parametrize("noise_std", [0.0, 0.15, 0.6])
-def test_batch_expert_matches_the_scalar_expert_robot_by_robot(noise_std):
+def test_parity_sfm_expert_scalar_vs_batch(noise_std):
     """Same commands (1e-9) and the same side memory over 200 steps of a point-mass loop, with
     noise off and on; the noise horizon is short so the batch draws more on the way."""
     rng = np.random.default_rng(11)
@@ -134,8 +134,9 @@ def _assert_same_episodes(suite, episodes, make_expert):
         assert np.isnan(batch.commands[-1]).all() and batch.pedestrians.shape == (len(batch.times), 0, 5)
 
 
-def test_rollout_reproduces_the_simulator():
-    """20 paper, 10 multi scenarios and the set pieces: same outcome, length and trajectory."""
+def test_parity_sim_core_vs_batch_rollout():
+    """The batch rollout against the simulator on 20 paper, 10 multi scenarios and the set pieces:
+    same outcome, length and trajectory."""
     suite = (scenarios.generate("paper", 20, 3) + scenarios.generate("multi", 10, 3)
              + scenarios.parse({"scenarios": SET_PIECES}))
     episodes = rollout(suite, BatchSFMExpert(noise_std=0.15))

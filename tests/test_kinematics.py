@@ -1,4 +1,5 @@
-"""Robotino kinematics: exact inverse, wheel layout, limits, and motion through the simulator."""
+"""Robotino kinematics: exact inverse, wheel layout, limits (floats and arrays alike), and motion
+through the simulator."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.sim.core import Simulator
-from services.sim.kinematics import RobotinoKinematics
+from services.sim.kinematics import RobotinoKinematics, limit_change, limit_speed
 from shared.scenarios import parse
 
 KIN = RobotinoKinematics()
@@ -148,3 +149,21 @@ def test_speed_over_the_limit_keeps_direction():
     state = _drive(_open_sim(), (3.0, 3.0, 0.0), 3.0)
     assert state[0] == pytest.approx(state[1], rel=1e-9)
     assert 1.0 <= math.hypot(state[3], state[4]) <= KIN.max_body_speed() + 1e-9
+
+
+def test_wheel_limits_give_the_same_bits_on_arrays_as_on_floats():
+    """The batch rollout applies the simulator's limits to arrays: element by element the same."""
+    rng = np.random.default_rng(6)
+    count = 500
+    target = rng.normal(scale=20.0, size=(3, count))
+    current = target + rng.normal(scale=2.0, size=(3, count))
+    current[:, :50] = target[:, :50]  # already there
+    top, step = KIN.max_wheel_speed, KIN.max_wheel_acceleration * 0.025
+    speed = np.array(limit_speed(tuple(target), top))
+    change = np.array(limit_change(tuple(speed), tuple(current), step))
+    for b in range(count):
+        t, c = tuple(target[:, b].tolist()), tuple(current[:, b].tolist())
+        assert np.array(limit_speed(t, top)).tobytes() == speed[:, b].tobytes()
+        assert np.array(KIN.limit_of(t, c, 0.025)).tobytes() == change[:, b].tobytes()
+    assert (np.abs(speed) <= top * (1 + 1e-12)).all() and (np.abs(change - current) <= step * (1 + 1e-12)).all()
+    assert (speed[:, np.abs(target).max(axis=0) <= top] == target[:, np.abs(target).max(axis=0) <= top]).all()

@@ -144,7 +144,7 @@ def test_determinism_bit_identical():
     assert runs[0].tobytes() == runs[1].tobytes()
 
 
-def test_the_compiled_step_follows_the_numpy_reference_over_whole_walks():
+def test_parity_crowd_numpy_reference_vs_numba_kernel():
     """services.pedestrians.kernel against the numpy path: routes, arrival, loops, robot, obstacles."""
     suite = generate("crowd", 6, 3) + [_scenario(
         [{"start": [-3.0, 2.0], "goal": [3.0, 2.0], "speed": 1.3, "loop": True},

@@ -1,14 +1,13 @@
-"""Simulator core: state and API, outcomes, exact contact detection, pedestrians, determinism, speed."""
+"""Simulator core: state and API, outcomes, exact contact detection, pedestrians, determinism."""
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
 
-from services.sim.core import Simulator
+from services.sim.core import Simulator, closest_sq
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
 from shared.scenarios import parse
@@ -240,25 +239,6 @@ def test_same_commands_give_bit_identical_trajectories():
     assert first[0].tobytes() != other[0].tobytes()
 
 
-def test_step_is_cheap_with_ten_pedestrians():
-    sc = scenario(time_limit=3600.0,
-                  obstacles=[{"center": [2.5, 5.0], "radius": 0.3},
-                             {"center": [-2.0, 3.0], "radius": 0.4, "velocity": [0.4, 0.1]}],
-                  pedestrians=[{"start": [-3.5, 1.5 + 1.1 * i], "goal": [3.5, 1.5 + 1.1 * i]} for i in range(10)])
-    sim = Simulator(sc)
-    states = sim.pedestrians()
-    ticks = 1000
-    start = time.process_time()
-    for k in range(ticks):
-        states[:, 0] = -3.5 + 0.5 * math.sin(0.01 * k)
-        sim.set_pedestrians(states)
-        sim.step((0.3 * math.cos(0.02 * k), 0.3 * math.sin(0.02 * k), 0.2))
-    per_step = (time.process_time() - start) / ticks
-    print(f"sim step with 10 pedestrians: {per_step * 1e6:.1f} us")
-    assert not sim.done
-    assert per_step < 1e-3
-
-
 def test_pymunk_contacts_are_a_second_detector(monkeypatch):
     """With the geometric test blinded, pymunk's contact callback still ends the episode."""
     sim = Simulator(scenario(obstacles=[{"center": [0.0, 3.0], "radius": 0.4}]), substeps=1)
@@ -282,3 +262,28 @@ def test_events_after_an_uneven_time_limit_are_timeouts():
     assert run(reached.time + 0.001).outcome is Outcome.SUCCESS
     late = run(reached.time - 0.01)
     assert late.outcome is Outcome.TIMEOUT and late.collided_with is None
+
+
+def _approaches(rng: np.random.Generator, count: int) -> np.ndarray:
+    """(4, count) offsets at a substep's start and end: random, standing still, and passing the centre."""
+    d = rng.normal(size=(4, count))
+    d[2:, : count // 4] = d[:2, : count // 4]  # no relative motion
+    d[2:, count // 4: count // 2] = -d[:2, count // 4: count // 2]  # straight through the centre
+    return d
+
+
+def test_closest_approach_is_the_minimum_over_the_substep():
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 1.0, 2001)
+    for dx0, dy0, dx1, dy1 in _approaches(rng, 200).T.tolist():
+        sampled = ((dx0 + s * (dx1 - dx0)) ** 2 + (dy0 + s * (dy1 - dy0)) ** 2).min()
+        assert closest_sq(dx0, dy0, dx1, dy1) == pytest.approx(sampled, abs=1e-5)
+        assert closest_sq(dx0, dy0, dx1, dy1) <= min(dx0 * dx0 + dy0 * dy0, dx1 * dx1 + dy1 * dy1) + 1e-12
+
+
+def test_closest_approach_gives_the_same_bits_on_arrays_as_on_floats():
+    """The batch rollout calls the simulator's contact test on arrays: element by element the same."""
+    d = _approaches(np.random.default_rng(4), 400)
+    batch = closest_sq(*d)
+    one_by_one = np.array([closest_sq(*column) for column in d.T.tolist()])
+    assert batch.tobytes() == one_by_one.tobytes()

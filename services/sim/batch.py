@@ -1,9 +1,12 @@
 """Batch rollout: many scenarios' worlds stepped together in numpy, by the simulator's rules.
 
-``socnav collect --engine batch`` uses it to drive the SFM expert (``services.local_planner.expert.batch.BatchSFMExpert``) in B
-episodes at once instead of one pymunk world per episode. Per tick of ``dt`` (``substeps``
-physics steps), for every episode still running, exactly as :class:`services.sim.core.Simulator`
-and :func:`services.stack.inprocess.run_episode` do:
+``socnav collect --engine batch`` uses it to drive the SFM expert
+(``services.local_planner.expert.batch.BatchSFMExpert``) in B episodes at once instead of one
+pymunk world per episode. The contact test (:func:`services.sim.core.closest_sq`) and the wheel
+limits (:func:`services.sim.kinematics.limit_speed`, :func:`~services.sim.kinematics.limit_change`)
+are the simulator's own functions, applied to arrays. Per tick of ``dt`` (``substeps`` physics
+steps), for every episode still running, exactly as :class:`services.sim.core.Simulator` and
+:func:`services.stack.inprocess.run_episode` do:
 
 - the expert's world-frame twist at state_k is turned into a base-frame command at the robot's
   heading; its wheel targets are speed-limited, and each substep moves the wheels towards them
@@ -30,8 +33,8 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from shared.episode import tick_limit
-from services.sim.core import DEFAULT_DT, DEFAULT_SUBSTEPS
-from services.sim.kinematics import RobotinoKinematics
+from services.sim.core import DEFAULT_DT, DEFAULT_SUBSTEPS, REACH_MARGIN, closest_sq
+from services.sim.kinematics import RobotinoKinematics, limit_change, limit_speed
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import GOAL_TOLERANCE, Scenario
@@ -48,8 +51,6 @@ class BatchPlanner(Protocol):
 
 
 _NONE, _SUCCESS, _COLLISION, _TIMEOUT = 0, 1, 2, 3
-_REACH_MARGIN = 0.05
-"""m: slack on the distance a tick's motion can cover, for the nearby-episode bound."""
 _OUTCOMES = {_SUCCESS: Outcome.SUCCESS, _COLLISION: Outcome.COLLISION, _TIMEOUT: Outcome.TIMEOUT}
 
 
@@ -120,18 +121,9 @@ class _Worlds:
         bx, by, omega = self.twist
         return np.stack([self.x, self.y, theta, c * bx - s * by, s * bx + c * by, omega])
 
-    def _speed_limited(self, target: np.ndarray) -> np.ndarray:
-        """``RobotinoKinematics.limit_of`` without a current state, per episode: (3, B) wheel targets."""
-        top = self.kinematics.max_wheel_speed
-        peak = np.maximum(np.maximum(np.abs(target[0]), np.abs(target[1])), np.abs(target[2]))
-        return target * np.where(peak > top, top / np.where(peak > top, peak, 1.0), 1.0)
-
     def _accelerated(self, target: np.ndarray, h: float) -> np.ndarray:
-        """``RobotinoKinematics.limit_of`` from the current wheels over ``h`` s, per episode (3, B)."""
-        change = target - self.wheels
-        peak = np.maximum(np.maximum(np.abs(change[0]), np.abs(change[1])), np.abs(change[2]))
-        step = self.kinematics.max_wheel_acceleration * h
-        return self.wheels + change * np.where(peak > step, step / np.where(peak > step, peak, 1.0), 1.0)
+        """The wheels moved towards ``target`` over ``h`` s under the acceleration limit, (3, B)."""
+        return np.array(limit_change(target, self.wheels, self.kinematics.max_wheel_acceleration * h))
 
     def step(self, tick: int, vx: np.ndarray, vy: np.ndarray) -> None:
         """Advance every episode one tick (to ``tick``) under base-frame commands (vx, vy, omega 0).
@@ -143,14 +135,14 @@ class _Worlds:
         h = dt / n
         target = np.array(kin.wheels_of(vx, vy, 0.0))
         target = np.where(np.isfinite(target[0] + target[1] + target[2]), target, 0.0)
-        target = self._speed_limited(target)
+        target = np.array(limit_speed(target, kin.max_wheel_speed))
         outcome = np.full(len(self), _NONE)
         hit = np.full(len(self), -1)
         done_substeps = np.full(len(self), n)
         ox, oy, radius, ovx, ovy = self.obstacles
         x0, x1, y0, y1 = self.room
         gx, gy = self.goal
-        travel = self.speed_bound * dt + _REACH_MARGIN
+        travel = self.speed_bound * dt + REACH_MARGIN
         near_goal = np.nonzero(np.hypot(self.x - gx, self.y - gy) <= travel + GOAL_TOLERANCE)[0]
         gap = np.hypot(ox - self.x, oy - self.y) - radius - ROBOT_RADIUS
         near = self.mask & (gap <= travel + np.hypot(ovx, ovy) * dt)
@@ -186,7 +178,7 @@ class _Worlds:
             touched = np.zeros(len(self), dtype=bool)
             if len(near_obstacle):
                 i = near_obstacle
-                touch = near & (_closest_sq(px[i] - ox[:, i], py[i] - oy[:, i], x[i] - nx[:, i], y[i] - ny[:, i])
+                touch = near & (closest_sq(px[i] - ox[:, i], py[i] - oy[:, i], x[i] - nx[:, i], y[i] - ny[:, i])
                                 <= reach)
                 touched[i] = touch.any(axis=0) & going[i]
                 if touched.any():
@@ -197,7 +189,7 @@ class _Worlds:
             if len(near_goal):
                 j = near_goal
                 arrived[j] = going[j] & ~collided[j] & (
-                    _closest_sq(px[j] - gx[j], py[j] - gy[j], x[j] - gx[j], y[j] - gy[j])
+                    closest_sq(px[j] - gx[j], py[j] - gy[j], x[j] - gx[j], y[j] - gy[j])
                     <= GOAL_TOLERANCE * GOAL_TOLERANCE)
             outcome = np.where(collided, _COLLISION, np.where(arrived, _SUCCESS, outcome))
             done_substeps = np.where(collided | arrived, sub + 1, done_substeps)
@@ -216,17 +208,6 @@ def _first_hit(touch: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """(B,) the obstacle the simulator names for a contact: the first static one touched, else the first moving one."""
     static = touch & ~moving
     return np.where(static.any(axis=0), np.argmax(static, axis=0), np.argmax(touch, axis=0))
-
-
-def _closest_sq(dx0, dy0, dx1, dy1):
-    """``services.sim.core._closest_sq`` element-wise: squared closest approach over a substep."""
-    ex, ey = dx1 - dx0, dy1 - dy0
-    ee = ex * ex + ey * ey
-    moved = ee > 0.0
-    s = np.minimum(np.maximum(-(dx0 * ex + dy0 * ey) / np.where(moved, ee, 1.0), 0.0), 1.0)
-    dx0 = np.where(moved, dx0 + s * ex, dx0)
-    dy0 = np.where(moved, dy0 + s * ey, dy0)
-    return dx0 * dx0 + dy0 * dy0
 
 
 def rollout(suite: list[Scenario], expert: BatchPlanner, dt: float = DEFAULT_DT,

@@ -43,6 +43,7 @@ import pymunk
 import pymunk.batch as pmbatch
 from pymunk._chipmunk import lib as _cp
 
+from services.sim.elementwise import unit_ratio
 from services.sim.kinematics import RobotinoKinematics
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
@@ -54,7 +55,8 @@ DEFAULT_SUBSTEPS = 2
 
 _ROBOT, _WALL, _OBSTACLE, _PEDESTRIAN = 1, 2, 3, 4
 _BATCH_FIELDS = pmbatch.BodyFields.POSITION | pmbatch.BodyFields.VELOCITY
-_REACH_MARGIN = 0.05
+REACH_MARGIN = 0.05
+"""m: slack on the distance a tick's motion can cover, for the nearby-disc bound."""
 
 
 def _wrap(angle: float) -> float:
@@ -62,17 +64,16 @@ def _wrap(angle: float) -> float:
     return math.atan2(math.sin(angle), math.cos(angle))
 
 
-def _closest_sq(dx0: float, dy0: float, dx1: float, dy1: float) -> float:
-    """Squared minimum over s in [0, 1] of |d0 + s (d1 - d0)|: the closest approach in a substep."""
+def closest_sq(dx0, dy0, dx1, dy1):
+    """Squared minimum over s in [0, 1] of |d0 + s (d1 - d0)|: the closest approach in a substep.
+
+    ``d0``/``d1``: the offset between two points (or a point and a disc centre) at the start and
+    the end of a substep, both moving in a straight line. Floats, or arrays element-wise (the batch
+    rollout's episodes).
+    """
     ex, ey = dx1 - dx0, dy1 - dy0
-    ee = ex * ex + ey * ey
-    if ee > 0.0:
-        s = -(dx0 * ex + dy0 * ey) / ee
-        if s > 1.0:
-            s = 1.0
-        elif s < 0.0:
-            s = 0.0
-        dx0, dy0 = dx0 + s * ex, dy0 + s * ey
+    s = unit_ratio(-(dx0 * ex + dy0 * ey), ex * ex + ey * ey)
+    dx0, dy0 = dx0 + s * ex, dy0 + s * ey
     return dx0 * dx0 + dy0 * dy0
 
 
@@ -330,7 +331,7 @@ class Simulator:
                 outcome, self.collided_with = Outcome.COLLISION, hit
             else:
                 gx, gy = self._goal
-                if _closest_sq(px - gx, py - gy, self._x - gx, self._y - gy) <= self._goal_sq:
+                if closest_sq(px - gx, py - gy, self._x - gx, self._y - gy) <= self._goal_sq:
                     outcome = Outcome.SUCCESS
             if outcome is not None:
                 done_substeps = sub + 1
@@ -401,7 +402,7 @@ class Simulator:
     def _nearby(self, peds: np.ndarray, ped_disp: np.ndarray):
         """Discs that could touch the robot this tick, by a conservative bound on both motions."""
         x, y, dt = self._x, self._y, self.dt
-        reach = self._speed_bound * dt + _REACH_MARGIN + ROBOT_RADIUS
+        reach = self._speed_bound * dt + REACH_MARGIN + ROBOT_RADIUS
         hypot = math.hypot
         near_static = [(i, ox, oy, r) for i, ox, oy, r in self._static_obstacles
                        if hypot(ox - x, oy - y) - r <= reach]
@@ -419,17 +420,17 @@ class Simulator:
         x, y, radius = self._x, self._y, ROBOT_RADIUS
         for i, ox, oy, r in near_static:
             limit = radius + r
-            if _closest_sq(px - ox, py - oy, x - ox, y - oy) <= limit * limit:
+            if closest_sq(px - ox, py - oy, x - ox, y - oy) <= limit * limit:
                 return f"obstacle:{i}"
         for i in near_moving:
             (ox0, oy0), entry = old_moving[i], self._moving_by_index[i]
             limit = radius + entry[4]
-            if _closest_sq(px - ox0, py - oy0, x - entry[2], y - entry[3]) <= limit * limit:
+            if closest_sq(px - ox0, py - oy0, x - entry[2], y - entry[3]) <= limit * limit:
                 return f"obstacle:{i}"
         f0, f1 = sub / n, (sub + 1) / n
         for j, qx, qy, r, dx, dy in near_peds:
             limit = radius + r
-            if _closest_sq(px - (qx + f0 * dx), py - (qy + f0 * dy),
+            if closest_sq(px - (qx + f0 * dx), py - (qy + f0 * dy),
                            x - (qx + f1 * dx), y - (qy + f1 * dy)) <= limit * limit:
                 return f"pedestrian:{j}"
         x0, x1, y0, y1 = self._room

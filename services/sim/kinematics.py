@@ -36,7 +36,30 @@ from itertools import product
 
 import numpy as np
 
+from services.sim.elementwise import shrink3
+
 WheelTriple = tuple[float, float, float]
+
+
+def limit_speed(wheels, max_speed):
+    """Wheel speeds scaled by one factor so that none exceeds ``max_speed`` (the direction is kept).
+
+    ``wheels``: three floats, or three arrays of one entry per episode (the batch rollout).
+    """
+    w0, w1, w2 = wheels
+    k = shrink3(w0, w1, w2, max_speed)
+    return (w0 * k, w1 * k, w2 * k)
+
+
+def limit_change(target, current, max_change):
+    """``current`` moved towards ``target``, the change scaled by one factor to at most ``max_change`` per wheel.
+
+    Floats or arrays, as :func:`limit_speed`.
+    """
+    (t0, t1, t2), (c0, c1, c2) = target, current
+    d0, d1, d2 = t0 - c0, t1 - c1, t2 - c2
+    k = shrink3(d0, d1, d2, max_change)
+    return (c0 + d0 * k, c1 + d1 * k, c2 + d2 * k)
 
 
 @dataclass(frozen=True)
@@ -77,21 +100,10 @@ class RobotinoKinematics:
                 c0 * w0 + c1 * w1 + c2 * w2)
 
     def limit_of(self, target: WheelTriple, current: WheelTriple | None, dt: float | None) -> WheelTriple:
-        t0, t1, t2 = target
-        peak = max(abs(t0), abs(t1), abs(t2))
-        if peak > self.max_wheel_speed:
-            k = self.max_wheel_speed / peak
-            t0, t1, t2 = t0 * k, t1 * k, t2 * k
+        limited = limit_speed(target, self.max_wheel_speed)
         if current is None or dt is None:
-            return (t0, t1, t2)
-        c0, c1, c2 = current
-        d0, d1, d2 = t0 - c0, t1 - c1, t2 - c2
-        peak = max(abs(d0), abs(d1), abs(d2))
-        step = self.max_wheel_acceleration * dt
-        if peak > step:
-            k = step / peak
-            d0, d1, d2 = d0 * k, d1 * k, d2 * k
-        return (c0 + d0, c1 + d1, c2 + d2)
+            return limited
+        return limit_change(limited, current, self.max_wheel_acceleration * dt)
 
     # Public numpy API.
 
