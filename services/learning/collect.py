@@ -9,12 +9,10 @@ Two engines (``--engine``) drive the expert through the same world rules:
 - ``batch`` (the default for suites without pedestrians): every episode at once in numpy
   (``services.local_planner.expert.batch.BatchSFMExpert`` in ``services.sim.batch``),
   the expert's and the simulator's maths vectorised over episodes, with each episode's noise
-  drawn from its own generator seeded by the scenario, as the scalar expert draws it. 1000
-  ``paper`` episodes take about 1 s (the whole command about 3 s with imports, scenario
-  generation and 1.3 s compressing the file; ``sim`` about 31 s on 2 cores). Outcomes and
-  sample counts are the simulator's and the trajectories match it to rounding (at most ~2e-14
-  m, m/s; the saved float32 positions and velocities are identical). The dataset's meta
-  records ``"engine": "batch"``. Pedestrians are not modelled, so a suite with any is refused.
+  drawn from its own generator seeded by the scenario, as the scalar expert draws it. Outcomes
+  and sample counts are the simulator's and the trajectories match it to rounding (the parity
+  tests in ``tests/test_batch_collect.py``), many times faster. The dataset's meta records
+  ``"engine": "batch"``. Pedestrians are not modelled, so a suite with any is refused.
 - ``sim``: each scenario in the pymunk simulator with the scalar expert and the pedestrian crowd
   (all cores in one process, as in ``socnav run``), episodes in parallel worker processes
   (``--workers``). The reference, and what ``socnav models rebuild`` uses, so the shipped
