@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from shared.node import stop_event
+from shared.node import name_value_pairs, stop_event
 from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
 from shared import keys
 from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
@@ -118,16 +118,6 @@ class RecorderNode:
         return self.report()
 
 
-def _parse_metadata(items: list[str]) -> dict[str, str]:
-    metadata = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name:
-            raise ConfigError(f"--metadata: expected NAME=VALUE, got {item!r}")
-        metadata[name] = value
-    return metadata
-
-
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -153,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--chunk-seconds, --chunk-bytes and --queue must be positive")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    metadata = _parse_metadata(args.metadata)
+    metadata = name_value_pairs(args.metadata, "--metadata")
     try:
         zenoh.KeyExpr(args.keys)
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError

@@ -16,7 +16,7 @@ import sys
 import yaml
 
 from shared import stack as stacks
-from shared.errors import ConfigError
+from shared.node import name_value_pairs
 
 class _Dumper(yaml.SafeDumper):
     """Writes every mapping out in full (no ``&id001`` anchors), so the file reads plainly."""
@@ -102,16 +102,6 @@ def compose(stack: stacks.Stack, file_name: str) -> str:
     return header + body
 
 
-def _params(pairs: list[str]) -> dict[str, str]:
-    params = {}
-    for pair in pairs:
-        name, sep, value = pair.partition("=")
-        if not sep or not name:
-            raise ConfigError(f"--param: {pair!r} is not NAME=VALUE")
-        params[name] = value
-    return params
-
-
 def check(stack: stacks.Stack, given: dict[str, str]) -> dict:
     """Each node's command with ``given`` (unset placeholders shown as ``{NAME}``), and who takes part."""
     shown = {name: (f"{{{name}}}" if value is None else value) for name, value in stack.resolve(given).items()}
@@ -140,5 +130,5 @@ def run(args: argparse.Namespace) -> int:
     elif args.action == "compose":
         sys.stdout.write(compose(stack, args.file))
     else:
-        sys.stdout.write(json.dumps(check(stack, _params(args.param)), indent=1) + "\n")
+        sys.stdout.write(json.dumps(check(stack, name_value_pairs(args.param, "--param")), indent=1) + "\n")
     return 0
