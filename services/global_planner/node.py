@@ -32,7 +32,6 @@ from services.global_planner import core, registry
 from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
-from shared.errors import ConfigError
 from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
 from shared.planning import WorldView, view_from_messages
 

@@ -14,7 +14,7 @@ import json
 import os
 from pathlib import Path
 
-from services.global_planner import core, registry
+from services.global_planner import registry
 from services.learning.evaluate_global import evaluate, plot_comparison
 from shared import scenarios
 from shared.model import CheckpointError
