@@ -45,15 +45,8 @@ def _ffnn(points: int = 101, weights: str | Path | None = None) -> GlobalPlanner
 REGISTRY: Registry[GlobalPlanner] = Registry("global planner")
 PLANNERS = REGISTRY.factories
 """name -> factory (the registry's table)."""
-
-
-def register(name: str, factory: PlannerFactory) -> None:
-    """Add (or replace) a global planner factory under ``name``."""
-    REGISTRY.register(name, factory)
-
-
-def names() -> list[str]:
-    return REGISTRY.names()
+register = REGISTRY.register
+names = REGISTRY.names
 
 
 def make(name: str, weights: str | Path | None = None, points: int = 101, **options: Any) -> GlobalPlanner:

@@ -44,21 +44,9 @@ def _guarded(learned_factory: PlannerFactory) -> PlannerFactory:
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
 PLANNERS = REGISTRY.factories
 """name -> factory (the registry's table)."""
-
-
-def register(name: str, factory: PlannerFactory) -> None:
-    """Add (or replace) a planner factory under ``name``."""
-    REGISTRY.register(name, factory)
-
-
-def names() -> list[str]:
-    return REGISTRY.names()
-
-
-def make(name: str, **options: Any) -> LocalPlanner:
-    """A fresh planner core by name; an unknown name is a ConfigError listing the known ones."""
-    return REGISTRY.make(name, **options)
-
+register = REGISTRY.register
+names = REGISTRY.names
+make = REGISTRY.make
 
 register("sfm", _sfm)
 register("cnp-local", _cnp_local)
