@@ -178,11 +178,16 @@ def test_mutated_bytes_give_only_decode_error(message_type: type[Message]) -> No
 @settings(max_examples=5_000)
 @given(st.binary(max_size=256))
 def test_random_bytes_give_only_decode_error(payload: bytes) -> None:
+    """Any bytes either raise DecodeError or decode to a valid message that re-encodes to itself."""
     for decoder in (RobotState.from_msgpack, Path.from_msgpack, decode_any):
         try:
-            decoder(payload)
+            decoded = decoder(payload)
         except DecodeError:
-            pass
+            continue
+        assert isinstance(decoded, Message)
+        assert decoder is decode_any or isinstance(decoded, decoder.__self__)
+        assert decode_any(decoded.to_msgpack()) == decoded
+        assert all(math.isfinite(v) for v in _floats(decoded.model_dump()))
 
 
 def _floats(value: Any):

@@ -8,6 +8,7 @@ import json
 import jsonschema
 import msgpack
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader, make_reader
 from mcap.stream_reader import CRCValidationError
 from mcap.writer import CompressionType
@@ -152,7 +153,7 @@ def test_a_corrupted_compressed_chunk_is_detected():
     chunk = _first_chunk(bytes(data))
     data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0x40
     for seeking in (True, False):
-        with pytest.raises(Exception):
+        with pytest.raises(CRCValidationError):
             list(iter_recording(io.BytesIO(bytes(data)), seeking=seeking, validate_crcs=True))
 
 
@@ -169,5 +170,5 @@ def test_a_cut_off_file_yields_every_closed_chunk_with_the_non_seeking_reader():
     cut = data[:len(data) // 2]  # a write cut inside a chunk
     count = len(list(iter_recording(io.BytesIO(cut), seeking=False, allow_truncated=True, stats=stats)))
     assert count in (21, 42) and stats["truncated"]
-    with pytest.raises(Exception):
+    with pytest.raises(McapError, match="truncated MCAP file"):
         list(iter_recording(io.BytesIO(cut), seeking=False))
