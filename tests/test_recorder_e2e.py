@@ -12,6 +12,7 @@ import jsonschema
 import msgpack
 import pytest
 import zenoh
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
@@ -131,7 +132,7 @@ def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_endpoint, tmp_pat
     print(f"SIGKILL: sent {len(sent)}, recovered {len(seqs)}, lost {lost} "
           f"({killed_at - oldest_lost:.2f} s before the kill)")
     assert len(seqs) > 0 and killed_at - oldest_lost <= 1.5
-    with pytest.raises(Exception):
+    with pytest.raises(McapError):
         list(iter_recording(open(mcap_path, "rb"), seeking=True))
 
 
