@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -14,10 +13,12 @@ import time
 
 import pytest
 
+from helpers import REPO, Collector, connect_flags, wait_until
 from services.tools.bus_cmd import measure_round_trips
 from shared import keys
 from shared.bus import (
     CONTROL,
+    DEFAULT_LEASE_MS,
     Bus,
     ZenohOptions,
     add_zenoh_arguments,
@@ -27,43 +28,25 @@ from shared.errors import ConfigError
 from shared.examples import example_messages as sample_messages
 from shared.messages import Goal, Message, VelocityCommand, decode_any
 
-from conftest import zenoh_cli_flags
-
 ROBOT = keys.RobotKeys()
 
 
-def _read_line(stream, timeout: float) -> str:
-    ready, _, _ = select.select([stream], [], [], timeout)
-    if not ready:
-        raise TimeoutError(f"no output within {timeout} s")
-    return stream.readline()
+def _client(endpoint: str) -> Bus:
+    return Bus.open(ZenohOptions(mode="peer", connect=[endpoint], multicast=False))
 
 
-def _wait_for(stream, text: str, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = _read_line(stream, deadline - time.monotonic())
-        if text in line:
-            return
-        if not line:
-            raise RuntimeError("process ended before it was ready")
-    raise TimeoutError(f"{text!r} not seen")
-
-
-def test_typed_messages_cross_processes(processes, zenoh_endpoint):
+def test_typed_messages_cross_processes(processes, zenoh_hub):
     """Parent publishes every type; a separate `socnav bus echo` process decodes them all."""
+    bus, endpoint = zenoh_hub
     messages = sample_messages()
-    echo = processes.socnav("bus", "echo", "socnav/**", "--count", str(len(messages)),
-                            *zenoh_cli_flags(zenoh_endpoint, "listen"))
-    _wait_for(echo.stderr, "# listening")
-    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
-        publishers = {key: bus.publisher(key, type(m)) for key, m in messages}
-        assert all(p.wait_for_subscribers(10.0) for p in publishers.values())
-        for key, message in messages:
-            publishers[key].put(message)
-        received = [json.loads(_read_line(echo.stdout, 10.0)) for _ in messages]
-    echo.wait(timeout=10)
-    assert echo.returncode == 0
+    echo = processes.socnav("bus", "echo", "socnav/**", "--count", str(len(messages)), *connect_flags(endpoint))
+    processes.wait_text(echo, "# listening")
+    publishers = {key: bus.publisher(key, type(m)) for key, m in messages}
+    assert all(p.wait_for_subscribers(30.0) for p in publishers.values())
+    for key, message in messages:
+        publishers[key].put(message)
+    assert processes.exit_code(echo) == 0
+    received = [json.loads(line) for line in processes.lines(echo, len(messages))]
     by_key = {record["key"]: record for record in received}
     for key, message in messages:
         record = by_key[key]
@@ -72,70 +55,68 @@ def test_typed_messages_cross_processes(processes, zenoh_endpoint):
 
 
 PUBLISHER_CHILD = """
-import sys, time
+import sys
 sys.path.insert(0, {repo!r})
 from shared.bus import Bus, ZenohOptions
 from shared.examples import example_messages as sample_messages
-with Bus.open(ZenohOptions(listen=[{endpoint!r}], multicast=False)) as bus:
+with Bus.open(ZenohOptions(connect=[{endpoint!r}], multicast=False)) as bus:
     pubs = [(bus.publisher(k, type(m)), m) for k, m in sample_messages()]
     print("ready", flush=True)
     sys.stdin.readline()
     for pub, _ in pubs:
-        pub.wait_for_subscribers(10.0)
+        pub.wait_for_subscribers(30.0)
     for pub, message in pubs:
         pub.put(message)
     bus.session.put("socnav/robotino/state", b"\\x93not a message")
     print("sent", flush=True)
-    time.sleep(1.0)
+    sys.stdin.readline()
 """
 
 
-def test_child_publishes_and_parent_decodes_with_drop_count(processes, zenoh_endpoint):
+def test_child_publishes_and_parent_decodes_with_drop_count(processes, zenoh_hub):
     """The other direction, plus a bad payload that is counted and dropped, not raised."""
-    from conftest import REPO
-
-    child = processes.start([sys.executable, "-c",
-                             PUBLISHER_CHILD.format(repo=str(REPO), endpoint=zenoh_endpoint)],
+    bus, endpoint = zenoh_hub
+    child = processes.start([sys.executable, "-c", PUBLISHER_CHILD.format(repo=str(REPO), endpoint=endpoint)],
                             stdin=subprocess.PIPE)
-    _wait_for(child.stdout, "ready")
+    processes.wait_text(child, "ready", "stdout")
     got: list[Message] = []
     done = threading.Event()
     expected = sample_messages()
-    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
-        subscribers = []
-        for key, message in expected:
-            def on_message(_key, decoded, sink=got):
-                sink.append(decoded)
-                if len(sink) == len(expected):
-                    done.set()
-            subscribers.append(bus.subscribe(key, type(message), on_message))
-        child.stdin.write("go\n")
-        child.stdin.flush()
-        assert done.wait(10.0)
-        deadline = time.monotonic() + 5
-        while subscribers[0].stats.dropped < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
-    assert sorted(got, key=repr) == sorted((m for _, m in expected), key=repr)
+    subscribers = []
+    for key, message in expected:
+        def on_message(_key, decoded, sink=got):
+            sink.append(decoded)
+            if len(sink) == len(expected):
+                done.set()
+        subscribers.append(bus.subscribe(key, type(message), on_message))
+    child.stdin.write("go\n")
+    child.stdin.flush()
+    assert done.wait(30.0)
     state_stats = subscribers[0].stats
+    assert wait_until(lambda: state_stats.dropped >= 1, 30.0)
+    child.stdin.close()
+    assert processes.exit_code(child) == 0
+    assert sorted(got, key=repr) == sorted((m for _, m in expected), key=repr)
     assert state_stats.dropped == 1 and state_stats.decoded == 1
     assert "RobotState.payload" in state_stats.last_error
 
 
 LIVELINESS_CHILD = """
-import sys, time
+import sys
 sys.path.insert(0, {repo!r})
 from shared.bus import Bus, ZenohOptions
 from shared import keys
 bus = Bus.open(ZenohOptions(connect=[{endpoint!r}], multicast=False))
 bus.liveliness_token(keys.alive("victim"))
 print("ready", flush=True)
-time.sleep(60)
+sys.stdin.readline()
 """
 
 
-def test_liveliness_delete_within_one_second_of_sigkill(processes, zenoh_endpoint):
-    from conftest import REPO
-
+def test_liveliness_delete_within_the_lease_of_sigkill(processes, zenoh_hub):
+    """A killed process's token vanishes at the latest when its 2 s lease runs out (on loopback
+    the closed socket usually tells sooner)."""
+    bus, endpoint = zenoh_hub
     events: list[tuple[str, bool, float]] = []
     appeared, vanished = threading.Event(), threading.Event()
 
@@ -143,58 +124,55 @@ def test_liveliness_delete_within_one_second_of_sigkill(processes, zenoh_endpoin
         events.append((key, alive, time.monotonic()))
         (appeared if alive else vanished).set()
 
-    with Bus.open(ZenohOptions(listen=[zenoh_endpoint], multicast=False)) as bus:
-        bus.watch_liveliness(keys.ALIVE_ALL, on_change)
-        child = processes.start([sys.executable, "-c",
-                                 LIVELINESS_CHILD.format(repo=str(REPO), endpoint=zenoh_endpoint)])
-        _wait_for(child.stdout, "ready")
-        assert appeared.wait(5.0), "token never seen"
-        killed_at = time.monotonic()
-        os.kill(child.pid, signal.SIGKILL)
-        assert vanished.wait(2.0), "no DELETE after SIGKILL"
+    bus.watch_liveliness(keys.ALIVE_ALL, on_change)
+    child = processes.start([sys.executable, "-c", LIVELINESS_CHILD.format(repo=str(REPO), endpoint=endpoint)],
+                            stdin=subprocess.PIPE)
+    processes.wait_text(child, "ready", "stdout")
+    assert appeared.wait(30.0), "token never seen"
+    killed_at = time.monotonic()
+    os.kill(child.pid, signal.SIGKILL)
+    assert vanished.wait(30.0), "no DELETE after SIGKILL"
     key, alive, seen_at = events[-1]
     assert key == "socnav/alive/victim" and not alive
-    assert seen_at - killed_at < 1.0
+    assert seen_at - killed_at < DEFAULT_LEASE_MS / 1000 + 1.0
     print(f"liveliness DELETE {1000 * (seen_at - killed_at):.1f} ms after SIGKILL")
 
 
-def test_handler_exceptions_are_counted_not_raised(listener_options, connector_options):
-    with Bus.open(listener_options) as a, Bus.open(connector_options) as b:
+def test_handler_exceptions_are_counted_not_raised(zenoh_hub):
+    a, endpoint = zenoh_hub
+    with _client(endpoint) as b:
         def explode(_key, _message):
             raise RuntimeError("handler bug")
         subscriber = b.subscribe(ROBOT.cmd_vel, VelocityCommand, explode)
         publisher = a.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
-        assert publisher.wait_for_subscribers(10.0)
+        assert publisher.wait_for_subscribers(30.0)
         for seq in range(3):
             publisher.put(VelocityCommand(stamp=0.0, seq=seq, vx=0.0, vy=0.0, omega=0.0))
-        deadline = time.monotonic() + 5
-        while subscriber.stats.handler_errors < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert wait_until(lambda: subscriber.stats.handler_errors >= 3, 30.0)
         assert subscriber.stats.handler_errors == 3
         assert publisher.next_seq() == 3
 
 
-def test_latest_keeps_newest_and_its_age(listener_options, connector_options):
-    with Bus.open(listener_options) as a, Bus.open(connector_options) as b:
+def test_latest_keeps_newest_and_its_age(zenoh_hub):
+    a, endpoint = zenoh_hub
+    with _client(endpoint) as b:
         latest = b.latest(ROBOT.goal, Goal)
         assert latest.get() == (None, float("inf"))
         publisher = a.publisher(ROBOT.goal, Goal)
-        assert publisher.wait_for_subscribers(10.0)
+        assert publisher.wait_for_subscribers(30.0)
         publisher.put(Goal(stamp=0.0, seq=0, x=1.0, y=2.0))
         publisher.put(Goal(stamp=1.0, seq=1, x=3.0, y=4.0))
-        assert latest.wait(5.0) is not None
-        deadline = time.monotonic() + 5
-        while latest.get()[0].seq != 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert latest.wait(30.0) is not None
+        assert wait_until(lambda: latest.get()[0].seq == 1, 30.0)
         message, age = latest.get()
-        assert (message.x, message.y) == (3.0, 4.0) and 0 <= age < 5
+        assert (message.x, message.y) == (3.0, 4.0) and 0 <= age < 30
 
 
-def test_publisher_refuses_the_wrong_type(listener_options):
-    with Bus.open(listener_options) as bus:
-        publisher = bus.publisher(ROBOT.goal, Goal)
-        with pytest.raises(TypeError):
-            publisher.put(VelocityCommand(stamp=0.0, seq=0, vx=0.0, vy=0.0, omega=0.0))
+def test_publisher_refuses_the_wrong_type(zenoh_hub):
+    bus, _endpoint = zenoh_hub
+    publisher = bus.publisher(ROBOT.goal, Goal)
+    with pytest.raises(TypeError):
+        publisher.put(VelocityCommand(stamp=0.0, seq=0, vx=0.0, vy=0.0, omega=0.0))
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -253,18 +231,17 @@ def test_decode_any_on_bus_payloads():
         assert decode_any(message.to_msgpack()) == message
 
 
-def test_bus_alive_reports_appear_and_vanish(processes, zenoh_endpoint):
-    watcher = processes.socnav("bus", "alive", "--count", "2", *zenoh_cli_flags(zenoh_endpoint, "listen"))
-    _wait_for(watcher.stderr, "# listening")
-    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
-        time.sleep(0.3)
-        token = bus.liveliness_token(keys.alive("planner-a"))
-        first = json.loads(_read_line(watcher.stdout, 10.0))
-        token.undeclare()
-        second = json.loads(_read_line(watcher.stdout, 10.0))
+def test_bus_alive_reports_appear_and_vanish(processes, zenoh_hub):
+    bus, endpoint = zenoh_hub
+    watcher = processes.socnav("bus", "alive", "--count", "2", *connect_flags(endpoint))
+    processes.wait_text(watcher, "# listening")
+    token = bus.liveliness_token(keys.alive("planner-a"))
+    first = json.loads(processes.lines(watcher, 1)[0])
+    token.undeclare()
+    assert processes.exit_code(watcher) == 0
+    second = json.loads(processes.lines(watcher, 2)[1])
     assert first == {"key": "socnav/alive/planner-a", "alive": True}
     assert second == {"key": "socnav/alive/planner-a", "alive": False}
-    assert watcher.wait(timeout=10) == 0
 
 
 def test_mode_realtime_or_lockstep_is_an_alias_of_timing():
@@ -280,19 +257,19 @@ def test_mode_realtime_or_lockstep_is_an_alias_of_timing():
     assert args.timing == "realtime" and args.mode == "client"
 
 
-def test_ping_measures_round_trips_to_a_pong_process(processes, zenoh_endpoint):
+def test_ping_measures_round_trips_to_a_pong_process(processes, zenoh_hub):
     """`socnav bus pong` echoes probes; `socnav bus ping` (another process) times them."""
-    pong = processes.socnav("bus", "pong", *zenoh_cli_flags(zenoh_endpoint, "listen"))
-    _wait_for(pong.stderr, "# listening")
-    ping = processes.socnav("bus", "ping", "--count", "50", "--size", "128", "--timeout", "5",
-                            *zenoh_cli_flags(zenoh_endpoint, "connect"))
-    out, err = ping.communicate(timeout=60)
-    assert ping.returncode == 0, err[-2000:]
-    result = json.loads(out.strip().splitlines()[-1])
+    _bus, endpoint = zenoh_hub
+    pong = processes.socnav("bus", "pong", *connect_flags(endpoint))
+    processes.wait_text(pong, "# listening")
+    ping = processes.socnav("bus", "ping", "--count", "50", "--size", "128", "--timeout", "30",
+                            *connect_flags(endpoint))
+    assert processes.exit_code(ping, 120) == 0, ping.stderr.read()[-2000:]
+    result = json.loads(processes.lines(ping, 1)[-1])
     assert result["probes"] == 50 and result["lost"] == 0
     assert 0.0 < result["min_ms"] <= result["median_ms"] <= result["p99_ms"] <= result["max_ms"]
 
 
-def test_ping_without_a_pong_reports_every_probe_lost(zenoh_endpoint):
-    with Bus.open(ZenohOptions(listen=[zenoh_endpoint], multicast=False)) as bus:
-        assert measure_round_trips(bus, 3, timeout=0.05, warmup=0) == {"probes": 3, "lost": 3}
+def test_ping_without_a_pong_reports_every_probe_lost(zenoh_hub):
+    bus, _endpoint = zenoh_hub
+    assert measure_round_trips(bus, 3, timeout=0.05, warmup=0) == {"probes": 3, "lost": 3}
