@@ -8,13 +8,12 @@ import json
 import math
 import os
 import signal
-import threading
 import time
 
 import numpy as np
 
+from helpers import Collector, connect_flags, wait_until
 from shared import keys
-from shared.bus import Bus, ZenohOptions
 from shared.messages import (
     MAX_AGENTS,
     MAX_COORD,
@@ -30,8 +29,6 @@ from shared.messages import (
     VelocityCommand,
 )
 from shared.scenarios import parse, save
-
-from conftest import zenoh_cli_flags
 
 ROBOT = keys.RobotKeys()
 QUIET = ("--log-level", "ERROR")
@@ -75,18 +72,23 @@ def _garbage(rng: np.random.Generator, valid: list[bytes]) -> bytes:
     return json.dumps({"schema": "socnav.Goal", "version": 1, "x": "NaN"}).encode()
 
 
-def test_every_service_survives_a_storm_on_its_inputs(processes, zenoh_endpoint, tmp_path):
+def test_every_service_survives_a_storm_on_its_inputs(processes, zenoh_hub, tmp_path):
     # a big room, so nothing the storm makes the robot do can end the episode within a few seconds
-    save(parse({"name": "storm", "time_limit": 120.0, "room": {"x_min": -50, "x_max": 50, "y_min": -50, "y_max": 50},
+    save(parse({"name": "storm", "time_limit": 600.0, "room": {"x_min": -50, "x_max": 50, "y_min": -50, "y_max": 50},
                 "robot": {"start": [0.0, 0.0], "goal": [0.0, 40.0]},
                 "obstacles": [{"center": [20.0, 20.0], "radius": 0.5}],
                 "pedestrians": [{"start": [-40.0, -40.0], "goal": [-45.0, -45.0]},
                                 {"start": [40.0, -40.0], "goal": [45.0, -45.0], "speed": 1.0}]}), tmp_path / "s.json")
-    listen, connect = zenoh_cli_flags(zenoh_endpoint, "listen"), zenoh_cli_flags(zenoh_endpoint, "connect")
+    bus, endpoint = zenoh_hub
+    connect = connect_flags(endpoint)
     realtime = ("--timing", "realtime")
+    alive: set[str] = set()
+    bus.watch_liveliness(keys.ALIVE_ALL, lambda key, up: up and alive.add(key.rsplit("/", 1)[-1]))
+    commands = Collector(bus, ROBOT.cmd_vel, VelocityCommand)
+    states = Collector(bus, ROBOT.state, RobotState)
     children = {
         "sim": processes.socnav(*QUIET, "sim", "--scenario", str(tmp_path / "s.json"), *realtime,
-                                "--participants", "", "--max-ticks", "100000", *listen),
+                                "--participants", "", "--max-ticks", "100000", *connect),
         "pedestrians": processes.socnav(*QUIET, "pedestrians", "--scenario", str(tmp_path / "s.json"), *realtime,
                                         *connect),
         "local-planner": processes.socnav(*QUIET, "local-planner", "--planner", "cnp-local-fallback", *realtime,
@@ -94,53 +96,36 @@ def test_every_service_survives_a_storm_on_its_inputs(processes, zenoh_endpoint,
         "global-planner": processes.socnav(*QUIET, "global-planner", "--planner", "cnp", *realtime, *connect),
         "recorder": processes.socnav(*QUIET, "recorder", "--out", str(tmp_path / "storm.mcap"), *connect),
     }
+    services = set(children) - {"sim"}
+    assert wait_until(lambda: services <= alive, 60.0), f"not alive: {services - alive}"
+    assert states.wait_for(lambda m: True, 60.0), "the sim publishes no state"
     rng = np.random.default_rng(2026)
     extreme = _extreme_messages(rng)
     valid = [payload for _, payload in extreme]
     input_keys = sorted({key for key, _ in extreme})
-    commands: list[VelocityCommand] = []
-    states: list[RobotState] = []
-    lock = threading.Lock()
-    with Bus.open(ZenohOptions(connect=[zenoh_endpoint], multicast=False)) as bus:
-        alive: set[str] = set()
-        bus.watch_liveliness(keys.ALIVE_ALL, lambda key, up: up and alive.add(key.rsplit("/", 1)[-1]))
-        deadline = time.monotonic() + 40.0
-        while not set(children) - {"sim"} <= alive and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert set(children) - {"sim"} <= alive, f"not alive: {set(children) - alive}"
-
-        def keep(store, message) -> None:
-            with lock:
-                store.append(message)
-
-        bus.subscribe(ROBOT.cmd_vel, VelocityCommand, lambda _k, m: keep(commands, m))
-        bus.subscribe(ROBOT.state, RobotState, lambda _k, m: keep(states, m))
-        storm_end = time.monotonic() + 8.0
-        sent = 0
-        while time.monotonic() < storm_end:
-            if rng.random() < 0.3:
-                key, payload = extreme[int(rng.integers(len(extreme)))]
-            else:
-                key, payload = input_keys[int(rng.integers(len(input_keys)))], _garbage(rng, valid)
-            bus.session.put(key, payload)
-            sent += 1
-            if sent % 20 == 0:
-                time.sleep(0.01)
-        time.sleep(1.0)
-        dead = {name: child.returncode for name, child in children.items() if child.poll() is not None}
-        assert not dead, f"crashed: {dead}"
-        with lock:
-            seen_commands = [m for m in commands if m.source in ("cnp-local", "sfm")]
-            sim_states = [m for m in states if m.seq < 10**9]
-        assert sent > 1000 and len(sim_states) > 100, (sent, len(sim_states))
-        assert sorted(m.seq for m in sim_states)[-1] > 100, "the sim stopped stepping"
-        assert all(math.isfinite(v) for m in sim_states for v in (m.x, m.y, m.vx, m.vy, m.omega))
-        assert seen_commands, "the planner never answered"
-        for command in seen_commands:
-            assert math.isfinite(command.vx) and math.isfinite(command.vy) and math.isfinite(command.omega)
-            assert math.hypot(command.vx, command.vy) <= MAX_SPEED + 1e-9 and abs(command.omega) <= MAX_OMEGA + 1e-9
-    os.killpg(children["recorder"].pid, signal.SIGTERM)
-    out, err = children["recorder"].communicate(timeout=30)
-    assert children["recorder"].returncode == 0, err[-2000:]
-    report = json.loads(out.strip().splitlines()[-1])
+    for sent in range(1, 4001):
+        if rng.random() < 0.3:
+            key, payload = extreme[int(rng.integers(len(extreme)))]
+        else:
+            key, payload = input_keys[int(rng.integers(len(input_keys)))], _garbage(rng, valid)
+        bus.session.put(key, payload)
+        if sent % 20 == 0:
+            time.sleep(0.01)
+    storm_end = time.monotonic()
+    # after the storm the sim still steps and the planner still answers the sim's states
+    last = max(m.seq for m in states.messages() if m.seq < 10**9)
+    assert states.wait_for(lambda m: last + 40 <= m.seq < 10**9, 60.0), "the sim stopped stepping"
+    assert commands.wait_for(lambda m: m.source in ("cnp-local", "sfm"), 60.0, since=storm_end), \
+        "the planner stopped answering"
+    dead = {name: child.returncode for name, child in children.items() if child.poll() is not None}
+    assert not dead, f"crashed: {dead}"
+    sim_states = [m for m in states.messages() if m.seq < 10**9]
+    assert all(math.isfinite(v) for m in sim_states for v in (m.x, m.y, m.vx, m.vy, m.omega))
+    for command in [m for m in commands.messages() if m.source in ("cnp-local", "sfm")]:
+        assert math.isfinite(command.vx) and math.isfinite(command.vy) and math.isfinite(command.omega)
+        assert math.hypot(command.vx, command.vy) <= MAX_SPEED + 1e-9 and abs(command.omega) <= MAX_OMEGA + 1e-9
+    recorder = children["recorder"]
+    os.killpg(recorder.pid, signal.SIGTERM)
+    assert processes.exit_code(recorder) == 0, recorder.stderr.read()[-2000:]
+    report = json.loads(processes.text(recorder, "stdout").strip().splitlines()[-1])
     assert report["written"] > 0 and report["undecodable"] > 100
