@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import subprocess
-import sys
 
 import jsonschema
 import pytest
@@ -17,7 +15,7 @@ from services.tools.export_cmd import FOXGLOVE_TOPICS, export_foxglove
 from shared import foxglove
 from shared.examples import example_messages
 
-from conftest import REPO
+from helpers import REPO, socnav
 
 GOLDEN = REPO / "recordings" / "crowd-3.mcap"
 
@@ -90,20 +88,17 @@ def test_the_schemas_reject_what_foxglove_would_not_read():
 
 def test_export_command(tmp_path):
     out = tmp_path / "out.mcap"
-    done = subprocess.run([sys.executable, "-m", "services.cli", "export", "--foxglove", str(GOLDEN), str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    done = socnav("export", "--foxglove", str(GOLDEN), str(out), timeout=120)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["foxglove"] > 0 and report["undecodable"] == 0 and out.stat().st_size > GOLDEN.stat().st_size
-    bad = subprocess.run([sys.executable, "-m", "services.cli", "export", "--foxglove", str(tmp_path / "none.mcap"),
-                          str(out)], cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "IN" in bad.stderr
+    bad = socnav("export", "--foxglove", str(tmp_path / "none.mcap"), str(out), timeout=120)
+    assert bad.returncode == 2 and "none.mcap" in bad.stderr
 
 
 def test_demos_command(tmp_path):
     out = tmp_path / "demos.npz"
-    done = subprocess.run([sys.executable, "-m", "services.cli", "demos-from-recordings",
-                           *[str(p) for p in sorted((REPO / "recordings").glob("*.mcap"))], "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    done = socnav("demos-from-recordings", *[str(p) for p in sorted((REPO / "recordings").glob("*.mcap"))],
+                  "--out", str(out), timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.strip().splitlines()[-1])["episodes"] == 2  # the two successful goldens

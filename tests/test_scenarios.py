@@ -3,20 +3,14 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
+from helpers import socnav
 from shared import scenarios
 from shared.errors import ScenarioError
 
 BASE = {"name": "one", "robot": {"start": [0.5, 0.0], "goal": [-1.2, 13.0]}}
-
-
-def socnav(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
-                          text=True, timeout=60)
 
 
 def _with(**changes) -> dict:
