@@ -7,9 +7,9 @@ The helpers themselves live in ``tests/helpers.py``; the names below stay import
 from __future__ import annotations
 
 import pytest
+from helpers import REPO, Processes, hub
 from hypothesis import settings
 
-from helpers import REPO, Processes, hub
 from services.stack.launch import free_port
 from shared.bus import ZenohOptions
 

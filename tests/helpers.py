@@ -19,8 +19,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import zenoh
 
@@ -35,7 +36,7 @@ def socnav(*args: str, timeout: float = 300, cwd: Path | str = REPO,
            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """Run ``socnav ARGS`` to completion with its output captured (text)."""
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL,
+                          text=True, timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL, check=False,
                           env=dict(os.environ, **(env or {})))
 
 
@@ -149,12 +150,14 @@ class Processes:
         kwargs.setdefault("stdin", subprocess.DEVNULL)
         index = len(self.children)
         paths = [Path(self._dir.name) / f"{index}.{name}" for name in ("out", "err")]
-        writers = [open(path, "w", encoding="utf-8") for path in paths]
+        writers = [open(path, "w", encoding="utf-8") for path in paths]  # noqa: SIM115 - closed below
         child = subprocess.Popen(args, stdout=writers[0], stderr=writers[1], text=True, env=env,
                                  cwd=REPO, start_new_session=True, **kwargs)
         for writer in writers:
             writer.close()
-        child.stdout, child.stderr = (open(path, encoding="utf-8", errors="replace") for path in paths)
+        # readers stay open for the child's lifetime; stop_all closes them
+        child.stdout, child.stderr = (open(path, encoding="utf-8", errors="replace")  # noqa: SIM115
+                                      for path in paths)
         child.output_paths = paths
         self._files += [child.stdout, child.stderr]
         self.children.append(child)

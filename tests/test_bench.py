@@ -10,7 +10,6 @@ import json
 import math
 
 import pytest
-
 from helpers import socnav
 
 FIELDS = {"value", "unit", "floor", "ratio"}

@@ -12,13 +12,13 @@ import threading
 import time
 
 import pytest
+from helpers import REPO, connect_flags, wait_until
 
-from helpers import REPO, Collector, connect_flags, wait_until
 from services.tools.bus_cmd import measure_round_trips
 from shared import keys
 from shared.bus import (
-    CONTROL,
     DEFAULT_LEASE_MS,
+    RELIABLE,
     Bus,
     ZenohOptions,
     add_zenoh_arguments,
@@ -144,7 +144,7 @@ def test_handler_exceptions_are_counted_not_raised(zenoh_hub):
         def explode(_key, _message):
             raise RuntimeError("handler bug")
         subscriber = b.subscribe(ROBOT.cmd_vel, VelocityCommand, explode)
-        publisher = a.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
+        publisher = a.publisher(ROBOT.cmd_vel, VelocityCommand, RELIABLE)
         assert publisher.wait_for_subscribers(30.0)
         for seq in range(3):
             publisher.put(VelocityCommand(stamp=0.0, seq=seq, vx=0.0, vy=0.0, omega=0.0))

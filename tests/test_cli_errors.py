@@ -7,7 +7,6 @@ import hashlib
 import shutil
 
 import pytest
-
 from helpers import REPO, socnav
 
 SCENARIO = str(REPO / "deploy/scenarios/one-obstacle.json")

@@ -8,14 +8,13 @@ import json
 
 import jsonschema
 import pytest
+from helpers import REPO, socnav
 from mcap.reader import make_reader
 
 from services.recorder.core import NS, RecorderCore
 from services.tools.export_cmd import FOXGLOVE_TOPICS, export_foxglove
 from shared import foxglove
 from shared.examples import example_messages
-
-from helpers import REPO, socnav
 
 GOLDEN = REPO / "recordings" / "crowd-3.mcap"
 

@@ -11,16 +11,16 @@ import signal
 import time
 
 import numpy as np
-
 from helpers import Collector, connect_flags, wait_until
+
 from shared import keys
 from shared.messages import (
     MAX_AGENTS,
     MAX_COORD,
     ClockTick,
     Goal,
-    ObstacleState,
     Obstacles,
+    ObstacleState,
     Path,
     Pedestrians,
     PedestrianState,

@@ -12,9 +12,18 @@ import os
 import signal
 
 from helpers import QUIET, Collector, connect_flags, speed, wait_alive
+
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, STREAM
-from shared.messages import ClockTick, Goal, ObstacleState, Obstacles, RobotState, Room, VelocityCommand
+from shared.messages import (
+    ClockTick,
+    Goal,
+    Obstacles,
+    ObstacleState,
+    RobotState,
+    Room,
+    VelocityCommand,
+)
 from shared.scenarios import parse, save
 
 ROBOT = keys.RobotKeys()
@@ -188,7 +197,9 @@ def test_local_planner_answers_a_hand_built_world(processes, zenoh_hub):
         assert commands.wait_for(lambda c, k=k: c.seq == k and c.stamp == k * 0.05, 30.0)
     first = [m for m in commands.messages() if m.seq == 1][-1]
     pubs["clock"].put(ClockTick(stamp=0.05, seq=1, tick=1, dt=0.05, mode="lockstep"))
-    repeats = lambda: [m for m in commands.messages() if m.seq == 1]  # noqa: E731
+
+    def repeats() -> list[VelocityCommand]:
+        return [m for m in commands.messages() if m.seq == 1]
     assert commands.wait_for(lambda _c: len(repeats()) >= 2, 30.0), "a repeated tick was not answered"
     assert len(repeats()) == 2 and repeats()[1] == first
     assert planner.poll() is None

@@ -13,7 +13,14 @@ from mcap.reader import NonSeekingReader, SeekingReader, make_reader
 from mcap.stream_reader import CRCValidationError
 from mcap.writer import CompressionType
 
-from services.recorder.core import NS, RecorderCore, _fast_envelope, _slow_envelope, iter_recording, read_envelope
+from services.recorder.core import (
+    NS,
+    RecorderCore,
+    _fast_envelope,
+    _slow_envelope,
+    iter_recording,
+    read_envelope,
+)
 from shared.errors import DecodeError
 from shared.examples import example_messages
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, decode_any

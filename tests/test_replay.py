@@ -9,28 +9,26 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from helpers import QUIET, REPO, Collector, connect_flags, wait_until
 
 from services.local_planner.registry import make
+from services.recorder import replay as replay_module
 from services.recorder.core import NS, RecorderCore, read_recording
 from services.recorder.episodes import episode_arrays, planner_commands, split_episodes
-from services.recorder import replay as replay_module
 from services.recorder.replay import replay, schedule, select
 from services.stack.inprocess import run_episode
 from services.tools.demos_cmd import demonstrations_from_recordings
 from shared import keys
 from shared.dataset import Demonstrations
-from shared.metrics import episode_metrics
 from shared.messages import RobotState, VelocityCommand
+from shared.metrics import episode_metrics
 from shared.outcomes import Outcome
 from shared.scenarios import parse
-
-from helpers import QUIET, REPO, Collector, connect_flags, wait_until
 
 RECORDINGS = REPO / "recordings"
 GOLDENS = sorted(p.name.removesuffix(".expected.json") for p in RECORDINGS.glob("*.expected.json"))
