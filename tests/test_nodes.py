@@ -11,7 +11,7 @@ import math
 import os
 import signal
 
-from helpers import QUIET, Collector, connect_flags, speed, wait_alive
+from helpers import QUIET, Collector, connect_flags, speed, wait_alive, wait_until
 
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, STREAM
@@ -170,12 +170,16 @@ def test_local_planner_answers_a_hand_built_world(processes, zenoh_hub):
     wait_alive(bus, "local-planner")
     assert all(pub.wait_for_subscribers(30.0) for pub in pubs.values())
 
-    pubs["clock"].put(ClockTick(stamp=0.0, seq=0, tick=0, dt=0.05, mode="realtime"))
+    # Messages on different keys are not ordered, so publish the realtime world as a sim does,
+    # again and again, until the planner has it all and answers.
     state, goal, obstacles = _world(7, 0.35)
-    pubs["goal"].put(goal)
-    pubs["obstacles"].put(obstacles)
-    pubs["state"].put(state)
-    got = commands.wait_for(lambda c: c.seq == 7, 30.0)
+
+    def answered():
+        for name, message in (("clock", ClockTick(stamp=0.0, seq=0, tick=0, dt=0.05, mode="realtime")),
+                              ("goal", goal), ("obstacles", obstacles), ("state", state)):
+            pubs[name].put(message)
+        return commands.wait_for(lambda c: c.seq == 7, 0.1)
+    got = wait_until(answered, 30.0)
     assert got is not None, "no answer to a realtime state"
     command = got[1]
     assert command.source == "sfm" and command.stamp == 0.35
