@@ -24,7 +24,7 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Generic, NamedTuple, TypeVar
 
 import zenoh
@@ -301,6 +301,34 @@ class Bus:
     @classmethod
     def open(cls, options: ZenohOptions) -> "Bus":
         return cls(open_session(options))
+
+    @classmethod
+    def open_router(cls, options: ZenohOptions) -> "Bus":
+        """A session in router mode with its admin space readable, so :meth:`endpoints` can say
+        which ports it bound (``tcp/127.0.0.1:0`` lets the OS pick one: no free-port race)."""
+        if options.mode not in (None, "router"):
+            raise ConfigError(f"--mode: a router runs in router mode, not {options.mode!r}")
+        if not options.listen:
+            raise ConfigError("--listen: a router needs an endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+        config = replace(options, mode="router").to_config()
+        _insert(config, "adminspace", {"enabled": True, "permissions": {"read": True, "write": False}},
+                "adminspace")
+        try:
+            return cls(zenoh.open(config))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
+            raise ConfigError(f"--listen: cannot open a router on {', '.join(options.listen)}: {exc}") from None
+
+    def endpoints(self) -> list[str]:
+        """The locators this router session listens on, read from its own admin space."""
+        zid = str(self.session.info.zid())
+        for reply in self.session.get(f"@/{zid}/router", timeout=10.0):
+            if reply.ok is None:
+                continue
+            try:
+                return list(json.loads(reply.ok.payload.to_string()).get("locators", []))
+            except (ValueError, UnicodeDecodeError, AttributeError):
+                continue
+        return []
 
     def publisher(self, key: str, message_type: type[M], qos: QoS = STREAM) -> TypedPublisher[M]:
         publisher = TypedPublisher(self.session, key, message_type, qos)

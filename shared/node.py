@@ -62,7 +62,7 @@ KEEP_SEQS = 16
 READY_TIMEOUT = 10.0
 ANNOUNCE_PERIOD = 0.1
 
-log = logging.getLogger("socnav.lockstep")
+log = logging.getLogger("socnav.node")
 
 
 def add_timing_arguments(parser: argparse.ArgumentParser, participant: bool) -> None:

@@ -10,7 +10,6 @@ on gossip).
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import signal
@@ -23,7 +22,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import zenoh
 
 from services.stack.launch import REPO, kill_group
 from shared import keys
@@ -57,34 +55,11 @@ def connect_flags(endpoint: str) -> list[str]:
     return ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
 
 
-def listen_flags(endpoint: str) -> list[str]:
-    return ["--mode", "peer", "--listen", endpoint, "--no-multicast"]
-
-
-def bound_endpoint(session: zenoh.Session) -> str:
-    """The tcp endpoint a session with admin space enabled actually listens on."""
-    zid = str(session.info.zid())
-    for reply in session.get(f"@/{zid}/*", timeout=10.0):
-        if reply.ok is None:
-            continue
-        try:
-            info = json.loads(reply.ok.payload.to_string())
-        except (ValueError, UnicodeDecodeError):
-            continue
-        for locator in info.get("locators", []):
-            if locator.startswith("tcp/"):
-                return locator
-    raise RuntimeError("the session reports no tcp locator")
-
-
 @contextlib.contextmanager
-def hub(mode: str = "router") -> Iterator[tuple[Bus, str]]:
-    """A test session listening on tcp/127.0.0.1 (OS-chosen port); yields (bus, endpoint)."""
-    config = ZenohOptions(mode=mode, listen=["tcp/127.0.0.1:0"], multicast=False).to_config()
-    config.insert_json5("adminspace", json.dumps({"enabled": True,
-                                                  "permissions": {"read": True, "write": False}}))
-    with Bus(zenoh.open(config)) as bus:
-        yield bus, bound_endpoint(bus.session)
+def hub() -> Iterator[tuple[Bus, str]]:
+    """The test's router session on tcp/127.0.0.1 (OS-chosen port); yields (bus, endpoint)."""
+    with Bus.open_router(ZenohOptions(listen=["tcp/127.0.0.1:0"], multicast=False)) as bus:
+        yield bus, next(e for e in bus.endpoints() if e.startswith("tcp/"))
 
 
 class Collector:

@@ -3,12 +3,12 @@ simulator, and ``socnav collect --engine batch`` end to end."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
+
+from helpers import socnav
 
 from services.local_planner.expert.batch import BatchSFMExpert
 from services.local_planner.expert.scalar import EXPERT_PARAMS, SFMExpert
@@ -26,11 +26,6 @@ TRAJECTORY_TOLERANCE = 1e-9
 and hypot, which may differ from math's in the last bit; pymunk moves an uncontacted driven body
 by exactly p + v h. Measured over 1800 paper, multi and multi-static episodes: every outcome and
 length equal, at most 2.2e-14 apart."""
-
-
-def socnav(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=120)
 
 
 def test_bulk_noise_draws_are_the_one_at_a_time_draws():

@@ -15,12 +15,12 @@ from services.global_planner.registry import make_replanner
 from services.local_planner.registry import make
 from services.stack.inprocess import run_episode
 from shared import keys
-from shared.bus import RELIABLE, Bus, ZenohOptions
+from shared.bus import RELIABLE
 from shared.messages import Goal, ObstacleState, Obstacles, Path, Room, RobotState
 from shared.planning import WorldView
 from shared.scenarios import generate, save
 
-from conftest import zenoh_cli_flags
+from helpers import connect_flags, wait_alive
 
 ROBOT = keys.RobotKeys()
 ROOM = Room(x_min=-4.0, x_max=4.0, y_min=-1.0, y_max=14.0)
@@ -90,9 +90,10 @@ def _goal(x=0.0, y=13.0) -> Goal:
     return Goal(stamp=0.0, seq=0, x=x, y=y)
 
 
-def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zenoh_endpoint):
+def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zenoh_hub):
+    bus, endpoint = zenoh_hub
     planner = processes.socnav("--log-level", "WARNING", "global-planner", "--planner", "cnp", "--timing",
-                               "realtime", *zenoh_cli_flags(zenoh_endpoint, "connect"))
+                               "realtime", *connect_flags(endpoint))
     paths: list[Path] = []
     arrived = threading.Condition()
 
@@ -101,38 +102,35 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
             paths.append(message)
             arrived.notify_all()
 
-    with Bus.open(ZenohOptions(listen=[zenoh_endpoint], multicast=False)) as bus:
-        alive = threading.Event()
-        bus.watch_liveliness(keys.alive("global-planner"), lambda _k, up: up and alive.set())
-        assert alive.wait(30.0), "the global planner never came alive"
-        bus.subscribe(ROBOT.path, Path, on_path)
-        state = bus.publisher(ROBOT.state, RobotState, RELIABLE)
-        goal = bus.publisher(ROBOT.goal, Goal, RELIABLE)
-        obstacles = bus.publisher(keys.OBSTACLES, Obstacles, RELIABLE)
-        for publisher in (state, goal, obstacles):
-            assert publisher.wait_for_subscribers(10.0)
-        obstacles.put(BLOCKING)
+    wait_alive(bus, "global-planner")
+    bus.subscribe(ROBOT.path, Path, on_path)
+    state = bus.publisher(ROBOT.state, RobotState, RELIABLE)
+    goal = bus.publisher(ROBOT.goal, Goal, RELIABLE)
+    obstacles = bus.publisher(keys.OBSTACLES, Obstacles, RELIABLE)
+    for publisher in (state, goal, obstacles):
+        assert publisher.wait_for_subscribers(10.0)
+    obstacles.put(BLOCKING)
 
-        def drive(robot_xy, stamp: float, new_goal: Goal, plans: int) -> None:
-            """Publish the goal and then states at 20 Hz, as a sim would, until plan ``plans`` arrives
-            (messages on different keys are not ordered, so the first state may beat the goal)."""
-            goal.put(new_goal)
-            deadline = stamp + 15.0
-            while stamp < deadline:
-                state.put(_state(*robot_xy, stamp=stamp))
-                with arrived:
-                    if arrived.wait_for(lambda: len({p.seq for p in paths}) >= plans, 0.05):
-                        return
-                stamp += 0.05
-            pytest.fail(f"no path {plans - 1}")
+    def drive(robot_xy, stamp: float, new_goal: Goal, plans: int) -> None:
+        """Publish the goal and then states at 20 Hz, as a sim would, until plan ``plans`` arrives
+        (messages on different keys are not ordered, so the first state may beat the goal)."""
+        goal.put(new_goal)
+        deadline = stamp + 15.0
+        while stamp < deadline:
+            state.put(_state(*robot_xy, stamp=stamp))
+            with arrived:
+                if arrived.wait_for(lambda: len({p.seq for p in paths}) >= plans, 0.05):
+                    return
+            stamp += 0.05
+        pytest.fail(f"no path {plans - 1}")
 
-        drive((0.0, 0.0), 1.5, _goal(), 1)
-        drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0), 2)
-        drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0), 3)  # mid-room: outside the CNP's training starts
-        bus.subscribe(ROBOT.path, Path, on_path)  # a late subscriber gets the current path again
-        state.put(_state(-1.0, 5.0, stamp=45.0))
-        with arrived:
-            assert arrived.wait_for(lambda: paths[-1].stamp == 45.0, 10.0), "the current path is not re-sent"
+    drive((0.0, 0.0), 1.5, _goal(), 1)
+    drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0), 2)
+    drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0), 3)  # mid-room: outside the CNP's training starts
+    bus.subscribe(ROBOT.path, Path, on_path)  # a late subscriber gets the current path again
+    state.put(_state(-1.0, 5.0, stamp=45.0))
+    with arrived:
+        assert arrived.wait_for(lambda: paths[-1].stamp == 45.0, 10.0), "the current path is not re-sent"
     first_of = {}
     for path in paths:
         first_of.setdefault(path.seq, path)

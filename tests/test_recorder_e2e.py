@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import threading
 import time
 
 import jsonschema
@@ -19,20 +18,14 @@ from services.recorder.core import NS, iter_recording, read_recording, recording
 from services.stack.launch import StackLauncher, kill_group, load_stack
 from services.stack.session import session_params
 from shared import keys
-from shared.bus import RELIABLE, Bus, ZenohOptions
+from shared.bus import RELIABLE, Bus
 from shared.examples import example_messages
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, RobotState, decode_any
 from shared.scenarios import generate, save
 
-from conftest import zenoh_cli_flags
+from helpers import connect_flags, wait_alive
 
 ROBOT = keys.RobotKeys()
-
-
-def _wait_alive(bus: Bus, service: str, timeout: float = 20.0) -> None:
-    seen = threading.Event()
-    bus.watch_liveliness(keys.alive(service), lambda _k, alive: alive and seen.set())
-    assert seen.wait(timeout), f"{service} never came alive"
 
 
 def _final_report(processes, child, timeout: float = 20.0) -> dict:
@@ -91,12 +84,13 @@ def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path)
     assert recording_metadata(mcap_path) == {"scenario": scenario.name}
 
 
-def _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, *extra: str):
+def _publisher_and_recorder(processes, zenoh_hub, tmp_path, *extra: str):
+    """A recorder process connected to the test's router session; (bus, recorder, file)."""
+    bus, endpoint = zenoh_hub
     mcap_path = tmp_path / "rec.mcap"
-    recorder = processes.socnav("--log-level", "WARNING", "recorder", "--out", str(mcap_path), *extra,
-                                *zenoh_cli_flags(zenoh_endpoint, "connect"))
-    bus = Bus.open(ZenohOptions(mode="peer", listen=[zenoh_endpoint], multicast=False))
-    _wait_alive(bus, "recorder")
+    recorder = processes.socnav("--log-level", "INFO", "recorder", "--out", str(mcap_path), "--report", "0.1",
+                                *extra, *connect_flags(endpoint))
+    wait_alive(bus, "recorder")
     return bus, recorder, mcap_path
 
 
@@ -114,13 +108,12 @@ def _publish_for(bus: Bus, seconds: float, rate_hz: float) -> list[tuple[int, fl
     return sent
 
 
-def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_endpoint, tmp_path):
-    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path)
-    with bus:
-        sent = _publish_for(bus, 3.5, 200.0)
-        os.killpg(recorder.pid, signal.SIGKILL)
-        killed_at = time.monotonic()
-        recorder.wait(timeout=10)
+def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_hub, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_hub, tmp_path)
+    sent = _publish_for(bus, 3.5, 200.0)
+    os.killpg(recorder.pid, signal.SIGKILL)
+    killed_at = time.monotonic()
+    recorder.wait(timeout=10)
     stats = {}
     with open(mcap_path, "rb") as stream:
         seqs = [decode_any(r.payload).seq for r in iter_recording(stream, seeking=False, allow_truncated=True,
@@ -136,16 +129,15 @@ def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_endpoint, tmp_pat
         list(iter_recording(open(mcap_path, "rb"), seeking=True))
 
 
-def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh_endpoint, tmp_path):
-    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path)
-    with bus:
-        raw = bus.session.declare_publisher(ROBOT.state, congestion_control=zenoh.CongestionControl.BLOCK)
-        for junk in (b"junk", msgpack.packb({"schema": "socnav.Unknown"}), b""):
-            raw.put(junk)
-        sent = _publish_for(bus, 0.5, 200.0)
-        time.sleep(0.3)
-        os.killpg(recorder.pid, signal.SIGTERM)
-        report = _final_report(processes, recorder)
+def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh_hub, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_hub, tmp_path)
+    raw = bus.session.declare_publisher(ROBOT.state, congestion_control=zenoh.CongestionControl.BLOCK)
+    for junk in (b"junk", msgpack.packb({"schema": "socnav.Unknown"}), b""):
+        raw.put(junk)
+    sent = _publish_for(bus, 0.5, 200.0)
+    processes.wait_text(recorder, f"recorded {len(sent)}, dropped 3")
+    os.killpg(recorder.pid, signal.SIGTERM)
+    report = _final_report(processes, recorder)
     assert report["written"] == len(sent) and report["undecodable"] == 3 and report["dropped"] == 3
     records = read_recording(mcap_path, seeking=True, validate_crcs=True)
     assert [decode_any(r.payload).seq for r in records] == [seq for seq, _ in sent]
@@ -154,14 +146,13 @@ def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh
     assert summary.statistics.message_count == len(sent)
 
 
-def test_keys_selects_what_is_recorded(processes, zenoh_endpoint, tmp_path):
-    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_endpoint, tmp_path, "--keys", "socnav/*/state")
-    with bus:
-        for key, message in example_messages():
-            bus.publisher(key, type(message), RELIABLE).put(message)
-        time.sleep(0.5)
-        os.killpg(recorder.pid, signal.SIGTERM)
-        report = _final_report(processes, recorder)
+def test_keys_selects_what_is_recorded(processes, zenoh_hub, tmp_path):
+    bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_hub, tmp_path, "--keys", "socnav/*/state")
+    for key, message in example_messages():
+        bus.publisher(key, type(message), RELIABLE).put(message)
+    processes.wait_text(recorder, "recorded 1, dropped 0")
+    os.killpg(recorder.pid, signal.SIGTERM)
+    report = _final_report(processes, recorder)
     assert report["keys"] == {ROBOT.state: 1}
     assert [r.topic for r in read_recording(mcap_path)] == [ROBOT.state]
 

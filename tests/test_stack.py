@@ -21,7 +21,7 @@ from shared.messages import VelocityCommand
 from shared.scenarios import generate, save
 
 from helpers import socnav
-from conftest import REPO
+from helpers import REPO
 
 EPISODE = STACKS / "episode.yaml"
 

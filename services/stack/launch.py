@@ -14,7 +14,6 @@ import json
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -40,12 +39,6 @@ def load_stack(name: str) -> stacks.Stack:
 
 class DistributedRunError(SocnavError):
     """The distributed episode did not complete (a service failed or the run timed out)."""
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def kill_group(child: subprocess.Popen, sig: int) -> None:

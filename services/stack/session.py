@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.stack.launch import StackLauncher, free_port, load_stack
+from services.stack.launch import StackLauncher, load_stack
 
 
 def session_params(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
@@ -23,21 +23,6 @@ def session_params(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, t
     return {"scenario": scenario_file, "scenario_name": scenario_name, "planner": planner, "timing": timing,
             "out": out_dir, "recording": mcap_path, "global_planner": global_planner,
             "metadata": [f"{name}={value}" for name, value in (metadata or {}).items()]}
-
-
-def service_commands(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
-                     scenario_name: str | None = None, metadata: dict[str, str] | None = None,
-                     sim_args: list[str] | None = None, global_planner: str | None = None) -> dict[str, list[str]]:
-    """The ``socnav`` argument lists of the session's nodes in start order: the router (start it
-    first and wait for its ready line), the recorder, the services (a global planner too if named)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    params = session_params(scenario_file, out_dir, mcap_path, planner, timing=timing,
-                            scenario_name=scenario_name, metadata=metadata, global_planner=global_planner)
-    params.update(listen=endpoint, connect=endpoint)
-    stack = load_stack("episode")
-    commands = {name: stack.argv(name, params) for name in stack.active(params)}
-    commands["sim"] += sim_args or []
-    return commands
 
 
 def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, scenario_name: str | None = None,

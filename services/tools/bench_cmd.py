@@ -122,16 +122,18 @@ def _feed_recorder_process(samples: list[tuple[str, bytes]], out: Path, rate: fl
 
     import zenoh
 
-    from services.stack.launch import REPO, free_port
+    from services.stack.launch import REPO
     from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, ZenohOptions
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus.open_router(ZenohOptions(listen=["tcp/127.0.0.1:0"], multicast=False))
+    endpoint = next(e for e in bus.endpoints() if e.startswith("tcp/"))
+    log_file = open(out.with_suffix(".log"), "w", encoding="utf-8")
     child = subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "recorder",
-                              "--out", str(out), "--mode", "peer", "--connect", endpoint, "--no-multicast"],
-                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              "--out", str(out), "--mode", "client", "--connect", endpoint, "--no-multicast"],
+                             cwd=REPO, stdout=subprocess.PIPE, stderr=log_file, text=True,
                              start_new_session=True)
     try:
-        with Bus.open(ZenohOptions(mode="peer", listen=[endpoint], multicast=False)) as bus:
+        with bus:
             alive = threading.Event()
             bus.watch_liveliness("socnav/alive/recorder", lambda _k, up: up and alive.set())
             if not alive.wait(30.0):
@@ -154,6 +156,7 @@ def _feed_recorder_process(samples: list[tuple[str, bytes]], out: Path, rate: fl
         if child.poll() is None:
             os.killpg(child.pid, signal.SIGKILL)
             child.wait()
+        log_file.close()
     return sent, achieved, json.loads(report_text.strip().splitlines()[-1])
 
 
