@@ -79,17 +79,6 @@ def add_timing_arguments(parser: argparse.ArgumentParser, participant: bool) -> 
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
 
 
-def name_value_pairs(items: list[str], flag: str) -> dict[str, str]:
-    """``NAME=VALUE`` arguments of a repeatable flag as a dict (ConfigError naming the flag)."""
-    pairs = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name:
-            raise ConfigError(f"{flag}: expected NAME=VALUE, got {item!r}")
-        pairs[name] = value
-    return pairs
-
-
 def load_scenario(path: str, name: str | None) -> Scenario:
     """One scenario from a file; a suite needs ``name`` (or holds a single scenario)."""
     scenarios = load(path)

@@ -29,6 +29,7 @@ from dataclasses import replace
 import numpy as np
 
 from services.global_planner import core, registry
+from shared.cli import command_parser
 from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
@@ -52,7 +53,7 @@ class GlobalPlannerNode(Participant):
 
     service = SERVICE
 
-    def __init__(self, bus: Bus, replanner: Replanner, robot: str, timing: str, dt: float, stop):
+    def __init__(self, bus: Bus, replanner: core.Replanner, robot: str, timing: str, dt: float, stop):
         robot_keys = self.keys = keys.RobotKeys(robot)
         super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
                                "goal": Input(robot_keys.goal, Goal),
@@ -97,8 +98,7 @@ class GlobalPlannerNode(Participant):
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--planner", default="cnp", choices=registry.names(), help="global planner (default cnp)")
     parser.add_argument("--weights", default=None, help="checkpoint for cnp/cnp-plain/ffnn (default: shipped)")
     parser.add_argument("--points", type=int, default=101, help="path points (default 101)")

@@ -19,6 +19,7 @@ import argparse
 import logging
 
 from services.local_planner import registry
+from shared.cli import command_parser
 from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
@@ -96,8 +97,7 @@ class LocalPlannerNode(Participant):
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--planner", default="sfm", help=f"planner core (known: {', '.join(registry.names())})")
     parser.add_argument("--no-pedestrians", action="store_true",
                         help="lockstep: do not wait for pedestrians (no pedestrians service runs)")

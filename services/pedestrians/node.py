@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from shared.cli import add_scenario_arguments, command_parser
 from shared.episode import stamp_of
 from shared.node import TIMINGS, ANNOUNCE_PERIOD, Input, Participant, add_timing_arguments, load_scenario, stop_event
 from shared.wire import obstacles_array, pedestrians_message, robot_array
@@ -86,10 +87,8 @@ class PedestriansNode(Participant):
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
-    parser.add_argument("--scenario-name", default=None, metavar="NAME", help="scenario to use from a suite")
+    parser = command_parser(prog, __doc__)
+    add_scenario_arguments(parser)
     add_timing_arguments(parser, participant=True)
     add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import zenoh
 
-from shared.node import name_value_pairs, stop_event
+from shared.cli import command_parser, name_value_pairs
+from shared.node import stop_event
 from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
 from shared import keys
 from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
@@ -119,8 +120,7 @@ class RecorderNode:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
     parser.add_argument("--keys", default=keys.ALL, metavar="EXPR", help=f"key expression (default {keys.ALL})")
     parser.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS,

@@ -28,6 +28,7 @@ from typing import Iterable
 import zenoh
 from mcap.exceptions import McapError
 
+from shared.cli import command_parser
 from shared.node import stop_event
 from services.recorder.core import NS, Recorded, read_envelope, read_recording
 from shared import keys
@@ -199,8 +200,7 @@ def wait_for_services(bus: Bus, services: list[str], timeout: float, stop: threa
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("file", metavar="FILE", help="MCAP recording")
     speed = parser.add_mutually_exclusive_group()
     speed.add_argument("--rate", type=float, default=1.0, help="time scale: 2 replays twice as fast (default 1)")

@@ -30,6 +30,7 @@ import threading
 import time
 from pathlib import Path
 
+from shared.cli import add_scenario_arguments, command_parser
 from shared.node import TIMINGS, RESEND_TIMEOUT, SeqStore, add_timing_arguments, load_scenario, stop_event
 from shared.wire import obstacles_message, pedestrians_array, robot_message
 from shared.episode import EpisodeRecorder, tick_limit, write_episode
@@ -292,10 +293,8 @@ class SimNode:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
-    parser.add_argument("--scenario-name", default=None, metavar="NAME", help="scenario to run from a suite")
+    parser = command_parser(prog, __doc__)
+    add_scenario_arguments(parser)
     add_timing_arguments(parser, participant=False)
     parser.add_argument("--participants", default=",".join(KNOWN_PARTICIPANTS),
                         help="comma-separated services to wait for (liveliness) and, in lockstep, for "

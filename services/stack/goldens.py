@@ -21,6 +21,7 @@ from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
 from services.stack.session import record_session
 from shared import scenarios
+from shared.cli import command_parser
 from shared.metrics import EPISODE_KEYS
 
 # name -> (scenario family, seed, time limit s): one static obstacle, a crowd, several obstacles.
@@ -96,8 +97,7 @@ def regenerate(out_dir: Path, names: list[str] | None = None, timeout: float = 1
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--out", default="recordings", help="directory (default recordings)")
     parser.add_argument("names", nargs="*", metavar="NAME", help=f"goldens to regenerate (default all: {', '.join(GOLDENS)})")
     parser.add_argument("--timeout", type=float, default=120.0, help="wall-clock limit per session, s")

@@ -35,6 +35,7 @@ from typing import Callable
 import numpy as np
 
 from shared import scenarios
+from shared.cli import command_parser
 from shared.errors import SocnavError
 
 Figures = dict[str, dict]
@@ -343,8 +344,7 @@ GROUPS: dict[str, Callable[[int], Figures]] = {
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("groups", nargs="*", metavar="GROUP",
                         help=f"benchmark groups to run: {', '.join(GROUPS)} (default: all)")
     parser.add_argument("--out", default="out/bench.json", help="output JSON file")

@@ -10,10 +10,10 @@ import argparse
 
 from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
 from shared import scenarios
+from shared.cli import command_parser
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--family", choices=sorted(scenarios.FAMILIES), default=None)
     parser.add_argument("--count", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)

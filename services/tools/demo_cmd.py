@@ -29,6 +29,7 @@ from services.recorder.core import read_recording
 from services.stack.session import record_session
 from services.tools.export_cmd import export_foxglove
 from shared import keys, scenarios
+from shared.cli import command_parser
 from shared.errors import ConfigError
 from shared.messages import VelocityCommand, decode_any
 
@@ -36,8 +37,7 @@ DEFAULT_SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--scenario", default=None,
                         help="scenario or suite file (default: deploy/scenarios/one-obstacle.json of the checkout)")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")

@@ -18,6 +18,7 @@ from mcap.exceptions import McapError
 from services.recorder.core import read_recording
 from services.recorder.episodes import RecordingError, split_episodes, to_demonstrations
 from shared import keys
+from shared.cli import command_parser
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError, DecodeError
 
@@ -44,8 +45,7 @@ def demonstrations_from_recordings(paths: list[str | Path], outcomes: tuple[str,
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("inputs", nargs="+", metavar="IN.mcap", help="recordings")
     parser.add_argument("--out", required=True, metavar="FILE.npz", help="dataset to write")
     parser.add_argument("--outcome", action="append", choices=OUTCOMES, default=None,

@@ -18,12 +18,12 @@ from services.global_planner import registry as global_registry
 from services.local_planner import registry
 from services.stack.inprocess import run_episode
 from shared import scenarios
+from shared.cli import command_parser
 from shared.metrics import EPISODE_KEYS, summarize
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True,
                         help=f"planner name (repeatable): {', '.join(registry.names())}")

@@ -17,12 +17,12 @@ from pathlib import Path
 from services.global_planner import registry
 from services.learning.evaluate_global import evaluate, plot_comparison
 from shared import scenarios
+from shared.cli import command_parser
 from shared.model import CheckpointError
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True, choices=registry.names(),
                         help="global planner (repeatable)")

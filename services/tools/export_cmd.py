@@ -33,6 +33,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from shared import foxglove, keys
+from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError
 from shared.messages import Goal, Message, Obstacles, Path as PathMessage, Pedestrians, RobotState, decode_any
 
@@ -121,8 +122,7 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--foxglove", action="store_true", required=True,
                         help="add Foxglove well-known-schema JSON channels (the only export so far)")
     parser.add_argument("input", metavar="IN", help="MCAP recording")

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from services.stack.launch import REPO
 from services.tools.train_cmd import train_option
+from shared.cli import command_parser
 
 SHIPPED = (("global", "global", "services/global_planner/weights/cnp.pt"),
            ("ffnn-global", "global", "services/global_planner/weights/ffnn.pt"),
@@ -45,8 +46,7 @@ def rebuild(only: str | None, work: Path, weights_root: Path, seed: int = 0, pro
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     sub = parser.add_subparsers(dest="action", required=True)
     again = sub.add_parser("rebuild", help="collect the documented datasets and train every shipped model")
     again.add_argument("--only", choices=("global", "local"), default=None)

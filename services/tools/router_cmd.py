@@ -15,14 +15,14 @@ import logging
 import sys
 
 from shared.bus import Bus, add_zenoh_arguments, options_from_args
+from shared.cli import command_parser
 from shared.node import stop_event
 
 log = logging.getLogger("socnav.router")
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     add_zenoh_arguments(parser)
     return parser
 

@@ -16,14 +16,14 @@ from pathlib import Path
 from services.global_planner import registry as global_registry
 from services.local_planner import registry
 from services.stack.inprocess import run_episode
+from shared.cli import command_parser
 from shared.episode import write_episode
 from shared import scenarios
 from shared.errors import ScenarioError
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="sfm", choices=registry.names())

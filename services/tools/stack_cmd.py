@@ -16,7 +16,7 @@ import sys
 import yaml
 
 from shared import stack as stacks
-from shared.node import name_value_pairs
+from shared.cli import command_parser, name_value_pairs
 
 class _Dumper(yaml.SafeDumper):
     """Writes every mapping out in full (no ``&id001`` anchors), so the file reads plainly."""
@@ -114,8 +114,7 @@ def check(stack: stacks.Stack, given: dict[str, str]) -> dict:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("action", choices=("check", "graph", "compose"))
     parser.add_argument("file", metavar="FILE", help="a stack file, e.g. deploy/stacks/episode.yaml")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",

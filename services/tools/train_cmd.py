@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+from shared.cli import command_parser
 
 KINDS = ("global", "local", "ffnn-global", "ffnn-local")
 
@@ -29,8 +30,7 @@ def train_option(text: str) -> tuple[str, object]:
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__)
     parser.add_argument("kind", choices=KINDS)
     parser.add_argument("--data", nargs="+", required=True, help="demonstration dataset(s) (.npz)")
     parser.add_argument("--out", required=True, help="checkpoint file to write (.pt)")
