@@ -28,3 +28,11 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     """--scenario FILE and --scenario-name NAME (which scenario of a suite)."""
     parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario or suite JSON file")
     parser.add_argument("--scenario-name", default=None, metavar="NAME", help="the scenario to use from a suite")
+
+
+def known_names(given: list[str], known, what: str, flag: str) -> list[str]:
+    """``given`` if every name is in ``known``; else a ConfigError naming the first stranger."""
+    unknown = [name for name in given if name not in known]
+    if unknown:
+        raise ConfigError(f"{flag}: unknown {what} {unknown[0]!r} (known: {', '.join(known)})")
+    return given

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 
-from services.stack.launch import REPO, kill_group
+from services.stack.launch import REPO, kill_all, kill_group
 from shared import keys
 from shared.bus import Bus, ZenohOptions
 
@@ -180,14 +180,7 @@ class Processes:
         child.wait(timeout=10)
 
     def stop_all(self) -> None:
-        for child in self.children:
-            if child.poll() is None:
-                kill_group(child, signal.SIGKILL)
-        for child in self.children:
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                pass
+        kill_all(self.children, timeout=10)
         for reader in self._files:
             reader.close()
         self._dir.cleanup()

@@ -303,12 +303,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--planner", default=None, metavar="NAME",
                         help="the driving planner's name for metrics.json (default: the newest command's source)")
     parser.add_argument("--max-ticks", type=int, default=None, metavar="N", help="stop after N ticks")
-    parser.add_argument("--resend-timeout", type=float, default=RESEND_TIMEOUT,
-                        help=f"lockstep: re-publish a tick not answered within this, s (default {RESEND_TIMEOUT})")
-    parser.add_argument("--answer-timeout", type=float, default=ANSWER_TIMEOUT,
-                        help=f"lockstep: abort when a tick is not answered within this, s (default {ANSWER_TIMEOUT})")
-    parser.add_argument("--start-timeout", type=float, default=START_TIMEOUT,
-                        help=f"wait this long for the participants' liveliness, s (default {START_TIMEOUT})")
+    for flag, default, what in (
+            ("--resend-timeout", RESEND_TIMEOUT, "lockstep: re-publish a tick not answered within this"),
+            ("--answer-timeout", ANSWER_TIMEOUT, "lockstep: abort when a tick is not answered within this"),
+            ("--start-timeout", START_TIMEOUT, "wait this long for the participants' liveliness")):
+        parser.add_argument(flag, type=float, default=default, help=f"{what}, s (default {default})")
     add_zenoh_arguments(parser, timing_aliases=TIMINGS)
     return parser
 

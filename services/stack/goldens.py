@@ -21,7 +21,7 @@ from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
 from services.stack.session import record_session
 from shared import scenarios
-from shared.cli import command_parser
+from shared.cli import command_parser, known_names
 from shared.metrics import EPISODE_KEYS
 
 # name -> (scenario family, seed, time limit s): one static obstacle, a crowd, several obstacles.
@@ -105,10 +105,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    unknown = [n for n in args.names if n not in GOLDENS]
-    if unknown:
-        from shared.errors import ConfigError
-        raise ConfigError(f"NAME: unknown golden {unknown[0]!r} (known: {', '.join(GOLDENS)})")
-    summary = regenerate(Path(args.out), args.names or None, args.timeout)
+    names = known_names(args.names, GOLDENS, "golden", "NAME")
+    summary = regenerate(Path(args.out), names or None, args.timeout)
     sys.stdout.write(json.dumps(summary) + "\n")
     return 0

@@ -49,6 +49,19 @@ def kill_group(child: subprocess.Popen, sig: int) -> None:
         pass
 
 
+def kill_all(children, timeout: float = 5.0) -> None:
+    """SIGKILL every child still running (its whole process group) and reap them all."""
+    children = list(children)
+    for child in children:
+        if child.poll() is None:
+            kill_group(child, signal.SIGKILL)
+    for child in children:
+        try:
+            child.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            pass
+
+
 def _tail(path: Path, lines: int = 15) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
@@ -111,14 +124,7 @@ class ServiceGroup:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for child in self.children.values():
-            if child.poll() is None:
-                kill_group(child, signal.SIGKILL)
-        for child in self.children.values():
-            try:
-                child.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
+        kill_all(self.children.values())
         for log_file in self._logs:
             log_file.close()
 

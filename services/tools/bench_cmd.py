@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from shared import scenarios
-from shared.cli import command_parser
+from shared.cli import command_parser, known_names
 from shared.errors import SocnavError
 
 Figures = dict[str, dict]
@@ -353,9 +353,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    unknown = [g for g in args.groups if g not in GROUPS]
-    if unknown:
-        raise SocnavError(f"GROUP: unknown benchmark group {unknown[0]!r} (known: {', '.join(GROUPS)})")
+    known_names(args.groups, list(GROUPS), "benchmark group", "GROUP")
     figures: Figures = {}
     for group in args.groups or list(GROUPS):
         figures.update(GROUPS[group](args.repeat))
