@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.local_planner.expert.kernel import pedestrian_term
+from shared.episode import DEFAULT_DT
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.sfm import TIE, TINY, DEFAULT_PARAMS, SFMParams
 
@@ -72,7 +73,7 @@ class ExpertConfig:
 
     max_speed: float = 0.8
     max_accel: float = 1.5
-    dt_control: float = 0.05
+    dt_control: float = DEFAULT_DT
     goal_tolerance: float = 0.2
     stop_decel: float = 0.5
     lookahead: float = 1.0
