@@ -33,8 +33,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from shared.errors import SocnavError
-from shared.planning import (DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, PATH_END_TOLERANCE, ROBOT_RADIUS,
-                             Twist, WorldView)
+from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, PATH_END_TOLERANCE, ROBOT_RADIUS, Twist, WorldView
 
 ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
 TOLERANCE = 1e-9

@@ -15,7 +15,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from shared.messages import Goal, Obstacles, Path as PathMessage, Pedestrians, RobotState
+from shared.messages import Goal, Obstacles, Pedestrians, RobotState
+from shared.messages import Path as PathMessage
 from shared.planning import ROBOT_RADIUS
 
 FRAME = "world"

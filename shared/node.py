@@ -48,11 +48,10 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher
-from shared.errors import ConfigError
 from shared.episode import DEFAULT_DT
+from shared.errors import ConfigError
 from shared.messages import ClockTick, Message
 from shared.scenarios import Scenario, load
 

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.messages import ObstacleState, Obstacles, Pedestrians, PedestrianState, RobotState, Room
-
+from shared.messages import Obstacles, ObstacleState, Pedestrians, PedestrianState, RobotState, Room
 
 
 def robot_message(robot: np.ndarray, wheels, stamp: float, seq: int) -> RobotState:

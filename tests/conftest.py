@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from helpers import Processes, hub
 from hypothesis import settings
+
+from helpers import Processes, hub
 
 settings.register_profile("socnav", derandomize=True, deadline=None, database=None,
                           print_blob=True)

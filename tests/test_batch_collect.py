@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 
 from helpers import socnav
-
+from services.learning.collect import collect
 from services.local_planner.expert.batch import BatchSFMExpert
 from services.local_planner.expert.scalar import EXPERT_PARAMS, SFMExpert
-from services.stack.inprocess import run_episode
 from services.sim.batch import rollout
-from services.learning.collect import collect
+from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError

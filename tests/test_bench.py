@@ -10,6 +10,7 @@ import json
 import math
 
 import pytest
+
 from helpers import socnav
 
 FIELDS = {"value", "unit", "floor", "ratio"}

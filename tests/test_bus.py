@@ -12,8 +12,8 @@ import threading
 import time
 
 import pytest
-from helpers import REPO, connect_flags, wait_until
 
+from helpers import REPO, connect_flags, wait_until
 from services.tools.bus_cmd import measure_round_trips
 from shared import keys
 from shared.bus import (

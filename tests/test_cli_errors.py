@@ -7,6 +7,7 @@ import hashlib
 import shutil
 
 import pytest
+
 from helpers import REPO, socnav
 
 SCENARIO = str(REPO / "deploy/scenarios/one-obstacle.json")

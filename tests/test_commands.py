@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-from helpers import socnav
 
+from helpers import socnav
 from services.local_planner.registry import make
 from services.stack.inprocess import run_episode
 from services.tools.evaluate_cmd import evaluate

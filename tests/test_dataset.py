@@ -77,8 +77,8 @@ def test_bad_files_are_refused_by_array_name(tmp_path):
 
 
 def test_the_room_is_kept_per_episode_and_older_files_get_the_default(tmp_path):
-    from services.learning.train_local import pairs
     from services.learning.collect import collect
+    from services.learning.train_local import pairs
 
     suite = scenarios.generate("paper", 2, 31)
     small = suite[1].model_copy(update={"room": suite[1].room.model_copy(update={"x_min": -3.0, "x_max": 3.5})})

@@ -9,10 +9,9 @@ import sys
 import pytest
 from mcap.reader import make_reader
 
+from helpers import REPO
 from services.recorder.core import read_recording
 from services.tools.export_cmd import FOXGLOVE_TOPICS
-
-from helpers import REPO
 
 
 def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):

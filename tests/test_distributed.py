@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.stack.launch import DistributedRunError, run_distributed
 from services.local_planner.registry import make
-from shared.wire import obstacles_array, obstacles_message, pedestrians_array, pedestrians_message, robot_message
 from services.pedestrians.core import PedestrianCrowd
-from services.stack.inprocess import run_episode
 from services.sim.core import Simulator
+from services.stack.inprocess import run_episode
+from services.stack.launch import DistributedRunError, run_distributed
 from shared.messages import Goal, Obstacles, Pedestrians, RobotState
 from shared.planning import view_from_messages
 from shared.scenarios import generate, save
+from shared.wire import obstacles_array, obstacles_message, pedestrians_array, pedestrians_message, robot_message
 
 
 def _scenario(family: str, seed: int, time_limit: float, tmp_path):

@@ -10,8 +10,7 @@ import pytest
 
 from services.local_planner import registry
 from services.local_planner.expert.scalar import SFMExpert
-from services.local_planner.fallback import (FallbackConfig, FallbackPlanner, FallbackReason,
-                                             collision_ahead)
+from services.local_planner.fallback import FallbackConfig, FallbackPlanner, FallbackReason, collision_ahead
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.planning import ROBOT_RADIUS, Twist, WorldView

@@ -8,9 +8,9 @@ import json
 
 import jsonschema
 import pytest
-from helpers import REPO, socnav
 from mcap.reader import make_reader
 
+from helpers import REPO, socnav
 from services.recorder.core import NS, RecorderCore
 from services.tools.export_cmd import FOXGLOVE_TOPICS, export_foxglove
 from shared import foxglove

@@ -11,8 +11,8 @@ import signal
 import time
 
 import numpy as np
-from helpers import Collector, connect_flags, wait_until
 
+from helpers import Collector, connect_flags, wait_until
 from shared import keys
 from shared.messages import (
     MAX_AGENTS,

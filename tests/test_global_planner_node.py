@@ -8,19 +8,18 @@ import threading
 import numpy as np
 import pytest
 
-from services.stack.launch import run_distributed
+from helpers import connect_flags, wait_alive
 from services.global_planner import core, registry
 from services.global_planner.core import Replanner
 from services.global_planner.registry import make_replanner
 from services.local_planner.registry import make
 from services.stack.inprocess import run_episode
+from services.stack.launch import run_distributed
 from shared import keys
 from shared.bus import RELIABLE
-from shared.messages import Goal, ObstacleState, Obstacles, Path, Room, RobotState
+from shared.messages import Goal, Obstacles, ObstacleState, Path, RobotState, Room
 from shared.planning import WorldView
 from shared.scenarios import generate, save
-
-from helpers import connect_flags, wait_alive
 
 ROBOT = keys.RobotKeys()
 ROOM = Room(x_min=-4.0, x_max=4.0, y_min=-1.0, y_max=14.0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 
 import pytest
-from helpers import socnav
 
+from helpers import socnav
 from services.cli import COMMANDS, main
 from shared import keys
 from shared.errors import ConfigError

@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from services.learning.collect import collect
+from services.learning.train import train
+from services.learning.train_local import pairs
 from services.local_planner import registry
 from services.local_planner.learned import (
     DEFAULT_WEIGHTS,
@@ -16,17 +19,14 @@ from services.local_planner.learned import (
     features,
     view_features,
 )
-from services.learning.train import train
-from services.learning.train_local import pairs
 from services.stack.inprocess import run_episode
-from services.learning.collect import collect
 from shared import scenarios
 from shared.dataset import Demonstrations
 from shared.model import (
+    CNP,
     FFNN,
     Checkpoint,
     CheckpointError,
-    CNP,
     CNPConfig,
     FFNNConfig,
     Normaliser,

@@ -12,7 +12,6 @@ import os
 import signal
 
 from helpers import QUIET, Collector, connect_flags, speed, wait_alive, wait_until
-
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, STREAM
 from shared.messages import (

@@ -14,6 +14,7 @@ import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 
+from helpers import connect_flags, wait_alive
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
 from services.stack.launch import StackLauncher, kill_group, load_stack
 from services.stack.session import session_params
@@ -22,8 +23,6 @@ from shared.bus import RELIABLE, Bus
 from shared.examples import example_messages
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, RobotState, decode_any
 from shared.scenarios import generate, save
-
-from helpers import connect_flags, wait_alive
 
 ROBOT = keys.RobotKeys()
 

@@ -14,8 +14,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from helpers import QUIET, REPO, Collector, connect_flags, wait_until
 
+from helpers import QUIET, REPO, Collector, connect_flags, wait_until
 from services.local_planner.registry import make
 from services.recorder import replay as replay_module
 from services.recorder.core import NS, RecorderCore, read_recording

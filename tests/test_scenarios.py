@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import socnav
 
+from helpers import socnav
 from shared import scenarios
 from shared.errors import ScenarioError
 

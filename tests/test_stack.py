@@ -11,17 +11,16 @@ import numpy as np
 import pytest
 import yaml
 
-from services.stack.inprocess import run_episode
+from helpers import REPO, socnav
 from services.local_planner.registry import make
+from services.stack.inprocess import run_episode
 from services.stack.launch import STACKS, DistributedRunError, StackLauncher, load_stack, run_stack
 from services.tools.stack_cmd import compose, mermaid
-from shared import keys, stack as stacks
+from shared import keys
+from shared import stack as stacks
 from shared.bus import Bus, ZenohOptions
 from shared.messages import VelocityCommand
 from shared.scenarios import generate, save
-
-from helpers import socnav
-from helpers import REPO
 
 EPISODE = STACKS / "episode.yaml"
 

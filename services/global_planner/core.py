@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from shared import scenarios
-from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.messages import Path as PathMessage
+from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
 
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"

@@ -29,11 +29,11 @@ from dataclasses import replace
 import numpy as np
 
 from services.global_planner import core, registry
-from shared.cli import command_parser
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.cli import command_parser
 from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared.planning import WorldView, view_from_messages
 
 log = logging.getLogger("socnav.global_planner")

@@ -19,11 +19,11 @@ import argparse
 import logging
 
 from services.local_planner import registry
-from shared.cli import command_parser
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared import keys
 from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.cli import command_parser
 from shared.messages import ClockTick, Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
 log = logging.getLogger("socnav.local_planner")

@@ -15,13 +15,13 @@ import time
 
 import numpy as np
 
-from shared.cli import add_scenario_arguments, command_parser
-from shared.episode import stamp_of
-from shared.node import TIMINGS, ANNOUNCE_PERIOD, Input, Participant, add_timing_arguments, load_scenario, stop_event
-from shared.wire import obstacles_array, pedestrians_message, robot_array
 from shared import keys
 from shared.bus import Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.cli import add_scenario_arguments, command_parser
+from shared.episode import stamp_of
 from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState
+from shared.node import ANNOUNCE_PERIOD, TIMINGS, Input, Participant, add_timing_arguments, load_scenario, stop_event
+from shared.wire import obstacles_array, pedestrians_message, robot_array
 
 log = logging.getLogger("socnav.pedestrians")
 

@@ -32,8 +32,15 @@ from shared.messages import (
     RobotState,
     VelocityCommand,
 )
-from shared.planning import (DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, LocalPlanner, base_to_world, safe_twist,
-                             twist_to_command, view_from_messages)
+from shared.planning import (
+    DEFAULT_MAX_OMEGA,
+    DEFAULT_MAX_SPEED,
+    LocalPlanner,
+    base_to_world,
+    safe_twist,
+    twist_to_command,
+    view_from_messages,
+)
 
 
 class RecordingError(SocnavError):

@@ -14,10 +14,10 @@ on stdout.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import os
-import collections
 import sys
 import threading
 import time
@@ -25,12 +25,12 @@ from pathlib import Path
 
 import zenoh
 
-from shared.cli import command_parser, name_value_pairs
-from shared.node import stop_event
 from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
 from shared import keys
 from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
+from shared.cli import command_parser, name_value_pairs
 from shared.errors import ConfigError
+from shared.node import stop_event
 
 log = logging.getLogger("socnav.recorder")
 

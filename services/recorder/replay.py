@@ -28,13 +28,13 @@ from typing import Iterable
 import zenoh
 from mcap.exceptions import McapError
 
-from shared.cli import command_parser
-from shared.node import stop_event
 from services.recorder.core import NS, Recorded, read_envelope, read_recording
 from shared import keys
 from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args
+from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import ClockTick, decode_any
+from shared.node import stop_event
 
 log = logging.getLogger("socnav.replay")
 

@@ -32,9 +32,9 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from shared.episode import tick_limit
 from services.sim.core import DEFAULT_DT, DEFAULT_SUBSTEPS, REACH_MARGIN, closest_sq
 from services.sim.kinematics import RobotinoKinematics, limit_change, limit_speed
+from shared.episode import tick_limit
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import GOAL_TOLERANCE, Scenario

@@ -45,10 +45,10 @@ from pymunk._chipmunk import lib as _cp
 
 from services.sim.elementwise import unit_ratio
 from services.sim.kinematics import RobotinoKinematics
+from shared.episode import DEFAULT_DT
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
 from shared.scenarios import GOAL_TOLERANCE, Scenario
-from shared.episode import DEFAULT_DT
 
 ROBOT_MASS = 20.0
 DEFAULT_SUBSTEPS = 2

@@ -30,17 +30,17 @@ import threading
 import time
 from pathlib import Path
 
-from shared.cli import add_scenario_arguments, command_parser
-from shared.node import TIMINGS, RESEND_TIMEOUT, SeqStore, add_timing_arguments, load_scenario, stop_event
-from shared.wire import obstacles_message, pedestrians_array, robot_message
-from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from services.sim.core import Simulator
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.cli import add_scenario_arguments, command_parser
+from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from shared.errors import ConfigError, SocnavError
 from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
+from shared.node import RESEND_TIMEOUT, TIMINGS, SeqStore, add_timing_arguments, load_scenario, stop_event
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
+from shared.wire import obstacles_message, pedestrians_array, robot_message
 
 log = logging.getLogger("socnav.sim")
 

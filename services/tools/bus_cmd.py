@@ -13,8 +13,8 @@ import time
 
 from shared import keys
 from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
-from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 from shared.errors import DecodeError
+from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:

@@ -12,6 +12,7 @@ from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
 from shared import scenarios
 from shared.cli import command_parser
 
+
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--family", choices=sorted(scenarios.FAMILIES), default=None)

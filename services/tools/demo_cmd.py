@@ -22,10 +22,10 @@ import os
 from collections import Counter
 from pathlib import Path
 
-from services.stack.launch import REPO
 from services.global_planner import registry as global_registry
 from services.local_planner import registry
 from services.recorder.core import read_recording
+from services.stack.launch import REPO
 from services.stack.session import record_session
 from services.tools.export_cmd import export_foxglove
 from shared import keys, scenarios

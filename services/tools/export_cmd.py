@@ -35,7 +35,8 @@ from mcap.writer import CompressionType, Writer
 from shared import foxglove, keys
 from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError
-from shared.messages import Goal, Message, Obstacles, Path as PathMessage, Pedestrians, RobotState, decode_any
+from shared.messages import Goal, Message, Obstacles, Pedestrians, RobotState, decode_any
+from shared.messages import Path as PathMessage
 
 JSON_ENCODING = "json"
 CHUNK_BYTES = 1 << 20

@@ -16,9 +16,9 @@ from pathlib import Path
 from services.global_planner import registry as global_registry
 from services.local_planner import registry
 from services.stack.inprocess import run_episode
+from shared import scenarios
 from shared.cli import command_parser
 from shared.episode import write_episode
-from shared import scenarios
 from shared.errors import ScenarioError
 
 

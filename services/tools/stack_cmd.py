@@ -18,6 +18,7 @@ import yaml
 from shared import stack as stacks
 from shared.cli import command_parser, name_value_pairs
 
+
 class _Dumper(yaml.SafeDumper):
     """Writes every mapping out in full (no ``&id001`` anchors), so the file reads plainly."""
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+
 from shared.cli import command_parser
 
 KINDS = ("global", "local", "ffnn-global", "ffnn-local")

@@ -38,7 +38,7 @@ import numpy as np
 from services.local_planner.expert.kernel import pedestrian_term
 from shared.episode import DEFAULT_DT
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
-from shared.sfm import TIE, TINY, DEFAULT_PARAMS, SFMParams
+from shared.sfm import DEFAULT_PARAMS, TIE, TINY, SFMParams
 
 PERIOD_DIGITS = 9
 """Measured control periods are rounded to 1e-9 s (time stamps are nanoseconds on a robot), so
