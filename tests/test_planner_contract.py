@@ -195,7 +195,7 @@ def test_a_registered_planner_is_built_by_name_and_an_unknown_name_lists_the_kno
     monkeypatch.setitem(local_registry.PLANNERS, "to-goal", ToGoal)
     assert "to-goal" in planners.local_planner_names()
     assert isinstance(planners.make_planner("local", "to-goal"), ToGoal)
-    with pytest.raises(ConfigError, match=r"--planner: unknown global planner 'nope' \(known: cnp, cnp-plain"):
+    with pytest.raises(ConfigError, match=r"--planner: unknown global planner 'nope' \(known: astar, cnp, cnp-plain"):
         planners.make_planner("global", "nope")
     with pytest.raises(ConfigError, match="kind"):
         planners.make_planner("sideways", "sfm")

@@ -3,7 +3,8 @@
 :class:`~services.global_planner.core.Replanner` around one.
 
 ``cnp`` (mode selection), ``cnp-plain``, ``ffnn`` (shipped weights unless ``weights=`` names
-another checkpoint) and ``straight``. A factory takes ``points=`` (path length) and may take
+another checkpoint), ``straight`` and ``astar`` (grid A* on the inflated static map,
+services.global_planner.astar). A factory takes ``points=`` (path length) and may take
 ``weights=``. A new planner is one module with its core plus one ``register(name, factory)`` line
 at the end of this file. Factories import torch lazily, so listing names is cheap.
 """
@@ -28,6 +29,11 @@ PlannerFactory = Callable[..., GlobalPlanner]
 def _straight(points: int = 101, **_: Any) -> GlobalPlanner:
     from services.global_planner.core import StraightPlanner
     return StraightPlanner(points)
+
+
+def _astar(points: int = 101, **options: Any) -> GlobalPlanner:
+    from services.global_planner.astar import AStarPlanner
+    return AStarPlanner(points, **options)
 
 
 def _cnp(mode_selection: bool) -> PlannerFactory:
@@ -72,3 +78,4 @@ register("cnp", _cnp(True))
 register("cnp-plain", _cnp(False))
 register("ffnn", _ffnn)
 register("straight", _straight)
+register("astar", _astar)

@@ -3,7 +3,8 @@
 ``sfm`` (the SFM expert), ``cnp-local`` and ``ffnn-local`` (the learned local models, shipped
 weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
-``fallback=FallbackConfig(...)`` sets its thresholds). A new planner is one module with its core
+``fallback=FallbackConfig(...)`` sets its thresholds), and ``dwa`` (the Dynamic Window Approach,
+services.local_planner.dwa). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
 it keeps the contract. Factories import lazily, so listing names costs nothing.
 """
@@ -33,6 +34,11 @@ def _ffnn_local(**options: Any) -> LocalPlanner:
     return FFNNLocalPlanner(**options)
 
 
+def _dwa(**options: Any) -> LocalPlanner:
+    from services.local_planner.dwa import DWAPlanner
+    return DWAPlanner(**options)
+
+
 def _guarded(learned_factory: PlannerFactory) -> PlannerFactory:
     def factory(**options: Any) -> LocalPlanner:
         from services.local_planner.fallback import FallbackConfig, FallbackPlanner
@@ -49,6 +55,7 @@ names = REGISTRY.names
 make = REGISTRY.make
 
 register("sfm", _sfm)
+register("dwa", _dwa)
 register("cnp-local", _cnp_local)
 register("ffnn-local", _ffnn_local)
 register("cnp-local-fallback", _guarded(_cnp_local))
