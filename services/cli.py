@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("services.tools.demo_cmd", "the whole stack as services (CNP planners, SFM fallback, recorder) on one scenario"),
     "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
     "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
+    "report": ("services.tools.report_cmd", "compare planners across results files: table (Markdown, CSV) with intervals, plots"),
     "bench": ("services.tools.bench_cmd", "benchmarks (sim speed, ...)"),
     "collect": ("services.tools.collect_cmd", "SFM expert demonstrations as a training dataset"),
     "scenarios": ("services.tools.scenarios_cmd", "generate and validate scenario files"),

@@ -1,7 +1,10 @@
 """Per-episode metrics and their summary over a planner's episodes (the evaluation contract of ARCHITECTURE.md).
 
 Distances are edge to edge: robot disc (radius 0.225 m) to the other disc, clamped at 0 (touching
-or overlapping). Time-weighted quantities use each sample's interval to the next sample.
+or overlapping). Time-weighted quantities use each sample's interval to the next sample. The
+metrics follow Francis et al. 2023, "Principles and Guidelines for Evaluating Social Robot
+Navigation Algorithms": outcome, time to goal, path length, SPL, distances to people and
+obstacles, personal-space time, minimum time-to-collision and jerk.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from shared.scenarios import GOAL_TOLERANCE
 PERSONAL_SPACE = 0.5
 EPISODE_KEYS = ("outcome", "time", "path_length", "min_pedestrian_distance", "min_obstacle_distance",
                 "personal_space_time", "jerk")
+EXTRA_KEYS = ("spl", "mean_pedestrian_distance", "min_time_to_collision")
 _MEAN_KEYS = ("path_length", "min_pedestrian_distance", "min_obstacle_distance", "personal_space_time", "jerk")
 
 
@@ -59,13 +63,55 @@ def _mean_jerk(times: np.ndarray, xy: np.ndarray) -> float:
     return float(np.mean(np.hypot(p[:, 0], p[:, 1])))
 
 
+def _spl(success: bool, start, goal, path_length: float) -> float:
+    """Success weighted by path length, s * l / max(l, p), with l the straight start-goal distance
+    minus the goal tolerance (the shortest path that ends within the tolerance, ignoring obstacles)."""
+    if not success:
+        return 0.0
+    shortest = max(0.0, math.dist(start, goal) - GOAL_TOLERANCE)
+    longest = max(shortest, path_length)
+    return shortest / longest if longest > 0.0 else 1.0
+
+
+def _min_time_to_collision(times: np.ndarray, xy: np.ndarray, discs: np.ndarray) -> float | None:
+    """Smallest constant-velocity time (s) until the robot disc touches one of ``discs`` (T, K, 5).
+
+    At each sample but the last the robot moves at its velocity over the next interval (forward
+    difference of the positions) and every disc at its own (vx, vy); 0 when already touching; None
+    when no pair is ever on a collision course.
+    """
+    if len(times) < 2 or discs.shape[1] == 0:
+        return None
+    dt = np.diff(times)
+    keep = dt > 0.0
+    if not keep.any():
+        return None
+    robot_v = np.diff(xy, axis=0)[keep] / dt[keep, None]
+    rel_p = discs[:-1][keep, :, :2] - xy[:-1][keep, None, :]
+    rel_v = discs[:-1][keep, :, 3:5] - robot_v[:, None, :]
+    reach = discs[:-1][keep, :, 2] + ROBOT_RADIUS
+    a = (rel_v ** 2).sum(axis=-1)
+    b = 2.0 * (rel_p * rel_v).sum(axis=-1)
+    c = (rel_p ** 2).sum(axis=-1) - reach ** 2
+    disc = b * b - 4.0 * a * c
+    ttc = np.full(a.shape, np.inf)
+    ttc[c <= 0.0] = 0.0
+    course = (c > 0.0) & (a > 0.0) & (b < 0.0) & (disc >= 0.0)
+    ttc[course] = (-b[course] - np.sqrt(disc[course])) / (2.0 * a[course])
+    best = float(ttc.min())
+    return best if math.isfinite(best) else None
+
+
 def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | str, goal) -> dict[str, Any]:
     """The per-episode metrics from sampled tracks.
 
     times (T,) s; robot_xy (T, 2) (extra columns are ignored); pedestrians (T, M, 5) or a list of
     (M, 5); obstacles (T, N, 5) or a list; outcome; goal (2,). ``time`` is the episode's end, and
     on success the first sample within the goal tolerance (the time to goal); ``min_*_distance``
-    is None when there is nothing of that kind.
+    is None when there is nothing of that kind. ``spl`` uses the first sample as the start (see
+    :func:`_spl`); ``mean_pedestrian_distance`` is the mean over samples of the nearest
+    pedestrian's gap (None without pedestrians); ``min_time_to_collision`` covers pedestrians and
+    obstacles that move at some sample (see :func:`_min_time_to_collision`).
     """
     times = np.asarray(times, dtype=float).reshape(-1)
     steps = len(times)
@@ -76,11 +122,12 @@ def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | 
     obs = _tracks(obstacles, steps)
     intervals = np.append(np.diff(times), 0.0)
 
-    min_ped = min_obs = None
+    min_ped = min_obs = mean_ped = None
     personal = 0.0
     if peds.shape[1]:
         gaps = _edge_gaps(xy, peds)
         min_ped = max(0.0, float(gaps.min()))
+        mean_ped = float(np.maximum(gaps.min(axis=1), 0.0).mean())
         inside = (gaps < PERSONAL_SPACE).any(axis=1)
         personal = float(intervals[inside].sum())
     if obs.shape[1]:
@@ -93,14 +140,19 @@ def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | 
         if len(at_goal):
             end = times[at_goal[0]]
     steps_xy = np.diff(xy, axis=0)
+    path_length = float(np.hypot(steps_xy[:, 0], steps_xy[:, 1]).sum()) if steps > 1 else 0.0
+    moving = np.hypot(obs[..., 3], obs[..., 4]).max(axis=0) > 0.0 if obs.shape[1] else np.zeros(0, bool)
     return {
         "outcome": outcome.value,
         "time": float(end - times[0]),
-        "path_length": float(np.hypot(steps_xy[:, 0], steps_xy[:, 1]).sum()) if steps > 1 else 0.0,
+        "path_length": path_length,
         "min_pedestrian_distance": min_ped,
         "min_obstacle_distance": min_obs,
         "personal_space_time": personal,
         "jerk": _mean_jerk(times, xy),
+        "spl": _spl(outcome is Outcome.SUCCESS, xy[0], np.asarray(goal, dtype=float)[:2], path_length),
+        "mean_pedestrian_distance": mean_ped,
+        "min_time_to_collision": _min_time_to_collision(times, xy, np.concatenate((peds, obs[:, moving]), axis=1)),
     }
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from services.stack.inprocess import run_episode
 from shared.episode import EpisodeResult, plot_episode
-from shared.metrics import EPISODE_KEYS, episode_metrics, summarize
+from shared.metrics import EPISODE_KEYS, EXTRA_KEYS, episode_metrics, summarize
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 from shared.scenarios import parse
@@ -84,7 +84,7 @@ def test_success_in_an_empty_room():
     assert isinstance(result, EpisodeResult) and planner.resets == 1
     assert result.outcome is Outcome.SUCCESS and result.collided_with is None
     m = result.metrics
-    assert set(m) == set(EPISODE_KEYS)
+    assert set(m) == {*EPISODE_KEYS, *EXTRA_KEYS}
     assert m["outcome"] == "success"
     assert m["time"] == pytest.approx((6.0 - 0.2) / 0.6, abs=0.3)
     assert m["path_length"] == pytest.approx(5.8, abs=0.05)

@@ -11,11 +11,14 @@ state_k (robot_k, obstacles_k, peds_k, time t_k = k dt):
    to peds_{k+1} over the tick and gives state_{k+1}.
 
 The loop ends when the simulator reports an outcome. At the start the simulator's pedestrians
-are placed at the crowd's initial states.
+are placed at the crowd's initial states. A planner that says who drove each tick (a
+``last_source`` attribute, like the fallback planner) has its ticks per source counted in
+``info["drivers"]``, as ``socnav demo`` counts them from the recorded commands.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Any, Callable
 
 from services.sim.core import Simulator
@@ -51,6 +54,8 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
 
     limit = tick_limit(scenario, dt)
     recorder = EpisodeRecorder(scenario, limit + 1)
+    drivers: Counter[str] = Counter()
+    reports_source = hasattr(planner, "last_source")
     k = 0
     while True:
         view = sim.view()
@@ -61,6 +66,8 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
             global_planner.update(view)
             view = global_planner.with_path(view)
         twist = planner.step(view)
+        if reports_source:
+            drivers[str(planner.last_source)] += 1
         vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
         command = (vx, vy, float(twist.omega))
         recorder.command(k, command, (twist.vx, twist.vy, twist.omega))
@@ -69,6 +76,7 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
         sim.step(command)
         k += 1
     outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
-    return recorder.result(outcome, sim.collided_with, sim.rejected_commands)
+    info = {"drivers": dict(drivers)} if reports_source else {}
+    return recorder.result(outcome, sim.collided_with, sim.rejected_commands, info=info)
 
 

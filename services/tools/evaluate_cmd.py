@@ -1,7 +1,10 @@
 """``socnav evaluate``: run a scenario suite with one or more planners, in one process.
 
 Writes the results file (ARCHITECTURE.md) (``episodes`` and per-planner ``summary``), a CSV of the episodes
-and a PNG of the outcome rates next to it. Exits 0 when the run completed, whatever the outcomes.
+and a PNG of the outcome rates next to it. Episodes carry the extra metrics (SPL, minimum
+time-to-collision, mean distance to people) and, for planners that say who drove, ``drivers``
+(``{source: ticks}``); ``socnav report`` turns results files into tables and plots. Exits 0
+when the run completed, whatever the outcomes.
 """
 
 from __future__ import annotations
@@ -15,21 +18,23 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.global_planner import registry as global_registry
-from services.local_planner import registry
+from services.planners import build_navigator, navigator, navigator_names
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.cli import command_parser
-from shared.metrics import EPISODE_KEYS, summarize
+from shared.metrics import EPISODE_KEYS, EXTRA_KEYS, summarize
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
     parser.add_argument("--planner", action="append", required=True,
-                        help=f"planner name (repeatable): {', '.join(registry.names())}")
+                        help=f"planner or navigator name (repeatable): {', '.join(navigator_names())}")
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
-                        help="give every planner this global planner's path (the SFM expert follows it)")
+                        help="give every local planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
+    parser.add_argument("--distributed", action="store_true",
+                        help="run every episode as the episode stack of processes in lockstep (slow; same outcomes)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -41,21 +46,44 @@ def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
     With ``global_planner`` each episode's local planner gets that planner's path (planned at the
     first tick, as the lockstep service does).
     """
-    replanner = None
-    if global_planner is not None:
-
-        replanner = global_registry.make_replanner(global_planner)
-    planners = {name: registry.make(name) for name in planner_names}
+    planners = {name: build_navigator(navigator(name, global_planner)) for name in planner_names}
     episodes = []
     total = len(suite) * len(planner_names)
     with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
-        for name, planner in planners.items():
+        for name, (planner, replanner) in planners.items():
             for scenario in suite:
                 result = run_episode(scenario, planner, global_planner=replanner)
-                episodes.append({"scenario": scenario.name, "planner": name, **result.metrics,
-                                 "collided_with": result.collided_with})
+                row = {"scenario": scenario.name, "planner": name, **result.metrics,
+                       "collided_with": result.collided_with}
+                if "drivers" in result.info:
+                    row["drivers"] = result.info["drivers"]
+                episodes.append(row)
                 bar.update(1)
                 bar.set_postfix_str(f"{name}: {result.outcome.value}")
+    summary: dict = {}
+    for name in planner_names:
+        summary.update(summarize(episodes, name))
+    return {"episodes": episodes, "summary": summary}
+
+
+def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], planner_names: list[str],
+                         out_dir: Path, progress: bool = True, global_planner: str | None = None) -> dict:
+    """:func:`evaluate`, each episode run by ``socnav run --distributed``'s stack (logs in ``out_dir``)."""
+    from services.stack.launch import run_distributed
+
+    for name in planner_names:
+        navigator(name, global_planner)
+    episodes = []
+    with tqdm(total=len(suite) * len(planner_names), desc="episodes", unit="ep", disable=not progress) as bar:
+        for name in planner_names:
+            for index, scenario in enumerate(suite):
+                metrics = run_distributed(suite_file, scenario.name, name, out_dir / f"{name}-{index}",
+                                          log_level="WARNING", global_planner=global_planner)
+                episodes.append({"scenario": scenario.name, "planner": name,
+                                 **{key: metrics[key] for key in EPISODE_KEYS},
+                                 "collided_with": metrics["collided_with"]})
+                bar.update(1)
+                bar.set_postfix_str(f"{name}: {metrics['outcome']}")
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
@@ -68,7 +96,7 @@ def write_results(results: dict, out: Path) -> None:
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
     os.replace(tmp, out)
-    columns = ["scenario", "planner", *EPISODE_KEYS, "collided_with"]
+    columns = ["scenario", "planner", *EPISODE_KEYS, *EXTRA_KEYS, "collided_with"]
     with open(out.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
@@ -106,8 +134,12 @@ def plot_summary(summary: dict, out_png: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     suite = scenarios.load(args.scenarios)
-    results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner)
     out = Path(args.out)
+    if args.distributed:
+        results = evaluate_distributed(args.scenarios, suite, args.planner, out.with_name(out.stem + "-runs"),
+                                       not args.no_progress, args.global_planner)
+    else:
+        results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner)
     write_results(results, out)
     for name, figures in results["summary"].items():
         mean_time = figures["mean_time"]
