@@ -26,8 +26,7 @@ services:
     depends_on: [router]
     environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
     volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [sim, --scenario, /scenarios/one-obstacle.json, --timing, realtime, --participants, 'pedestrians,local-planner,global-planner',
-      --planner, sfm]
+    command: [sim, --scenario, /scenarios/one-obstacle.json, --timing, realtime, --participants, 'pedestrians,local-planner,global-planner']
   pedestrians:
     build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest

@@ -24,10 +24,16 @@ view built from plain arrays, as a host simulator would each control tick::
     points, sigmas = make_global_planner("cnp").plan(view.robot[:2], view.goal, view.obstacles, view.room)
 
 A local planner also follows a global path given as ``WorldView(path=points, path_sigma=sigmas)``.
+
+A *navigator* is what ``socnav run``, ``evaluate`` and ``demo`` take as ``--planner``: a global
+planner (or none) whose path the local planner gets, and that local planner. Every local planner
+name is a navigator without a global planner; the composite names are listed in
+:data:`NAVIGATORS` (``cnp``, ``cnp-nofallback``, ``ffnn``, ``astar+dwa``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 from services.global_planner import registry as global_registry
@@ -36,8 +42,9 @@ from shared.checks import PlannerContractError, check_global_planner, check_loca
 from shared.errors import ConfigError
 from shared.planning import GlobalPlanner, LocalPlanner
 
-__all__ = ["PlannerContractError", "check_global_planner", "check_local_planner", "global_planner_names",
-           "local_planner_names", "make_global_planner", "make_local_planner", "make_planner", "planner_names"]
+__all__ = ["NAVIGATORS", "Navigator", "PlannerContractError", "check_global_planner", "check_local_planner",
+           "global_planner_names", "local_planner_names", "make_global_planner", "make_local_planner",
+           "make_planner", "navigator", "navigator_names", "planner_names"]
 
 
 def local_planner_names() -> list[str]:
@@ -70,3 +77,56 @@ def make_planner(kind: str, name: str, **options: Any) -> LocalPlanner | GlobalP
     if kind == "global":
         return make_global_planner(name, **options)
     raise ConfigError(f"kind: {kind!r} is not 'local' or 'global'")
+
+
+@dataclass(frozen=True)
+class Navigator:
+    """A named pair: the global planner whose path the local planner gets (None: drive at the goal)."""
+
+    name: str
+    local_planner: str
+    global_planner: str | None = None
+
+
+NAVIGATORS: dict[str, Navigator] = {navigator.name: navigator for navigator in (
+    Navigator("cnp", "cnp-local-fallback", "cnp"),
+    Navigator("cnp-nofallback", "cnp-local", "cnp"),
+    Navigator("ffnn", "ffnn-local", "ffnn"),
+    Navigator("astar+dwa", "dwa", "astar"),
+)}
+"""The composite navigators, each available once both of its planners are registered."""
+
+
+def _available(composite: Navigator) -> bool:
+    return composite.local_planner in local_registry.REGISTRY and composite.global_planner in global_registry.REGISTRY
+
+
+def navigator_names() -> list[str]:
+    """Every name ``--planner`` takes: the local planners and the available composites."""
+    return sorted({*local_planner_names(), *(name for name, c in NAVIGATORS.items() if _available(c))})
+
+
+def navigator(name: str, global_planner: str | None = None) -> Navigator:
+    """The navigator called ``name``; a local planner name gets ``global_planner`` (if any) added.
+
+    A composite already names its global planner, so giving another one is a ConfigError, as is an
+    unknown name (both name the flag).
+    """
+    composite = NAVIGATORS.get(name)
+    if composite is not None and _available(composite):
+        if global_planner is not None and global_planner != composite.global_planner:
+            raise ConfigError(f"--global-planner: {name!r} already plans with {composite.global_planner!r}; "
+                              f"drop --global-planner or pick a local planner")
+        return composite
+    if name not in local_registry.REGISTRY:
+        raise ConfigError(f"--planner: unknown planner {name!r} (known: {', '.join(navigator_names())})")
+    if global_planner is not None and global_planner not in global_registry.REGISTRY:
+        raise ConfigError(f"--global-planner: unknown global planner {global_planner!r} "
+                          f"(known: {', '.join(global_planner_names())})")
+    return Navigator(name, name, global_planner)
+
+
+def build_navigator(spec: Navigator) -> tuple[LocalPlanner, Any]:
+    """Fresh cores of a navigator: its local planner and the Replanner of its global planner (or None)."""
+    replanner = None if spec.global_planner is None else global_registry.make_replanner(spec.global_planner)
+    return make_local_planner(spec.local_planner), replanner

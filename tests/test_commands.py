@@ -84,7 +84,7 @@ def test_bad_input_gives_a_clear_error(tmp_path):
     result = socnav("evaluate", "--scenarios", str(bad), "--planner", "sfm", "--out", str(tmp_path / "r.json"))
     assert result.returncode != 0 and "oops: unknown field" in result.stderr
     result = socnav("evaluate", "--scenarios", EXAMPLE, "--planner", "nope", "--out", str(tmp_path / "r.json"))
-    assert result.returncode != 0 and "unknown local planner 'nope'" in result.stderr
+    assert result.returncode != 0 and "--planner: unknown planner 'nope'" in result.stderr
     result = socnav("run", "--scenario", EXAMPLE, "--name", "missing", "--out", str(tmp_path))
     assert result.returncode != 0 and "no scenario named 'missing'" in result.stderr
 

@@ -24,7 +24,8 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
-    assert summary["planner"] == "cnp-local-fallback" and summary["global_planner"] == "cnp"
+    assert summary["planner"] == metrics["planner"] == "cnp"
+    assert summary["local_planner"] == "cnp-local-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
     assert metrics["time"] == pytest.approx(19.175, abs=1e-9) and metrics["collided_with"] is None
     assert summary["drivers"] == {"cnp-local": 369, "sfm": 15}

@@ -24,6 +24,7 @@ params:
   scenario: ~        # scenario or suite file
   scenario_name: ~   # the scenario in a suite
   planner: sfm       # local planner
+  navigator: ~       # the name metrics.json gives what drives (a composite such as cnp); unset: the planner
   global_planner: ~  # global planner; unset: none
   timing: lockstep   # lockstep (deterministic) or realtime
   dt: ~              # tick period, s (unset: the sim's default)
@@ -45,9 +46,9 @@ nodes:
     restart: "no"
 
   sim:
-    command: [sim, --scenario, "{scenario}", --timing, "{timing}", --participants, "{participants}",
-              --planner, "{planner}"]
+    command: [sim, --scenario, "{scenario}", --timing, "{timing}", --participants, "{participants}"]
     options:
+      navigator: [--planner, "{navigator}"]
       scenario_name: [--scenario-name, "{scenario_name}"]
       dt: [--dt, "{dt}"]
       out: [--out, "{out}"]

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from services.planners import navigator
 from shared import stack as stacks
 from shared.errors import SocnavError
 
@@ -227,13 +228,21 @@ def run_stack(stack: stacks.Stack, params: dict[str, Any], out_dir, timeout: flo
         return run.finish(deadline)
 
 
+def navigator_params(planner: str, global_planner: str | None = None) -> dict[str, Any]:
+    """The ``episode`` stack's planner parameters for a navigator name (``services.planners``): the
+    local planner, its global planner (or None) and the name the sim's metrics give what drives."""
+    spec = navigator(planner, global_planner)
+    return {"planner": spec.local_planner, "global_planner": spec.global_planner, "navigator": spec.name}
+
+
 def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_dir,
                     timeout: float = 300.0, log_level: str = "INFO", dt: float | None = None,
                     global_planner: str | None = None) -> dict[str, Any]:
     """Run one scenario as the ``episode`` stack in lockstep; returns the sim's metrics.json as a dict.
 
-    With ``global_planner`` a ``socnav global-planner`` process joins and the local planner
-    waits for its path of every tick (``--path``).
+    ``planner`` is a navigator name (a local planner, or a composite naming its global planner too);
+    with a global planner a ``socnav global-planner`` process joins and the local planner waits for
+    its path of every tick (``--path``).
 
     Raises DistributedRunError when a service fails, the scenario is bad or ``timeout`` (s,
     wall clock for the whole run) passes; no child process outlives the call.
@@ -243,8 +252,8 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
     if metrics_path.exists():
         metrics_path.unlink()
     run_stack(load_stack("episode"),
-              {"scenario": scenario_file, "scenario_name": scenario_name, "planner": planner, "timing": "lockstep",
-               "dt": dt, "out": out, "global_planner": global_planner}, out, timeout, log_level)
+              {"scenario": scenario_file, "scenario_name": scenario_name, "timing": "lockstep", "dt": dt,
+               "out": out, **navigator_params(planner, global_planner)}, out, timeout, log_level)
     try:
         return json.loads(metrics_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:

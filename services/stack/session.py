@@ -13,15 +13,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.stack.launch import StackLauncher, load_stack
+from services.stack.launch import StackLauncher, load_stack, navigator_params
 
 
 def session_params(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
                    scenario_name: str | None = None, metadata: dict[str, str] | None = None,
                    global_planner: str | None = None) -> dict[str, Any]:
-    """The ``episode`` stack's parameters for one recorded session."""
-    return {"scenario": scenario_file, "scenario_name": scenario_name, "planner": planner, "timing": timing,
-            "out": out_dir, "recording": mcap_path, "global_planner": global_planner,
+    """The ``episode`` stack's parameters for one recorded session (``planner``: a navigator name)."""
+    return {"scenario": scenario_file, "scenario_name": scenario_name, "timing": timing, "out": out_dir,
+            "recording": mcap_path, **navigator_params(planner, global_planner),
             "metadata": [f"{name}={value}" for name, value in (metadata or {}).items()]}
 
 

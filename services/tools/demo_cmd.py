@@ -1,9 +1,8 @@
 """``socnav demo``: the whole stack on one machine, recorded, in one command.
 
-Starts the simulator, the pedestrians, the global planner (``--global-planner``, default the CNP
-with mode selection), the local planner (``--planner``, default ``cnp-local-fallback``: the local
-CNP guarded by the SFM expert) and the recorder as separate processes over Zenoh on loopback, in
-lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``): the ``episode`` stack
+Starts the simulator, the pedestrians, the planners of a navigator (``--planner``, default ``cnp``:
+the global CNP with mode selection, and the local CNP guarded by the SFM expert) and the recorder
+as separate processes over Zenoh on loopback, in lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``): the ``episode`` stack
 of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 
 - ``session.mcap``: every message of the run (``socnav replay`` plays it back);
@@ -23,7 +22,7 @@ from collections import Counter
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.local_planner import registry
+from services.planners import navigator, navigator_names
 from services.recorder.core import read_recording
 from services.stack.launch import REPO
 from services.stack.session import record_session
@@ -41,10 +40,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default=None,
                         help="scenario or suite file (default: deploy/scenarios/one-obstacle.json of the checkout)")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
-    parser.add_argument("--planner", default="cnp-local-fallback", choices=registry.names(),
-                        help="local planner (default %(default)s)")
-    parser.add_argument("--global-planner", default="cnp", choices=[*global_registry.names(), "none"],
-                        help="global planner, or none (default %(default)s)")
+    parser.add_argument("--planner", default="cnp", choices=navigator_names(),
+                        help="a navigator (default %(default)s: the global CNP, the local CNP and the SFM "
+                             "fallback) or a local planner")
+    parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
+                        help="give a local planner this global planner's path (default: none)")
     parser.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
     parser.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=argparse.SUPPRESS)
@@ -76,23 +76,24 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "session.mcap"
-    global_planner = None if args.global_planner == "none" else args.global_planner
-    session = record_session(args.scenario, out, mcap, args.planner, scenario_name=name, timeout=args.timeout,
-                             global_planner=global_planner,
-                             metadata={"scenario": name, "planner": args.planner,
-                                       "global_planner": args.global_planner})
+    spec = navigator(args.planner, args.global_planner)
+    session = record_session(args.scenario, out, mcap, spec.name, scenario_name=name, timeout=args.timeout,
+                             global_planner=args.global_planner,
+                             metadata={"scenario": name, "planner": spec.name, "local_planner": spec.local_planner,
+                                       "global_planner": str(spec.global_planner)})
     foxglove = out / "session.foxglove.mcap"
     tmp = foxglove.with_name(foxglove.name + ".tmp")
     with open(mcap, "rb") as source, open(tmp, "wb") as target:
         exported = export_foxglove(source, target, args.robot)
     os.replace(tmp, foxglove)
     metrics = session["metrics"]
-    summary = {"scenario": name, "planner": args.planner, "global_planner": args.global_planner,
+    summary = {"scenario": name, "planner": spec.name, "local_planner": spec.local_planner,
+               "global_planner": spec.global_planner,
                "outcome": metrics["outcome"], "metrics": metrics, "recorder": session["recorder"],
                "drivers": drivers(read_recording(mcap), args.robot), "foxglove": exported}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     driven = ", ".join(f"{source} {ticks}" for source, ticks in sorted(summary["drivers"].items()))
-    print(f"{name}: {metrics['outcome']} after {metrics['time']:.2f} s with {args.planner}"
-          f" (global: {args.global_planner}); ticks driven by: {driven}")
+    print(f"{name}: {metrics['outcome']} after {metrics['time']:.2f} s with {spec.name} (local: "
+          f"{spec.local_planner}, global: {spec.global_planner}); ticks driven by: {driven}")
     print(f"wrote {mcap}, {foxglove}, {out / 'summary.json'}, {out / 'trajectory.png'}")
     return 0

@@ -80,7 +80,7 @@ def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], plann
                 metrics = run_distributed(suite_file, scenario.name, name, out_dir / f"{name}-{index}",
                                           log_level="WARNING", global_planner=global_planner)
                 episodes.append({"scenario": scenario.name, "planner": name,
-                                 **{key: metrics[key] for key in EPISODE_KEYS},
+                                 **{key: metrics[key] for key in (*EPISODE_KEYS, *EXTRA_KEYS)},
                                  "collided_with": metrics["collided_with"]})
                 bar.update(1)
                 bar.set_postfix_str(f"{name}: {metrics['outcome']}")

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.local_planner import registry
+from services.planners import build_navigator, navigator, navigator_names
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.cli import command_parser
@@ -26,9 +26,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
-    parser.add_argument("--planner", default="sfm", choices=registry.names())
+    parser.add_argument("--planner", default="sfm", choices=navigator_names(),
+                        help="a local planner, or a navigator that also names its global planner (default sfm)")
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
-                        help="also run a global planner whose path the local planner gets (the SFM expert follows it)")
+                        help="give a local planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
     parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
@@ -49,19 +50,18 @@ def pick_scenario(path: str, name: str | None) -> scenarios.Scenario:
 
 def run(args: argparse.Namespace) -> int:
     scenario = pick_scenario(args.scenario, args.name)
+    spec = navigator(args.planner, args.global_planner)
     out = Path(args.out)
     if args.distributed:
         from services.stack.launch import run_distributed
 
-        metrics = run_distributed(args.scenario, scenario.name, args.planner, out, args.timeout,
+        metrics = run_distributed(args.scenario, scenario.name, spec.name, out, args.timeout,
                                   global_planner=args.global_planner)
     else:
-        replanner = None
-        if args.global_planner:
-
-            replanner = global_registry.make_replanner(args.global_planner)
-        result = run_episode(scenario, registry.make(args.planner), global_planner=replanner)
-        metrics = write_episode(result, scenario, out, args.planner)
+        planner, replanner = build_navigator(spec)
+        result = run_episode(scenario, planner, global_planner=replanner)
+        metrics = write_episode(result, scenario, out, spec.name, {"local_planner": spec.local_planner,
+                                                                   "global_planner": spec.global_planner})
     print(json.dumps(metrics))
     print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
     return 0
