@@ -57,6 +57,30 @@ class WorldView:
     path_sigma: np.ndarray | None = None
 
 
+class ControlPeriod:
+    """The control period from consecutive view times, for planners that integrate over it.
+
+    Rounded to 1e-9 s (time stamps are nanoseconds on a robot), so ``k dt - (k - 1) dt`` gives back
+    exactly ``dt``; ``default`` for the first view after :meth:`reset` or a time that does not advance.
+    """
+
+    DIGITS = 9
+
+    def __init__(self, default: float):
+        self.default = default
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: float | None = None
+
+    def __call__(self, time: float) -> float:
+        last, self._last = self._last, time
+        if last is None:
+            return self.default
+        dt = round(time - last, self.DIGITS)
+        return dt if dt > 0.0 and math.isfinite(dt) else self.default
+
+
 class LocalPlanner(Protocol):
     """A local planner core: a world view in, a world-frame twist out, no I/O."""
 

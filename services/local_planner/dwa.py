@@ -32,10 +32,7 @@ import numpy as np
 
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
-from shared.planning import ROBOT_RADIUS, Twist, WorldView
-
-PERIOD_DIGITS = 9
-"""Measured control periods are rounded to 1e-9 s (nanosecond stamps), as the SFM expert does."""
+from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
 
 
 @dataclass(frozen=True)
@@ -93,7 +90,7 @@ class DWAPlanner:
 
     def reset(self) -> None:
         """Start a new episode: forget the previous view's time."""
-        self._last_time: float | None = None
+        self._period = ControlPeriod(self.config.dt_control)
 
     def step(self, view: WorldView) -> Twist:
         cfg = self.config
@@ -159,11 +156,3 @@ class DWAPlanner:
             return goal
         return np.array([np.interp(self.config.lookahead, along, ahead[:, 0]),
                          np.interp(self.config.lookahead, along, ahead[:, 1])])
-
-    def _period(self, time: float) -> float:
-        """Seconds since the previous view, to the nanosecond; ``dt_control`` when there is none."""
-        last, self._last_time = self._last_time, time
-        if last is None:
-            return self.config.dt_control
-        dt = round(time - last, PERIOD_DIGITS)
-        return dt if dt > 0.0 and math.isfinite(dt) else self.config.dt_control

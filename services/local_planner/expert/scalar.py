@@ -37,12 +37,8 @@ import numpy as np
 
 from services.local_planner.expert.kernel import pedestrian_term
 from shared.episode import DEFAULT_DT
-from shared.planning import ROBOT_RADIUS, Twist, WorldView
+from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
 from shared.sfm import DEFAULT_PARAMS, TIE, TINY, SFMParams
-
-PERIOD_DIGITS = 9
-"""Measured control periods are rounded to 1e-9 s (time stamps are nanoseconds on a robot), so
-``k dt - (k - 1) dt`` gives back exactly ``dt``."""
 
 EXPERT_PARAMS = DEFAULT_PARAMS
 """The robot uses the pedestrians' parameters (1995 values, Zanlungo et al. 2011 collision
@@ -113,7 +109,7 @@ class SFMExpert:
             self._seed = seed
         self._rng = np.random.default_rng(self._seed)
         self._sides: dict[int, float] = {}
-        self._last_time: float | None = None
+        self._period = ControlPeriod(self.config.dt_control)
         self._noise = (float(self._rng.normal(0.0, self.config.noise_std))
                        if self.config.noise_std > 0.0 else 0.0)
         self._constants()
@@ -258,14 +254,6 @@ class SFMExpert:
             return gx, gy
         tx, ty = path[nearest + 1 + ahead[0]].tolist()
         return tx, ty
-
-    def _period(self, time: float) -> float:
-        """Seconds since the previous view, to the nanosecond; ``dt_control`` when there is none."""
-        last, self._last_time = self._last_time, time
-        if last is None:
-            return self.config.dt_control
-        dt = round(time - last, PERIOD_DIGITS)
-        return dt if dt > 0.0 and math.isfinite(dt) else self.config.dt_control
 
     def _advance_noise(self, dt: float) -> float:
         cfg = self.config
