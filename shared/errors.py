@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 
 class SocnavError(Exception):
     """Base of every error socnav raises on purpose."""
@@ -27,3 +29,13 @@ class ScenarioError(SocnavError, ValueError):
 
 class ConfigError(SocnavError, ValueError):
     """Bad command-line or configuration input (Zenoh options, key segments, ...)."""
+
+
+def require_numbers(owner: str, values: dict[str, object], minimum: float = 0.0, strict: bool = True) -> None:
+    """A ConfigError naming ``owner field`` unless every value is a finite number above ``minimum``
+    (or at least it, when not ``strict``): the check of a config dataclass's numeric fields."""
+    for name, value in values.items():
+        number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if not (number and (value > minimum if strict else value >= minimum)):
+            bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
+            raise ConfigError(f"{owner} {name}: must be a number {bound}, got {value!r}")

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.errors import require_numbers
+
 TINY = 1e-12
 TIE = 1e-9
 """m: coincident agents are treated as this far apart along x (sign by index) to pick a direction."""
@@ -82,9 +84,8 @@ class SFMParams:
     max_exponent: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("tau", "agent_range", "obstacle_range", "wall_range", "max_speed_factor"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"SFMParams.{name} must be > 0, got {getattr(self, name)}")
+        require_numbers("SFMParams", {name: getattr(self, name) for name in (
+            "tau", "agent_range", "obstacle_range", "wall_range", "max_speed_factor")})
         if not 0.0 <= self.fov_outside_weight <= 1.0:
             raise ValueError(f"SFMParams.fov_outside_weight must be in [0, 1], got {self.fov_outside_weight}")
         if self.fov_lambda is not None and not 0.0 <= self.fov_lambda <= 1.0:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shared.episode import DEFAULT_DT
-from shared.errors import ConfigError
+from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
 
 
@@ -64,15 +64,10 @@ class DWAConfig:
     lookahead: float = 1.0
 
     def __post_init__(self) -> None:
-        positive = ("max_speed", "max_accel", "dt_control", "horizon", "gap_cap", "stop_decel", "lookahead")
-        for field in positive:
-            value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise ConfigError(f"dwa {field}: must be a positive number, got {value!r}")
-        for field in ("margin", "heading", "distance", "velocity"):
-            value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"dwa {field}: must be a number >= 0, got {value!r}")
+        require_numbers("dwa", {name: getattr(self, name) for name in (
+            "max_speed", "max_accel", "dt_control", "horizon", "gap_cap", "stop_decel", "lookahead")})
+        require_numbers("dwa", {name: getattr(self, name) for name in ("margin", "heading", "distance", "velocity")},
+                        strict=False)
         if not (isinstance(self.samples, int) and self.samples >= 2):
             raise ConfigError(f"dwa samples: must be an integer >= 2, got {self.samples!r}")
 
