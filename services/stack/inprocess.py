@@ -13,7 +13,10 @@ state_k (robot_k, obstacles_k, peds_k, time t_k = k dt):
 The loop ends when the simulator reports an outcome. At the start the simulator's pedestrians
 are placed at the crowd's initial states. A planner that says who drove each tick (a
 ``last_source`` attribute, like the fallback planner) has its ticks per source counted in
-``info["drivers"]``, as ``socnav demo`` counts them from the recorded commands.
+``info["drivers"]``, as ``socnav demo`` counts them from the recorded commands, and its source per
+tick recorded (``EpisodeResult.sources``; the guard's ``expert`` is the fallback source). Each
+new global path is recorded from the tick it is first used at. Recording reads the planners and
+changes nothing they compute.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
     recorder = EpisodeRecorder(scenario, limit + 1)
     drivers: Counter[str] = Counter()
     reports_source = hasattr(planner, "last_source")
+    expert = getattr(planner, "expert", None) if reports_source else None
     k = 0
     while True:
         view = sim.view()
@@ -63,11 +67,13 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
         if sim.done or k >= limit:
             break
         if global_planner is not None:
-            global_planner.update(view)
+            if global_planner.update(view):
+                recorder.path(k, global_planner.points, global_planner.sigmas)
             view = global_planner.with_path(view)
         twist = planner.step(view)
         if reports_source:
             drivers[str(planner.last_source)] += 1
+            recorder.source(k, str(planner.last_source))
         vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
         command = (vx, vy, float(twist.omega))
         recorder.command(k, command, (twist.vx, twist.vy, twist.omega))
@@ -77,6 +83,7 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
         k += 1
     outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
     info = {"drivers": dict(drivers)} if reports_source else {}
-    return recorder.result(outcome, sim.collided_with, sim.rejected_commands, info=info)
+    return recorder.result(outcome, sim.collided_with, sim.rejected_commands, info=info,
+                           fallback_source=None if expert is None else str(expert.name))
 
 

@@ -1,10 +1,13 @@
 """``socnav run``: one episode, all cores in one process (fast) or each service as its own process.
 
-Writes ``metrics.json`` (the per-episode metrics of ARCHITECTURE.md), ``trajectory.npz`` and
-``trajectory.png`` (room, obstacles, pedestrians' tracks, the robot's track coloured by time) to
-``--out``. ``--distributed`` starts the ``episode`` stack (``deploy/stacks/episode.yaml``: the sim,
+Writes ``metrics.json`` (the per-episode metrics of ARCHITECTURE.md), ``trajectory.npz``,
+``trajectory.png`` (room, obstacles, pedestrians' tracks, the global path with its 2-sigma band,
+the robot's track coloured by time, the ticks a fallback drove) and ``trajectory.gif`` (the same
+animated; ``--no-gif`` skips it) to ``--out``. ``--distributed`` starts the ``episode`` stack (``deploy/stacks/episode.yaml``: the sim,
 pedestrians, local planner and, with ``--global-planner``, the global planner) as separate OS
-processes talking over Zenoh on loopback in lockstep, which gives the same trajectory.
+processes talking over Zenoh on loopback in lockstep, which gives the same trajectory; there the
+sim writes the files and sees neither the path nor who drove, so no GIF is written (``socnav demo``
+rebuilds both from its recording).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
     parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    parser.add_argument("--no-gif", dest="gif", action="store_false",
+                        help="do not write trajectory.gif (in process)")
     parser.add_argument("--timeout", type=float, default=300.0,
                         help="wall-clock limit for a distributed run, s")
     return parser
@@ -61,7 +66,11 @@ def run(args: argparse.Namespace) -> int:
         planner, replanner = build_navigator(spec)
         result = run_episode(scenario, planner, global_planner=replanner)
         metrics = write_episode(result, scenario, out, spec.name, {"local_planner": spec.local_planner,
-                                                                   "global_planner": spec.global_planner})
+                                                                   "global_planner": spec.global_planner},
+                                gif=args.gif)
+    written = ["metrics.json", "trajectory.npz", "trajectory.png"]
+    if args.gif and not args.distributed:
+        written.append("trajectory.gif")
     print(json.dumps(metrics))
-    print(f"wrote {out}/metrics.json, {out}/trajectory.npz, {out}/trajectory.png")
+    print("wrote " + ", ".join(f"{out}/{name}" for name in written))
     return 0
