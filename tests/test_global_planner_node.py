@@ -74,11 +74,11 @@ class _Returns:
 ])
 def test_an_unusable_plan_is_replaced_by_the_straight_line(points):
     replanner = Replanner(_Returns(points))
-    assert replanner.update(_view())
+    assert replanner.update(_view(obstacles=()))
     assert replanner.source == "straight" and replanner.rejected == 1
     assert replanner.points[[0, -1]].tolist() == [[0.0, 0.0], [0.0, 13.0]]
     both_bad = Replanner(_Returns(points), fallback=_Returns(points))
-    assert not both_bad.update(_view()) and both_bad.rejected == 2 and both_bad.message(0.0, 0) is None
+    assert not both_bad.update(_view(obstacles=())) and both_bad.rejected == 2 and both_bad.message(0.0, 0) is None
 
 
 def _state(x=0.0, y=0.0, stamp=0.0) -> RobotState:
@@ -110,35 +110,36 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
         assert publisher.wait_for_subscribers(10.0)
     obstacles.put(BLOCKING)
 
-    def drive(robot_xy, stamp: float, new_goal: Goal, plans: int) -> None:
-        """Publish the goal and then states at 20 Hz, as a sim would, until plan ``plans`` arrives
-        (messages on different keys are not ordered, so the first state may beat the goal)."""
+    def for_goal(robot_xy, new_goal: Goal) -> list[Path]:
+        """The paths from robot_xy to new_goal (a state that beats the goal may be replanned for the
+        old goal first, when it is off that path's corridor)."""
+        return [p for p in paths if np.hypot(p.points[0][0] - robot_xy[0], p.points[0][1] - robot_xy[1]) <= 0.5
+                and np.hypot(p.points[-1][0] - new_goal.x, p.points[-1][1] - new_goal.y) <= 0.5]
+
+    def drive(robot_xy, stamp: float, new_goal: Goal) -> Path:
+        """Publish the goal and then states every 0.05 s of wall time until its path arrives (messages
+        on different keys are not ordered, so the first state may beat the goal); the stamps advance
+        0.005 s each, so 15 s of waiting stays within the stall trigger's 3 s of sim time."""
         goal.put(new_goal)
-        deadline = stamp + 15.0
+        deadline = stamp + 1.5
         while stamp < deadline:
             state.put(_state(*robot_xy, stamp=stamp))
             with arrived:
-                if arrived.wait_for(lambda: len({p.seq for p in paths}) >= plans, 0.05):
-                    return
-            stamp += 0.05
-        pytest.fail(f"no path {plans - 1}")
+                if arrived.wait_for(lambda: for_goal(robot_xy, new_goal), 0.05):
+                    return for_goal(robot_xy, new_goal)[0]
+            stamp += 0.005
+        pytest.fail(f"no path to ({new_goal.x}, {new_goal.y})")
 
-    drive((0.0, 0.0), 1.5, _goal(), 1)
-    drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0), 2)
-    drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0), 3)  # mid-room: outside the CNP's training starts
+    first = [drive((0.0, 0.0), 1.5, _goal()), drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0)),
+             drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0))]  # mid-room: outside the CNP's training starts
     bus.subscribe(ROBOT.path, Path, on_path)  # a late subscriber gets the current path again
-    state.put(_state(-1.0, 5.0, stamp=45.0))
+    state.put(_state(-1.0, 5.0, stamp=42.0))  # before the stall trigger (3 s without progress) would replan
     with arrived:
-        assert arrived.wait_for(lambda: paths[-1].stamp == 45.0, 10.0), "the current path is not re-sent"
-    first_of = {}
-    for path in paths:
-        first_of.setdefault(path.seq, path)
-    assert sorted(first_of) == [0, 1, 2] and 1.5 <= first_of[0].stamp < 3.0
-    assert [first_of[k].planner for k in (0, 1)] == ["cnp", "cnp"]
-    for path, start, end in zip([first_of[k] for k in (0, 1, 2)], ([0.0, 0.0], [1.0, 0.0], [-1.0, 5.0]),
-                                ([0.0, 13.0], [-2.0, 13.0], [2.5, 12.0])):
+        assert arrived.wait_for(lambda: paths[-1].stamp == 42.0, 10.0), "the current path is not re-sent"
+    assert paths[-1].seq == first[2].seq and 1.5 <= first[0].stamp < 3.0
+    assert first[0].seq < first[1].seq < first[2].seq and [p.planner for p in first[:2]] == ["cnp", "cnp"]
+    for path in first:
         points = np.array(path.points)
-        assert np.hypot(*(points[0] - start)) <= 0.5 and np.hypot(*(points[-1] - end)) <= 0.5
         assert np.all(np.abs(points[:, 0]) <= 4.0) and np.all((points[:, 1] >= -1.0) & (points[:, 1] <= 14.0))
     planner.terminate()
     assert planner.wait(timeout=15) == 0

@@ -13,6 +13,10 @@ y_max. Planners:
 - ``ffnn``: the 5-layer baseline, (t, gamma) -> (x, y); its sigma is its validation RMSE.
 - ``straight``: the straight line, sigma 0.
 
+:class:`Replanner` decides when to plan (a new goal, a period, stalled progress, leaving the
+path's corridor, an unknown static obstacle on the path; :class:`ReplanConfig`) and which plan
+to keep (usable and clear of known static obstacles and walls by ``CLEARANCE_MARGIN``).
+
 Task parameters gamma: start, goal and the ``k`` obstacles nearest the start-goal segment
 (centre x, y and radius, nearest first, padded with zero rows), so one model serves one or many
 obstacles. Models and their feature layout come from checkpoints (``shared.model``).
@@ -21,13 +25,16 @@ obstacles. Models and their feature layout come from checkpoints (``shared.model
 from __future__ import annotations
 
 import itertools
+from collections import Counter
 from dataclasses import dataclass, replace
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from shared import scenarios
+from shared.errors import ConfigError
 from shared.messages import Path as PathMessage
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
@@ -35,6 +42,10 @@ from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
 FEATURES = "t,start,goal,nearest-k-obstacles(x,y,r)"
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 DEFAULT_ROOM = np.array(scenarios.DEFAULT_ROOM)
+CLEARANCE_MARGIN = 0.05
+"""m beyond the robot radius a plan keeps from every known static obstacle and wall."""
+STATIC_SPEED = 0.05
+"""m/s; an obstacle slower than this is static (the global planner's map)."""
 
 
 def feature_spec(k_obstacles: int) -> dict:
@@ -159,10 +170,12 @@ class Candidate:
     clearance: float
     length: float
     cost: float
+    margin: float = 0.0
 
     @property
     def collision_free(self) -> bool:
-        return self.clearance > 0.0
+        """Clear of every obstacle and wall by more than ``margin`` beyond the robot radius."""
+        return self.clearance > self.margin
 
 
 class CNPPlanner:
@@ -180,6 +193,8 @@ class CNPPlanner:
     is refined (up to ``refine_rounds`` times): per obstacle it hits, one more observation where
     it hits deepest, pushed clear on the side it passes, ``refine_growth`` further each round
     and repeated ``refine_weight`` times (the CNP averages its context, so repetition weighs).
+    A candidate closer than ``min_clearance`` (m, beyond the robot radius) to an obstacle or wall
+    counts as colliding, so it is refined and ranked after every clear one.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, mode_selection: bool = True,
@@ -187,7 +202,7 @@ class CNPPlanner:
                  block_margin: float = 0.3, max_blocking: int = 3, sigma_weight: float = 5.0,
                  clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 4,
                  refine_growth: float = 0.3, refine_weight: int = 4, via_free: float = 0.15,
-                 via_along: tuple[float, ...] = (-0.5, 0.0, 0.5)):
+                 via_along: tuple[float, ...] = (-0.5, 0.0, 0.5), min_clearance: float = CLEARANCE_MARGIN):
         self.checkpoint, source = _as_checkpoint(checkpoint)
         self.k = _check(self.checkpoint, "cnp", source)
         self.model: CNP = self.checkpoint.model
@@ -202,6 +217,7 @@ class CNPPlanner:
         self.refine_rounds, self.refine_growth, self.refine_weight = refine_rounds, refine_growth, refine_weight
         self.via_along = tuple(via_along)
         self.via_free = via_free
+        self.min_clearance = min_clearance
 
     @torch.inference_mode()
     def decode(self, gamma: np.ndarray, contexts: list[list[tuple[float, float, float]]]
@@ -225,7 +241,7 @@ class CNPPlanner:
         spread = float(np.linalg.norm(sigmas, axis=-1).mean())
         cost = (length + self.sigma_weight * spread
                 + self.clearance_weight * max(0.0, self.preferred_clearance - gap))
-        return Candidate(vias, points, sigmas, gap, length, cost)
+        return Candidate(vias, points, sigmas, gap, length, cost, self.min_clearance)
 
     def candidates(self, start, goal, obstacles, room=DEFAULT_ROOM) -> list[Candidate]:
         """The plain decoding first, then one per side combination and via clearance."""
@@ -289,33 +305,36 @@ class CNPPlanner:
                 if candidate.collision_free or round_ == self.refine_rounds or found:
                     done[i] = candidate
                     continue
-                vias = [(float(t[k]), float(x), float(y)) for k, (x, y) in self._push_outs(mean, real, room, margin)]
+                pushes = self._push_outs(mean, real, room, margin, self.min_clearance)
+                vias = [(float(t[k]), float(x), float(y)) for k, (x, y) in pushes]
                 contexts[i] = contexts[i] + vias * self.refine_weight
                 vias_list[i] = vias_list[i] + vias
         return done
 
     @staticmethod
-    def _push_outs(mean, real, room, margin) -> list[tuple[int, np.ndarray]]:
-        """(index, point) per obstacle or wall the path hits: its deepest point pushed ``margin``
-        beyond the obstacle's radius (radially) or off the wall, kept inside the room."""
+    def _push_outs(mean, real, room, margin, within: float = 0.0) -> list[tuple[int, np.ndarray]]:
+        """(index, point) per obstacle or wall the path hits (comes within ``within`` m of, beyond
+        the robot radius): its deepest point pushed ``margin`` beyond the obstacle's radius
+        (radially) or off the wall, kept inside the room."""
         x_min, x_max, y_min, y_max = room
         offset = mean[:, None, :] - real[None, :, :2]
         distance = np.linalg.norm(offset, axis=-1)
         gap = distance - real[None, :, 2] - ROBOT_RADIUS
         pushes = []
-        for n in np.where(gap.min(0) <= 0.0)[0]:
+        for n in np.where(gap.min(0) <= within)[0]:
             k = int(np.argmin(gap[:, n]))
             pushes.append((k, real[n, :2] + offset[k, n] / max(distance[k, n], 1e-6) * (real[n, 2] + margin)))
         walls = np.minimum(np.minimum(mean[:, 0] - x_min, x_max - mean[:, 0]),
                            np.minimum(mean[:, 1] - y_min, y_max - mean[:, 1])) - ROBOT_RADIUS
-        if walls.min() <= 0.0:
+        if walls.min() <= within:
             k = int(np.argmin(walls))
             pushes.append((k, mean[k]))
         low, high = [x_min + margin, y_min + margin], [x_max - margin, y_max - margin]
         return [(k, np.clip(point, low, high)) for k, point in pushes]
 
     def choose(self, candidates: list[Candidate]) -> Candidate:
-        """Lowest cost among the collision-free; if none is, the one with the most clearance."""
+        """Lowest cost among the collision-free (clear by ``min_clearance``); if none is, the one
+        with the most clearance."""
         free = [c for c in candidates if c.collision_free]
         if free:
             return min(free, key=lambda c: c.cost)
@@ -330,6 +349,12 @@ GOAL_MOVED = 0.05
 END_TOLERANCE = PATH_END_TOLERANCE
 
 
+def static_obstacles(obstacles: np.ndarray) -> np.ndarray:
+    """The real obstacle rows (N, 5) moving slower than STATIC_SPEED."""
+    real = _real(obstacles)
+    return real[np.hypot(real[:, 3], real[:, 4]) < STATIC_SPEED]
+
+
 def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.ndarray, room) -> bool:
     """Finite, inside the room, and from within END_TOLERANCE of start to within it of goal."""
     if not len(points) or points.shape != sigmas.shape:
@@ -342,45 +367,193 @@ def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.n
                 and np.hypot(*(points[-1] - goal)) <= END_TOLERANCE)
 
 
-class Replanner:
-    """When to plan, and the current plan; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``."""
+def project(points: np.ndarray, position: np.ndarray) -> tuple[float, float, int, np.ndarray]:
+    """Nearest point of the polyline to ``position``: (distance m, arc length m, segment index, point)."""
+    if len(points) == 1:
+        return float(np.hypot(*(position - points[0]))), 0.0, 0, points[0]
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
+    s = np.clip(((position - a) * ab).sum(-1) / length2, 0.0, 1.0)
+    nearest = a + s[:, None] * ab
+    distance = np.hypot(*(nearest - position).T)
+    i = int(np.argmin(distance))
+    along = float(np.linalg.norm(ab[:i], axis=1).sum() + s[i] * np.sqrt(length2[i]))
+    return float(distance[i]), along, i, nearest[i]
 
-    def __init__(self, planner, replan_period: float = 0.0, fallback=None):
+
+class ReplanReason(str, Enum):
+    """Why the Replanner planned; equal to (and serialised as) its string value."""
+
+    NEW_GOAL = "new_goal"
+    PERIOD = "period"
+    STALLED = "stalled"
+    OFF_CORRIDOR = "off_corridor"
+    BLOCKED = "blocked"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True)
+class ReplanConfig:
+    """When a plan stops being useful (SI units, sim time).
+
+    stall_time, stall_distance: replan when progress along the path (arc length of its nearest
+    point) has not grown by more than stall_distance for stall_time while the robot is farther
+    than goal_radius from the goal. corridor, corridor_sigma: replan when the robot is farther
+    from the path than corridor + corridor_sigma * |sigma| of the nearest path point (a path the
+    planner is unsure of gets a wider corridor). block_margin: replan when a static obstacle not
+    among those planned with (centre and radius within known_tolerance) comes closer than the
+    robot radius + block_margin to the path ahead of the robot. min_interval: no replan for these
+    triggers sooner than this after the last plan (a new goal or the period are not held back).
+    clearance_margin: a plan closer than the robot radius + this to a static obstacle or wall is
+    rejected. Zero disables a trigger.
+    """
+
+    stall_time: float = 3.0
+    stall_distance: float = 0.2
+    goal_radius: float = 0.3
+    corridor: float = 0.6
+    corridor_sigma: float = 2.0
+    block_margin: float = 0.05
+    known_tolerance: float = 0.1
+    min_interval: float = 1.0
+    clearance_margin: float = CLEARANCE_MARGIN
+
+    def __post_init__(self):
+        for name in ("stall_time", "stall_distance", "goal_radius", "corridor", "corridor_sigma", "block_margin",
+                     "known_tolerance", "min_interval", "clearance_margin"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"ReplanConfig.{name}: must be finite and >= 0, got {value!r}")
+
+
+class Replanner:
+    """When to plan, and the current plan; no I/O. ``planner`` has ``plan(start, goal, obstacles, room)``.
+
+    Every trigger is a pure function of the views given to :meth:`update` (never wall time), so
+    the service and the in-process runner replan on the same ticks. ``reasons`` counts the plans
+    by :class:`ReplanReason`; ``rejected`` counts plans refused (unusable or too close).
+    """
+
+    def __init__(self, planner, replan_period: float = 0.0, fallback=None, config: ReplanConfig | None = None):
+        if not (np.isfinite(replan_period) and replan_period >= 0.0):
+            raise ConfigError(f"replan_period: must be finite and >= 0, got {replan_period!r}")
         self.planner, self.replan_period = planner, replan_period
         self.fallback = fallback or StraightPlanner()
+        self.config = config or ReplanConfig()
         self.reset()
 
     def reset(self) -> None:
         self.planned_goal: np.ndarray | None = None
         self.planned_at = -np.inf
+        self.planned_obstacles = np.zeros((0, 5))
         self.points: np.ndarray | None = None
         self.sigmas: np.ndarray | None = None
         self.source = ""
         self.plans = self.rejected = 0
+        self.reasons: Counter[ReplanReason] = Counter()
+        self.last_reason: ReplanReason | None = None
+        self._progress, self._progress_at = -np.inf, -np.inf
 
-    def due(self, goal, now: float) -> bool:
-        """Whether to plan at sim time ``now`` for ``goal`` (x, y)."""
-        goal = np.asarray(goal, dtype=float)
+    def stalled(self, view: WorldView) -> bool:
+        """Progress along the path has not grown by stall_distance for stall_time, away from the goal.
+
+        Keeps the last time progress grew that much (so call it on every view, as update does)."""
+        config = self.config
+        if self.points is None or config.stall_time <= 0.0:
+            return False
+        robot = np.asarray(view.robot[:2], dtype=float)
+        _, along, _, _ = project(self.points, robot)
+        if along > self._progress + config.stall_distance or self._progress_at == -np.inf:
+            self._progress, self._progress_at = along, view.time
+            return False
+        away = np.hypot(*(np.asarray(view.goal, dtype=float) - robot)) > config.goal_radius
+        return bool(away and view.time - self._progress_at >= config.stall_time)
+
+    def off_corridor(self, view: WorldView) -> bool:
+        """The robot is farther from the path than corridor + corridor_sigma * |sigma| there."""
+        if self.points is None or self.config.corridor <= 0.0:
+            return False
+        distance, _, i, _ = project(self.points, np.asarray(view.robot[:2], dtype=float))
+        sigma = float(np.hypot(*self.sigmas[i:i + 2].T).max())
+        return bool(distance > self.config.corridor + self.config.corridor_sigma * sigma)
+
+    def blocked(self, view: WorldView) -> bool:
+        """A static obstacle unknown at plan time comes within robot radius + block_margin of the path ahead."""
+        if self.points is None or self.config.block_margin <= 0.0:
+            return False
+        found = static_obstacles(view.obstacles)
+        known = self.planned_obstacles
+        if len(known) and len(found):
+            near = (np.linalg.norm(found[:, None, :2] - known[None, :, :2], axis=-1) <= self.config.known_tolerance) \
+                & (np.abs(found[:, None, 2] - known[None, :, 2]) <= self.config.known_tolerance)
+            found = found[~near.any(axis=1)]
+        if not len(found):
+            return False
+        _, _, i, nearest = project(self.points, np.asarray(view.robot[:2], dtype=float))
+        ahead = np.vstack([nearest, self.points[i + 1:]])
+        a, b = (ahead[:-1], ahead[1:]) if len(ahead) > 1 else (ahead, ahead)
+        gap = segment_distance(a, b, found[:, :2]) - found[None, :, 2] - ROBOT_RADIUS
+        return bool(gap.min() < self.config.block_margin)
+
+    def due(self, view: WorldView) -> ReplanReason | None:
+        """Why to plan for ``view`` now, or None: a new goal, the period, then (after min_interval)
+        a blocked path, leaving the corridor, stalled progress."""
+        goal = np.asarray(view.goal, dtype=float)
         if self.planned_goal is None or np.hypot(*(goal - self.planned_goal)) > GOAL_MOVED:
-            return True
-        return self.replan_period > 0.0 and now - self.planned_at >= self.replan_period
+            return ReplanReason.NEW_GOAL
+        stalled = self.stalled(view)
+        if self.replan_period > 0.0 and view.time - self.planned_at >= self.replan_period:
+            return ReplanReason.PERIOD
+        if view.time - self.planned_at < self.config.min_interval:
+            return None
+        if self.blocked(view):
+            return ReplanReason.BLOCKED
+        if self.off_corridor(view):
+            return ReplanReason.OFF_CORRIDOR
+        return ReplanReason.STALLED if stalled else None
+
+    def clear(self, points: np.ndarray, obstacles: np.ndarray, room) -> float:
+        """The plan's clearance (m) from the static obstacles and walls, beyond the robot radius."""
+        return clearance(points, static_obstacles(obstacles), room)
 
     def update(self, view: WorldView) -> bool:
-        """Plan for ``view`` (robot, goal, obstacles, room, time) if due; True if a plan was made."""
-        goal = np.asarray(view.goal, dtype=float)
-        if not self.due(goal, view.time):
+        """Plan for ``view`` (robot, goal, obstacles, room, time) if due; True if a plan was made.
+
+        The planner's plan is used if usable and clear by clearance_margin, else the fallback's;
+        if neither is clear, the usable one with the most clearance (a path is better than none).
+        """
+        reason = self.due(view)
+        if reason is None:
             return False
+        goal = np.asarray(view.goal, dtype=float)
         self.planned_goal, self.planned_at = goal.copy(), view.time
+        self.planned_obstacles = static_obstacles(view.obstacles)
+        self._progress, self._progress_at = -np.inf, -np.inf
+        self.reasons[reason] += 1
+        self.last_reason = reason
         start = np.asarray(view.robot[:2], dtype=float)
+        best = None
         for planner in (self.planner, self.fallback):
             points, sigmas = planner.plan(start, goal, view.obstacles, view.room)
             points, sigmas = np.asarray(points, dtype=float), np.abs(np.asarray(sigmas, dtype=float))
-            if usable(points, sigmas, start, goal, view.room):
-                self.points, self.sigmas, self.source = points, sigmas, planner.name
-                self.plans += 1
-                return True
+            if not usable(points, sigmas, start, goal, view.room):
+                self.rejected += 1
+                continue
+            gap = self.clear(points, view.obstacles, view.room)
+            if best is None or gap > best[3]:
+                best = (points, sigmas, planner.name, gap)
+            if gap >= self.config.clearance_margin:
+                break
             self.rejected += 1
-        return False
+        if best is None:
+            return False
+        self.points, self.sigmas, self.source, _ = best
+        self.plans += 1
+        self.stalled(view)
+        return True
 
     def message(self, stamp: float, seq: int) -> PathMessage | None:
         """The current plan as a Path message (None before the first usable plan)."""

@@ -3,13 +3,16 @@
 Reads the robot's ``goal``, ``state`` and ``obstacles``; writes ``path`` (points with per-point
 sigma). :class:`Replanner` is the pure part, shared with the in-process runner: it plans from
 the robot's position when a goal arrives that differs from the one planned for (by more than
-``GOAL_MOVED`` m), and again every ``--replan`` s of sim time if that is set.
+``GOAL_MOVED`` m), every ``--replan`` s of sim time if that is set, and when the plan stops
+being useful (progress stalls, the robot leaves the path's corridor, an unknown static obstacle
+blocks it; ``core.ReplanConfig``), each reason logged and counted in ``reasons``.
 
 A learned planner asked about a start or goal far from its training data can return a path
 that leaves the room or misses its ends (the shipped CNP does for a start mid-room). A plan is
-used only if it is finite, stays in the room and starts and ends within ``END_TOLERANCE`` of the
-robot and the goal; otherwise the straight line is used instead (``Path.planner`` says which),
-and ``rejected`` counts it.
+used only if it is finite, stays in the room, starts and ends within ``END_TOLERANCE`` of the
+robot and the goal and keeps ``CLEARANCE_MARGIN`` beyond the robot radius from static obstacles
+and walls; otherwise the straight line is used instead (``Path.planner`` says which), and
+``rejected`` counts it.
 
 Timing (shared.node): in realtime each new state may trigger a plan; a new plan is
 published at once (RELIABLE) and the current one again every ``REPUBLISH`` s of sim time with the
@@ -73,9 +76,13 @@ class GlobalPlannerNode(Participant):
         rejected = self.replanner.rejected
         planned = self.replanner.update(_view(state, goal, obstacles))
         if self.replanner.rejected > rejected:
-            log.warning("unusable plan for goal (%.2f, %.2f) from (%.2f, %.2f): %s (%d so far)", goal.x, goal.y,
-                        state.x, state.y, f"used {self.replanner.source}'s" if planned else "no path",
-                        self.replanner.rejected)
+            log.warning("rejected plan (unusable or too close) for goal (%.2f, %.2f) from (%.2f, %.2f): %s "
+                        "(%d so far)", goal.x, goal.y, state.x, state.y,
+                        f"used {self.replanner.source}'s" if planned else "no path", self.replanner.rejected)
+        if planned and self.replanner.last_reason is not core.ReplanReason.NEW_GOAL:
+            log.info("replanned at %.2f s (%s) from (%.2f, %.2f); reasons so far %s", state.stamp,
+                     self.replanner.last_reason, state.x, state.y,
+                     {str(k): v for k, v in self.replanner.reasons.items()})
         return planned
 
     def answer_tick(self, k: int, inputs) -> list:
