@@ -177,7 +177,7 @@ def write_episode(result: EpisodeResult, scenario: Scenario, out_dir, planner: s
     np.savez(out / "trajectory.npz", times=result.times, robot=result.robot, pedestrians=result.pedestrians,
              obstacles=result.obstacles, commands=result.commands, twists=result.twists, **path_arrays(result))
     metrics = {"scenario": result.scenario, "planner": planner, **result.metrics,
-               "outcome": result.outcome.value, "ticks": int(len(result.times)) - 1,
+               "outcome": result.outcome.value, "ticks": len(result.times) - 1,
                "collided_with": result.collided_with, "rejected_commands": result.rejected_commands,
                **(extra or {})}
     tmp = out / "metrics.json.tmp"
@@ -343,7 +343,7 @@ def animate_episode(result: EpisodeResult, scenario: Scenario, out_gif, fps: flo
         raise ConfigError(f"fps: must be positive, got {fps}")
     ticks = frame_ticks(len(result.times), every)
     dt = float(result.times[1] - result.times[0]) if len(result.times) > 1 else DEFAULT_DT
-    trail = max(1, int(round(TRAIL / dt)))
+    trail = max(1, round(TRAIL / dt))
     fig, ax = plt.subplots(figsize=size, dpi=dpi)
     _room(ax, scenario)
     moving: list[Any] = []
@@ -414,5 +414,5 @@ def animate_episode(result: EpisodeResult, scenario: Scenario, out_gif, fps: flo
         swatch[:, i::3] = np.round(np.array(to_rgb(color)) * 255).astype(np.uint8)
     palette = Image.fromarray(np.vstack((frames[0], frames[len(frames) // 2], frames[-1], swatch))).quantize(colors=64)
     images = [Image.fromarray(frame).quantize(palette=palette, dither=Image.Dither.NONE) for frame in frames]
-    images[0].save(str(out_gif), save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0)
+    images[0].save(str(out_gif), save_all=True, append_images=images[1:], duration=round(1000.0 / fps), loop=0)
     return len(ticks)

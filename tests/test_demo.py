@@ -8,15 +8,18 @@ import sys
 
 import pytest
 from mcap.reader import make_reader
+from PIL import Image
 
 from helpers import REPO
 from services.recorder.core import read_recording
 from services.tools.export_cmd import FOXGLOVE_TOPICS
+from shared.episode import frame_ticks
 
 
 def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     """The default demo (one-obstacle, global CNP, local CNP guarded by the SFM fallback): the
-    learned planner drives most ticks, the fallback a few, and the robot reaches the goal."""
+    learned planner drives most ticks, the fallback a few, and the robot reaches the goal; the
+    pictures are drawn from the recording."""
     out = tmp_path / "demo"
     done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
                            "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", str(out)],
@@ -39,3 +42,6 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     for name in ("trajectory.png", "metrics.json", "trajectory.npz"):
         assert (out / name).stat().st_size > 0
     assert "ticks driven by" in done.stdout
+    assert summary["gif"] == "trajectory.gif"
+    with Image.open(out / summary["gif"]) as gif:  # every 4th tick and the last, from the recording
+        assert gif.n_frames == len(frame_ticks(metrics["ticks"] + 1, 4)) and gif.size == (320, 448)

@@ -9,7 +9,8 @@ tick k carries seq k (shared.node), so the view of tick k is rebuilt from
 missing pedestrians seq falls back to the newest earlier one.
 
 Used by ``socnav demos-from-recordings`` (training data from your sessions), the golden replay
-tests and ``socnav export``.
+tests, ``socnav export`` and ``socnav demo`` (its pictures: :func:`episode_result` with the paths
+and who drove each tick).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 from services.recorder.core import Recorded
 from shared import keys
 from shared.dataset import DEFAULT_ROOM, Demonstrations, from_episode
+from shared.episode import EpisodeRecorder, EpisodeResult
 from shared.errors import SocnavError
 from shared.messages import (
     ClockTick,
@@ -28,10 +30,12 @@ from shared.messages import (
     Goal,
     Message,
     Obstacles,
+    Path,
     Pedestrians,
     RobotState,
     VelocityCommand,
 )
+from shared.outcomes import Outcome
 from shared.planning import (
     DEFAULT_MAX_OMEGA,
     DEFAULT_MAX_SPEED,
@@ -61,6 +65,7 @@ class RecordedEpisode:
     pedestrians: dict[int, Pedestrians] = field(default_factory=dict)
     commands: dict[int, VelocityCommand] = field(default_factory=dict)
     clock: dict[int, ClockTick] = field(default_factory=dict)
+    paths: dict[int, Path] = field(default_factory=dict)
 
     @property
     def seqs(self) -> list[int]:
@@ -96,13 +101,13 @@ class RecordedEpisode:
 
 
 _TABLES = {RobotState: "states", Goal: "goals", Obstacles: "obstacles", Pedestrians: "pedestrians",
-           VelocityCommand: "commands", ClockTick: "clock"}
+           VelocityCommand: "commands", ClockTick: "clock", Path: "paths"}
 
 
 def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> list[RecordedEpisode]:
     """The episodes of one robot in a recording (log-time order), each with at least one state."""
     robot_keys = keys.RobotKeys(robot)
-    wanted = {robot_keys.state, robot_keys.goal, robot_keys.cmd_vel, robot_keys.events,
+    wanted = {robot_keys.state, robot_keys.goal, robot_keys.cmd_vel, robot_keys.events, robot_keys.path,
               keys.OBSTACLES, keys.PEDESTRIANS, keys.CLOCK}
     episodes: list[RecordedEpisode] = []
     current = RecordedEpisode()
@@ -143,6 +148,31 @@ def episode_arrays(episode: RecordedEpisode) -> dict[str, np.ndarray]:
     pedestrians = _stack([v.pedestrians for v in views])
     return {"times": times, "robot": robot, "commands": commands, "obstacles": obstacles,
             "pedestrians": pedestrians}
+
+
+def episode_result(episode: RecordedEpisode, scenario, outcome: Outcome, collided_with: str | None = None,
+                   fallback_source: str | None = None) -> EpisodeResult:
+    """The episode as the in-process runner records it (shared.episode.EpisodeResult), with who
+    drove each tick (the commands' ``source``) and each new path from the tick it came with.
+    ``scenario`` (shared.scenarios.Scenario) fixes the obstacle and pedestrian layout."""
+    recorder = EpisodeRecorder(scenario, len(episode.seqs))
+    for k in episode.seqs:
+        view = episode.view(k)
+        if view.obstacles.shape[0] != len(scenario.obstacles) or view.pedestrians.shape[0] != len(scenario.pedestrians):
+            raise RecordingError(f"episode {episode.scenario!r}: tick {k} has {view.obstacles.shape[0]} obstacles and "
+                                 f"{view.pedestrians.shape[0]} pedestrians; scenario {scenario.name!r} has "
+                                 f"{len(scenario.obstacles)} and {len(scenario.pedestrians)}")
+        row = recorder.add(view)
+        path = episode.paths.get(k)
+        if path is not None and path.points:
+            recorder.path(row, np.array(path.points, dtype=float), np.array(path.sigmas, dtype=float))
+        command = episode.commands.get(k)
+        if command is not None:
+            wx, wy = base_to_world(command.vx, command.vy, episode.states[k].theta)
+            recorder.command(row, (command.vx, command.vy, command.omega), (wx, wy, command.omega))
+            if command.source:
+                recorder.source(row, command.source)
+    return recorder.result(outcome, collided_with, fallback_source=fallback_source)
 
 
 def _stack(rows: list[np.ndarray]) -> np.ndarray:

@@ -7,9 +7,11 @@ of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 
 - ``session.mcap``: every message of the run (``socnav replay`` plays it back);
 - ``session.foxglove.mcap``: the same plus Foxglove channels, to watch the run in Foxglove;
-- ``metrics.json``, ``trajectory.npz``, ``trajectory.png``: the episode (the sim writes them);
-- ``summary.json``: outcome, metrics, message counts and who drove how many ticks (the
-  ``source`` of each recorded velocity command: the learned planner or its SFM fallback);
+- ``metrics.json``, ``trajectory.npz``: the episode (the sim writes them);
+- ``trajectory.png``, ``trajectory.gif``: the episode drawn and animated from the recording, with
+  the global path and its 2-sigma band and the ticks the SFM fallback drove marked;
+- ``summary.json``: outcome, metrics, message counts, who drove how many ticks (the ``source``
+  of each recorded velocity command: the learned planner or its SFM fallback) and the GIF's name;
 - one ``<service>.log`` per process.
 """
 
@@ -22,15 +24,19 @@ from collections import Counter
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
+from services.local_planner.expert.scalar import SFMExpert
 from services.planners import navigator, navigator_names
 from services.recorder.core import read_recording
+from services.recorder.episodes import RecordingError, episode_result, split_episodes
 from services.stack.launch import REPO
 from services.stack.session import record_session
 from services.tools.export_cmd import export_foxglove
 from shared import keys, scenarios
 from shared.cli import command_parser
+from shared.episode import animate_episode, plot_episode
 from shared.errors import ConfigError
 from shared.messages import VelocityCommand, decode_any
+from shared.outcomes import Outcome
 
 DEFAULT_SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
 
@@ -63,6 +69,21 @@ def drivers(records, robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
     return dict(counts)
 
 
+def draw_recording(records, scenario: scenarios.Scenario, metrics: dict, local_planner: str, out: Path,
+                   robot: str = keys.DEFAULT_ROBOT) -> None:
+    """trajectory.png and trajectory.gif of the recorded episode of ``scenario``. Commands whose
+    source is not the local planner itself come from a guard, whose fallback is the SFM expert."""
+    episodes = [e for e in split_episodes(records, robot) if e.scenario == scenario.name]
+    if not episodes:
+        raise RecordingError(f"{out / 'session.mcap'}: no episode of scenario {scenario.name!r}")
+    sources = {c.source for c in episodes[-1].commands.values()}
+    guarded = bool(sources - {local_planner})
+    result = episode_result(episodes[-1], scenario, Outcome(metrics["outcome"]), metrics.get("collided_with"),
+                            fallback_source=SFMExpert.name if guarded else None)
+    plot_episode(result, scenario, out / "trajectory.png")
+    animate_episode(result, scenario, out / "trajectory.gif")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.scenario is None:
         if not DEFAULT_SCENARIO.is_file():
@@ -87,13 +108,15 @@ def run(args: argparse.Namespace) -> int:
         exported = export_foxglove(source, target, args.robot)
     os.replace(tmp, foxglove)
     metrics = session["metrics"]
+    records = read_recording(mcap)
+    draw_recording(records, next(s for s in scenario if s.name == name), metrics, spec.local_planner, out, args.robot)
     summary = {"scenario": name, "planner": spec.name, "local_planner": spec.local_planner,
                "global_planner": spec.global_planner,
                "outcome": metrics["outcome"], "metrics": metrics, "recorder": session["recorder"],
-               "drivers": drivers(read_recording(mcap), args.robot), "foxglove": exported}
+               "drivers": drivers(records, args.robot), "foxglove": exported, "gif": "trajectory.gif"}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     driven = ", ".join(f"{source} {ticks}" for source, ticks in sorted(summary["drivers"].items()))
     print(f"{name}: {metrics['outcome']} after {metrics['time']:.2f} s with {spec.name} (local: "
           f"{spec.local_planner}, global: {spec.global_planner}); ticks driven by: {driven}")
-    print(f"wrote {mcap}, {foxglove}, {out / 'summary.json'}, {out / 'trajectory.png'}")
+    print(f"wrote {mcap}, {foxglove}, {out / 'summary.json'}, {out / 'trajectory.png'}, {out / 'trajectory.gif'}")
     return 0
