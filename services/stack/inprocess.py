@@ -22,7 +22,8 @@ changes nothing they compute.
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from services.sim.core import Simulator
 from shared.episode import DEFAULT_DT, EpisodeRecorder, EpisodeResult, tick_limit
