@@ -290,8 +290,10 @@ class CNPPlanner:
     def _refine(self, gamma, contexts, vias_list, real, room) -> list[Candidate]:
         """Decode the candidates; while none is collision-free, each colliding one gets, per round,
         one more via-point for each obstacle (and wall) it hits, where it hits deepest, pushed out
-        on the side it already passes, ``refine_growth`` (m) further each round."""
+        on the side it already passes, ``refine_growth`` (m) further each round. A candidate that
+        never becomes collision-free keeps its round of most clearance."""
         done: list[Candidate | None] = [None] * len(contexts)
+        widest: list[Candidate | None] = [None] * len(contexts)
         t = self.t.double().numpy()
         for round_ in range(self.refine_rounds + 1):
             todo = [i for i, c in enumerate(done) if c is None]
@@ -302,8 +304,10 @@ class CNPPlanner:
             margin = ROBOT_RADIUS + self.via_clearances[0] + self.refine_growth * round_
             for i, mean, sigma in zip(todo, means, sigmas):
                 candidate = self._candidate(vias_list[i], mean, sigma, real, room)
+                if widest[i] is None or candidate.clearance > widest[i].clearance:
+                    widest[i] = candidate
                 if candidate.collision_free or round_ == self.refine_rounds or found:
-                    done[i] = candidate
+                    done[i] = candidate if candidate.collision_free else widest[i]
                     continue
                 pushes = self._push_outs(mean, real, room, margin, self.min_clearance)
                 vias = [(float(t[k]), float(x), float(y)) for k, (x, y) in pushes]
