@@ -83,9 +83,9 @@ class Task(Protocol):
 
 def task_type(kind: str) -> tuple[type, dict[str, TrainConfig]]:
     """The task class owning ``kind`` and its kinds' default configs (imported lazily)."""
-    from services.learning import train_global, train_local
+    from services.learning import train_global, train_local, train_path_local
 
-    for module in (train_global, train_local):
+    for module in (train_global, train_local, train_path_local):
         if kind in module.DEFAULTS:
             return module.TASK, module.DEFAULTS
     raise ConfigError(f"kind: {kind!r} is not a model kind (known: {', '.join(KINDS)})")

@@ -262,3 +262,174 @@ class FFNNLocalPlanner(LearnedLocalPlanner):
 
     def _output(self, h):
         return h * self._y_std + self._y_mean, np.full(2, math.nan)
+
+
+PATH_CONTEXT_SPACING = 0.5
+"""m between the path points that condition ``cnp-path``, the first one this far ahead."""
+PATH_CONTEXT_POINTS = 6
+"""How many path points condition ``cnp-path`` (0.5 m to 3 m ahead)."""
+STOP_DECEL = 0.5
+"""m/s^2 of the arrival profile of the path velocities (the SFM expert's ``stop_decel``)."""
+
+
+def arc_length(path: np.ndarray) -> np.ndarray:
+    """(K,) cumulative length of a polyline (K, 2), m, starting at 0."""
+    steps = np.hypot(*np.diff(path, axis=0).T)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def along(path: np.ndarray, s: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points and unit tangents (query.shape + (2,)) of polyline ``path`` (K, 2) with arc
+    lengths ``s`` (K,) at arc lengths ``query`` (clamped to the path; zero tangent on a point path)."""
+    query = np.clip(query, 0.0, s[-1])
+    points = np.stack([np.interp(query, s, path[:, 0]), np.interp(query, s, path[:, 1])], axis=-1)
+    segment = np.clip(np.searchsorted(s, query, side="right") - 1, 0, max(len(path) - 2, 0))
+    if len(path) < 2:
+        return points, np.zeros_like(points)
+    step = path[segment + 1] - path[segment]
+    length = np.hypot(step[..., 0], step[..., 1])[..., None]
+    return points, np.where(length > 1e-9, step / np.maximum(length, 1e-9), 0.0)
+
+
+def project(path: np.ndarray, s: np.ndarray, position: np.ndarray) -> float:
+    """Arc length of the point of polyline ``path`` nearest to ``position``, m."""
+    if len(path) < 2:
+        return 0.0
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", position - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0, 1)
+    nearest = a + t[:, None] * ab
+    k = int(np.argmin(np.hypot(*(nearest - position).T)))
+    return float(s[k] + t[k] * (s[k + 1] - s[k]))
+
+
+def path_velocities(points: np.ndarray, tangents: np.ndarray, goal: np.ndarray,
+                    max_speed: float = MAX_SPEED, stop_decel: float = STOP_DECEL) -> np.ndarray:
+    """Velocity along a path at its points (..., 2): the tangent times the expert's speed profile
+    min(max_speed, sqrt(2 stop_decel d)), d the distance to the goal."""
+    distance = np.hypot(*np.moveaxis(np.asarray(goal) - points, -1, 0))
+    return tangents * np.minimum(max_speed, np.sqrt(2.0 * stop_decel * distance))[..., None]
+
+
+def path_context(path: np.ndarray | None, robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
+                 names: tuple[str, ...] | list[str], room, spacing: float = PATH_CONTEXT_SPACING,
+                 count: int = PATH_CONTEXT_POINTS, max_speed: float = MAX_SPEED,
+                 stop_decel: float = STOP_DECEL) -> tuple[np.ndarray, np.ndarray]:
+    """The context set of ``cnp-path`` at run time: for each path point ``spacing``, 2 ``spacing``,
+    ... ahead of the robot's projection (up to ``count``, none beyond the path's end), the
+    observation the robot would have there (:func:`features`, same goal, discs and room) and the
+    velocity along the path there. (n, in_dim), (n, 2); n = 0 without a path."""
+    width = in_dim(names)
+    if path is None or len(path) < 2:
+        return np.zeros((0, width)), np.zeros((0, 2))
+    path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    s = arc_length(path)
+    query = project(path, s, np.asarray(robot, dtype=np.float64)[:2]) + spacing * np.arange(1, count + 1)
+    query = query[query <= s[-1]]
+    if not len(query):
+        return np.zeros((0, width)), np.zeros((0, 2))
+    points, tangents = along(path, s, query)
+    rows = np.zeros((len(points), 6))
+    rows[:, :2] = points
+    discs = np.broadcast_to(np.asarray(discs, dtype=np.float64).reshape(1, -1, 5), (len(points), len(discs), 5))
+    u = features(rows, np.broadcast_to(goal, (len(points), 2)), discs, names, room)
+    return u, path_velocities(points, tangents, goal, max_speed, stop_decel)
+
+
+def check_path_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...]:
+    """Validate a ``cnp-path`` checkpoint (features, shapes, its path-context settings); returns its features."""
+    names = checkpoint.meta.get("features")
+    if not isinstance(names, (list, tuple)) or not names or any(n not in FEATURES for n in names):
+        raise CheckpointError(f"{path}: meta.features {names!r} is not a list of {list(FEATURES)}")
+    if not isinstance(checkpoint.model, CNP) or checkpoint.meta.get("planner") != "cnp-path":
+        raise CheckpointError(f"{path}: meta.planner {checkpoint.meta.get('planner')!r} is not a 'cnp-path' CNP")
+    config = checkpoint.model.config
+    if config.in_dim != in_dim(names) or config.out_dim != len(OUTPUTS):
+        raise CheckpointError(f"{path}: in_dim/out_dim {config.in_dim}/{config.out_dim} do not match features "
+                              f"{list(names)} and outputs {list(OUTPUTS)}")
+    for key in ("context_spacing", "context_points", "stop_decel"):
+        value = checkpoint.meta.get(key)
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise CheckpointError(f"{path}: meta.{key} {value!r} is not a positive number")
+    return tuple(names)
+
+
+class PathCNPLocalPlanner:
+    """The local CNP conditioned at run time on the global path (``cnp-path``).
+
+    Each step the context is :func:`path_context` of the view's path, so r says which way round
+    the path goes and one network follows either side. Without a path (or past its end) the
+    context is empty and r is 0, which training also shows it (context dropout): the model then
+    drives towards the goal. Same output rules and ``last_sigma``/``last_input_z`` as
+    :class:`LearnedLocalPlanner`; no state between steps.
+    """
+
+    kind = "cnp"
+    name = "cnp-path"
+
+    def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
+        path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_path.pt"
+        self.checkpoint = load_checkpoint(path, role=ROLE, kind=self.kind)
+        self.features = check_path_local(self.checkpoint, path)
+        meta = self.checkpoint.meta
+        self.max_speed = float(max_speed if max_speed is not None else meta.get("max_speed", MAX_SPEED))
+        self.spacing, self.count = float(meta["context_spacing"]), int(meta["context_points"])
+        self.stop_decel = float(meta["stop_decel"])
+        norm = self.checkpoint.normaliser
+        self._u_mean, self._u_std = np.array(norm.u_mean), np.array(norm.u_std)
+        self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
+        model: CNP = self.checkpoint.model
+        self._latent, self._sigma_floor = model.config.latent, model.config.sigma_floor
+        self._encoder, self._decoder = _linears(model.encoder), _linears(model.decoder)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_sigma = np.full(2, math.nan)
+        self.last_input_z = math.nan
+        self.last_context = 0
+
+    @staticmethod
+    def _mlp(layers, h: np.ndarray) -> np.ndarray:
+        for i, (weight, bias) in enumerate(layers):
+            h = h @ weight.T + bias
+            if i < len(layers) - 1:
+                h = np.maximum(h, 0.0)
+        return h
+
+    def represent(self, context_u: np.ndarray, context_y: np.ndarray) -> np.ndarray:
+        """r (latent,) of a context set in physical units; zeros for an empty one."""
+        if not len(context_u):
+            return np.zeros(self._latent)
+        z = np.concatenate([(context_u - self._u_mean) / self._u_std, (context_y - self._y_mean) / self._y_std], 1)
+        return self._mlp(self._encoder, z).mean(axis=0)
+
+    def predict(self, u: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (vx, vy) and sigma (m/s) for one input row given r."""
+        out = self._mlp(self._decoder, np.concatenate([r, (u - self._u_mean) / self._u_std]))
+        mean, raw = out[:2], out[2:]
+        return mean * self._y_std + self._y_mean, (self._sigma_floor + np.logaddexp(0.0, raw)) * self._y_std
+
+    def step(self, view: WorldView) -> Twist:
+        """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
+        u = view_features(view, self.features)
+        robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
+        discs = np.concatenate([np.asarray(view.obstacles, dtype=np.float64).reshape(-1, 5),
+                                np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)])
+        context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
+                                            discs[discs[:, 2] > 0], self.features, view.room, self.spacing,
+                                            self.count, self.max_speed, self.stop_decel)
+        keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
+        context_u, context_y = context_u[keep], context_y[keep]
+        self.last_context = len(context_u)
+        if not np.all(np.isfinite(u)):
+            self.last_sigma, self.last_input_z = np.full(2, math.inf), math.inf
+            return Twist(0.0, 0.0, 0.0)
+        self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
+        mean, self.last_sigma = self.predict(u, self.represent(context_u, context_y))
+        vx, vy = float(mean[0]), float(mean[1])
+        if not (math.isfinite(vx) and math.isfinite(vy)):
+            return Twist(0.0, 0.0, 0.0)
+        speed = math.hypot(vx, vy)
+        if speed > self.max_speed:
+            vx, vy = vx * self.max_speed / speed, vy * self.max_speed / speed
+        return Twist(vx, vy, 0.0)

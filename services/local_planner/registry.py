@@ -3,7 +3,8 @@
 ``sfm`` (the SFM expert), ``cnp-local`` and ``ffnn-local`` (the learned local models, shipped
 weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
-``fallback=FallbackConfig(...)`` sets its thresholds), and ``dwa`` (the Dynamic Window Approach,
+``fallback=FallbackConfig(...)`` sets its thresholds), ``cnp-path`` / ``cnp-path-fallback`` (the
+local CNP conditioned on the global path it is given), and ``dwa`` (the Dynamic Window Approach,
 services.local_planner.dwa). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
 it keeps the contract. Factories import lazily, so listing names costs nothing.
@@ -11,7 +12,8 @@ it keeps the contract. Factories import lazily, so listing names costs nothing.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from shared.planning import LocalPlanner
 from shared.registry import Registry
@@ -32,6 +34,11 @@ def _cnp_local(**options: Any) -> LocalPlanner:
 def _ffnn_local(**options: Any) -> LocalPlanner:
     from services.local_planner.learned import FFNNLocalPlanner
     return FFNNLocalPlanner(**options)
+
+
+def _cnp_path(**options: Any) -> LocalPlanner:
+    from services.local_planner.learned import PathCNPLocalPlanner
+    return PathCNPLocalPlanner(**options)
 
 
 def _dwa(**options: Any) -> LocalPlanner:
@@ -60,3 +67,5 @@ register("cnp-local", _cnp_local)
 register("ffnn-local", _ffnn_local)
 register("cnp-local-fallback", _guarded(_cnp_local))
 register("ffnn-local-fallback", _guarded(_ffnn_local))
+register("cnp-path", _cnp_path)
+register("cnp-path-fallback", _guarded(_cnp_path))

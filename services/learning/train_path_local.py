@@ -1,0 +1,179 @@
+"""The training task of the path-conditioned local CNP (``path-local``, the ``cnp-path`` planner).
+
+A task is one demonstration sample (the target: its input row of
+:func:`services.local_planner.learned.features` and the expert's (vx, vy)) with the context the
+planner builds at run time from a global path, here built from the same demonstration's own
+future trajectory: the points ``context_spacing``, 2 ``context_spacing``, ... (up to
+``context_points``, none past the trajectory's end) ahead of the sample along it, each with the
+observation the robot would have there (the sample's discs and room) and the velocity along the
+trajectory there with the expert's speed profile
+(:func:`services.local_planner.learned.path_velocities`). The targets' recorded velocities never
+enter the context, so train and run build it by the same maths from a path alone.
+
+With probability ``context_drop`` a task's context is empty (r = 0), as at run time without a
+path, so the model also learns to drive towards the goal. Batches of ``batch`` tasks, Gaussian
+NLL. Validation reports the RMSE with the path context and without any (``rmse_no_context``):
+the gap is what the conditioning buys offline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.learning.train import TrainConfig
+from services.learning.train_local import pairs
+from services.local_planner.learned import (
+    FEATURES,
+    MAX_SPEED,
+    ROLE,
+    STOP_DECEL,
+    along,
+    arc_length,
+    features,
+    in_dim,
+    path_velocities,
+)
+from shared.dataset import Demonstrations
+from shared.errors import ConfigError
+from shared.model import CNP, Checkpoint, CNPConfig, Normaliser, gaussian_nll
+
+
+@dataclass(frozen=True)
+class PathLocalConfig(TrainConfig):
+    """``features``: model inputs; the path context: ``context_points`` points ``context_spacing``
+    m apart; ``context_drop``: probability of an empty context."""
+
+    features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
+    context_spacing: float = 0.5
+    context_points: int = 6
+    context_drop: float = 0.1
+    path_blend: float = 0.0
+
+
+DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig()}
+
+
+def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: float, count: int,
+                       blend: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every sample's context from its own episode's future path: u (S, count, in_dim), y (S, count, 2),
+    mask (S, count) (False past the trajectory's end).
+
+    ``blend`` (S,) in [0, 1) pulls each sample's context points that fraction of the way towards
+    the episode's start-goal line, keeping the side they pass on: a global path cuts closer to
+    obstacles than the expert drives, and the model must not follow it into them.
+    """
+    samples, width = data.samples, in_dim(names)
+    context_u = np.zeros((samples, count, width), dtype=np.float32)
+    context_y = np.zeros((samples, count, 2), dtype=np.float32)
+    mask = np.zeros((samples, count), dtype=bool)
+    discs_all = np.concatenate([data.obstacles, data.pedestrians], axis=1).astype(np.float64)
+    offsets = spacing * np.arange(1, count + 1)
+    for e in range(len(data)):
+        a, b = int(data.offsets[e]), int(data.offsets[e + 1])
+        path = data.robot[a:b, :2].astype(np.float64)
+        s = arc_length(path)
+        query = s[:, None] + offsets[None, :]
+        points, tangents = along(path, s, query)
+        goal = data.goal[e].astype(np.float64)
+        if blend is not None:
+            start = data.start[e].astype(np.float64)
+            line = (goal - start) / max(float(np.hypot(*(goal - start))), 1e-9)
+            rel = points - start
+            lateral = rel - (rel @ line)[..., None] * line
+            points = points - blend[a:b, None, None] * lateral
+            sideways = tangents - (tangents @ line)[..., None] * line
+            tangents = tangents - blend[a:b, None, None] * sideways
+            tangents = tangents / np.maximum(np.hypot(tangents[..., 0], tangents[..., 1]), 1e-9)[..., None]
+        rows = np.zeros(((b - a) * count, 6))
+        rows[:, :2] = points.reshape(-1, 2)
+        discs = np.repeat(discs_all[a:b], count, axis=0)
+        u = features(rows, np.broadcast_to(goal, (len(rows), 2)), discs, names, data.room[e])
+        context_u[a:b] = u.reshape(b - a, count, width)
+        context_y[a:b] = path_velocities(points, tangents, goal, MAX_SPEED, STOP_DECEL)
+        mask[a:b] = query <= s[-1]
+    return context_u, context_y, mask
+
+
+class PathLocalTask:
+    """Demonstration samples with their path contexts, for the ``path-local`` CNP."""
+
+    role = ROLE
+    TRAIN_METRIC_PAIRS = 20000
+    """Training-set metrics are taken on the first this many samples."""
+
+    def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
+                 config: PathLocalConfig, rng: np.random.Generator):
+        unknown = [n for n in config.features if n not in FEATURES]
+        if unknown:
+            raise ConfigError(f"features: unknown feature {unknown[0]!r} (known: {', '.join(FEATURES)})")
+        if config.context_points < 1 or not config.context_spacing > 0:
+            raise ConfigError("context_points/context_spacing: need at least one point a positive distance apart")
+        if not 0.0 <= config.context_drop < 1.0:
+            raise ConfigError(f"context_drop: {config.context_drop!r} is not a probability below 1")
+        if not 0.0 <= config.path_blend < 1.0:
+            raise ConfigError(f"path_blend: {config.path_blend!r} is not a fraction in [0, 1)")
+        self.kind, self.config, self.names = kind, config, tuple(config.features)
+        train, held = demos.select(np.sort(fit)), demos.select(np.sort(val)) if len(val) else None
+        u, y = pairs(train, self.names)
+        self.normaliser = Normaliser.fit(torch.from_numpy(u), torch.from_numpy(y))
+        self.rng = rng
+        self.train = self._tensors(train, config.path_blend)
+        self.val = self._tensors(held) if held is not None else None
+
+    def _tensors(self, data: Demonstrations, blend: float = 0.0) -> tuple[torch.Tensor, ...]:
+        """Normalised query u, target y, context u, context y and mask of every sample."""
+        norm, c = self.normaliser, self.config
+        u, y = pairs(data, self.names)
+        fractions = self.rng.uniform(0.0, blend, data.samples) if blend > 0 else None
+        cu, cy, mask = trajectory_context(data, self.names, c.context_spacing, c.context_points, fractions)
+        return (norm.u(torch.from_numpy(u)).float(), norm.y(torch.from_numpy(y)).float(),
+                norm.u(torch.from_numpy(cu)).float(), norm.y(torch.from_numpy(cy)).float(), torch.from_numpy(mask))
+
+    def build(self) -> torch.nn.Module:
+        c = self.config
+        return CNP(CNPConfig(in_dim=in_dim(self.names), out_dim=2, hidden=c.hidden, latent=c.latent))
+
+    def loss(self, model: torch.nn.Module, generator: torch.Generator) -> torch.Tensor:
+        u, y, cu, cy, mask = self.train
+        index = torch.randint(len(u), (self.config.batch,), generator=generator)
+        keep = torch.rand(len(index), 1, generator=generator) >= self.config.context_drop
+        mean, sigma = model(cu[index], cy[index], u[index, None], mask[index] & keep)
+        return gaussian_nll(mean, sigma, y[index, None])
+
+    @torch.no_grad()
+    def _metrics(self, model: torch.nn.Module, tensors, limit: int | None = None) -> dict[str, float]:
+        """Velocity RMSE (m/s) with the path context and without, NLL and mean sigma (m/s) with it."""
+        u, y, cu, cy, mask = (t[:limit] for t in tensors)
+        if not len(u):
+            return {}
+        norm, metrics = self.normaliser, {}
+        for label, m in (("", mask), ("_no_context", torch.zeros_like(mask))):
+            mean, sigma = model(cu, cy, u[:, None], m)
+            mean, sigma = mean[:, 0], sigma[:, 0]
+            metrics[f"rmse{label}"] = torch.sqrt(((norm.y_back(mean) - norm.y_back(y)) ** 2).sum(-1).mean()).item()
+            if not label:
+                metrics["nll"] = gaussian_nll(mean, sigma, y).item()
+                metrics["sigma"] = norm.sigma_back(sigma).mean().item()
+        return metrics
+
+    def evaluate(self, model: torch.nn.Module) -> dict[str, float]:
+        return self._metrics(model, self.val) if self.val is not None else {}
+
+    def finish(self, checkpoint: Checkpoint) -> dict[str, Any]:
+        c = self.config
+        metrics = {**{f"train_{k}": v for k, v in self._metrics(checkpoint.model, self.train,
+                                                                self.TRAIN_METRIC_PAIRS).items()},
+                   **{f"val_{k}": v for k, v in self.evaluate(checkpoint.model).items()}}
+        checkpoint.meta.update({"planner": "cnp-path", "features": list(self.names), "outputs": ["vx", "vy"],
+                                "max_speed": MAX_SPEED, "context": "path", "context_spacing": c.context_spacing,
+                                "context_points": c.context_points, "context_drop": c.context_drop,
+                                "path_blend": c.path_blend,
+                                "stop_decel": STOP_DECEL})
+        return metrics
+
+
+TASK = PathLocalTask
