@@ -10,9 +10,12 @@ trajectory there with the expert's speed profile
 (:func:`services.local_planner.learned.path_velocities`). The targets' recorded velocities never
 enter the context, so train and run build it by the same maths from a path alone.
 
-With probability ``context_drop`` a task's context is empty (r = 0), as at run time without a
-path, so the model also learns to drive towards the goal. Batches of ``batch`` tasks, Gaussian
-NLL. Validation reports the RMSE with the path context and without any (``rmse_no_context``):
+Each sample's context path is its trajectory pulled towards the start-goal line by a random
+fraction up to ``path_blend``, keeping its side: the global CNP's paths cut closer to obstacles
+than the expert drives (some pass through them), and a model trained only on the exact
+trajectory follows such a path into the obstacle. With probability ``context_drop`` a task's
+context is empty (r = 0), as at run time without a path, so the model also learns to drive
+towards the goal. Batches of ``batch`` tasks, Gaussian NLL. Validation reports the RMSE with the path context and without any (``rmse_no_context``):
 the gap is what the conditioning buys offline.
 """
 
@@ -45,13 +48,14 @@ from shared.model import CNP, Checkpoint, CNPConfig, Normaliser, gaussian_nll
 @dataclass(frozen=True)
 class PathLocalConfig(TrainConfig):
     """``features``: model inputs; the path context: ``context_points`` points ``context_spacing``
-    m apart; ``context_drop``: probability of an empty context."""
+    m apart; ``context_drop``: probability of an empty context; ``path_blend``: largest fraction
+    by which a context path is pulled towards the start-goal line."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
     context_points: int = 6
     context_drop: float = 0.1
-    path_blend: float = 0.0
+    path_blend: float = 0.9
 
 
 DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig()}
