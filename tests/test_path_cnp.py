@@ -121,6 +121,8 @@ def test_bad_options_and_other_checkpoints_are_clear_errors(expert_data, tmp_pat
         train("path-local", expert_data, tmp_path / "x.pt", progress=False, **{**FEW, "path_blend": 1.0})
     with pytest.raises(ConfigError, match="context_drop"):
         train("path-local", expert_data, tmp_path / "x.pt", progress=False, **{**FEW, "context_drop": 1.0})
+    with pytest.raises(ConfigError, match="skip_start"):
+        train("path-local", expert_data, tmp_path / "x.pt", progress=False, **{**FEW, "skip_start": -1.0})
     with pytest.raises(CheckpointError, match="meta.planner"):
         PathCNPLocalPlanner(WEIGHTS / "cnp.pt")
 

@@ -49,13 +49,16 @@ from shared.model import CNP, Checkpoint, CNPConfig, Normaliser, gaussian_nll
 class PathLocalConfig(TrainConfig):
     """``features``: model inputs; the path context: ``context_points`` points ``context_spacing``
     m apart; ``context_drop``: probability of an empty context; ``path_blend``: largest fraction
-    by which a context path is pulled towards the start-goal line."""
+    by which a context path is pulled towards the start-goal line; ``skip_start``: s at the start
+    of each training episode whose samples are no targets (the expert is still accelerating from
+    rest there, and without the velocity as input those small commands make the model creep)."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
     context_points: int = 6
     context_drop: float = 0.1
     path_blend: float = 0.9
+    skip_start: float = 1.0
 
 
 DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig()}
@@ -118,6 +121,8 @@ class PathLocalTask:
             raise ConfigError("context_points/context_spacing: need at least one point a positive distance apart")
         if not 0.0 <= config.context_drop < 1.0:
             raise ConfigError(f"context_drop: {config.context_drop!r} is not a probability below 1")
+        if not config.skip_start >= 0:
+            raise ConfigError(f"skip_start: {config.skip_start!r} is not a non-negative time")
         if not 0.0 <= config.path_blend < 1.0:
             raise ConfigError(f"path_blend: {config.path_blend!r} is not a fraction in [0, 1)")
         self.kind, self.config, self.names = kind, config, tuple(config.features)
@@ -126,6 +131,9 @@ class PathLocalTask:
         self.normaliser = Normaliser.fit(torch.from_numpy(u), torch.from_numpy(y))
         self.rng = rng
         self.train = self._tensors(train, config.path_blend)
+        if config.skip_start > 0:
+            keep = torch.from_numpy(train.times >= config.skip_start)
+            self.train = tuple(t[keep] for t in self.train)
         self.val = self._tensors(held) if held is not None else None
 
     def _tensors(self, data: Demonstrations, blend: float = 0.0) -> tuple[torch.Tensor, ...]:
@@ -175,7 +183,7 @@ class PathLocalTask:
         checkpoint.meta.update({"planner": "cnp-path", "features": list(self.names), "outputs": ["vx", "vy"],
                                 "max_speed": MAX_SPEED, "context": "path", "context_spacing": c.context_spacing,
                                 "context_points": c.context_points, "context_drop": c.context_drop,
-                                "path_blend": c.path_blend,
+                                "path_blend": c.path_blend, "skip_start": c.skip_start,
                                 "stop_decel": STOP_DECEL})
         return metrics
 
