@@ -85,13 +85,16 @@ def task_type(kind: str) -> tuple[type, dict[str, TrainConfig]]:
     """The task class owning ``kind`` and its kinds' default configs (imported lazily)."""
     from services.learning import train_global, train_local, train_path_local
 
-    for module in (train_global, train_local, train_path_local):
+    modules = (train_global, train_local, train_path_local)
+    for module in modules:
         if kind in module.DEFAULTS:
             return module.TASK, module.DEFAULTS
-    raise ConfigError(f"kind: {kind!r} is not a model kind (known: {', '.join(KINDS)})")
+    known = [name for module in modules for name in module.DEFAULTS]
+    raise ConfigError(f"kind: {kind!r} is not a model kind (known: {', '.join(known)})")
 
 
 KINDS = ("global", "ffnn-global", "local", "ffnn-local")
+"""The four kinds of the paper's models (``path-local``, the path-conditioned local CNP, is the fifth)."""
 
 
 def configure(defaults: TrainConfig, **overrides: Any) -> TrainConfig:
