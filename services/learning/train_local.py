@@ -21,9 +21,8 @@ import numpy as np
 import torch
 
 from services.learning.train import TrainConfig
-from services.local_planner.learned import FEATURES, MAX_SPEED, ROLE, context_digest, features, in_dim
+from services.local_planner.learned import MAX_SPEED, ROLE, check_features, context_digest, features, in_dim
 from shared.dataset import Demonstrations
-from shared.errors import ConfigError
 from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, Normaliser, gaussian_nll
 
 
@@ -59,9 +58,7 @@ class LocalTask:
 
     def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
                  config: LocalConfig, rng: np.random.Generator):
-        unknown = [n for n in config.features if n not in FEATURES]
-        if unknown:
-            raise ConfigError(f"features: unknown feature {unknown[0]!r} (known: {', '.join(FEATURES)})")
+        check_features(config.features)
         self.kind, self.config, self.names = kind, config, tuple(config.features)
         self.cnp = kind == "local"
         u_train, y_train = pairs(demos.select(np.sort(fit)), self.names)

@@ -30,12 +30,12 @@ import torch
 from services.learning.train import TrainConfig
 from services.learning.train_local import pairs
 from services.local_planner.learned import (
-    FEATURES,
     MAX_SPEED,
     ROLE,
     STOP_DECEL,
     along,
     arc_length,
+    check_features,
     features,
     in_dim,
     path_velocities,
@@ -114,9 +114,7 @@ class PathLocalTask:
 
     def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
                  config: PathLocalConfig, rng: np.random.Generator):
-        unknown = [n for n in config.features if n not in FEATURES]
-        if unknown:
-            raise ConfigError(f"features: unknown feature {unknown[0]!r} (known: {', '.join(FEATURES)})")
+        check_features(config.features)
         if config.context_points < 1 or not config.context_spacing > 0:
             raise ConfigError("context_points/context_spacing: need at least one point a positive distance apart")
         if not 0.0 <= config.context_drop < 1.0:

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared.errors import ConfigError
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import Twist, WorldView
 
@@ -136,6 +137,24 @@ def _linears(sequential: torch.nn.Sequential) -> list[tuple[np.ndarray, np.ndarr
             for m in sequential if isinstance(m, torch.nn.Linear)]
 
 
+def limited_twist(mean: np.ndarray, max_speed: float) -> Twist:
+    """A model's (vx, vy) as a twist: zero if not finite, scaled down to ``max_speed`` if faster."""
+    vx, vy = float(mean[0]), float(mean[1])
+    if not (math.isfinite(vx) and math.isfinite(vy)):
+        return Twist(0.0, 0.0, 0.0)
+    speed = math.hypot(vx, vy)
+    if speed > max_speed:
+        vx, vy = vx * max_speed / speed, vy * max_speed / speed
+    return Twist(vx, vy, 0.0)
+
+
+def check_features(names) -> None:
+    """A ConfigError naming the first unknown feature of a model's input list."""
+    unknown = [n for n in names if n not in FEATURES]
+    if unknown:
+        raise ConfigError(f"features: unknown feature {unknown[0]!r} (known: {', '.join(FEATURES)})")
+
+
 def context_digest(context_u: list, context_y: list) -> str:
     """SHA-256 of the stored context set (the weights checksum does not cover meta)."""
     data = np.asarray(context_u, dtype=np.float64).tobytes() + np.asarray(context_y, dtype=np.float64).tobytes()
@@ -216,13 +235,7 @@ class LearnedLocalPlanner:
             return Twist(0.0, 0.0, 0.0)
         self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
         mean, self.last_sigma = self.predict(u)
-        vx, vy = float(mean[0]), float(mean[1])
-        if not (math.isfinite(vx) and math.isfinite(vy)):
-            return Twist(0.0, 0.0, 0.0)
-        speed = math.hypot(vx, vy)
-        if speed > self.max_speed:
-            vx, vy = vx * self.max_speed / speed, vy * self.max_speed / speed
-        return Twist(vx, vy, 0.0)
+        return limited_twist(mean, self.max_speed)
 
 
 class CNPLocalPlanner(LearnedLocalPlanner):
@@ -426,10 +439,4 @@ class PathCNPLocalPlanner:
             return Twist(0.0, 0.0, 0.0)
         self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
         mean, self.last_sigma = self.predict(u, self.represent(context_u, context_y))
-        vx, vy = float(mean[0]), float(mean[1])
-        if not (math.isfinite(vx) and math.isfinite(vy)):
-            return Twist(0.0, 0.0, 0.0)
-        speed = math.hypot(vx, vy)
-        if speed > self.max_speed:
-            vx, vy = vx * self.max_speed / speed, vy * self.max_speed / speed
-        return Twist(vx, vy, 0.0)
+        return limited_twist(mean, self.max_speed)
