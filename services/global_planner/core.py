@@ -27,14 +27,14 @@ from __future__ import annotations
 import itertools
 from collections import Counter
 from dataclasses import dataclass, replace
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from shared import scenarios
-from shared.errors import ConfigError
+from shared.errors import ConfigError, require_numbers
 from shared.messages import Path as PathMessage
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
@@ -386,7 +386,7 @@ def project(points: np.ndarray, position: np.ndarray) -> tuple[float, float, int
     return float(distance[i]), along, i, nearest[i]
 
 
-class ReplanReason(str, Enum):
+class ReplanReason(StrEnum):
     """Why the Replanner planned; equal to (and serialised as) its string value."""
 
     NEW_GOAL = "new_goal"
@@ -394,9 +394,6 @@ class ReplanReason(str, Enum):
     STALLED = "stalled"
     OFF_CORRIDOR = "off_corridor"
     BLOCKED = "blocked"
-
-    def __str__(self) -> str:
-        return self.value
 
 
 @dataclass(frozen=True)
@@ -426,11 +423,9 @@ class ReplanConfig:
     clearance_margin: float = CLEARANCE_MARGIN
 
     def __post_init__(self):
-        for name in ("stall_time", "stall_distance", "goal_radius", "corridor", "corridor_sigma", "block_margin",
-                     "known_tolerance", "min_interval", "clearance_margin"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"ReplanConfig.{name}: must be finite and >= 0, got {value!r}")
+        require_numbers("ReplanConfig", {name: getattr(self, name) for name in (
+            "stall_time", "stall_distance", "goal_radius", "corridor", "corridor_sigma", "block_margin",
+            "known_tolerance", "min_interval", "clearance_margin")}, strict=False)
 
 
 class Replanner:

@@ -25,23 +25,20 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from shared.planning import ROBOT_RADIUS, LocalPlanner, Twist, WorldView
 
 
-class FallbackReason(str, Enum):
+class FallbackReason(StrEnum):
     """Why the expert took over a tick; equal to (and serialised as) its string value."""
 
     INPUT_SUPPORT = "input_support"
     SIGMA = "sigma"
     NON_FINITE = "non_finite"
     COLLISION_AHEAD = "collision_ahead"
-
-    def __str__(self) -> str:
-        return self.value
 
 
 @dataclass(frozen=True)
