@@ -138,10 +138,13 @@ def test_evaluate_global_writes_the_contract_json_and_the_figure(tmp_path, capsy
     for name in ("cnp", "straight"):
         summary = results["summary"][name]
         assert summary["scenes"] == 6
-        assert {"collision_free_rate", "collision_free_rate_ambiguous", "endpoint_error_median"} <= set(summary)
+        assert {"collision_free_rate", "collision_free_rate_ambiguous", "endpoint_error_median",
+                "repaired_rate"} <= set(summary)
+    assert all(isinstance(row["repaired"], bool) for row in results["scenes"])
     assert results["summary"]["straight"]["endpoint_error_median"] == 0.0
     assert out.with_suffix(".png").stat().st_size > 10_000
-    assert "cnp: 6 scenes" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "cnp: 6 scenes" in printed and "repaired 0.000" in printed
 
 
 def test_push_outs_one_per_hit_obstacle_clear_of_it():
@@ -154,3 +157,75 @@ def test_push_outs_one_per_hit_obstacle_clear_of_it():
     for (_, point), obstacle in zip(pushes, obstacles):
         assert np.linalg.norm(point - obstacle[:2]) == pytest.approx(obstacle[2] + margin)
         assert np.sign(point[0]) == -np.sign(obstacle[0])
+
+
+def _line(start=(0.0, 0.0), goal=(0.0, 13.0), count=101) -> np.ndarray:
+    return np.linspace(start, goal, count)
+
+
+@pytest.mark.parametrize("centre_x", [0.0, 0.08])
+def test_repair_pushes_a_path_through_a_disc_clear_and_keeps_its_ends(centre_x):
+    """Through the centre (no radial direction: the path's normal) or beside it, the band goes round."""
+    path = _line()
+    obstacles = _obstacles((centre_x, 6.5, 0.4))
+    assert core.clearance(path, obstacles) < -0.3
+    repaired = core.repair(path, obstacles, ROOM, core.CLEARANCE_MARGIN)
+    assert repaired.shape == path.shape
+    assert core.clearance(repaired, obstacles) > core.CLEARANCE_MARGIN
+    np.testing.assert_array_equal(repaired[[0, -1]], path[[0, -1]])
+    assert np.abs(repaired[:, 0]).max() < 0.4 + core.ROBOT_RADIUS + 0.2  # hugs the disc, no wide detour
+    assert np.linalg.norm(np.diff(repaired, axis=0), axis=1).max() < 0.2  # no long segment left behind
+
+
+def test_repair_leaves_a_clear_path_unchanged_and_reports_a_gap_it_cannot_open():
+    path = _line()
+    beside = _obstacles((1.5, 6.5, 0.4))
+    assert core.repair(path, beside, ROOM) is path
+    wall_to_wall = _obstacles((0.0, 6.5, 3.9))
+    stuck = core.repair(path, wall_to_wall, ROOM)
+    assert core.clearance(stuck, wall_to_wall) <= core.CLEARANCE_MARGIN
+    np.testing.assert_array_equal(stuck[[0, -1]], path[[0, -1]])
+
+
+def _failing_scene(index: int) -> tuple[np.ndarray, ...]:
+    """A multi-static seed-2026 scene where refinement alone leaves every CNP candidate colliding."""
+    from services.learning.evaluate_global import scene_arrays
+
+    return scene_arrays(scenarios.generate("multi-static", index + 1, seed=2026)[index])
+
+
+def test_shipped_cnp_repairs_a_scene_refinement_leaves_colliding():
+    start, goal, obstacles, room = _failing_scene(9)
+    plain = core.CNPPlanner(core.WEIGHTS / "cnp.pt", repair=False)
+    points, _ = plain.plan(start, goal, obstacles, room)
+    assert core.clearance(points, obstacles, room) < 0 and plain.repairs == 0
+    planner = core.CNPPlanner(core.WEIGHTS / "cnp.pt")
+    candidates = planner.candidates(start, goal, obstacles, room)
+    best = planner.choose(candidates)
+    assert best.repaired and best.collision_free and not any(c.collision_free for c in candidates if not c.repaired)
+    decoded = [c for c in candidates if not c.repaired]
+    assert any(best.sigmas is c.sigmas for c in decoded)  # sigma travels with the repaired path
+    points, sigmas = planner.plan(start, goal, obstacles, room)
+    assert core.clearance(points, obstacles, room) > core.CLEARANCE_MARGIN and planner.repairs == 1
+    assert np.linalg.norm(points[-1] - goal) < 0.3 and np.all(sigmas > 0)
+
+
+def test_shipped_cnp_falls_back_to_most_clearance_when_repair_cannot_help():
+    obstacles = _obstacles((0.0, 6.5, 3.9))
+    start, goal = np.array([0.0, 0.0]), np.array([0.0, 13.0])
+    with_repair = core.CNPPlanner(core.WEIGHTS / "cnp.pt")
+    without = core.CNPPlanner(core.WEIGHTS / "cnp.pt", repair=False)
+    for a, b in zip(with_repair.plan(start, goal, obstacles, ROOM), without.plan(start, goal, obstacles, ROOM)):
+        np.testing.assert_array_equal(a, b)
+    assert with_repair.repairs == 0
+
+
+def test_evaluate_global_rows_say_which_scene_was_repaired():
+    from services.learning.evaluate_global import evaluate
+
+    suite = scenarios.generate("multi-static", 10, seed=2026)[8:10]  # 00008 is clear as decoded, 00009 is not
+    results = evaluate(suite, {"cnp": registry.make("cnp"), "straight": registry.make("straight")}, progress=False)
+    assert [(r["planner"], r["repaired"]) for r in results["scenes"]] == [
+        ("cnp", False), ("cnp", True), ("straight", False), ("straight", False)]
+    assert results["summary"]["cnp"]["repaired_rate"] == 0.5
+    assert results["summary"]["straight"]["repaired_rate"] == 0.0

@@ -8,7 +8,8 @@ y_max. Planners:
 - ``cnp``: the global CNP with mode selection. A CNP conditioned on start and goal alone averages
   the two ways round an obstacle near the line; conditioning also on a via-point beside each
   blocking obstacle picks a mode. Every side combination is decoded in one batch and the
-  collision-free candidate of lowest cost (length, sigma, clearance) wins.
+  collision-free candidate of lowest cost (length, sigma, clearance) wins. If refinement leaves
+  none collision-free, the closest misses are repaired (:func:`repair`, an elastic band).
 - ``cnp-plain``: the same CNP conditioned on start (t = 0) and goal (t = 1) only.
 - ``ffnn``: the 5-layer baseline, (t, gamma) -> (x, y); its sigma is its validation RMSE.
 - ``straight``: the straight line, sigma 0.
@@ -102,6 +103,67 @@ def path_length(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
+def resample(points: np.ndarray) -> np.ndarray:
+    """The polyline's points moved along it to even arc-length spacing (same count, same ends)."""
+    points = np.asarray(points, dtype=np.float64)
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    if len(points) < 3 or along[-1] <= 1e-9:
+        return points.copy()
+    even = np.linspace(0.0, along[-1], len(points))
+    return np.stack([np.interp(even, along, points[:, 0]), np.interp(even, along, points[:, 1])], axis=1)
+
+
+def repair(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM, margin: float = CLEARANCE_MARGIN,
+           extra: float = 0.02, iterations: int = 60, relax: int = 10, smoothing: float = 0.5) -> np.ndarray:
+    """An elastic band: the path deformed until its swept clearance exceeds ``margin`` (m).
+
+    Each iteration spaces the points evenly along the path (so pushed points leave no long
+    segment), pushes every interior point closer than ROBOT_RADIUS + margin + extra to an
+    obstacle disc radially out to that distance (``extra`` covers the chord between two points on
+    the arc), keeps it that far inside the room, measures the exact :func:`clearance`, then takes
+    a Laplacian step (``smoothing`` of the way to its neighbours' mean) that pulls the interior
+    taut. The ends never move. Once clear, up to ``relax`` more iterations smooth the kinks the
+    pushes leave, as long as the path stays clear. Returns the last clear iterate; a path already
+    clear is returned unchanged; if no iterate is clear within ``iterations`` (a gap too narrow,
+    an end too close), the one of most clearance, so the caller checks :func:`clearance`.
+    """
+    require_numbers("repair", {"margin": margin, "extra": extra, "iterations": iterations, "relax": relax,
+                               "smoothing": smoothing}, strict=False)
+    points = np.asarray(points, dtype=np.float64)
+    real = _real(obstacles)
+    best_gap = clearance(points, real, room)
+    if best_gap > margin or len(points) < 3:
+        return points
+    x_min, x_max, y_min, y_max = np.asarray(room, dtype=np.float64)
+    keep = ROBOT_RADIUS + margin + extra
+    low, high = np.array([x_min + keep, y_min + keep]), np.array([x_max - keep, y_max - keep])
+    reach = real[:, 2] + keep
+    band, best, clear, relaxed = points.copy(), points, None, 0
+    for _ in range(int(iterations)):
+        band = resample(band)
+        inner = band[1:-1]
+        offset = inner[:, None, :] - real[None, :, :2]
+        distance = np.linalg.norm(offset, axis=-1)
+        tangent = band[2:] - band[:-2]
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+        away = np.where(distance[..., None] > 1e-9, offset / np.maximum(distance, 1e-9)[..., None],
+                        normal[:, None, :])
+        inner = inner + (np.maximum(reach[None, :] - distance, 0.0)[..., None] * away).sum(axis=1)
+        band[1:-1] = np.clip(inner, low, high)
+        gap = clearance(band, real, room)
+        if gap > margin:
+            clear, relaxed = band.copy(), relaxed + 1
+            if relaxed > relax:
+                break
+        elif clear is not None:
+            break
+        elif gap > best_gap:
+            best, best_gap = band.copy(), gap
+        band[1:-1] += smoothing * (0.5 * (band[:-2] + band[2:]) - band[1:-1])
+    return best if clear is None else clear
+
+
 class StraightPlanner:
     """The straight start-goal line (the no-learning reference); sigma 0."""
 
@@ -171,6 +233,8 @@ class Candidate:
     length: float
     cost: float
     margin: float = 0.0
+    repaired: bool = False
+    """Its points are a :func:`repair` of the decoding (sigma kept per index)."""
 
     @property
     def collision_free(self) -> bool:
@@ -194,7 +258,12 @@ class CNPPlanner:
     it hits deepest, pushed clear on the side it passes, ``refine_growth`` further each round
     and repeated ``refine_weight`` times (the CNP averages its context, so repetition weighs).
     A candidate closer than ``min_clearance`` (m, beyond the robot radius) to an obstacle or wall
-    counts as colliding, so it is refined and ranked after every clear one.
+    counts as colliding, so it is refined and ranked after every clear one. With ``repair``, when
+    no candidate is collision-free after refinement, the ``repair_candidates`` of most clearance
+    are deformed by :func:`repair` (the learned path, pushed just clear; sigma stays with its
+    index) and those that became collision-free join the ranking; if none did, the candidate of
+    most clearance is planned as without repair. ``repairs`` counts the plans that chose a
+    repaired candidate.
     """
 
     def __init__(self, checkpoint: str | Path | Checkpoint, mode_selection: bool = True,
@@ -202,7 +271,8 @@ class CNPPlanner:
                  block_margin: float = 0.3, max_blocking: int = 3, sigma_weight: float = 5.0,
                  clearance_weight: float = 5.0, preferred_clearance: float = 0.3, refine_rounds: int = 4,
                  refine_growth: float = 0.3, refine_weight: int = 4, via_free: float = 0.15,
-                 via_along: tuple[float, ...] = (-0.5, 0.0, 0.5), min_clearance: float = CLEARANCE_MARGIN):
+                 via_along: tuple[float, ...] = (-0.5, 0.0, 0.5), min_clearance: float = CLEARANCE_MARGIN,
+                 repair: bool = True, repair_candidates: int = 4):
         self.checkpoint, source = _as_checkpoint(checkpoint)
         self.k = _check(self.checkpoint, "cnp", source)
         self.model: CNP = self.checkpoint.model
@@ -218,6 +288,9 @@ class CNPPlanner:
         self.via_along = tuple(via_along)
         self.via_free = via_free
         self.min_clearance = min_clearance
+        require_numbers("CNPPlanner", {"repair_candidates": repair_candidates})
+        self.repair, self.repair_candidates = repair, int(repair_candidates)
+        self.repairs = 0
 
     @torch.inference_mode()
     def decode(self, gamma: np.ndarray, contexts: list[list[tuple[float, float, float]]]
@@ -244,6 +317,25 @@ class CNPPlanner:
         return Candidate(vias, points, sigmas, gap, length, cost, self.min_clearance)
 
     def candidates(self, start, goal, obstacles, room=DEFAULT_ROOM) -> list[Candidate]:
+        """The decoded candidates, then (with ``repair``, when none is collision-free) the repaired
+        ones that became collision-free."""
+        decoded = self._decoded(start, goal, obstacles, room)
+        if not (self.repair and self.mode_selection) or any(c.collision_free for c in decoded):
+            return decoded
+        return decoded + self._repaired(decoded, _real(obstacles), room)
+
+    def _repaired(self, candidates: list[Candidate], real: np.ndarray, room) -> list[Candidate]:
+        """The ``repair_candidates`` of most clearance, repaired; those now collision-free."""
+        widest = sorted(candidates, key=lambda c: c.clearance, reverse=True)[:self.repair_candidates]
+        repaired = []
+        for candidate in widest:
+            points = repair(candidate.points, real, room, self.min_clearance)
+            fixed = replace(self._candidate(candidate.vias, points, candidate.sigmas, real, room), repaired=True)
+            if fixed.collision_free:
+                repaired.append(fixed)
+        return repaired
+
+    def _decoded(self, start, goal, obstacles, room) -> list[Candidate]:
         """The plain decoding first, then one per side combination and via clearance."""
         start, goal = np.asarray(start, float), np.asarray(goal, float)
         real = _real(obstacles)
@@ -346,6 +438,7 @@ class CNPPlanner:
 
     def plan(self, start, goal, obstacles, room=DEFAULT_ROOM) -> tuple[np.ndarray, np.ndarray]:
         best = self.choose(self.candidates(start, goal, obstacles, room))
+        self.repairs += best.repaired
         return best.points, best.sigmas
 
 

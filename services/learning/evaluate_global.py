@@ -4,6 +4,8 @@ A scene's path is collision-free when the robot disc swept along it (exactly, se
 stays off every obstacle disc and inside the room. A scene is *ambiguous* when an obstacle's
 centre is within 0.1 m of the start-goal segment (either way round is equally good), and
 *blocking* when an obstacle's disc is within the robot radius of it (the straight line collides).
+A scene is *repaired* when the planner's chosen path is a geometric repair of its model's
+(``CNPPlanner.repairs`` grew during the plan; planners without that count never repair).
 """
 
 from __future__ import annotations
@@ -38,15 +40,17 @@ def classify(start, goal, obstacles) -> dict:
 
 def evaluate_scene(planner, scenario: scenarios.Scenario) -> dict:
     start, goal, obstacles, room = scene_arrays(scenario)
+    repairs = getattr(planner, "repairs", 0)
     began = time.perf_counter()
     points, sigmas = planner.plan(start, goal, obstacles, room)
     elapsed = time.perf_counter() - began
+    repaired = getattr(planner, "repairs", 0) > repairs
     gap = core.clearance(points, obstacles, room)
     return {"scenario": scenario.name, "planner": planner.name, "collision_free": gap > 0.0,
             "clearance": round(gap, 4), "endpoint_error": round(float(np.linalg.norm(points[-1] - goal)), 4),
             "path_length": round(core.path_length(points), 3),
             "mean_sigma": round(float(np.linalg.norm(sigmas, axis=-1).mean()), 4),
-            "plan_ms": round(1000 * elapsed, 3), **classify(start, goal, obstacles)}
+            "plan_ms": round(1000 * elapsed, 3), "repaired": repaired, **classify(start, goal, obstacles)}
 
 
 def _rate(rows: list[dict]) -> float | None:
@@ -64,7 +68,8 @@ def summarize(rows: list[dict]) -> dict:
             "ambiguous_scenes": len(ambiguous), "blocking_scenes": len(blocking),
             "endpoint_error_median": round(float(np.median([r["endpoint_error"] for r in rows])), 4),
             "clearance_median": round(float(np.median([r["clearance"] for r in rows])), 4),
-            "plan_ms_median": round(float(np.median([r["plan_ms"] for r in rows])), 3)}
+            "plan_ms_median": round(float(np.median([r["plan_ms"] for r in rows])), 3),
+            "repaired_rate": round(float(np.mean([r.get("repaired", False) for r in rows])), 4)}
 
 
 def evaluate(suite: list[scenarios.Scenario], planners: dict, progress: bool = True) -> dict:

@@ -2,9 +2,9 @@
 
 Writes the results file (ARCHITECTURE.md) ``{"scenes": [...], "summary": {NAME: {...}}}`` (collision-free
 rate overall, on ambiguous scenes (an obstacle centre within 0.1 m of the start-goal line) and on
-blocking scenes (the straight line collides), endpoint error median, plan time) and, beside it,
-a PNG in the manner of the paper's comparison: a grid of scenes with the expert's, the CNP's and
-the FFNN's paths. ``--planner`` may repeat. Exits 0 when the run completed.
+blocking scenes (the straight line collides), endpoint error median, plan time, the rate of
+scenes whose path was repaired) and, beside it, a PNG in the manner of the paper's comparison: a
+grid of scenes with the expert's, the CNP's and the FFNN's paths. ``--planner`` may repeat. Exits 0 when the run completed.
 """
 
 from __future__ import annotations
@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name}: {s['scenes']} scenes, collision-free {s['collision_free_rate']:.3f} "
               f"(ambiguous {s['ambiguous_scenes']}: {'-' if amb is None else f'{amb:.3f}'}, "
               f"blocking {s['blocking_scenes']}: {'-' if blk is None else f'{blk:.3f}'}), "
-              f"endpoint error median {s['endpoint_error_median']:.3f} m, plan {s['plan_ms_median']:.1f} ms")
+              f"endpoint error median {s['endpoint_error_median']:.3f} m, plan {s['plan_ms_median']:.1f} ms, "
+              f"repaired {s['repaired_rate']:.3f}")
     print(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if args.figure_scenes > 0 else ""))
     return 0
