@@ -14,6 +14,7 @@ from services.learning.train_local import pairs
 from services.local_planner import registry
 from services.local_planner.learned import (
     DEFAULT_WEIGHTS,
+    FEATURES,
     CNPLocalPlanner,
     FFNNLocalPlanner,
     features,
@@ -35,7 +36,7 @@ from shared.model import (
 )
 from shared.planning import WorldView
 
-ALL = ("goal", "goal_direction", "obstacle", "radius", "velocity", "walls")
+ALL = tuple(FEATURES)
 FIT = ("goal", "goal_direction", "obstacle", "velocity", "walls")
 TINY = dict(steps=300, eval_every=100, batch=512, lr=3e-3, hidden=(64, 64, 64), val_fraction=0.2, features=FIT)
 """With the current velocity as an input the expert's next command is nearly determined, so a
@@ -83,8 +84,13 @@ def test_view_features_match_the_vectorised_features():
 
 
 def test_no_obstacle_is_a_far_disc_behind():
-    u = view_features(_view(obstacles=()), ("goal", "obstacle", "radius"))
-    np.testing.assert_allclose(u, [0.0, 13.0, 0.0, -10.0, 0.4])
+    u = view_features(_view(obstacles=()), ("goal", "obstacle", "radius", "obstacle_velocity"))
+    np.testing.assert_allclose(u, [0.0, 13.0, 0.0, -10.0, 0.4, 0.0, 0.0])
+
+
+def test_obstacle_velocity_is_the_nearest_discs():
+    view = _view(obstacles=((0.5, 6.0, 0.4, 0.3, -0.2),), pedestrians=((0.0, 1.0, 0.3, -0.5, 0.1),))
+    np.testing.assert_allclose(view_features(view, ("obstacle", "obstacle_velocity")), [0.0, 1.0, -0.5, 0.1])
 
 
 @pytest.mark.parametrize("kind", ["local", "ffnn-local"])

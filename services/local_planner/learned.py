@@ -12,6 +12,8 @@ global planner). The model input is a row of named features, listed in the check
   over obstacles and pedestrians; with none in view, a virtual disc ``NO_OBSTACLE_DISTANCE``
   behind the robot (where a passed obstacle ends up in the demonstrations);
 - ``radius``: that disc's radius, m;
+- ``obstacle_velocity``: that disc's world-frame velocity, m/s (zero with none in view): which way
+  a moving obstacle or a pedestrian is going;
 - ``velocity``: the robot's current world-frame velocity, m/s;
 - ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
   at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
@@ -50,7 +52,8 @@ from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import Twist, WorldView
 
 ROLE = "local"
-FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "velocity": 2, "walls": 4}
+FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "obstacle_velocity": 2,
+                            "velocity": 2, "walls": 4}
 OUTPUTS = ("vx", "vy")
 NO_OBSTACLE_DISTANCE = 10.0
 NO_OBSTACLE_RADIUS = 0.4
@@ -100,8 +103,9 @@ def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
     present = np.isfinite(gap[rows, nearest])
     obstacle = np.where(present[:, None], offset[rows, nearest], -NO_OBSTACLE_DISTANCE * heading)
     obstacle_radius = np.where(present, radius[rows, nearest], NO_OBSTACLE_RADIUS)
+    obstacle_velocity = np.where(present[:, None], discs[rows, nearest, 3:5], 0.0)
     parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle,
-             "radius": obstacle_radius[:, None], "velocity": robot[:, 3:5]}
+             "radius": obstacle_radius[:, None], "obstacle_velocity": obstacle_velocity, "velocity": robot[:, 3:5]}
     if "walls" in names:
         parts["walls"] = wall_distances(pos[:, 0], pos[:, 1], room)
     return np.concatenate([parts[n] for n in names], axis=1)
@@ -122,11 +126,12 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
     if len(discs):
         dx, dy = discs[:, 0] - x, discs[:, 1] - y
         k = int(np.argmin(np.hypot(dx, dy) - discs[:, 2]))
-        ox, oy, radius = dx[k], dy[k], discs[k, 2]
+        ox, oy, radius, ovx, ovy = dx[k], dy[k], discs[k, 2], discs[k, 3], discs[k, 4]
     else:
         ox, oy, radius = -NO_OBSTACLE_DISTANCE * ux, -NO_OBSTACLE_DISTANCE * uy, NO_OBSTACLE_RADIUS
+        ovx = ovy = 0.0
     parts = {"goal": (gx, gy), "goal_direction": (ux, uy), "obstacle": (ox, oy),
-             "radius": (radius,), "velocity": (robot[3], robot[4])}
+             "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (robot[3], robot[4])}
     if "walls" in names:
         parts["walls"] = wall_distances(x, y, view.room).tolist()
     return np.array([v for n in names for v in parts[n]], dtype=np.float64)

@@ -2,6 +2,10 @@
 
 The expert's desired direction gets small seeded noise (``--noise-std``, rad); only successful
 episodes are kept unless ``--keep-failures``. Engines and output: ``services.learning.collect``.
+
+With ``--driver NAVIGATOR`` (DAgger, ``services.learning.dagger``) that navigator drives (its
+checkpoint ``--driver-weights``, its path from ``--global-planner``) and the noise-free SFM
+expert labels every state it visits; every episode is kept.
 """
 
 from __future__ import annotations
@@ -10,7 +14,8 @@ import argparse
 
 from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
 from shared import scenarios
-from shared.cli import command_parser
+from shared.cli import command_parser, known_names
+from shared.errors import ConfigError
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -27,6 +32,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                              "simulator per episode); default: batch unless the suite has pedestrians")
     parser.add_argument("--workers", type=int, default=None, help="worker processes of --engine sim (default: CPUs)")
     parser.add_argument("--keep-failures", action="store_true", help="keep collisions and timeouts")
+    parser.add_argument("--driver", default=None, metavar="NAVIGATOR",
+                        help="DAgger: this navigator drives, the SFM expert labels its states")
+    parser.add_argument("--driver-weights", default=None, help="checkpoint of the driver's local planner")
+    parser.add_argument("--global-planner", default=None, help="global planner giving the driver a path")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -41,10 +50,32 @@ def run(args: argparse.Namespace) -> int:
             raise scenarios.ScenarioError(f"{', '.join(missing)}: required without --scenarios")
         suite = scenarios.generate(args.family, args.count, args.seed)
         meta = {"family": args.family, "count": args.count, "seed": args.seed}
+    if args.driver is not None:
+        return run_dagger(args, suite, meta)
+    if args.driver_weights is not None or args.global_planner is not None:
+        raise ConfigError("--driver-weights/--global-planner: only with --driver")
     engine = args.engine or ("sim" if any(s.pedestrians for s in suite) else "batch")
     data = collect(suite, args.noise_std, args.workers, args.keep_failures, not args.no_progress, meta,
                    engine=engine)
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations ({data.samples} samples; "
           f"{data.meta['episodes_run'] - len(data)} failures dropped; engine {engine}) to {args.out}")
+    return 0
+
+
+def run_dagger(args: argparse.Namespace, suite: list[scenarios.Scenario], meta: dict) -> int:
+    from services.global_planner.registry import names as global_names
+    from services.learning.dagger import collect_dagger
+    from services.planners import navigator_names
+
+    known_names([args.driver], navigator_names(), "navigator", "--driver")
+    if args.global_planner is not None:
+        known_names([args.global_planner], global_names(), "global planner", "--global-planner")
+    if args.engine == "batch":
+        raise ConfigError("--engine batch: a --driver runs in the simulator (--engine sim)")
+    data = collect_dagger(suite, args.driver, args.global_planner, args.driver_weights, args.workers,
+                          not args.no_progress, meta)
+    data.save(args.out)
+    print(f"wrote {len(data)} labelled episodes ({data.samples} samples; driver {args.driver} "
+          f"succeeded in {data.meta['driver_success_rate']:.3f}) to {args.out}")
     return 0

@@ -1,0 +1,110 @@
+"""Demonstrations on the learner's own states (DAgger; Ross, Gordon & Bagnell 2011).
+
+A model trained only on the expert's trajectories meets, in closed loop, states the expert never
+visited (a little closer to an obstacle, a little off its line), and its errors compound there.
+DAgger fixes the data rather than the model: a *driver* (a navigator, usually the learned one)
+drives each episode, and the SFM expert, stepped on every view beside it, labels each visited
+state with the command it would give. The expert sees the view without the global path, as in
+its own demonstrations, so the labels come from the same teacher as the original data. Failed
+episodes are kept: the states before a collision are the ones the model most needs labelled.
+
+The result is an ordinary dataset (``shared.dataset``) whose ``commands`` are the expert's labels
+and whose trajectories are the driver's, to be trained on together with the expert's own
+demonstrations (``socnav train path-local --data EXPERT.npz DAGGER.npz``).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from shared import scenarios
+from shared.dataset import Demonstrations, from_episode
+from shared.planning import LocalPlanner, Twist, WorldView
+
+
+class ExpertLabels:
+    """A local planner that drives with ``driver`` and records what ``expert`` would command.
+
+    ``labels`` holds one world-frame (vx, vy, omega) row per step, the expert's answer for the
+    view the driver was given, minus the path.
+    """
+
+    def __init__(self, driver: LocalPlanner, expert: LocalPlanner):
+        self.driver, self.expert = driver, expert
+        self.name = driver.name
+        self.reset()
+
+    def reset(self) -> None:
+        self.driver.reset()
+        self.expert.reset()
+        self.labels: list[tuple[float, float, float]] = []
+
+    def step(self, view: WorldView) -> Twist:
+        label = self.expert.step(replace(view, path=None, path_sigma=None))
+        self.labels.append((label.vx, label.vy, label.omega))
+        return self.driver.step(view)
+
+
+def build_driver(driver: str, global_planner: str | None = None, driver_weights: str | None = None):
+    """The driver navigator's local planner (``driver_weights`` its checkpoint if given) and the
+    Replanner of its global planner (a composite's own, else ``global_planner``; or None)."""
+    from services.global_planner.registry import make_replanner
+    from services.planners import make_local_planner, navigator
+
+    spec = navigator(driver, global_planner)
+    options = {} if driver_weights is None else {"checkpoint": driver_weights}
+    replanner = None if spec.global_planner is None else make_replanner(spec.global_planner)
+    return make_local_planner(spec.local_planner, **options), replanner
+
+
+def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str | None = None,
+                  driver_weights: str | None = None) -> Demonstrations:
+    """One episode of ``scenario`` driven by navigator ``driver``, labelled by the SFM expert."""
+    from services.learning.collect import room_of
+    from services.local_planner.expert.scalar import SFMExpert
+    from services.stack.inprocess import run_episode
+
+    planner, replanner = build_driver(driver, global_planner, driver_weights)
+    labelled = ExpertLabels(planner, SFMExpert(seed=scenario.seed))
+    result = run_episode(scenario, labelled, global_planner=replanner)
+    labels = np.full((len(result.times), 3), np.nan)
+    labels[:len(labelled.labels)] = labelled.labels[:len(result.times)]
+    return from_episode(result.times, result.robot, labels, result.obstacles, result.pedestrians,
+                        scenario.robot.start, scenario.robot.goal, result.outcome.value, scenario.name,
+                        room=room_of(scenario))
+
+
+def _label(job: tuple[scenarios.Scenario, str, str | None, str | None]) -> Demonstrations:
+    return label_episode(*job)
+
+
+def collect_dagger(suite: list[scenarios.Scenario], driver: str, global_planner: str | None = None,
+                   driver_weights: str | Path | None = None, workers: int | None = None, progress: bool = True, meta: dict | None = None) -> Demonstrations:
+    """Expert-labelled episodes of ``driver`` on every scenario, in suite order (any worker count)."""
+    weights = None if driver_weights is None else str(driver_weights)
+    jobs = [(scenario, driver, global_planner, weights) for scenario in suite]
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    with tqdm(total=len(jobs), desc="labelled episodes", unit="ep", disable=not progress) as bar:
+        if workers == 1:
+            parts = []
+            for job in jobs:
+                parts.append(_label(job))
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                parts = []
+                for part in pool.map(_label, jobs, chunksize=4):
+                    parts.append(part)
+                    bar.update(1)
+    outcomes = [str(p.outcome[0]) for p in parts]
+    info = {"source": "dagger", "expert": "sfm", "driver": driver, "global_planner": global_planner,
+            "driver_weights": weights,
+            "episodes_run": len(parts), "episodes_kept": len(parts),
+            "driver_success_rate": outcomes.count("success") / max(len(parts), 1), **(meta or {})}
+    return Demonstrations.concatenate(parts, meta=info)
