@@ -88,6 +88,15 @@ def test_no_obstacle_is_a_far_disc_behind():
     np.testing.assert_allclose(u, [0.0, 13.0, 0.0, -10.0, 0.4, 0.0, 0.0])
 
 
+def test_discs_are_the_nearest_first_padded_with_virtual_ones():
+    view = _view(obstacles=((0.5, 6.0, 0.4, 0.3, -0.2), (0.0, 2.0, 0.5, 0.0, 0.0)),
+                 pedestrians=((0.0, 1.0, 0.3, -0.5, 0.1),))
+    np.testing.assert_allclose(view_features(view, ("discs",)), [0.0, 1.0, 0.3, -0.5, 0.1, 0.0, 2.0, 0.5, 0.0, 0.0,
+                                                                  0.5, 6.0, 0.4, 0.3, -0.2])
+    one = view_features(_view(obstacles=((0.0, 2.0, 0.5, 0.0, 0.0),)), ("discs",))
+    np.testing.assert_allclose(one, [0.0, 2.0, 0.5, 0.0, 0.0, 0.0, -10.0, 0.4, 0.0, 0.0, 0.0, -10.0, 0.4, 0.0, 0.0])
+
+
 def test_obstacle_velocity_is_the_nearest_discs():
     view = _view(obstacles=((0.5, 6.0, 0.4, 0.3, -0.2),), pedestrians=((0.0, 1.0, 0.3, -0.5, 0.1),))
     np.testing.assert_allclose(view_features(view, ("obstacle", "obstacle_velocity")), [0.0, 1.0, -0.5, 0.1])

@@ -14,6 +14,9 @@ global planner). The model input is a row of named features, listed in the check
 - ``radius``: that disc's radius, m;
 - ``obstacle_velocity``: that disc's world-frame velocity, m/s (zero with none in view): which way
   a moving obstacle or a pedestrian is going;
+- ``discs``: the ``NEAREST_DISCS`` nearest discs (by surface distance), nearest first, each as
+  offset x, y, radius and velocity x, y (the rows of ``obstacle``, ``radius`` and
+  ``obstacle_velocity``); missing ones are virtual still discs where ``obstacle`` puts one;
 - ``velocity``: the robot's current world-frame velocity, m/s;
 - ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
   at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
@@ -52,8 +55,9 @@ from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import Twist, WorldView
 
 ROLE = "local"
+NEAREST_DISCS = 3
 FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "obstacle_velocity": 2,
-                            "velocity": 2, "walls": 4}
+                            "discs": 5 * NEAREST_DISCS, "velocity": 2, "walls": 4}
 OUTPUTS = ("vx", "vy")
 NO_OBSTACLE_DISTANCE = 10.0
 NO_OBSTACLE_RADIUS = 0.4
@@ -106,9 +110,30 @@ def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
     obstacle_velocity = np.where(present[:, None], discs[rows, nearest, 3:5], 0.0)
     parts = {"goal": to_goal, "goal_direction": heading, "obstacle": obstacle,
              "radius": obstacle_radius[:, None], "obstacle_velocity": obstacle_velocity, "velocity": robot[:, 3:5]}
+    if "discs" in names:
+        parts["discs"] = _nearest_discs(offset, discs, gap, heading)
     if "walls" in names:
         parts["walls"] = wall_distances(pos[:, 0], pos[:, 1], room)
     return np.concatenate([parts[n] for n in names], axis=1)
+
+
+def _nearest_discs(offset: np.ndarray, discs: np.ndarray, gap: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(S, 5 NEAREST_DISCS): offset, radius, velocity of the nearest discs by ``gap`` (inf: padding),
+    virtual still discs ``NO_OBSTACLE_DISTANCE`` behind along ``heading`` where there are fewer."""
+    samples = len(gap)
+    if gap.shape[1] < NEAREST_DISCS:
+        pad = NEAREST_DISCS - gap.shape[1]
+        offset = np.concatenate([offset, np.zeros((samples, pad, 2))], axis=1)
+        discs = np.concatenate([discs, np.zeros((samples, pad, 5))], axis=1)
+        gap = np.concatenate([gap, np.full((samples, pad), np.inf)], axis=1)
+    order = np.argsort(gap, axis=1, kind="stable")[:, :NEAREST_DISCS]
+    rows = np.arange(samples)[:, None]
+    present = np.isfinite(gap[rows, order])[..., None]
+    virtual = np.concatenate([np.broadcast_to(-NO_OBSTACLE_DISTANCE * heading[:, None, :], (samples, NEAREST_DISCS, 2)),
+                              np.full((samples, NEAREST_DISCS, 1), NO_OBSTACLE_RADIUS),
+                              np.zeros((samples, NEAREST_DISCS, 2))], axis=2)
+    real = np.concatenate([offset[rows, order], discs[rows, order, 2:5]], axis=2)
+    return np.where(present, real, virtual).reshape(samples, -1)
 
 
 def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.ndarray:
@@ -134,6 +159,10 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
              "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (robot[3], robot[4])}
     if "walls" in names:
         parts["walls"] = wall_distances(x, y, view.room).tolist()
+    if "discs" in names:
+        gap = np.hypot(discs[:, 0] - x, discs[:, 1] - y) - discs[:, 2]
+        parts["discs"] = _nearest_discs((discs[:, :2] - robot[:2])[None], discs[None], gap[None],
+                                        np.array([[ux, uy]]))[0].tolist()
     return np.array([v for n in names for v in parts[n]], dtype=np.float64)
 
 
