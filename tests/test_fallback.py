@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +124,25 @@ AT_SIGMA = FallbackConfig().max_sigma
 def test_input_support_switches_exactly_above_its_threshold(input_z, reason):
     assert AT_6 == 6.0
     assert _reason(Proposer(input_z=input_z), EMPTY) == reason
+
+
+class RangedProposer(Proposer):
+    """A stand-in that knows its training range: it reports a support gap besides |z|."""
+
+    def __init__(self, support_gap: float, **kwargs):
+        super().__init__(**kwargs)
+        self.support_gap = support_gap
+
+    def step(self, view):
+        self.last_support_gap = self.support_gap
+        return super().step(view)
+
+
+def test_a_planner_with_a_training_range_is_judged_by_its_support_gap_not_by_z():
+    limit = FallbackConfig().max_support_gap
+    assert _reason(RangedProposer(limit, input_z=50.0), EMPTY) is None
+    assert _reason(RangedProposer(np.nextafter(limit, np.inf)), EMPTY) == FallbackReason.INPUT_SUPPORT
+    assert _reason(RangedProposer(math.nan, input_z=50.0), EMPTY) == FallbackReason.INPUT_SUPPORT
 
 
 @pytest.mark.parametrize("sigma, reason", [

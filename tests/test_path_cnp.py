@@ -19,11 +19,12 @@ from services.local_planner.learned import (
     arc_length,
     features,
     path_context,
+    view_features,
 )
 from shared import scenarios
 from shared.checks import check_local_planner, view
 from shared.errors import ConfigError
-from shared.model import CheckpointError
+from shared.model import CheckpointError, load_checkpoint, save_checkpoint
 
 NAMES = ("goal", "goal_direction", "obstacle", "walls")
 ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
@@ -114,6 +115,27 @@ def test_a_tiny_model_trains_loads_and_keeps_the_planner_contract(expert_data, t
     assert planner.last_context == PATH_CONTEXT_POINTS
     planner.step(view())
     assert planner.last_context == 0
+
+
+def test_the_checkpoint_carries_its_input_support_and_the_planner_measures_against_it(expert_data, tmp_path):
+    """The range is the training inputs' 0.1-99.9 % quantiles; inside it the gap is 0, a wall-hugging
+    view far outside it is several standard deviations out, and a corrupt range is refused."""
+    out = tmp_path / "path.pt"
+    train("path-local", expert_data, out, seed=1, progress=False, **FEW)
+    planner = PathCNPLocalPlanner(out)
+    low, high = np.array(planner.checkpoint.meta["input_low"]), np.array(planner.checkpoint.meta["input_high"])
+    assert low.shape == high.shape == (len(planner._u_mean),) and np.all(low < high)
+    assert planner.support_gap((low + high) / 2) == 0.0
+    outside = high.copy()
+    outside[0] += 3.0 * planner._u_std[0]
+    assert planner.support_gap(outside) == pytest.approx(3.0)
+    planner.step(view())
+    assert planner.last_support_gap == planner.support_gap(view_features(view(), planner.features)) > 0.0
+    broken = load_checkpoint(out)
+    broken.meta["input_low"] = broken.meta["input_low"][:-1]
+    save_checkpoint(tmp_path / "broken.pt", broken)
+    with pytest.raises(CheckpointError, match="input_low/input_high"):
+        PathCNPLocalPlanner(tmp_path / "broken.pt")
 
 
 def test_bad_options_and_other_checkpoints_are_clear_errors(expert_data, tmp_path):

@@ -3,8 +3,11 @@ extrapolates or its command would hit something soon (the paper's future work). 
 
 Every tick the learned planner proposes a twist and three checks judge it:
 
-- input support: the largest normalised input |z| of the step (``last_input_z``) above
-  ``max_input_z`` means the view lies outside what the model was trained on;
+- input support: the view lies outside what the model was trained on. A planner that knows its
+  training inputs' range reports ``last_support_gap`` (standard deviations outside it), checked
+  against ``max_support_gap``; otherwise the largest normalised input |z| (``last_input_z``) is
+  checked against ``max_input_z``. The range is the better test for inputs with skewed
+  distributions (a wall distance that is mostly at its clip value, a third disc mostly still);
 - confidence: the predicted |sigma| (``last_sigma``, m/s) above ``max_sigma`` (a CNP only; the
   FFNN has no sigma and this check is skipped);
 - a short-horizon collision check: moving at the proposed velocity for ``horizon`` s while
@@ -46,6 +49,7 @@ class FallbackConfig:
     """Thresholds of the checks (SI units; see the module docstring)."""
 
     max_input_z: float = 6.0
+    max_support_gap: float = 1.0
     max_sigma: float = 0.3
     horizon: float = 1.0
     margin: float = 0.05
@@ -103,8 +107,12 @@ class FallbackPlanner:
     def check(self, view: WorldView, twist: Twist) -> FallbackReason | None:
         """Why the learned ``twist`` for ``view`` is not trusted (the failed check), or None."""
         cfg = self.config
+        support_gap = getattr(self.learned, "last_support_gap", math.nan)
         input_z = getattr(self.learned, "last_input_z", math.nan)
-        if not math.isnan(input_z) and input_z > cfg.max_input_z:
+        if not math.isnan(support_gap):
+            if support_gap > cfg.max_support_gap:
+                return FallbackReason.INPUT_SUPPORT
+        elif not math.isnan(input_z) and input_z > cfg.max_input_z:
             return FallbackReason.INPUT_SUPPORT
         sigma = np.asarray(getattr(self.learned, "last_sigma", (math.nan, math.nan)), dtype=float)
         if np.all(np.isfinite(sigma)) and float(np.hypot(*sigma[:2])) > cfg.max_sigma:

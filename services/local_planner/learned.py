@@ -394,6 +394,14 @@ def check_path_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...
     if config.in_dim != in_dim(names) or config.out_dim != len(OUTPUTS):
         raise CheckpointError(f"{path}: in_dim/out_dim {config.in_dim}/{config.out_dim} do not match features "
                               f"{list(names)} and outputs {list(OUTPUTS)}")
+    low, high = checkpoint.meta.get("input_low"), checkpoint.meta.get("input_high")
+    if low is not None or high is not None:
+        try:
+            low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{path}: meta.input_low/input_high are not numeric arrays") from None
+        if low.shape != (config.in_dim,) or high.shape != (config.in_dim,) or not np.all(low <= high):
+            raise CheckpointError(f"{path}: meta.input_low/input_high must be {config.in_dim} bounds with low <= high")
     for key in ("context_spacing", "context_points", "stop_decel"):
         value = checkpoint.meta.get(key)
         if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
@@ -427,13 +435,25 @@ class PathCNPLocalPlanner:
         self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
         model: CNP = self.checkpoint.model
         self._latent, self._sigma_floor = model.config.latent, model.config.sigma_floor
+        ranged = "input_low" in meta and "input_high" in meta
+        self._low = np.array(meta["input_low"], dtype=np.float64) if ranged else None
+        self._high = np.array(meta["input_high"], dtype=np.float64) if ranged else None
         self._encoder, self._decoder = _linears(model.encoder), _linears(model.decoder)
         self.reset()
 
     def reset(self) -> None:
         self.last_sigma = np.full(2, math.nan)
         self.last_input_z = math.nan
+        self.last_support_gap = math.nan
         self.last_context = 0
+
+    def support_gap(self, u: np.ndarray) -> float:
+        """How far ``u`` lies outside the training inputs' range, in standard deviations of the
+        input furthest out (0 inside; NaN for a checkpoint without ``input_low``/``input_high``)."""
+        if self._low is None:
+            return math.nan
+        outside = np.maximum(self._low - u, u - self._high) / self._u_std
+        return float(max(0.0, outside.max()))
 
     @staticmethod
     def _mlp(layers, h: np.ndarray) -> np.ndarray:
@@ -469,8 +489,9 @@ class PathCNPLocalPlanner:
         context_u, context_y = context_u[keep], context_y[keep]
         self.last_context = len(context_u)
         if not np.all(np.isfinite(u)):
-            self.last_sigma, self.last_input_z = np.full(2, math.inf), math.inf
+            self.last_sigma, self.last_input_z, self.last_support_gap = np.full(2, math.inf), math.inf, math.inf
             return Twist(0.0, 0.0, 0.0)
         self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
+        self.last_support_gap = self.support_gap(u)
         mean, self.last_sigma = self.predict(u, self.represent(context_u, context_y))
         return limited_twist(mean, self.max_speed)
