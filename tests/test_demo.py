@@ -17,9 +17,10 @@ from shared.episode import frame_ticks
 
 
 def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
-    """The default demo (one-obstacle, global CNP, local CNP guarded by the SFM fallback): the
-    learned planner drives most ticks, the fallback a few, and the robot reaches the goal; the
-    pictures are drawn from the recording."""
+    """The default demo (one-obstacle, global CNP, path-conditioned local CNP guarded by the SFM
+    fallback): the learned planner drives most ticks, the fallback the ones where people walk
+    faster than anything in the training data, and the robot reaches the goal; the pictures are
+    drawn from the recording."""
     out = tmp_path / "demo"
     done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
                            "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", str(out)],
@@ -28,10 +29,10 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
     assert summary["planner"] == metrics["planner"] == "cnp"
-    assert summary["local_planner"] == "cnp-local-fallback" and summary["global_planner"] == "cnp"
+    assert summary["local_planner"] == "cnp-path-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
-    assert metrics["time"] == pytest.approx(19.175, abs=1e-9) and metrics["collided_with"] is None
-    assert summary["drivers"] == {"cnp-local": 369, "sfm": 15}
+    assert metrics["time"] == pytest.approx(17.825, abs=1e-9) and metrics["collided_with"] is None
+    assert summary["drivers"] == {"cnp-path": 243, "sfm": 114}  # sfm: people at 1.2 m/s, beyond the training data
     assert sum(summary["drivers"].values()) == metrics["ticks"]
     topics = {record.topic for record in read_recording(out / "session.mcap")}
     assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics

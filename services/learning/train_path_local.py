@@ -62,7 +62,9 @@ class PathLocalConfig(TrainConfig):
 
 
 INPUT_QUANTILE = 0.001
-"""The training inputs' support is taken between this quantile and its complement, per input."""
+"""The training inputs' support is taken between this quantile and its complement, per input, over
+every state of the training episodes (those of the first ``skip_start`` s too: the robot is there
+at run time, and the model does well there)."""
 
 DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig()}
 
@@ -130,6 +132,8 @@ class PathLocalTask:
         train, held = demos.select(np.sort(fit)), demos.select(np.sort(val)) if len(val) else None
         u, y = pairs(train, self.names)
         self.normaliser = Normaliser.fit(torch.from_numpy(u), torch.from_numpy(y))
+        low, high = np.quantile(u, [INPUT_QUANTILE, 1.0 - INPUT_QUANTILE], axis=0)
+        self.input_range = (low.tolist(), high.tolist())
         self.rng = rng
         self.train = self._tensors(train, config.path_blend)
         if config.skip_start > 0:
@@ -176,20 +180,12 @@ class PathLocalTask:
     def evaluate(self, model: torch.nn.Module) -> dict[str, float]:
         return self._metrics(model, self.val) if self.val is not None else {}
 
-    def input_range(self) -> tuple[list[float], list[float]]:
-        """Per input, the INPUT_QUANTILE and 1 - INPUT_QUANTILE quantiles of the training inputs
-        (physical units): the support the fallback measures extrapolation against."""
-        z = np.quantile(self.train[0].double().numpy(), [INPUT_QUANTILE, 1.0 - INPUT_QUANTILE], axis=0)
-        mean, std = np.array(self.normaliser.u_mean), np.array(self.normaliser.u_std)
-        low, high = z * std + mean
-        return low.tolist(), high.tolist()
-
     def finish(self, checkpoint: Checkpoint) -> dict[str, Any]:
         c = self.config
         metrics = {**{f"train_{k}": v for k, v in self._metrics(checkpoint.model, self.train,
                                                                 self.TRAIN_METRIC_PAIRS).items()},
                    **{f"val_{k}": v for k, v in self.evaluate(checkpoint.model).items()}}
-        low, high = self.input_range()
+        low, high = self.input_range
         checkpoint.meta.update({"input_low": low, "input_high": high, "input_quantile": INPUT_QUANTILE})
         checkpoint.meta.update({"planner": "cnp-path", "features": list(self.names), "outputs": ["vx", "vy"],
                                 "max_speed": MAX_SPEED, "context": "path", "context_spacing": c.context_spacing,

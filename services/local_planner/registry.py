@@ -46,12 +46,20 @@ def _dwa(**options: Any) -> LocalPlanner:
     return DWAPlanner(**options)
 
 
-def _guarded(learned_factory: PlannerFactory) -> PlannerFactory:
+def _guarded(learned_factory: PlannerFactory, **thresholds: float) -> PlannerFactory:
+    """``learned_factory``'s planner behind the SFM fallback; ``thresholds`` replace FallbackConfig defaults."""
     def factory(**options: Any) -> LocalPlanner:
         from services.local_planner.fallback import FallbackConfig, FallbackPlanner
-        config = options.pop("fallback", None) or FallbackConfig()
+        config = options.pop("fallback", None) or FallbackConfig(**thresholds)
         return FallbackPlanner(learned_factory(**options), _sfm(), config)
     return factory
+
+
+PATH_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45}
+"""``cnp-path-fallback``'s thresholds, chosen on validation suites (seed 3030, disjoint from
+training and from the reported suites): a 0.5 s horizon is the time to brake from 0.8 m/s at
+1.5 m/s^2, and the path-conditioned model's sigma is wider where its data branch (gaps between
+obstacles, moving ones), where the defaults handed narrow passages to an expert that stalls there."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
@@ -68,4 +76,4 @@ register("ffnn-local", _ffnn_local)
 register("cnp-local-fallback", _guarded(_cnp_local))
 register("ffnn-local-fallback", _guarded(_ffnn_local))
 register("cnp-path", _cnp_path)
-register("cnp-path-fallback", _guarded(_cnp_path))
+register("cnp-path-fallback", _guarded(_cnp_path, **PATH_FALLBACK))
