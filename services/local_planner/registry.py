@@ -55,11 +55,13 @@ def _guarded(learned_factory: PlannerFactory, **thresholds: float) -> PlannerFac
     return factory
 
 
-PATH_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45}
-"""``cnp-path-fallback``'s thresholds, chosen on validation suites (seed 3030, disjoint from
-training and from the reported suites): a 0.5 s horizon is the time to brake from 0.8 m/s at
-1.5 m/s^2, and the path-conditioned model's sigma is wider where its data branch (gaps between
-obstacles, moving ones), where the defaults handed narrow passages to an expert that stalls there."""
+PATH_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45, "margin": 0.0}
+"""``cnp-path-fallback``'s thresholds, chosen on validation suites (seeds 3030 and 4040, disjoint
+from training and from the reported suites). A 0.5 s horizon is the time to brake from 0.8 m/s at
+1.5 m/s^2, so no extra margin: predicted contact within it is the hand-over. The defaults flagged
+the model's proposals in gaps a few cm wider than the robot (and its wider sigma there) and handed
+those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 seed-4040
+``multi-static`` scenes, with no collision either way."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
