@@ -86,6 +86,20 @@ def test_along_an_l_shaped_path_follows_each_leg():
     np.testing.assert_allclose(tangents, [[0.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
 
 
+def test_tangents_turn_smoothly_along_a_coarse_path():
+    """On a 101-point arc (0.13 m segments) a segment's direction jumps 0.9 degrees at every vertex;
+    the chord tangent turns by at most its share of the curvature between nearby queries."""
+    angle = np.linspace(0.0, np.pi / 2, 101)
+    path = np.column_stack([8.0 * np.sin(angle), 8.0 * (1.0 - np.cos(angle))])
+    s = arc_length(path)
+    query = np.arange(1.0, s[-1] - 1.0, 0.005)
+    _, tangents = along(path, s, query)
+    heading = np.unwrap(np.arctan2(tangents[:, 1], tangents[:, 0]))
+    assert np.abs(np.diff(heading)).max() < 3 * 0.005 / 8.0
+    segment_heading = np.arctan2(*np.diff(path, axis=0).T[::-1])
+    assert np.abs(np.diff(segment_heading)).min() > 0.015
+
+
 def test_training_context_is_the_run_time_context_of_the_demonstrated_path(expert_data):
     from shared.dataset import Demonstrations
 

@@ -315,6 +315,9 @@ PATH_CONTEXT_SPACING = 0.5
 """m between the path points that condition ``cnp-path``, the first one this far ahead."""
 PATH_CONTEXT_POINTS = 6
 """How many path points condition ``cnp-path`` (0.5 m to 3 m ahead)."""
+TANGENT_CHORD = 0.25
+"""m before and after a path point between which its tangent is taken (see :func:`along`): about
+two segments of a 101-point global path over a 13 m route."""
 STOP_DECEL = 0.5
 """m/s^2 of the arrival profile of the path velocities (the SFM expert's ``stop_decel``)."""
 
@@ -325,17 +328,26 @@ def arc_length(path: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def along(path: np.ndarray, s: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def along(path: np.ndarray, s: np.ndarray, query: np.ndarray, chord: float = TANGENT_CHORD
+          ) -> tuple[np.ndarray, np.ndarray]:
     """Points and unit tangents (query.shape + (2,)) of polyline ``path`` (K, 2) with arc
-    lengths ``s`` (K,) at arc lengths ``query`` (clamped to the path; zero tangent on a point path)."""
+    lengths ``s`` (K,) at arc lengths ``query`` (clamped to the path; zero tangent on a point path).
+
+    The tangent is the direction of the chord between the points ``chord`` m before and after
+    (clamped to the ends): it turns continuously as the query slides along a coarse path, where
+    a segment's own direction jumps at every vertex and a context built from it jitters.
+    """
     query = np.clip(query, 0.0, s[-1])
-    points = np.stack([np.interp(query, s, path[:, 0]), np.interp(query, s, path[:, 1])], axis=-1)
-    segment = np.clip(np.searchsorted(s, query, side="right") - 1, 0, max(len(path) - 2, 0))
-    if len(path) < 2:
+    points = _interpolate(path, s, query)
+    if len(path) < 2 or s[-1] <= 0.0:
         return points, np.zeros_like(points)
-    step = path[segment + 1] - path[segment]
+    step = _interpolate(path, s, np.minimum(query + chord, s[-1])) - _interpolate(path, s, np.maximum(query - chord, 0.0))
     length = np.hypot(step[..., 0], step[..., 1])[..., None]
     return points, np.where(length > 1e-9, step / np.maximum(length, 1e-9), 0.0)
+
+
+def _interpolate(path: np.ndarray, s: np.ndarray, query: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(query, s, path[:, 0]), np.interp(query, s, path[:, 1])], axis=-1)
 
 
 def project(path: np.ndarray, s: np.ndarray, position: np.ndarray) -> float:
