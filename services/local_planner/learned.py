@@ -21,8 +21,9 @@ global planner). The model input is a row of named features, listed in the check
 - ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
   at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
 
-Shipped models use ``goal, goal_direction, obstacle, walls`` (the training default of services.learning.train_local). The
-current velocity is left out although it makes the offline fit far better: the next command is
+The shipped ``cnp-local`` and ``ffnn-local`` use ``goal, goal_direction, obstacle, walls`` (the
+training default of services.learning.train_local); the shipped ``cnp-path`` uses ``goal,
+goal_direction, discs, walls``. The current velocity is left out although it makes the offline fit far better: the next command is
 nearly the current velocity, so a model given it copies its own velocity in closed loop (the
 copycat problem) and drives into the obstacle. ``goal_direction`` keeps the robot from
 overshooting the goal into states never demonstrated; ``walls`` lets it see a wall beside an
