@@ -23,9 +23,9 @@ global planner). The model input is a row of named features, listed in the check
 
 The shipped ``cnp-local`` and ``ffnn-local`` use ``goal, goal_direction, obstacle, walls`` (the
 training default of services.learning.train_local); the shipped ``cnp-path`` uses ``goal,
-goal_direction, discs, walls``. The current velocity is left out although it makes the offline fit far better: the next command is
-nearly the current velocity, so a model given it copies its own velocity in closed loop (the
-copycat problem) and drives into the obstacle. ``goal_direction`` keeps the robot from
+goal_direction, discs, walls``. The current velocity is left out although it makes the offline
+fit far better: the next command is nearly the current velocity, so a model given it copies its
+own velocity in closed loop (the copycat problem) and drives into the obstacle. ``goal_direction`` keeps the robot from
 overshooting the goal into states never demonstrated; ``walls`` lets it see a wall beside an
 obstacle, which the expert's wall repulsion handles. The README says how the shipped features were chosen.
 
@@ -342,7 +342,8 @@ def along(path: np.ndarray, s: np.ndarray, query: np.ndarray, chord: float = TAN
     points = _interpolate(path, s, query)
     if len(path) < 2 or s[-1] <= 0.0:
         return points, np.zeros_like(points)
-    step = _interpolate(path, s, np.minimum(query + chord, s[-1])) - _interpolate(path, s, np.maximum(query - chord, 0.0))
+    ahead = _interpolate(path, s, np.minimum(query + chord, s[-1]))
+    step = ahead - _interpolate(path, s, np.maximum(query - chord, 0.0))
     length = np.hypot(step[..., 0], step[..., 1])[..., None]
     return points, np.where(length > 1e-9, step / np.maximum(length, 1e-9), 0.0)
 
