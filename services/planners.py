@@ -126,7 +126,8 @@ def navigator(name: str, global_planner: str | None = None) -> Navigator:
     return Navigator(name, name, global_planner)
 
 
-def build_navigator(spec: Navigator) -> tuple[LocalPlanner, Any]:
-    """Fresh cores of a navigator: its local planner and the Replanner of its global planner (or None)."""
+def build_navigator(spec: Navigator, **local_options: Any) -> tuple[LocalPlanner, Any]:
+    """Fresh cores of a navigator: its local planner (built with ``local_options``, e.g.
+    ``checkpoint=``) and the Replanner of its global planner (or None)."""
     replanner = None if spec.global_planner is None else global_registry.make_replanner(spec.global_planner)
-    return make_local_planner(spec.local_planner), replanner
+    return make_local_planner(spec.local_planner, **local_options), replanner

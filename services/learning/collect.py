@@ -25,6 +25,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 from tqdm import tqdm
 
@@ -103,21 +104,28 @@ def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_ST
 def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int | None,
                  progress: bool) -> list[Demonstrations]:
     """One simulator episode per scenario, in worker processes."""
-    workers = workers or min(len(suite), os.cpu_count() or 1)
-    jobs = [(scenario, noise_std) for scenario in suite]
-    with tqdm(total=len(jobs), desc="demonstrations", unit="ep", disable=not progress) as bar:
+    return run_episodes(_demonstrate, [(scenario, noise_std) for scenario in suite], workers,
+                        "demonstrations", progress, chunksize=8)
+
+
+def run_episodes(episode: Callable[[Any], Demonstrations], jobs: list, workers: int | None, desc: str,
+                 progress: bool, chunksize: int = 8) -> list[Demonstrations]:
+    """``episode(job)`` for every job, in job order, in ``workers`` processes (default: CPUs; 1:
+    in this process), with a progress bar. ``episode`` must be a module-level function."""
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    with tqdm(total=len(jobs), desc=desc, unit="ep", disable=not progress) as bar:
         if workers <= 1:
             parts = []
             for job in jobs:
-                parts.append(_demonstrate(job))
+                parts.append(episode(job))
                 bar.update(1)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                parts = []
-                for part in pool.map(_demonstrate, jobs, chunksize=8):
-                    parts.append(part)
-                    bar.update(1)
-    return parts
+            return parts
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            parts = []
+            for part in pool.map(episode, jobs, chunksize=chunksize):
+                parts.append(part)
+                bar.update(1)
+            return parts
 
 
 def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: bool) -> list[Demonstrations]:

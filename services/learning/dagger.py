@@ -15,14 +15,12 @@ demonstrations (``socnav train path-local --data EXPERT.npz DAGGER.npz``).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from services.learning.collect import room_of, run_episodes
 from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
 from shared.planning import LocalPlanner, Twist, WorldView
@@ -54,19 +52,15 @@ class ExpertLabels:
 def build_driver(driver: str, global_planner: str | None = None, driver_weights: str | None = None):
     """The driver navigator's local planner (``driver_weights`` its checkpoint if given) and the
     Replanner of its global planner (a composite's own, else ``global_planner``; or None)."""
-    from services.global_planner.registry import make_replanner
-    from services.planners import make_local_planner, navigator
+    from services.planners import build_navigator, navigator
 
-    spec = navigator(driver, global_planner)
     options = {} if driver_weights is None else {"checkpoint": driver_weights}
-    replanner = None if spec.global_planner is None else make_replanner(spec.global_planner)
-    return make_local_planner(spec.local_planner, **options), replanner
+    return build_navigator(navigator(driver, global_planner), **options)
 
 
 def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str | None = None,
                   driver_weights: str | None = None) -> Demonstrations:
     """One episode of ``scenario`` driven by navigator ``driver``, labelled by the SFM expert."""
-    from services.learning.collect import room_of
     from services.local_planner.expert.scalar import SFMExpert
     from services.stack.inprocess import run_episode
 
@@ -74,7 +68,7 @@ def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str
     labelled = ExpertLabels(planner, SFMExpert(seed=scenario.seed))
     result = run_episode(scenario, labelled, global_planner=replanner)
     labels = np.full((len(result.times), 3), np.nan)
-    labels[:len(labelled.labels)] = labelled.labels[:len(result.times)]
+    labels[:len(labelled.labels)] = labelled.labels
     return from_episode(result.times, result.robot, labels, result.obstacles, result.pedestrians,
                         scenario.robot.start, scenario.robot.goal, result.outcome.value, scenario.name,
                         room=room_of(scenario))
@@ -85,23 +79,12 @@ def _label(job: tuple[scenarios.Scenario, str, str | None, str | None]) -> Demon
 
 
 def collect_dagger(suite: list[scenarios.Scenario], driver: str, global_planner: str | None = None,
-                   driver_weights: str | Path | None = None, workers: int | None = None, progress: bool = True, meta: dict | None = None) -> Demonstrations:
+                   driver_weights: str | Path | None = None, workers: int | None = None, progress: bool = True,
+                   meta: dict | None = None) -> Demonstrations:
     """Expert-labelled episodes of ``driver`` on every scenario, in suite order (any worker count)."""
     weights = None if driver_weights is None else str(driver_weights)
     jobs = [(scenario, driver, global_planner, weights) for scenario in suite]
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    with tqdm(total=len(jobs), desc="labelled episodes", unit="ep", disable=not progress) as bar:
-        if workers == 1:
-            parts = []
-            for job in jobs:
-                parts.append(_label(job))
-                bar.update(1)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                parts = []
-                for part in pool.map(_label, jobs, chunksize=4):
-                    parts.append(part)
-                    bar.update(1)
+    parts = run_episodes(_label, jobs, workers, "labelled episodes", progress, chunksize=4)
     outcomes = [str(p.outcome[0]) for p in parts]
     info = {"source": "dagger", "expert": "sfm", "driver": driver, "global_planner": global_planner,
             "driver_weights": weights,

@@ -15,8 +15,8 @@ fraction up to ``path_blend``, keeping its side: the global CNP's paths cut clos
 than the expert drives (some pass through them), and a model trained only on the exact
 trajectory follows such a path into the obstacle. With probability ``context_drop`` a task's
 context is empty (r = 0), as at run time without a path, so the model also learns to drive
-towards the goal. Batches of ``batch`` tasks, Gaussian NLL. Validation reports the RMSE with the path context and without any (``rmse_no_context``):
-the gap is what the conditioning buys offline.
+towards the goal. Batches of ``batch`` tasks, Gaussian NLL. Validation reports the RMSE with the
+path context and without any (``rmse_no_context``): the gap is what the conditioning buys offline.
 """
 
 from __future__ import annotations
