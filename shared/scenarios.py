@@ -13,15 +13,25 @@ Families (seeded generators):
   (speed U[0.2, 0.5] m/s, bouncing off the walls).
 - ``multi-static``: 2-3 static obstacles near the line.
 - ``crowd``: the paper start/goal, no obstacle, 3-8 pedestrians crossing the room (side to side)
-  or walking against the robot.
+  or walking against the robot; SFM pedestrians that see the robot. ``crowd-blind``: the same
+  scenes with pedestrians that do not see it.
+- ``circle-crossing`` (CrowdNav's, Chen et al. 2019): open space, the robot from (0, -4) to
+  (0, 4); each human starts on the circle of radius 4 m (plus up to 0.5 m of noise per axis) and
+  walks to the opposite point at 1 m/s; ORCA humans that do not see the robot. Default 5 humans.
+- ``square-crossing``: the same, humans from a random point on one side of a 10 m square to a
+  random point on the other side.
+
+The crowd families take options (``humans``: how many; ``visible``: whether the pedestrians see
+the robot; ``model``: ``sfm`` or ``orca``); a family's defaults apply where none is given.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path as FilePath
-from typing import Annotated, Any, Callable, Iterable
+from typing import Annotated, Any, Callable, Iterable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -32,6 +42,8 @@ from shared.planning import ROBOT_RADIUS
 DEFAULT_PEDESTRIAN_RADIUS = 0.3
 DEFAULT_PEDESTRIAN_SPEED = 1.2
 DEFAULT_TIME_LIMIT = 40.0
+PEDESTRIAN_MODELS = ("sfm", "orca")
+"""How pedestrians move: the Social Force Model or ORCA (optimal reciprocal collision avoidance)."""
 GOAL_TOLERANCE = 0.2
 MAX_SCENARIOS = 100_000
 MAX_ITEMS = 64
@@ -94,7 +106,11 @@ class ObstacleSpec(BaseModel):
 
 
 class PedestrianSpec(BaseModel):
-    """A pedestrian walking start -> waypoints -> goal by the Social Force Model."""
+    """A pedestrian walking start -> waypoints -> goal by the scenario's pedestrian model.
+
+    ``sees_robot`` false makes the robot invisible to this pedestrian: it avoids the others and
+    the obstacles but not the robot (CrowdNav's invisible setting).
+    """
 
     model_config = _CONFIG
     start: Vec2
@@ -103,6 +119,7 @@ class PedestrianSpec(BaseModel):
     radius: Annotated[float, Field(gt=0.0, le=1.0)] = DEFAULT_PEDESTRIAN_RADIUS
     waypoints: list[Vec2] = Field(default_factory=list, max_length=MAX_ITEMS)
     loop: bool = False
+    sees_robot: bool = True
 
 
 class Scenario(BaseModel):
@@ -116,6 +133,7 @@ class Scenario(BaseModel):
     robot: RobotSpec
     obstacles: list[ObstacleSpec] = Field(default_factory=list, max_length=MAX_ITEMS)
     pedestrians: list[PedestrianSpec] = Field(default_factory=list, max_length=MAX_ITEMS)
+    pedestrian_model: Literal["sfm", "orca"] = "sfm"
 
     @model_validator(mode="after")
     def _geometry(self) -> "Scenario":
@@ -233,9 +251,27 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not allowed")
 
 
+_OMITTED_AT_DEFAULT = {"pedestrian_model": "sfm"}
+_PEDESTRIAN_OMITTED_AT_DEFAULT = {"sees_robot": True}
+
+
+def scenario_dict(scenario: Scenario) -> dict:
+    """One scenario as JSON data. Fields added after the first files (``pedestrian_model``,
+    ``sees_robot``) are left out at their defaults, so older files and goldens keep their bytes."""
+    data = scenario.model_dump(mode="json")
+    for key, default in _OMITTED_AT_DEFAULT.items():
+        if data.get(key) == default:
+            del data[key]
+    for pedestrian in data["pedestrians"]:
+        for key, default in _PEDESTRIAN_OMITTED_AT_DEFAULT.items():
+            if pedestrian.get(key) == default:
+                del pedestrian[key]
+    return data
+
+
 def to_json(scenarios: list[Scenario]) -> str:
     """A suite as stable, human-readable JSON (same scenarios -> same bytes)."""
-    suite = {"scenarios": [s.model_dump(mode="json") for s in scenarios]}
+    suite = {"scenarios": [scenario_dict(s) for s in scenarios]}
     return json.dumps(suite, indent=1) + "\n"
 
 
@@ -310,10 +346,26 @@ def _multi_static(rng: np.random.Generator, room: RoomSpec) -> dict:
             "obstacles": _place_obstacles(rng, room, start, goal, count, 0.0)}
 
 
-def _crowd(rng: np.random.Generator, room: RoomSpec) -> dict:
+@dataclass(frozen=True)
+class FamilyOptions:
+    """Options of the crowd families; None takes the family's default."""
+
+    humans: int | None = None
+    visible: bool | None = None
+    model: str | None = None
+
+    def resolve(self, humans: int, visible: bool, model: str) -> "FamilyOptions":
+        return FamilyOptions(humans if self.humans is None else self.humans,
+                             visible if self.visible is None else self.visible,
+                             model if self.model is None else self.model)
+
+
+def _crowd(rng: np.random.Generator, room: RoomSpec, options: FamilyOptions = FamilyOptions()) -> dict:
     start, goal = _paper_start_goal(rng)
     pedestrians: list[dict] = []
     count = int(rng.integers(3, 9))
+    if options.humans is not None:
+        count = options.humans
     margin = DEFAULT_PEDESTRIAN_RADIUS + 0.2
     for _ in range(1000):
         if len(pedestrians) == count:
@@ -330,22 +382,107 @@ def _crowd(rng: np.random.Generator, room: RoomSpec) -> dict:
         if _dist(p_start, start) < 1.5 or any(_dist(p_start, p["start"]) < 0.8 for p in pedestrians):
             continue
         pedestrians.append({"start": p_start, "goal": p_goal, "speed": speed})
-    return {"robot": {"start": start, "goal": goal}, "pedestrians": pedestrians,
-            "time_limit": 60.0}
+    return _crowd_body({"robot": {"start": start, "goal": goal}, "pedestrians": pedestrians,
+                        "time_limit": 60.0}, options.resolve(count, True, "sfm"))
 
 
-FAMILIES: dict[str, Callable[[np.random.Generator, RoomSpec], dict]] = {
+def _crowd_blind(rng: np.random.Generator, room: RoomSpec, options: FamilyOptions = FamilyOptions()) -> dict:
+    visible = False if options.visible is None else options.visible
+    return _crowd(rng, room, FamilyOptions(options.humans, visible, options.model))
+
+
+def _crowd_body(body: dict, options: FamilyOptions) -> dict:
+    """Apply the visibility and pedestrian model; defaults stay implicit, so files keep their bytes."""
+    if not options.visible:
+        for pedestrian in body["pedestrians"]:
+            pedestrian["sees_robot"] = False
+    if options.model != "sfm":
+        body["pedestrian_model"] = options.model
+    return body
+
+
+CROSSING_ROOM = {"x_min": -6.0, "x_max": 6.0, "y_min": -6.0, "y_max": 6.0}
+"""The open space of the crossing families: walls 2 m beyond the 4 m circle."""
+CROSSING_RADIUS = 4.0
+CROSSING_HUMAN_SPEED = 1.0
+CROSSING_DISCOMFORT = 0.2
+"""m: spawn spacing beyond touching, as CrowdNav's ``discomfort_dist``."""
+CROSSING_TIME_LIMIT = 25.0
+SQUARE_WIDTH = 10.0
+
+
+def _crossing(rng: np.random.Generator, options: FamilyOptions, draw: Callable) -> dict:
+    """Robot (0, -4) -> (0, 4) and humans whose starts and goals keep clear of every agent's."""
+    options = options.resolve(5, False, "orca")
+    start, goal = (0.0, -CROSSING_RADIUS), (0.0, CROSSING_RADIUS)
+    radius = DEFAULT_PEDESTRIAN_RADIUS
+    taken = [(start, ROBOT_RADIUS), (goal, ROBOT_RADIUS)]
+    pedestrians: list[dict] = []
+    for _ in range(100_000):
+        if len(pedestrians) == options.humans:
+            break
+        p_start, p_goal = draw(rng)
+        if any(_dist(p, q) < radius + r + CROSSING_DISCOMFORT for q, r in taken for p in (p_start, p_goal)):
+            continue
+        taken += [(p_start, radius), (p_goal, radius)]
+        pedestrians.append({"start": p_start, "goal": p_goal, "speed": CROSSING_HUMAN_SPEED, "radius": radius})
+    else:
+        raise ScenarioError(f"--humans: cannot place {options.humans} humans apart in this family's space")
+    body = {"room": dict(CROSSING_ROOM), "robot": {"start": start, "goal": goal, "start_theta": _r(math.pi / 2)},
+            "pedestrians": pedestrians, "time_limit": CROSSING_TIME_LIMIT}
+    return _crowd_body(body, options)
+
+
+def _circle_point(rng: np.random.Generator) -> tuple[tuple[float, float], tuple[float, float]]:
+    angle = rng.uniform(0.0, 2.0 * math.pi)
+    noise = rng.uniform(-0.5, 0.5, size=2) * CROSSING_HUMAN_SPEED
+    x, y = CROSSING_RADIUS * math.cos(angle) + noise[0], CROSSING_RADIUS * math.sin(angle) + noise[1]
+    return (_r(x), _r(y)), (_r(-x), _r(-y))
+
+
+def _square_point(rng: np.random.Generator) -> tuple[tuple[float, float], tuple[float, float]]:
+    width = SQUARE_WIDTH
+    sign = -1.0 if rng.uniform() > 0.5 else 1.0
+    p_start = (_r(rng.uniform() * width * 0.5 * sign), _r((rng.uniform() - 0.5) * width))
+    p_goal = (_r(rng.uniform() * width * 0.5 * -sign), _r((rng.uniform() - 0.5) * width))
+    return p_start, p_goal
+
+
+def _circle_crossing(rng: np.random.Generator, room: RoomSpec, options: FamilyOptions = FamilyOptions()) -> dict:
+    return _crossing(rng, options, _circle_point)
+
+
+def _square_crossing(rng: np.random.Generator, room: RoomSpec, options: FamilyOptions = FamilyOptions()) -> dict:
+    return _crossing(rng, options, _square_point)
+
+
+FAMILIES: dict[str, Callable[..., dict]] = {
     "paper": _paper,
     "multi": _multi,
     "multi-static": _multi_static,
     "crowd": _crowd,
+    "crowd-blind": _crowd_blind,
+    "circle-crossing": _circle_crossing,
+    "square-crossing": _square_crossing,
 }
+CROWD_FAMILIES = ("crowd", "crowd-blind", "circle-crossing", "square-crossing")
+"""The families with pedestrians, which take :class:`FamilyOptions`."""
 
 
-def generate(family: str, count: int, seed: int) -> list[Scenario]:
-    """``count`` scenarios of a family; the same (family, count, seed) gives the same list."""
+def generate(family: str, count: int, seed: int, options: FamilyOptions | None = None) -> list[Scenario]:
+    """``count`` scenarios of a family; the same (family, count, seed, options) gives the same list."""
     if family not in FAMILIES:
         raise ScenarioError(f"--family: unknown family {family!r} (known: {', '.join(FAMILIES)})")
+    options = options or FamilyOptions()
+    if options != FamilyOptions() and family not in CROWD_FAMILIES:
+        given = [f"--{name}" for name in ("humans", "visible", "model") if getattr(options, name) is not None]
+        raise ScenarioError(f"{given[0]}: family {family!r} has no pedestrians "
+                            f"(crowd families: {', '.join(CROWD_FAMILIES)})")
+    if options.humans is not None and not 1 <= options.humans <= MAX_ITEMS:
+        raise ScenarioError(f"--humans: must be between 1 and {MAX_ITEMS}, got {options.humans}")
+    if options.model is not None and options.model not in PEDESTRIAN_MODELS:
+        raise ScenarioError(f"--model: unknown pedestrian model {options.model!r} "
+                            f"(known: {', '.join(PEDESTRIAN_MODELS)})")
     if not 1 <= count <= MAX_SCENARIOS:
         raise ScenarioError(f"--count: must be between 1 and {MAX_SCENARIOS}, got {count}")
     if not 0 <= seed < 2**63:
@@ -355,7 +492,7 @@ def generate(family: str, count: int, seed: int) -> list[Scenario]:
     scenarios = []
     for index, child in enumerate(root.spawn(count)):
         rng = np.random.default_rng(child)
-        body = FAMILIES[family](rng, room)
+        body = FAMILIES[family](rng, room, options) if family in CROWD_FAMILIES else FAMILIES[family](rng, room)
         body.setdefault("time_limit", DEFAULT_TIME_LIMIT)
         scenario = {"name": f"{family}-{seed}-{index:05d}",
                     "seed": int(child.generate_state(2, np.uint32).view(np.uint64)[0] >> np.uint64(1)),

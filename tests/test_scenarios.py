@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 
@@ -93,7 +94,52 @@ def test_family_shapes():
     assert all(3 <= len(s.pedestrians) <= 8 for s in scenarios.generate("crowd", 100, 1))
 
 
+def test_crossing_families_follow_crowdnav():
+    circle = scenarios.generate("circle-crossing", 100, 1)
+    for s in circle:
+        assert (s.robot.start, s.robot.goal, s.pedestrian_model) == ((0.0, -4.0), (0.0, 4.0), "orca")
+        assert len(s.pedestrians) == 5 and s.time_limit == 25.0
+        for p in s.pedestrians:
+            assert 3.2 <= math.hypot(*p.start) <= 4.8 and p.goal == (-p.start[0], -p.start[1])
+            assert (p.speed, p.radius, p.sees_robot) == (1.0, 0.3, False)
+        points = [s.robot.start, s.robot.goal] + [q for p in s.pedestrians for q in (p.start, p.goal)]
+        gaps = [math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1:]]
+        assert min(gaps) >= 2 * scenarios.ROBOT_RADIUS + scenarios.CROSSING_DISCOMFORT - 1e-3
+    square = scenarios.generate("square-crossing", 100, 1)
+    for s in square:
+        for p in s.pedestrians:
+            assert max(abs(v) for v in p.start + p.goal) <= scenarios.SQUARE_WIDTH / 2
+            assert p.start[0] * p.goal[0] <= 0.0
+    dense = scenarios.generate("circle-crossing", 20, 2, scenarios.FamilyOptions(humans=20, visible=True))
+    assert all(len(s.pedestrians) == 20 and all(p.sees_robot for p in s.pedestrians) for s in dense)
+
+
+def test_blind_crowd_is_the_crowd_unseeing():
+    seen, blind = scenarios.generate("crowd", 30, 4), scenarios.generate("crowd-blind", 30, 4)
+    for a, b in zip(seen, blind):
+        assert [p.start for p in a.pedestrians] == [p.start for p in b.pedestrians]
+        assert all(p.sees_robot for p in a.pedestrians) and not any(p.sees_robot for p in b.pedestrians)
+    orca = scenarios.generate("crowd", 5, 4, scenarios.FamilyOptions(model="orca", humans=8))
+    assert all(s.pedestrian_model == "orca" and len(s.pedestrians) == 8 for s in orca)
+
+
+def test_new_fields_stay_out_of_files_at_their_defaults():
+    text = scenarios.to_json(scenarios.generate("crowd", 3, 1))
+    assert "sees_robot" not in text and "pedestrian_model" not in text
+    blind = scenarios.to_json(scenarios.generate("circle-crossing", 3, 1))
+    assert '"sees_robot": false' in blind and '"pedestrian_model": "orca"' in blind
+    assert scenarios.to_json(scenarios.parse(json.loads(blind))) == blind
+
+
 def test_generate_bad_arguments():
+    with pytest.raises(ScenarioError, match="--humans: family 'paper' has no pedestrians"):
+        scenarios.generate("paper", 3, 1, scenarios.FamilyOptions(humans=3))
+    with pytest.raises(ScenarioError, match="--humans: must be between"):
+        scenarios.generate("crowd", 3, 1, scenarios.FamilyOptions(humans=0))
+    with pytest.raises(ScenarioError, match="--model: unknown pedestrian model"):
+        scenarios.generate("crowd", 3, 1, scenarios.FamilyOptions(model="boids"))
+    with pytest.raises(ScenarioError, match="pedestrian_model"):
+        scenarios.parse(_with(pedestrian_model="boids"))
     with pytest.raises(ScenarioError, match="--family"):
         scenarios.generate("zoo", 3, 1)
     with pytest.raises(ScenarioError, match="--count"):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 
 from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
+from services.tools.scenarios_cmd import add_family_options, family_options
 from shared import scenarios
 from shared.cli import command_parser, known_names
 from shared.errors import ConfigError
@@ -24,6 +25,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--count", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--scenarios", default=None, help="a suite file instead of --family/--count/--seed")
+    add_family_options(parser)
     parser.add_argument("--out", required=True, help="output dataset (.npz)")
     parser.add_argument("--noise-std", type=float, default=DEFAULT_NOISE_STD,
                         help=f"expert heading noise, rad (default {DEFAULT_NOISE_STD})")
@@ -48,8 +50,10 @@ def run(args: argparse.Namespace) -> int:
         missing = [f"--{n}" for n in ("family", "count", "seed") if getattr(args, n) is None]
         if missing:
             raise scenarios.ScenarioError(f"{', '.join(missing)}: required without --scenarios")
-        suite = scenarios.generate(args.family, args.count, args.seed)
-        meta = {"family": args.family, "count": args.count, "seed": args.seed}
+        options = family_options(args)
+        suite = scenarios.generate(args.family, args.count, args.seed, options)
+        meta = {"family": args.family, "count": args.count, "seed": args.seed,
+                **{name: value for name, value in vars(options).items() if value is not None}}
     if args.driver is not None:
         return run_dagger(args, suite, meta)
     if args.driver_weights is not None or args.global_planner is not None:

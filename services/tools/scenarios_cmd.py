@@ -14,15 +14,33 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     gen.add_argument("--family", required=True, choices=sorted(scenarios.FAMILIES))
     gen.add_argument("--count", type=int, required=True)
     gen.add_argument("--seed", type=int, required=True)
+    add_family_options(gen)
     gen.add_argument("--out", required=True, help="output suite JSON file")
     val = sub.add_parser("validate", help="check a scenario or suite file")
     val.add_argument("file")
     return parser
 
 
+def add_family_options(parser: argparse.ArgumentParser) -> None:
+    """The crowd families' options (shared.scenarios.FamilyOptions); omitted ones take the family's defaults."""
+    group = parser.add_argument_group("crowd families (" + ", ".join(scenarios.CROWD_FAMILIES) + ")")
+    group.add_argument("--humans", type=int, default=None, help="number of pedestrians (family default if omitted)")
+    seen = group.add_mutually_exclusive_group()
+    seen.add_argument("--visible", dest="visible", action="store_const", const=True, default=None,
+                      help="pedestrians see the robot")
+    seen.add_argument("--invisible", dest="visible", action="store_const", const=False,
+                      help="the robot is invisible to the pedestrians")
+    group.add_argument("--model", choices=scenarios.PEDESTRIAN_MODELS, default=None,
+                       help="pedestrian model (family default if omitted)")
+
+
+def family_options(args: argparse.Namespace) -> scenarios.FamilyOptions:
+    return scenarios.FamilyOptions(args.humans, args.visible, args.model)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.action == "generate":
-        suite = scenarios.generate(args.family, args.count, args.seed)
+        suite = scenarios.generate(args.family, args.count, args.seed, family_options(args))
         scenarios.save(suite, args.out)
         print(f"wrote {len(suite)} {args.family} scenarios (seed {args.seed}) to {args.out}")
         return 0
