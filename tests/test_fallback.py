@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from services.local_planner.expert.scalar import SFMExpert
 from services.local_planner.fallback import FallbackConfig, FallbackPlanner, FallbackReason, collision_ahead
 from services.stack.inprocess import run_episode
 from shared import scenarios
+from shared.errors import ConfigError
 from shared.planning import ROBOT_RADIUS, Twist, WorldView
 
 ROOM = np.array([-4.0, 4.0, -1.0, 14.0])
@@ -77,7 +79,7 @@ def test_the_expert_keeps_control_for_the_hold_time():
     for k in range(1, 14):
         planner.step(_view(time=1.0 + 0.05 * k))
         sources.append(planner.last_source)
-    assert sources[:9] == ["sfm"] * 9 and sources[10:] == ["cnp-local"] * 3
+    assert sources == ["sfm"] * 9 + ["cnp-local"] * 4   # back at t = 1.5: 0.5 s of clean checks
 
 
 def test_the_fallback_turns_the_moving_obstacle_collision_into_a_success():
@@ -172,3 +174,105 @@ def test_reasons_are_counted_and_serialised_as_their_strings():
     assert planner.reasons == {"input_support": 1}
     assert json.dumps(planner.reasons) == '{"input_support": 1}'
     assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead"]
+
+
+class Scripted(RangedProposer):
+    """A stand-in whose support gap, |z|, sigma or proposal the test sets before each step."""
+
+    def __init__(self, **kwargs):
+        super().__init__(support_gap=math.nan, **kwargs)
+
+
+def _drive(planner: FallbackPlanner, script, dt: float = 0.05, t0: float = 0.0, view=EMPTY) -> list[str]:
+    """Step ``planner`` once per entry of ``script`` (a callable setting the stand-in up for tick i), every
+    ``dt`` s from ``t0``; the source of each tick."""
+    sources = []
+    for i, setup in enumerate(script):
+        setup(planner.learned)
+        planner.step(replace(view, time=t0 + i * dt))
+        sources.append(planner.last_source)
+    return sources
+
+
+def _switches(sources: list[str]) -> int:
+    return sum(a != b for a, b in zip(sources, sources[1:]))
+
+
+def _set(name: str, value):
+    return lambda learned: setattr(learned, name, value)
+
+
+LIMITS = FallbackConfig()
+SIGNALS = {  # check -> (attribute of the stand-in, threshold, value of a scalar signal)
+    "input_support": ("support_gap", LIMITS.max_support_gap, lambda v: v),
+    "input_z": ("input_z", LIMITS.max_input_z, lambda v: v),
+    "sigma": ("sigma", LIMITS.max_sigma, lambda v: (v, 0.0)),
+}
+
+
+@pytest.mark.parametrize("signal", list(SIGNALS))
+def test_a_signal_dithering_at_its_threshold_hands_over_once_and_back_once_clearly_inside(signal):
+    """After 0.25 s clearly inside: one tick just above the threshold, then 0.6 s just below it, ten
+    times over (longer than the hold, so without hysteresis the learned planner gets control back in
+    between); then clearly inside again. With hysteresis: one takeover, and control back 0.5 s after
+    the last tick just below the threshold."""
+    name, limit, value = SIGNALS[signal]
+    spike, below, clear = value(limit * 1.05), value(limit * 0.95), value(limit * 0.5)
+    start, dither = [_set(name, clear)] * 5, ([_set(name, spike)] + [_set(name, below)] * 12) * 10
+    script = start + dither + [_set(name, clear)] * 20
+    plain = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(release=1.0))
+    assert _switches(_drive(plain, script)) == 20 and plain.takeovers == 10   # the chatter hysteresis removes
+    planner = FallbackPlanner(Scripted(), SFMExpert())
+    sources = _drive(planner, script)
+    assert planner.takeovers == 1 and _switches(sources) == 2
+    assert sources[:5] == ["proposer"] * 5 and sources[5:5 + len(dither)] == ["sfm"] * len(dither)
+    assert sources[5 + len(dither):] == ["sfm"] * 9 + ["proposer"] * 11    # back 0.5 s after the last doubt
+    assert planner.reasons == {FallbackReason.INPUT_SUPPORT if signal != "sigma" else FallbackReason.SIGMA: 10}
+
+
+def test_a_signal_inside_the_release_band_does_not_take_over():
+    """The trigger is unchanged: below the threshold the learned planner keeps driving."""
+    planner = FallbackPlanner(Scripted(), SFMExpert())
+    sources = _drive(planner, [_set("support_gap", 0.95 * LIMITS.max_support_gap)] * 40)
+    assert sources == ["proposer"] * 40 and planner.takeovers == 0 and planner.fallback_ticks == 0
+
+
+def test_the_collision_check_hands_back_only_when_clear_over_a_longer_horizon():
+    """Straight at an obstacle 0.72 m beyond the margin: at 0.8 m/s contact in 0.9 s (inside the 1 s
+    horizon), at 0.64 m/s in 1.125 s (outside it but inside the 1.25 s release horizon), at 0.48 m/s
+    in 1.5 s (clear of both)."""
+    assert LIMITS.released().horizon == pytest.approx(1.25)
+    centre = 3.0 + 0.72 + 0.4 + ROBOT_RADIUS + LIMITS.margin
+    view = _view(robot=(0.0, 3.0), obstacles=((0.0, centre, 0.4, 0.0, 0.0),))
+    fast, slower, slow = (_set("twist", Twist(0.0, v)) for v in (0.8, 0.64, 0.48))
+    assert _reason(Proposer(twist=Twist(0.0, 0.64)), view) is None           # alone, 0.64 m/s is trusted
+    planner = FallbackPlanner(Scripted(), SFMExpert())
+    sources = _drive(planner, [fast] + [slower] * 30 + [slow] * 20, view=view)
+    assert planner.takeovers == 1 and planner.reasons == {FallbackReason.COLLISION_AHEAD: 1}
+    assert sources == ["sfm"] * 40 + ["proposer"] * 11                       # back 0.5 s after the last 0.64
+
+
+@pytest.mark.parametrize("dt", [0.25, 0.1, 0.05])
+def test_the_hold_is_in_seconds_whatever_the_control_period(dt):
+    """A failed check at t = 1 s, then clean ones: the learned planner drives again from t = 1.5 s at
+    4, 10 and 20 Hz alike (2, 5 or 10 expert ticks after the failed one)."""
+    ticks = round(3.0 / dt)
+    script = [_set("support_gap", 2.0)] + [_set("support_gap", 0.0)] * ticks
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(hold=0.5))
+    sources = _drive(planner, script, dt=dt, t0=1.0)
+    back = sources.index("proposer")
+    assert back * dt == pytest.approx(0.5) and sources[back:] == ["proposer"] * (len(sources) - back)
+    assert planner.fallback_ticks == back and planner.takeovers == 1
+    every = round(0.75 / dt)                                # 3 s at the threshold: a spike every 0.75 s
+    dithering = ([_set("support_gap", 1.05)] + [_set("support_gap", 0.95)] * (every - 1)) * 4
+    planner.reset()
+    assert set(_drive(planner, dithering, dt=dt)) == {"sfm"} and planner.takeovers == 1
+
+
+def test_the_release_factor_is_checked():
+    assert FallbackConfig(release=1.0).released() == FallbackConfig(release=1.0)
+    for bad in (0.0, -0.5, 1.5, math.nan):
+        with pytest.raises(ConfigError, match="release"):
+            FallbackConfig(release=bad)
+    with pytest.raises(ConfigError, match="hold"):
+        FallbackConfig(hold=-1.0)

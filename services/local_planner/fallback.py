@@ -16,22 +16,31 @@ Every tick the learned planner proposes a twist and three checks judge it:
 
 Sigma alone is a weak signal (it collapses for inputs far outside the data), which is why the
 input-support and geometric checks sit beside it. When any check fails the expert's command is
-used, and the expert keeps control for ``hold`` s after the last failed check, so the two do not
-chatter. The expert is stepped every tick, also while the learned planner drives, so its side
-memory and heading noise stay current. ``last_source`` names who drove the last tick and
-``reasons`` counts why control was handed over (by :class:`FallbackReason`, whose values are the
-strings that appear in counters and JSON).
+used. Hand-back has hysteresis, so a learned planner whose signal dithers at a threshold cannot
+make the two alternate (which stalled robots short of the goal): once the expert has taken over,
+the learned planner gets control back only after its proposals have passed the checks *with
+margin* for ``hold`` s in a row, measured on ``view.time`` (seconds, whatever the control
+period). With margin means the thresholds of :meth:`FallbackConfig.released`: ``max_support_gap``,
+``max_input_z`` and ``max_sigma`` times ``release`` (0.8), and the collision check over
+``horizon / release`` s (same ``margin``; a longer look ahead flags everything the shorter one
+does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the last failed check.
+
+The expert is stepped every tick, also while the learned planner drives, so its side memory and
+heading noise stay current. ``last_source`` names who drove the last tick, ``takeovers`` counts
+hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
+:class:`FallbackReason`, whose values are the strings that appear in counters and JSON).
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 
+from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, LocalPlanner, Twist, WorldView
 
 
@@ -46,7 +55,8 @@ class FallbackReason(StrEnum):
 
 @dataclass(frozen=True)
 class FallbackConfig:
-    """Thresholds of the checks (SI units; see the module docstring)."""
+    """Thresholds of the checks (SI units), ``hold`` (s) and the ``release`` factor in (0, 1] of
+    the hand-back thresholds (see the module docstring)."""
 
     max_input_z: float = 6.0
     max_support_gap: float = 1.0
@@ -54,6 +64,19 @@ class FallbackConfig:
     horizon: float = 1.0
     margin: float = 0.05
     hold: float = 0.5
+    release: float = 0.8
+
+    def __post_init__(self) -> None:
+        require_numbers("FallbackConfig", {"hold": self.hold}, strict=False)
+        require_numbers("FallbackConfig", {"release": self.release})
+        if self.release > 1.0:
+            raise ConfigError(f"FallbackConfig release: must be a number in (0, 1], got {self.release!r}")
+
+    def released(self) -> FallbackConfig:
+        """The stricter thresholds a learned proposal must pass before the expert hands control back."""
+        return replace(self, max_input_z=self.max_input_z * self.release,
+                       max_support_gap=self.max_support_gap * self.release,
+                       max_sigma=self.max_sigma * self.release, horizon=self.horizon / self.release)
 
 
 def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margin: float) -> str | None:
@@ -86,12 +109,17 @@ def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margi
     return None
 
 
+TIME_TOLERANCE = 1e-9
+"""s: times equal to the nanosecond count as equal (``k dt`` sums are not exact in floats)."""
+
+
 class FallbackPlanner:
     """A learned local planner guarded by the SFM expert (:class:`shared.planning.LocalPlanner`)."""
 
     def __init__(self, learned: LocalPlanner, expert: LocalPlanner, config: FallbackConfig | None = None):
         self.learned, self.expert = learned, expert
         self.config = config or FallbackConfig()
+        self._release = self.config.released()
         self.name = f"{learned.name}+{expert.name}"
         self.reset()
 
@@ -101,12 +129,14 @@ class FallbackPlanner:
         self.last_source = self.learned.name
         self.last_reason: FallbackReason | None = None
         self.reasons: Counter[FallbackReason] = Counter()
-        self.ticks = self.fallback_ticks = 0
-        self._held_until = -math.inf
+        self.ticks = self.fallback_ticks = self.takeovers = 0
+        self._engaged = False
+        self._last_doubt = -math.inf
 
-    def check(self, view: WorldView, twist: Twist) -> FallbackReason | None:
-        """Why the learned ``twist`` for ``view`` is not trusted (the failed check), or None."""
-        cfg = self.config
+    def check(self, view: WorldView, twist: Twist, config: FallbackConfig | None = None) -> FallbackReason | None:
+        """Why the learned ``twist`` for ``view`` is not trusted under ``config``'s thresholds
+        (default: the planner's own, the hand-over ones), or None."""
+        cfg = config or self.config
         support_gap = getattr(self.learned, "last_support_gap", math.nan)
         input_z = getattr(self.learned, "last_input_z", math.nan)
         if not math.isnan(support_gap):
@@ -131,8 +161,14 @@ class FallbackPlanner:
         self.last_reason = reason
         if reason is not None:
             self.reasons[reason] += 1
-            self._held_until = view.time + self.config.hold
-        if view.time < self._held_until or reason is not None:
+            self.takeovers += not self._engaged
+            self._engaged = True
+        if self._engaged:
+            if reason is not None or self.check(view, proposal, self._release) is not None:
+                self._last_doubt = view.time
+            elif view.time - self._last_doubt >= self.config.hold - TIME_TOLERANCE:
+                self._engaged = False
+        if self._engaged:
             self.last_source = self.expert.name
             self.fallback_ticks += 1
             return fallback
