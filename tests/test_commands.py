@@ -78,6 +78,53 @@ def test_evaluate_with_a_global_planner_gives_the_expert_its_path(tmp_path):
     assert out.with_suffix(".png").stat().st_size > 5_000
 
 
+def test_evaluate_runs_at_the_control_period_dt_and_records_it(tmp_path):
+    """``--dt 0.25``: every episode is ``run_episode`` at 4 Hz (not the 20 Hz run), and the results say so."""
+    suite_scenarios = scenarios.generate("crowd", 2, 5)
+    suite = tmp_path / "suite.json"
+    scenarios.save(suite_scenarios, suite)
+    out = tmp_path / "results.json"
+    result = socnav("evaluate", "--scenarios", str(suite), "--planner", "sfm", "--out", str(out),
+                    "--no-progress", "--dt", "0.25")
+    assert result.returncode == 0, result.stderr
+    results = json.loads(out.read_text())
+    assert results["dt"] == 0.25 and set(results) >= {"episodes", "summary"}
+    for episode, scenario in zip(results["episodes"], suite_scenarios, strict=True):
+        slow = run_episode(scenario, make("sfm"), dt=0.25).metrics
+        fast = run_episode(scenario, make("sfm")).metrics
+        assert episode["outcome"] == slow["outcome"], scenario.name
+        assert episode["path_length"] == pytest.approx(slow["path_length"], rel=1e-9), scenario.name
+        assert episode["path_length"] != pytest.approx(fast["path_length"], rel=1e-9), scenario.name
+    assert evaluate(suite_scenarios[:1], ["sfm"], progress=False)["dt"] == 0.05
+
+
+@pytest.mark.parametrize("value", ["0", "-0.05", "0.51", "nan", "inf", "fast"])
+def test_evaluate_refuses_a_bad_dt_naming_the_flag(tmp_path, value):
+    result = socnav("evaluate", "--scenarios", EXAMPLE, "--planner", "sfm", "--out", str(tmp_path / "r.json"),
+                    f"--dt={value}")
+    assert result.returncode == 2 and "--dt" in result.stderr, result.stderr
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_evaluate_distributed_passes_dt_to_the_stack(tmp_path):
+    """With ``--distributed`` every node runs at ``--dt``: the same episode as in process at that dt."""
+    suite = tmp_path / "crowd.json"
+    scenario = scenarios.generate("crowd", 1, 77)[0].model_copy(update={"time_limit": 6.0})
+    scenarios.save([scenario], suite)
+    runs = {}
+    for extra in ([], ["--distributed"]):
+        out = tmp_path / f"r{len(extra)}.json"
+        result = socnav("--log-level", "WARNING", "evaluate", "--scenarios", str(suite), "--planner", "sfm",
+                        "--out", str(out), "--no-progress", "--dt", "0.1", *extra)
+        assert result.returncode == 0, result.stderr[-3000:]
+        runs[bool(extra)] = json.loads(out.read_text())
+    assert runs[True]["dt"] == runs[False]["dt"] == 0.1
+    local, distributed = runs[False]["episodes"][0], runs[True]["episodes"][0]
+    assert local["outcome"] == distributed["outcome"] and local["time"] == distributed["time"]
+    assert local["path_length"] == pytest.approx(distributed["path_length"], abs=1e-9)
+    assert local["path_length"] != pytest.approx(run_episode(scenario, make("sfm")).metrics["path_length"], abs=1e-6)
+
+
 def test_bad_input_gives_a_clear_error(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"name": "x", "robot": {"start": [0, 0], "goal": [0, 13]}, "oops": 1}))

@@ -3,8 +3,10 @@
 Writes the results file (ARCHITECTURE.md) (``episodes`` and per-planner ``summary``), a CSV of the episodes
 and a PNG of the outcome rates next to it. Episodes carry the extra metrics (SPL, minimum
 time-to-collision, mean distance to people) and, for planners that say who drove, ``drivers``
-(``{source: ticks}``); ``socnav report`` turns results files into tables and plots. Exits 0
-when the run completed, whatever the outcomes.
+(``{source: ticks}``); ``socnav report`` turns results files into tables and plots. ``--dt`` is
+the control period and sim step (default 0.05 s, 20 Hz; up to 0.5 s), to see how planners fare
+embedded in a slower loop; the results record it as a top-level ``dt``. Exits 0 when the run
+completed, whatever the outcomes.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 from pathlib import Path
 
@@ -22,7 +25,12 @@ from services.planners import build_navigator, navigator, navigator_names
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.cli import command_parser
+from shared.episode import DEFAULT_DT
+from shared.errors import ConfigError
 from shared.metrics import EPISODE_KEYS, EXTRA_KEYS, summarize
+
+MAX_DT = 0.5
+"""s: the longest control period ``--dt`` takes (2 Hz; a realtime sim brakes on commands this old)."""
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -35,13 +43,24 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")
     parser.add_argument("--distributed", action="store_true",
                         help="run every episode as the episode stack of processes in lockstep (slow; same outcomes)")
+    parser.add_argument("--dt", type=float, default=DEFAULT_DT, metavar="SECONDS",
+                        help=f"control period and sim step, s, in (0, {MAX_DT:g}] (default {DEFAULT_DT}, 20 Hz); "
+                             "with --distributed every node of the stack gets it")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
+def control_period(dt: float) -> float:
+    """``dt`` if it is a usable control period (finite, 0 < dt <= MAX_DT); else a ConfigError naming --dt."""
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0.0 < dt <= MAX_DT):
+        raise ConfigError(f"--dt: the control period must be a number of seconds in (0, {MAX_DT:g}], got {dt!r}")
+    return float(dt)
+
+
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
-             progress: bool = True, global_planner: str | None = None) -> dict:
-    """Run every scenario with every planner; the results dictionary of ARCHITECTURE.md.
+             progress: bool = True, global_planner: str | None = None, dt: float = DEFAULT_DT) -> dict:
+    """Run every scenario with every planner, ticks of ``dt`` s; the results dictionary of
+    ARCHITECTURE.md plus ``dt``.
 
     With ``global_planner`` each episode's local planner gets that planner's path (planned at the
     first tick, as the lockstep service does).
@@ -52,7 +71,7 @@ def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
     with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
         for name, (planner, replanner) in planners.items():
             for scenario in suite:
-                result = run_episode(scenario, planner, global_planner=replanner)
+                result = run_episode(scenario, planner, global_planner=replanner, dt=dt)
                 row = {"scenario": scenario.name, "planner": name, **result.metrics,
                        "collided_with": result.collided_with}
                 if "drivers" in result.info:
@@ -63,12 +82,14 @@ def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
-    return {"episodes": episodes, "summary": summary}
+    return {"episodes": episodes, "summary": summary, "dt": dt}
 
 
 def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], planner_names: list[str],
-                         out_dir: Path, progress: bool = True, global_planner: str | None = None) -> dict:
-    """:func:`evaluate`, each episode run by ``socnav run --distributed``'s stack (logs in ``out_dir``)."""
+                         out_dir: Path, progress: bool = True, global_planner: str | None = None,
+                         dt: float = DEFAULT_DT) -> dict:
+    """:func:`evaluate`, each episode run by ``socnav run --distributed``'s stack (logs in ``out_dir``);
+    every node gets ``dt``."""
     from services.stack.launch import run_distributed
 
     for name in planner_names:
@@ -78,7 +99,7 @@ def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], plann
         for name in planner_names:
             for index, scenario in enumerate(suite):
                 metrics = run_distributed(suite_file, scenario.name, name, out_dir / f"{name}-{index}",
-                                          log_level="WARNING", global_planner=global_planner)
+                                          log_level="WARNING", dt=dt, global_planner=global_planner)
                 episodes.append({"scenario": scenario.name, "planner": name,
                                  **{key: metrics[key] for key in (*EPISODE_KEYS, *EXTRA_KEYS)},
                                  "collided_with": metrics["collided_with"]})
@@ -87,7 +108,7 @@ def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], plann
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
-    return {"episodes": episodes, "summary": summary}
+    return {"episodes": episodes, "summary": summary, "dt": dt}
 
 
 def write_results(results: dict, out: Path) -> None:
@@ -133,13 +154,15 @@ def plot_summary(summary: dict, out_png: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    dt = control_period(args.dt)
     suite = scenarios.load(args.scenarios)
     out = Path(args.out)
     if args.distributed:
         results = evaluate_distributed(args.scenarios, suite, args.planner, out.with_name(out.stem + "-runs"),
-                                       not args.no_progress, args.global_planner)
+                                       not args.no_progress, args.global_planner, dt)
     else:
-        results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner)
+        results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner,
+                           dt=dt)
     write_results(results, out)
     for name, figures in results["summary"].items():
         mean_time = figures["mean_time"]
