@@ -96,6 +96,19 @@ def test_pedestrian_reacts_to_the_robot():
     assert with_robot[-1, 1] < 3.0
 
 
+def test_a_pedestrian_blind_to_the_robot_walks_through_it_unperturbed():
+    """sees_robot false: no force from the robot (both paths), so it walks the robot's spot; a seeing one deviates."""
+    robot = np.array([0.0, 5.0, 0.0, 0.0, 0.0, 0.0])
+    for compiled in (True, False):
+        blind, seeing = (PedestrianCrowd(_scenario([{"start": [0.05, 10.0], "goal": [0.05, 1.0], "sees_robot": sees}]),
+                                         kernel=compiled) for sees in (False, True))
+        alone = PedestrianCrowd(_scenario([{"start": [0.05, 10.0], "goal": [0.05, 1.0]}]), kernel=compiled)
+        blind_xy, seeing_xy = _walk(blind, 160, robot=robot)[:, 0], _walk(seeing, 160, robot=robot)[:, 0]
+        np.testing.assert_array_equal(blind_xy, _walk(alone, 160, robot=None)[:, 0])
+        assert np.hypot(blind_xy[:, 0] - 0.0, blind_xy[:, 1] - 5.0).min() < 0.1
+        assert np.max(np.abs(seeing_xy[:, 0] - 0.05)) > 0.2
+
+
 def test_pedestrians_avoid_each_other_and_obstacles_and_walls():
     spec = [{"start": [-3.0, 5.0], "goal": [3.0, 5.05]}, {"start": [3.0, 5.0], "goal": [-3.0, 4.95]},
             {"start": [-3.5, 9.0], "goal": [3.5, 9.0]}, {"start": [0.0, 13.5], "goal": [0.0, 11.0]}]
@@ -146,9 +159,10 @@ def test_determinism_bit_identical():
 
 def test_parity_crowd_numpy_reference_vs_numba_kernel():
     """services.pedestrians.kernel against the numpy path: routes, arrival, loops, robot, obstacles."""
-    suite = generate("crowd", 6, 3) + [_scenario(
+    suite = generate("crowd", 6, 3) + generate("crowd-blind", 2, 5) + [_scenario(
         [{"start": [-3.0, 2.0], "goal": [3.0, 2.0], "speed": 1.3, "loop": True},
-         {"start": [3.0, 2.2], "goal": [-3.0, 2.1], "speed": 1.0, "waypoints": [[0.0, 4.0]]},
+         {"start": [3.0, 2.2], "goal": [-3.0, 2.1], "speed": 1.0, "waypoints": [[0.0, 4.0]],
+          "sees_robot": False},
          {"start": [0.0, 6.0], "goal": [0.0, 6.05], "speed": 1.0}],
         [{"center": [0.2, 2.5], "radius": 0.4}, {"center": [1.5, 5.0], "radius": 0.3, "velocity": [0.3, 0.0]}])]
     for scenario in suite:

@@ -4,7 +4,8 @@ Each pedestrian follows its route (waypoints in order, then the goal; with ``loo
 start -> waypoints -> goal -> start repeats). A pedestrian without ``loop`` that comes within
 ``params.goal_tolerance`` of its goal has arrived: its desired velocity is zero from then on (it
 still yields to others). Pedestrians repel each other and the robot repels them like one more
-agent (radius :data:`shared.planning.ROBOT_RADIUS`), so they react to it. Integration is
+agent (radius :data:`shared.planning.ROBOT_RADIUS`), so they react to it, except those whose
+``sees_robot`` is false: their robot terms are zero (CrowdNav's invisible robot). Integration is
 semi-implicit Euler with the speed capped at ``max_speed_factor`` times each one's desired speed.
 The model has no randomness, so the same inputs give bit-identical states.
 
@@ -28,6 +29,32 @@ _EMPTY_ROBOT = np.zeros(0)
 _NO_OBSTACLES = np.zeros((0, 5))
 
 
+def routes(pedestrians, waypoint_tolerance: float, goal_tolerance: float):
+    """Each pedestrian's route as padded arrays: points (M, L, 2), tolerances (M, L), lengths (M,).
+
+    The route is the waypoints then the goal, and with ``loop`` the start again; a point is
+    reached within its tolerance (``waypoint_tolerance`` for waypoints, ``goal_tolerance`` else).
+    Shared by the SFM and ORCA crowds, so both walk the same routes.
+    """
+    points_of, tolerances = [], []
+    for p in pedestrians:
+        points = [tuple(w) for w in p.waypoints] + [tuple(p.goal)]
+        tol = [waypoint_tolerance] * len(p.waypoints) + [goal_tolerance]
+        if p.loop:
+            points.append(tuple(p.start))
+            tol.append(goal_tolerance)
+        points_of.append(points)
+        tolerances.append(tol)
+    m = len(points_of)
+    length = max((len(r) for r in points_of), default=1)
+    route = np.zeros((m, length, 2))
+    route_tol = np.zeros((m, length))
+    for i, (points, tol) in enumerate(zip(points_of, tolerances)):
+        route[i, :len(points)] = points
+        route_tol[i, :len(tol)] = tol
+    return route, route_tol, np.array([len(r) for r in points_of], dtype=np.int64)
+
+
 class PedestrianCrowd:
     """All pedestrians of one scenario; :meth:`step` advances them together (vectorised)."""
 
@@ -47,22 +74,8 @@ class PedestrianCrowd:
         self._speed = np.array([p.speed for p in peds], dtype=float)
         self._max_speed = params.max_speed_factor * self._speed
         self._loop = np.array([p.loop for p in peds], dtype=bool)
-        routes, tolerances = [], []
-        for p in peds:
-            points = [tuple(w) for w in p.waypoints] + [tuple(p.goal)]
-            tol = [params.waypoint_tolerance] * len(p.waypoints) + [params.goal_tolerance]
-            if p.loop:
-                points.append(tuple(p.start))
-                tol.append(params.goal_tolerance)
-            routes.append(points)
-            tolerances.append(tol)
-        length = max((len(r) for r in routes), default=1)
-        self._route = np.zeros((m, length, 2))
-        self._route_tol = np.zeros((m, length))
-        for i, (points, tol) in enumerate(zip(routes, tolerances)):
-            self._route[i, :len(points)] = points
-            self._route_tol[i, :len(tol)] = tol
-        self._route_len = np.array([len(r) for r in routes], dtype=np.int64)
+        self._blind = np.array([not p.sees_robot for p in peds], dtype=bool)
+        self._route, self._route_tol, self._route_len = routes(peds, params.waypoint_tolerance, params.goal_tolerance)
         self._rows = np.arange(m)
         self._index = np.zeros(m, dtype=np.int64)
         self._arrived = np.zeros(m, dtype=bool)
@@ -141,6 +154,9 @@ class PedestrianCrowd:
             is_agent = np.r_[np.ones(agents, bool), np.zeros(k, bool)]
             terms = PairTerms.build(self._radius, radii, amplitude, decay, anisotropic=is_agent,
                                     body=is_agent, skip_self=True, params=p)
+            if robot and self._blind.any():
+                for plane in (terms.amplitude, terms.amplitude_behind, terms.fov_slope):
+                    plane[self._blind, self._m] = 0.0   # the robot column: invisible to these rows
             if len(self._terms) > 64:
                 self._terms.clear()
             self._terms[key] = terms
