@@ -94,7 +94,7 @@ class DWAPlanner:
         position, velocity = robot[:2], robot[3:5]
         goal = np.asarray(view.goal, dtype=float).reshape(2)
         goal_dist = float(np.hypot(*(goal - position)))
-        to_target = self._target(position, goal, view.path) - position
+        to_target = lookahead_point(position, goal, view.path, cfg.lookahead) - position
         norm = float(np.hypot(*to_target))
         direction = to_target / norm if norm > 1e-9 else np.zeros(2)
 
@@ -139,15 +139,16 @@ class DWAPlanner:
             gap = np.minimum(gap, walls)
         return gap - ROBOT_RADIUS
 
-    def _target(self, position: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
-        """The point ``lookahead`` m along the path after the nearest path point, or the goal."""
-        if path is None or len(path) < 2:
-            return goal
-        path = np.asarray(path, dtype=float).reshape(-1, 2)
-        nearest = int(np.argmin(np.hypot(*(path - position).T)))
-        ahead = path[nearest:]
-        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ahead, axis=0).T))])
-        if along[-1] < self.config.lookahead:
-            return goal
-        return np.array([np.interp(self.config.lookahead, along, ahead[:, 0]),
-                         np.interp(self.config.lookahead, along, ahead[:, 1])])
+
+def lookahead_point(position: np.ndarray, goal: np.ndarray, path: np.ndarray | None, lookahead: float) -> np.ndarray:
+    """The point ``lookahead`` m along the path after the path point nearest ``position``; the goal
+    without a path or when the path ends sooner."""
+    if path is None or len(path) < 2:
+        return goal
+    path = np.asarray(path, dtype=float).reshape(-1, 2)
+    nearest = int(np.argmin(np.hypot(*(path - position).T)))
+    ahead = path[nearest:]
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ahead, axis=0).T))])
+    if along[-1] < lookahead:
+        return goal
+    return np.array([np.interp(lookahead, along, ahead[:, 0]), np.interp(lookahead, along, ahead[:, 1])])

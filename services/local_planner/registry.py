@@ -4,8 +4,9 @@
 weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
 ``fallback=FallbackConfig(...)`` sets its thresholds), ``cnp-path`` / ``cnp-path-fallback`` (the
-local CNP conditioned on the global path it is given), and ``dwa`` (the Dynamic Window Approach,
-services.local_planner.dwa). A new planner is one module with its core
+local CNP conditioned on the global path it is given), ``dwa`` (the Dynamic Window Approach,
+services.local_planner.dwa) and ``vo`` (sampling velocity obstacles with predicted motion, the
+crowd expert, services.local_planner.vo). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
 it keeps the contract. Factories import lazily, so listing names costs nothing.
 """
@@ -46,6 +47,11 @@ def _dwa(**options: Any) -> LocalPlanner:
     return DWAPlanner(**options)
 
 
+def _vo(**options: Any) -> LocalPlanner:
+    from services.local_planner.vo import VOPlanner
+    return VOPlanner(**options)
+
+
 def _guarded(learned_factory: PlannerFactory, **thresholds: float) -> PlannerFactory:
     """``learned_factory``'s planner behind the SFM fallback; ``thresholds`` replace FallbackConfig defaults."""
     def factory(**options: Any) -> LocalPlanner:
@@ -73,6 +79,7 @@ make = REGISTRY.make
 
 register("sfm", _sfm)
 register("dwa", _dwa)
+register("vo", _vo)
 register("cnp-local", _cnp_local)
 register("ffnn-local", _ffnn_local)
 register("cnp-local-fallback", _guarded(_cnp_local))

@@ -1,0 +1,181 @@
+"""A sampling velocity-obstacle planner that predicts every agent's motion: the crowd expert ``vo``.
+
+The paper's SFM expert reacts to forces from where people are; in a crowd that crosses its path
+it reacts too late and too little (it treats a person walking into it like one standing still).
+This planner asks, for each velocity it could drive, *when* it would first touch someone if every
+agent kept its velocity, and picks the velocity that trades getting to the target against that
+time. It is the sampling form of velocity obstacles (Fiorini & Shiller 1998; the penalty of van
+den Berg et al.'s RVO sampling, 2008) with full responsibility: it does not expect anybody to
+make room, so it also holds against people who do not see the robot.
+
+Per control tick (period dt from ``view.time``, :class:`shared.planning.ControlPeriod`):
+
+1. **Candidates**: velocities on a polar grid (``headings`` directions x ``speeds`` magnitudes up
+   to ``max_speed``), zero, the preferred velocity and the current one.
+2. **Time to collision** of each candidate with every disc (pedestrians, obstacles; radius plus
+   ``margin``) under constant velocities, exactly (the first root of the relative motion's
+   quadratic), and with each wall it moves towards. A candidate whose disc already overlaps one
+   (the margin breached) counts as colliding now unless it moves apart.
+3. **Cost** ``|v - v_pref| + safety / ttc + personal / ttc_personal + smooth |v - v_now|``, each
+   time beyond ``horizon`` costing nothing; ttc_personal is the time until the robot enters a
+   pedestrian's personal space (``personal_space`` from the disc), so it passes people wider than
+   obstacles; v_pref points at the target (a look-ahead point on ``view.path`` if one
+   is given, else the goal) with the arrival profile ``min(max_speed, sqrt(2 stop_decel d))``.
+4. The cheapest candidate is the command, limited to ``max_accel`` per period like the SFM
+   expert's, so what it asks is what the Robotino can do.
+
+All candidates are scored at once in numpy (a few hundred candidates x agents). Omega is 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from services.local_planner.dwa import lookahead_point
+from shared.episode import DEFAULT_DT
+from shared.errors import ConfigError, require_numbers
+from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
+
+
+@dataclass(frozen=True)
+class VOConfig:
+    """Settings of the velocity-obstacle planner (SI units).
+
+    max_speed: m/s, speed limit. max_accel: m/s^2, limit on the change of the command per second.
+    dt_control: s, the period of the first step after a reset (later ones come from view.time).
+    headings, speeds: the polar candidate grid. horizon: s, collision times beyond it cost nothing.
+    margin: m, clearance added to every disc and wall. safety: m/s * s, weight of 1 / ttc.
+    smooth: weight of the change from the current velocity.
+    personal_space: m, the zone around a pedestrian's disc the robot should keep out of (the
+        metric's 0.5 m); personal: weight of 1 / (time until entering it).
+    stop_decel: m/s^2, arrival profile.
+    lookahead: m, distance along the global path of the followed point.
+    """
+
+    max_speed: float = 1.0
+    max_accel: float = 2.0
+    dt_control: float = DEFAULT_DT
+    headings: int = 32
+    speeds: int = 6
+    horizon: float = 4.0
+    margin: float = 0.08
+    safety: float = 2.0
+    smooth: float = 0.1
+    personal_space: float = 0.5
+    personal: float = 0.5
+    stop_decel: float = 0.5
+    lookahead: float = 1.0
+
+    def __post_init__(self) -> None:
+        require_numbers("vo", {name: getattr(self, name) for name in (
+            "max_speed", "max_accel", "dt_control", "horizon", "stop_decel", "lookahead")})
+        require_numbers("vo", {name: getattr(self, name) for name in (
+            "margin", "safety", "smooth", "personal_space", "personal")}, strict=False)
+        for name in ("headings", "speeds"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"vo {name}: must be an integer >= 1, got {value!r}")
+
+
+class VOPlanner:
+    """Sampling velocity obstacles with constant-velocity prediction (:class:`shared.planning.LocalPlanner`)."""
+
+    name = "vo"
+
+    def __init__(self, config: VOConfig | None = None, **overrides: float):
+        """``overrides`` set :class:`VOConfig` fields by name (e.g. ``horizon=3.0``)."""
+        self.config = cfg = replace(config or VOConfig(), **overrides)
+        angles = np.linspace(0.0, 2.0 * math.pi, cfg.headings, endpoint=False)
+        magnitudes = np.linspace(cfg.max_speed / cfg.speeds, cfg.max_speed, cfg.speeds)
+        grid = magnitudes[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], axis=-1)[None]
+        self._grid = np.vstack([np.zeros((1, 2)), grid.reshape(-1, 2)])
+        self.reset()
+
+    @property
+    def max_speed(self) -> float:
+        return self.config.max_speed
+
+    def reset(self) -> None:
+        """Start a new episode: forget the previous view's time."""
+        self._period = ControlPeriod(self.config.dt_control)
+
+    def step(self, view: WorldView) -> Twist:
+        cfg = self.config
+        dt = self._period(float(view.time))
+        robot = np.asarray(view.robot, dtype=float).reshape(6)
+        position, velocity = robot[:2], robot[3:5]
+        goal = np.asarray(view.goal, dtype=float).reshape(2)
+        preferred = self.preferred(position, goal, view.path)
+        candidates = np.vstack([self._grid, preferred[None], velocity[None]])
+        speed = np.hypot(candidates[:, 0], candidates[:, 1])
+        over = speed > cfg.max_speed
+        candidates[over] *= (cfg.max_speed / speed[over])[:, None]
+        ttc = self.time_to_collision(position, candidates, view)
+        cost = (np.hypot(*(candidates - preferred).T)
+                + cfg.safety / np.maximum(ttc, 1e-3) * (ttc < cfg.horizon)
+                + cfg.smooth * np.hypot(*(candidates - velocity).T))
+        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
+        if cfg.personal > 0.0 and len(pedestrians):
+            intrusion = disc_collision_times(position, candidates, pedestrians,
+                                             ROBOT_RADIUS + cfg.personal_space).min(axis=1)
+            cost += cfg.personal / np.maximum(intrusion, 1e-3) * (intrusion < cfg.horizon)
+        chosen = candidates[int(np.argmin(cost))]
+        change = chosen - velocity
+        reach = cfg.max_accel * dt
+        norm = float(np.hypot(*change))
+        if norm > reach:
+            chosen = velocity + change * (reach / norm)
+        if not np.all(np.isfinite(chosen)):
+            return Twist(0.0, 0.0, 0.0)
+        return Twist(float(chosen[0]), float(chosen[1]), 0.0)
+
+    def preferred(self, position: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
+        """The velocity wanted with nobody around: towards the target, slowing onto the goal."""
+        cfg = self.config
+        to_target = lookahead_point(position, goal, path, cfg.lookahead) - position
+        norm = float(np.hypot(*to_target))
+        if norm < 1e-9:
+            return np.zeros(2)
+        goal_dist = float(np.hypot(*(goal - position)))
+        return to_target / norm * min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
+
+    def time_to_collision(self, position: np.ndarray, candidates: np.ndarray, view: WorldView) -> np.ndarray:
+        """Per candidate (S,): the first time (s) the robot disc plus margin touches a disc or wall, inf if never."""
+        margin = self.config.margin
+        discs = np.vstack([np.asarray(view.obstacles, dtype=float).reshape(-1, 5),
+                           np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)])
+        discs = discs[discs[:, 2] > 0.0]
+        ttc = np.full(len(candidates), np.inf)
+        if len(discs):
+            ttc = disc_collision_times(position, candidates, discs, ROBOT_RADIUS + margin).min(axis=1)
+        x_min, x_max, y_min, y_max = np.asarray(view.room, dtype=float).reshape(4)
+        reach = ROBOT_RADIUS + margin
+        for axis, low, high in ((0, x_min, x_max), (1, y_min, y_max)):
+            v = candidates[:, axis]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                to_high = np.where(v > 1e-9, (high - reach - position[axis]) / v, np.inf)
+                to_low = np.where(v < -1e-9, (low + reach - position[axis]) / v, np.inf)
+            ttc = np.minimum(ttc, np.maximum(np.minimum(to_high, to_low), 0.0))
+        return ttc
+
+
+def disc_collision_times(position: np.ndarray, candidates: np.ndarray, discs: np.ndarray,
+                         radius: float) -> np.ndarray:
+    """(S, N): first contact time of a disc of ``radius`` at ``position`` moving at each candidate
+    velocity with each disc (rows x, y, r, vx, vy, moving at its velocity); 0 when already
+    overlapping and not separating, inf when they never touch."""
+    offset = (position - discs[:, :2])[None, :, :]
+    relative = candidates[:, None, :] - discs[None, :, 3:5]
+    reach = radius + discs[None, :, 2]
+    a = (relative ** 2).sum(-1)
+    b = (offset * relative).sum(-1)
+    c = (offset ** 2).sum(-1) - reach ** 2
+    disc = b * b - a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+    hits = (disc >= 0.0) & (b < 0.0) & (a > 1e-12)
+    times = np.where(hits, np.maximum(root, 0.0), np.inf)
+    return np.where(c <= 0.0, np.where(b < 0.0, 0.0, np.inf), times)

@@ -1,0 +1,97 @@
+"""The velocity-obstacle crowd expert ``vo``: exact collision times, avoidance, limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.local_planner.vo import VOConfig, VOPlanner, disc_collision_times
+from services.stack.inprocess import run_episode
+from shared import scenarios
+from shared.errors import ConfigError
+from shared.planning import ROBOT_RADIUS, WorldView
+
+ROOM = np.array([-6.0, 6.0, -6.0, 6.0])
+
+
+def _view(time, robot, pedestrians=(), obstacles=(), goal=(0.0, 4.0)) -> WorldView:
+    return WorldView(time=time, robot=np.asarray(robot, dtype=float), goal=np.asarray(goal, dtype=float),
+                     obstacles=np.asarray(obstacles, dtype=float).reshape(-1, 5),
+                     pedestrians=np.asarray(pedestrians, dtype=float).reshape(-1, 5), room=ROOM)
+
+
+def test_collision_times_are_the_first_contact_of_the_linear_motions():
+    rng = np.random.default_rng(5)
+    position = np.array([0.3, -0.2])
+    candidates = rng.uniform(-1.0, 1.0, (40, 2))
+    discs = np.column_stack([rng.uniform(-3, 3, (25, 2)), rng.uniform(0.1, 0.5, 25), rng.uniform(-1, 1, (25, 2))])
+    times = disc_collision_times(position, candidates, discs, 0.2)
+    grid = np.linspace(0.0, 20.0, 20001)
+    for i in range(len(candidates)):
+        for j in range(len(discs)):
+            gap = np.hypot(*((position - discs[j, :2])[:, None]
+                             + (candidates[i] - discs[j, 3:5])[:, None] * grid)) - 0.2 - discs[j, 2]
+            touching = np.flatnonzero(gap <= 0.0)
+            if gap[0] <= 0.0:
+                assert times[i, j] == 0.0 or (math.isinf(times[i, j]) and gap[1] > gap[0])
+            elif len(touching):
+                assert abs(times[i, j] - grid[touching[0]]) <= 2e-3
+            else:
+                assert math.isinf(times[i, j]) or times[i, j] > 19.99
+
+
+def _roll(planner, pedestrians, ticks=300, dt=0.05, goal=(0.0, 4.0)):
+    """Kinematic rollout: the robot takes the command, pedestrians keep their velocities."""
+    robot = np.array([0.0, -4.0, math.pi / 2, 0.0, 0.0, 0.0])
+    peds = np.asarray(pedestrians, dtype=float).reshape(-1, 5).copy()
+    planner.reset()
+    closest = math.inf
+    for k in range(ticks):
+        twist = planner.step(_view(k * dt, robot, peds, goal=goal))
+        assert twist.is_finite() and math.hypot(twist.vx, twist.vy) <= planner.max_speed + 1e-9
+        robot[3:5] = (twist.vx, twist.vy)
+        robot[:2] += robot[3:5] * dt
+        peds[:, :2] += peds[:, 3:5] * dt
+        gaps = np.hypot(*(peds[:, :2] - robot[:2]).T) - peds[:, 2] - ROBOT_RADIUS
+        closest = min(closest, float(gaps.min()))
+    return robot, closest
+
+
+def test_it_gets_out_of_the_way_of_a_walker_who_does_not_see_it():
+    head_on = [(0.0, 2.0, 0.3, 0.0, -1.0)]
+    crossing = [(-3.5, -1.0, 0.3, 1.0, 0.0)]
+    for walkers in (head_on, crossing, head_on + crossing):
+        robot, closest = _roll(VOPlanner(), walkers)
+        assert closest > 0.05, walkers
+        assert math.hypot(robot[0], robot[1] - 4.0) < 0.5
+
+
+def test_it_drives_straight_when_nobody_is_near():
+    planner = VOPlanner()
+    twist = planner.step(_view(0.0, [0.0, -4.0, 0.0, 1.0, 0.0, 0.0]))
+    assert twist.vx < 1.0 and twist.vy > 0.0
+    robot, _ = _roll(VOPlanner(), [(5.0, 5.0, 0.3, 0.0, 0.0)])
+    assert math.hypot(robot[0], robot[1] - 4.0) < 0.3
+
+
+def test_the_acceleration_limit_is_per_second_at_any_control_period():
+    for dt in (0.05, 0.25):
+        planner = VOPlanner()
+        planner.step(_view(0.0, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0]))
+        twist = planner.step(_view(dt, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0]))
+        assert math.hypot(twist.vx, twist.vy) == pytest.approx(min(1.0, VOConfig().max_accel * dt))
+
+
+def test_bad_settings_name_the_field():
+    with pytest.raises(ConfigError, match="horizon"):
+        VOPlanner(horizon=-1.0)
+    with pytest.raises(ConfigError, match="headings"):
+        VOPlanner(headings=0)
+
+
+@pytest.mark.parametrize("family", ["crowd", "multi"])
+def test_episodes_of_the_families_succeed(family):
+    for scenario in scenarios.generate(family, 3, 17):
+        assert run_episode(scenario, VOPlanner()).outcome.value == "success", scenario.name
