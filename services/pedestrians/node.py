@@ -1,4 +1,5 @@
-"""``socnav pedestrians``: the Social Force crowd (services.pedestrians.core) as a Zenoh service.
+"""``socnav pedestrians``: the crowd (services.pedestrians.make_crowd: SFM or ORCA by the scenario's
+``pedestrian_model``) as a Zenoh service.
 
 Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``. Lockstep: answers
 tick k with Pedestrians seq k (a re-send of its current states) and seq k+1 =
@@ -41,8 +42,8 @@ class PedestriansNode(Participant):
         self.reset()
 
     def reset(self) -> None:
-        from services.pedestrians.core import PedestrianCrowd
-        self.crowd = PedestrianCrowd(self.scenario)
+        from services.pedestrians import make_crowd
+        self.crowd = make_crowd(self.scenario)
         self._states = self.crowd.states()
         self._seq = 0
 

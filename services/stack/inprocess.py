@@ -35,9 +35,10 @@ CrowdFactory = Callable[[Scenario], Any]
 
 
 def default_crowd(scenario: Scenario):
-    """The Social Force crowd of services.pedestrians (imported lazily)."""
-    from services.pedestrians.core import PedestrianCrowd
-    return PedestrianCrowd(scenario)
+    """The scenario's crowd, SFM or ORCA by its ``pedestrian_model`` (services.pedestrians.make_crowd,
+    as the pedestrians node builds it; imported lazily)."""
+    from services.pedestrians import make_crowd
+    return make_crowd(scenario)
 
 
 def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
