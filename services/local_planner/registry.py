@@ -5,8 +5,9 @@ weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
 ``fallback=FallbackConfig(...)`` sets its thresholds), ``cnp-path`` / ``cnp-path-fallback`` (the
 local CNP conditioned on the global path it is given), ``dwa`` (the Dynamic Window Approach,
-services.local_planner.dwa) and ``vo`` (sampling velocity obstacles with predicted motion, the
-crowd expert, services.local_planner.vo). A new planner is one module with its core
+services.local_planner.dwa), ``vo`` (sampling velocity obstacles with predicted motion, the
+crowd expert, services.local_planner.vo) and ``orca`` (the robot as an ORCA agent, CrowdNav's
+baseline, services.local_planner.orca). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
 it keeps the contract. Factories import lazily, so listing names costs nothing.
 """
@@ -52,6 +53,11 @@ def _vo(**options: Any) -> LocalPlanner:
     return VOPlanner(**options)
 
 
+def _orca(**options: Any) -> LocalPlanner:
+    from services.local_planner.orca import ORCAPlanner
+    return ORCAPlanner(**options)
+
+
 def _guarded(learned_factory: PlannerFactory, **thresholds: float) -> PlannerFactory:
     """``learned_factory``'s planner behind the SFM fallback; ``thresholds`` replace FallbackConfig defaults."""
     def factory(**options: Any) -> LocalPlanner:
@@ -80,6 +86,7 @@ make = REGISTRY.make
 register("sfm", _sfm)
 register("dwa", _dwa)
 register("vo", _vo)
+register("orca", _orca)
 register("cnp-local", _cnp_local)
 register("ffnn-local", _ffnn_local)
 register("cnp-local-fallback", _guarded(_cnp_local))
