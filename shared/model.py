@@ -37,11 +37,22 @@ class CheckpointError(SocnavError, ValueError):
 
 @dataclass(frozen=True)
 class CNPConfig:
+    """``agent_dim`` > 0 gives the CNP a second, permutation-invariant set: agent tokens of that
+    width, each through ``agent_hidden`` to ``agent_latent`` features, pooled by max and mean."""
+
     in_dim: int
     out_dim: int
     hidden: tuple[int, ...] = (128, 128, 128)
     latent: int = 128
     sigma_floor: float = 0.01
+    agent_dim: int = 0
+    agent_hidden: tuple[int, ...] = (64, 64)
+    agent_latent: int = 64
+
+    @property
+    def agent_width(self) -> int:
+        """Width of the pooled agent representation the decoder reads (0 without agents)."""
+        return 2 * self.agent_latent if self.agent_dim else 0
 
 
 @dataclass(frozen=True)
@@ -67,7 +78,9 @@ class CNP(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = _mlp([config.in_dim + config.out_dim, *config.hidden, config.latent])
-        self.decoder = _mlp([config.latent + config.in_dim, *config.hidden, 2 * config.out_dim])
+        self.decoder = _mlp([config.latent + config.agent_width + config.in_dim, *config.hidden, 2 * config.out_dim])
+        if config.agent_dim:
+            self.agents = _mlp([config.agent_dim, *config.agent_hidden, config.agent_latent])
 
     def encode(self, context_u: torch.Tensor, context_y: torch.Tensor,
                context_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -78,15 +91,30 @@ class CNP(nn.Module):
         weights = context_mask.to(h.dtype).unsqueeze(-1)
         return (h * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
 
-    def decode(self, r: torch.Tensor, query_u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """r (B, latent), query (B, T, in) -> mean, sigma (B, T, out)."""
+    def encode_agents(self, agents: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        """(B, A, agent_dim), (B, A) bool -> (B, 2 agent_latent): max and mean of the present
+        agents' features (ReLU, so an empty set pools to zeros), whatever their order."""
+        h = F.relu(self.agents(agents)) * agent_mask.to(agents.dtype).unsqueeze(-1)
+        count = agent_mask.to(agents.dtype).sum(dim=1, keepdim=True).clamp_min(1.0)
+        return torch.cat([h.amax(dim=1), h.sum(dim=1) / count], dim=-1)
+
+    def decode(self, r: torch.Tensor, query_u: torch.Tensor,
+               agents_r: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """r (B, latent), query (B, T, in), pooled agents (B, agent_width) -> mean, sigma (B, T, out)."""
+        if agents_r is not None:
+            r = torch.cat([r, agents_r], dim=-1)
         r = r.unsqueeze(1).expand(-1, query_u.shape[1], -1)
         out = self.decoder(torch.cat([r, query_u], dim=-1))
         mean, raw = out.chunk(2, dim=-1)
         return mean, self.config.sigma_floor + F.softplus(raw)
 
-    def forward(self, context_u, context_y, query_u, context_mask=None):
-        return self.decode(self.encode(context_u, context_y, context_mask), query_u)
+    def forward(self, context_u, context_y, query_u, context_mask=None, agents=None, agent_mask=None):
+        agents_r = None
+        if self.config.agent_dim:
+            if agents is None:
+                raise ValueError("this CNP reads an agent set: pass agents and agent_mask")
+            agents_r = self.encode_agents(agents, agent_mask)
+        return self.decode(self.encode(context_u, context_y, context_mask), query_u, agents_r)
 
 
 class FFNN(nn.Module):
@@ -223,8 +251,9 @@ def load_checkpoint(path: str | Path, role: str | None = None, kind: str | None 
         names = {f.name for f in fields(config_type)}
         if set(raw) - names:
             raise TypeError(f"unknown config field {sorted(set(raw) - names)[0]!r}")
-        if "hidden" in raw:
-            raw["hidden"] = tuple(raw["hidden"])
+        for key in ("hidden", "agent_hidden"):
+            if key in raw:
+                raw[key] = tuple(raw[key])
         config = config_type(**raw)
         model = model_type(config)
         model.load_state_dict(payload["state_dict"], strict=True)

@@ -63,48 +63,67 @@ def room_of(scenario: scenarios.Scenario) -> tuple[float, float, float, float]:
     return (room.x_min, room.x_max, room.y_min, room.y_max)
 
 
-def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_STD) -> Demonstrations:
+EXPERTS = ("sfm", "vo")
+"""Demonstrators: the paper's SFM expert (with heading noise) and the velocity-obstacle crowd expert."""
+
+
+def make_expert(name: str, scenario: scenarios.Scenario, noise_std: float = 0.0):
+    """A demonstrator for ``scenario``: ``sfm`` seeded by it with ``noise_std``, or ``vo`` (deterministic)."""
+    if name == "sfm":
+        from services.local_planner.expert.scalar import SFMExpert
+        return SFMExpert(seed=scenario.seed, noise_std=noise_std)
+    if name == "vo":
+        from services.local_planner.vo import VOPlanner
+        return VOPlanner()
+    raise ConfigError(f"--expert: unknown expert {name!r} (known: {', '.join(EXPERTS)})")
+
+
+def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_STD,
+                expert: str = "sfm") -> Demonstrations:
     """One expert episode of a scenario as a one-episode dataset (seeded by the scenario)."""
-    from services.local_planner.expert.scalar import SFMExpert
     from services.stack.inprocess import run_episode
 
-    expert = SFMExpert(seed=scenario.seed, noise_std=noise_std)
-    result = run_episode(scenario, expert)
+    result = run_episode(scenario, make_expert(expert, scenario, noise_std))
     return from_episode(result.times, result.robot, result.twists, result.obstacles,
                         result.pedestrians, scenario.robot.start, scenario.robot.goal,
                         result.outcome.value, scenario.name, room=room_of(scenario))
 
 
-def _demonstrate(job: tuple[scenarios.Scenario, float]) -> Demonstrations:
+def _demonstrate(job: tuple[scenarios.Scenario, float, str]) -> Demonstrations:
     return demonstrate(*job)
 
 
 def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,
             workers: int | None = None, keep_failures: bool = False, progress: bool = True,
-            meta: dict | None = None, engine: str = "sim") -> Demonstrations:
+            meta: dict | None = None, engine: str = "sim", expert: str = "sfm") -> Demonstrations:
     """Demonstrations of every scenario, in suite order (deterministic for any worker count).
 
     ``engine`` "sim" runs each episode in the simulator (``workers`` processes); "batch" runs
     them all in numpy and refuses a suite with pedestrians (ConfigError naming ``--engine``).
+    ``expert`` (:data:`EXPERTS`) demonstrates; the batch engine has only the SFM expert.
     """
+    if expert not in EXPERTS:
+        raise ConfigError(f"--expert: unknown expert {expert!r} (known: {', '.join(EXPERTS)})")
     if engine == "batch":
+        if expert != "sfm":
+            raise ConfigError(f"--engine batch: only the sfm expert runs in the batch engine, not {expert!r}")
         parts = _collect_batch(suite, noise_std, progress)
         engine_meta = {"engine": "batch"}
     elif engine == "sim":
-        parts = _collect_sim(suite, noise_std, workers, progress)
+        parts = _collect_sim(suite, noise_std, workers, progress, expert)
         engine_meta = {}
     else:
         raise ConfigError(f"--engine: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
     kept = [p for p in parts if keep_failures or p.outcome[0] == "success"]
-    info = {"source": "collect", "expert": "sfm", **engine_meta, "noise_std": noise_std,
+    info = {"source": "collect", "expert": expert, **engine_meta, "noise_std": noise_std,
             "episodes_run": len(parts), "episodes_kept": len(kept), **(meta or {})}
     return Demonstrations.concatenate(kept, meta=info)
 
 
 def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int | None,
-                 progress: bool) -> list[Demonstrations]:
+                 progress: bool, expert: str = "sfm") -> list[Demonstrations]:
     """One simulator episode per scenario, in worker processes."""
-    return run_episodes(_demonstrate, [(scenario, noise_std) for scenario in suite], workers,
+    return run_episodes(_demonstrate, [(scenario, noise_std, expert) for scenario in suite], workers,
                         "demonstrations", progress, chunksize=8)
 
 

@@ -3,8 +3,8 @@
 A model trained only on the expert's trajectories meets, in closed loop, states the expert never
 visited (a little closer to an obstacle, a little off its line), and its errors compound there.
 DAgger fixes the data rather than the model: a *driver* (a navigator, usually the learned one)
-drives each episode, and the SFM expert, stepped on every view beside it, labels each visited
-state with the command it would give. The expert sees the view without the global path, as in
+drives each episode, and the expert (the SFM expert, or ``vo`` in crowds: ``--expert``), stepped
+on every view beside it, labels each visited state with the command it would give. The expert sees the view without the global path, as in
 its own demonstrations, so the labels come from the same teacher as the original data. Failed
 episodes are kept: the states before a collision are the ones the model most needs labelled.
 
@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from services.learning.collect import room_of, run_episodes
+from services.learning.collect import EXPERTS, make_expert, room_of, run_episodes
 from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
+from shared.errors import ConfigError
 from shared.planning import LocalPlanner, Twist, WorldView
 
 
@@ -59,13 +60,12 @@ def build_driver(driver: str, global_planner: str | None = None, driver_weights:
 
 
 def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str | None = None,
-                  driver_weights: str | None = None) -> Demonstrations:
-    """One episode of ``scenario`` driven by navigator ``driver``, labelled by the SFM expert."""
-    from services.local_planner.expert.scalar import SFMExpert
+                  driver_weights: str | None = None, expert: str = "sfm") -> Demonstrations:
+    """One episode of ``scenario`` driven by navigator ``driver``, labelled by ``expert`` (noise-free)."""
     from services.stack.inprocess import run_episode
 
     planner, replanner = build_driver(driver, global_planner, driver_weights)
-    labelled = ExpertLabels(planner, SFMExpert(seed=scenario.seed))
+    labelled = ExpertLabels(planner, make_expert(expert, scenario))
     result = run_episode(scenario, labelled, global_planner=replanner)
     labels = np.full((len(result.times), 3), np.nan)
     labels[:len(labelled.labels)] = labelled.labels
@@ -74,19 +74,21 @@ def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str
                         room=room_of(scenario))
 
 
-def _label(job: tuple[scenarios.Scenario, str, str | None, str | None]) -> Demonstrations:
+def _label(job: tuple[scenarios.Scenario, str, str | None, str | None, str]) -> Demonstrations:
     return label_episode(*job)
 
 
 def collect_dagger(suite: list[scenarios.Scenario], driver: str, global_planner: str | None = None,
                    driver_weights: str | Path | None = None, workers: int | None = None, progress: bool = True,
-                   meta: dict | None = None) -> Demonstrations:
+                   meta: dict | None = None, expert: str = "sfm") -> Demonstrations:
     """Expert-labelled episodes of ``driver`` on every scenario, in suite order (any worker count)."""
+    if expert not in EXPERTS:
+        raise ConfigError(f"--expert: unknown expert {expert!r} (known: {', '.join(EXPERTS)})")
     weights = None if driver_weights is None else str(driver_weights)
-    jobs = [(scenario, driver, global_planner, weights) for scenario in suite]
+    jobs = [(scenario, driver, global_planner, weights, expert) for scenario in suite]
     parts = run_episodes(_label, jobs, workers, "labelled episodes", progress, chunksize=4)
     outcomes = [str(p.outcome[0]) for p in parts]
-    info = {"source": "dagger", "expert": "sfm", "driver": driver, "global_planner": global_planner,
+    info = {"source": "dagger", "expert": expert, "driver": driver, "global_planner": global_planner,
             "driver_weights": weights,
             "episodes_run": len(parts), "episodes_kept": len(parts),
             "driver_success_rate": outcomes.count("success") / max(len(parts), 1), **(meta or {})}

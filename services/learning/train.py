@@ -94,7 +94,8 @@ def task_type(kind: str) -> tuple[type, dict[str, TrainConfig]]:
 
 
 KINDS = ("global", "ffnn-global", "local", "ffnn-local")
-"""The four kinds of the paper's models (``path-local``, the path-conditioned local CNP, is the fifth)."""
+"""The four kinds of the paper's models (``path-local``, the path-conditioned local CNP, and ``crowd-local``, the
+same with an agent set, are the others)."""
 
 
 def configure(defaults: TrainConfig, **overrides: Any) -> TrainConfig:

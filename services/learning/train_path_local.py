@@ -30,9 +30,12 @@ import torch
 from services.learning.train import TrainConfig
 from services.learning.train_local import pairs
 from services.local_planner.learned import (
+    AGENT_DIM,
+    MAX_AGENTS,
     MAX_SPEED,
     ROLE,
     STOP_DECEL,
+    agent_tokens,
     along,
     arc_length,
     check_features,
@@ -51,7 +54,9 @@ class PathLocalConfig(TrainConfig):
     m apart; ``context_drop``: probability of an empty context; ``path_blend``: largest fraction
     by which a context path is pulled towards the start-goal line; ``skip_start``: s at the start
     of each training episode whose samples are no targets (the expert is still accelerating from
-    rest there, and without the velocity as input those small commands make the model creep)."""
+    rest there, and without the velocity as input those small commands make the model creep);
+    ``agents``: the CNP also reads the agent set (every disc near the robot with its velocity,
+    :func:`services.local_planner.learned.agent_tokens`), built per batch from the stored discs."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
@@ -59,6 +64,7 @@ class PathLocalConfig(TrainConfig):
     context_drop: float = 0.1
     path_blend: float = 0.9
     skip_start: float = 1.0
+    agents: bool = False
 
 
 INPUT_QUANTILE = 0.001
@@ -66,7 +72,8 @@ INPUT_QUANTILE = 0.001
 every state of the training episodes (those of the first ``skip_start`` s too: the robot is there
 at run time, and the model does well there)."""
 
-DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig()}
+DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig(),
+                                         "crowd-local": PathLocalConfig(agents=True)}
 
 
 def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: float, count: int,
@@ -116,6 +123,8 @@ class PathLocalTask:
     role = ROLE
     TRAIN_METRIC_PAIRS = 20000
     """Training-set metrics are taken on the first this many samples."""
+    VAL_METRIC_PAIRS = 200000
+    """Validation metrics are taken on at most this many samples (agent sets are built for them at once)."""
 
     def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
                  config: PathLocalConfig, rng: np.random.Generator):
@@ -136,10 +145,28 @@ class PathLocalTask:
         self.input_range = (low.tolist(), high.tolist())
         self.rng = rng
         self.train = self._tensors(train, config.path_blend)
+        self.train_discs = self._discs(train)
         if config.skip_start > 0:
-            keep = torch.from_numpy(train.times >= config.skip_start)
-            self.train = tuple(t[keep] for t in self.train)
+            keep = train.times >= config.skip_start
+            self.train = tuple(t[torch.from_numpy(keep)] for t in self.train)
+            self.train_discs = tuple(a[keep] for a in self.train_discs) if self.train_discs else None
         self.val = self._tensors(held) if held is not None else None
+        self.val_discs = self._discs(held) if held is not None else None
+
+    def _discs(self, data: Demonstrations) -> tuple[np.ndarray, ...] | None:
+        """Robot, obstacle and pedestrian rows of every sample, for agent sets built per batch."""
+        if not self.config.agents:
+            return None
+        return data.robot, data.obstacles, data.pedestrians
+
+    @staticmethod
+    def agents(discs: tuple[np.ndarray, ...] | None, index) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The agent tokens and mask of the samples ``index`` (None, None for a model without agents)."""
+        if discs is None:
+            return None, None
+        index = np.asarray(index)
+        tokens, mask = agent_tokens(*(a[index] for a in discs), count=MAX_AGENTS)
+        return torch.from_numpy(tokens).float(), torch.from_numpy(mask)
 
     def _tensors(self, data: Demonstrations, blend: float = 0.0) -> tuple[torch.Tensor, ...]:
         """Normalised query u, target y, context u, context y and mask of every sample."""
@@ -152,24 +179,27 @@ class PathLocalTask:
 
     def build(self) -> torch.nn.Module:
         c = self.config
-        return CNP(CNPConfig(in_dim=in_dim(self.names), out_dim=2, hidden=c.hidden, latent=c.latent))
+        return CNP(CNPConfig(in_dim=in_dim(self.names), out_dim=2, hidden=c.hidden, latent=c.latent,
+                             agent_dim=AGENT_DIM if c.agents else 0))
 
     def loss(self, model: torch.nn.Module, generator: torch.Generator) -> torch.Tensor:
         u, y, cu, cy, mask = self.train
         index = torch.randint(len(u), (self.config.batch,), generator=generator)
         keep = torch.rand(len(index), 1, generator=generator) >= self.config.context_drop
-        mean, sigma = model(cu[index], cy[index], u[index, None], mask[index] & keep)
+        agents, agent_mask = self.agents(self.train_discs, index.numpy())
+        mean, sigma = model(cu[index], cy[index], u[index, None], mask[index] & keep, agents, agent_mask)
         return gaussian_nll(mean, sigma, y[index, None])
 
     @torch.no_grad()
-    def _metrics(self, model: torch.nn.Module, tensors, limit: int | None = None) -> dict[str, float]:
+    def _metrics(self, model: torch.nn.Module, tensors, discs, limit: int | None = None) -> dict[str, float]:
         """Velocity RMSE (m/s) with the path context and without, NLL and mean sigma (m/s) with it."""
         u, y, cu, cy, mask = (t[:limit] for t in tensors)
         if not len(u):
             return {}
+        agents, agent_mask = self.agents(discs, np.arange(len(u)))
         norm, metrics = self.normaliser, {}
         for label, m in (("", mask), ("_no_context", torch.zeros_like(mask))):
-            mean, sigma = model(cu, cy, u[:, None], m)
+            mean, sigma = model(cu, cy, u[:, None], m, agents, agent_mask)
             mean, sigma = mean[:, 0], sigma[:, 0]
             metrics[f"rmse{label}"] = torch.sqrt(((norm.y_back(mean) - norm.y_back(y)) ** 2).sum(-1).mean()).item()
             if not label:
@@ -178,11 +208,11 @@ class PathLocalTask:
         return metrics
 
     def evaluate(self, model: torch.nn.Module) -> dict[str, float]:
-        return self._metrics(model, self.val) if self.val is not None else {}
+        return self._metrics(model, self.val, self.val_discs, self.VAL_METRIC_PAIRS) if self.val is not None else {}
 
     def finish(self, checkpoint: Checkpoint) -> dict[str, Any]:
         c = self.config
-        metrics = {**{f"train_{k}": v for k, v in self._metrics(checkpoint.model, self.train,
+        metrics = {**{f"train_{k}": v for k, v in self._metrics(checkpoint.model, self.train, self.train_discs,
                                                                 self.TRAIN_METRIC_PAIRS).items()},
                    **{f"val_{k}": v for k, v in self.evaluate(checkpoint.model).items()}}
         low, high = self.input_range
@@ -191,7 +221,7 @@ class PathLocalTask:
                                 "max_speed": MAX_SPEED, "context": "path", "context_spacing": c.context_spacing,
                                 "context_points": c.context_points, "context_drop": c.context_drop,
                                 "path_blend": c.path_blend, "skip_start": c.skip_start,
-                                "stop_decel": STOP_DECEL})
+                                "stop_decel": STOP_DECEL, "agents": c.agents})
         return metrics
 
 

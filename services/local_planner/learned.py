@@ -137,6 +137,49 @@ def _nearest_discs(offset: np.ndarray, discs: np.ndarray, gap: np.ndarray, headi
     return np.where(present, real, virtual).reshape(samples, -1)
 
 
+AGENT_RANGE = 6.0
+"""m of surface gap within which a disc enters the agent set of a crowd-aware ``cnp-path``."""
+MAX_AGENTS = 24
+"""The agent set holds at most this many discs, the nearest."""
+AGENT_TOKEN = ("x", "y", "vx", "vy", "radius", "gap", "pedestrian")
+"""One agent token: offset from the robot (m), world-frame velocity (m/s), radius (m), surface gap
+(m), 1 for a pedestrian and 0 for an obstacle; divided by :data:`AGENT_SCALE`."""
+AGENT_SCALE = np.array([3.0, 3.0, 1.0, 1.0, 0.5, 3.0, 1.0])
+AGENT_DIM = len(AGENT_TOKEN)
+
+
+def agent_tokens(robot: np.ndarray, obstacles: np.ndarray, pedestrians: np.ndarray,
+                 count: int = MAX_AGENTS) -> tuple[np.ndarray, np.ndarray]:
+    """The agent sets of S samples: robot (S, 6), obstacles (S, K, 5), pedestrians (S, M, 5) (rows
+    x, y, radius, vx, vy; radius <= 0 is padding) -> tokens (S, count, AGENT_DIM), mask (S, count).
+
+    Every disc within :data:`AGENT_RANGE` is a token, nearest first, up to ``count``. The CNP
+    pools them by max and mean, so their order does not matter to it; it matters only for which
+    are kept when more than ``count`` are near.
+    """
+    robot = np.asarray(robot, dtype=np.float64).reshape(-1, 6)
+    samples = len(robot)
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(samples, -1, 5)
+    pedestrians = np.asarray(pedestrians, dtype=np.float64).reshape(samples, -1, 5)
+    discs = np.concatenate([obstacles, pedestrians], axis=1)
+    kind = np.concatenate([np.zeros(obstacles.shape[1]), np.ones(pedestrians.shape[1])])
+    offset = discs[:, :, :2] - robot[:, None, :2]
+    radius = discs[:, :, 2]
+    gap = np.hypot(offset[..., 0], offset[..., 1]) - radius
+    present = (radius > 0.0) & (gap <= AGENT_RANGE)
+    order = np.argsort(np.where(present, gap, np.inf), axis=1, kind="stable")[:, :count]
+    rows = np.arange(samples)[:, None]
+    raw = np.concatenate([offset, discs[:, :, 3:5], radius[..., None], gap[..., None],
+                          np.broadcast_to(kind, radius.shape)[..., None]], axis=2)[rows, order]
+    mask = present[rows, order]
+    tokens = np.where(mask[..., None], raw / AGENT_SCALE, 0.0)
+    if tokens.shape[1] < count:
+        pad = count - tokens.shape[1]
+        tokens = np.concatenate([tokens, np.zeros((samples, pad, AGENT_DIM))], axis=1)
+        mask = np.concatenate([mask, np.zeros((samples, pad), dtype=bool)], axis=1)
+    return tokens, mask
+
+
 def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.ndarray:
     """Model inputs (in_dim,) for one world view (same maths as :func:`features`, one sample)."""
     robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
@@ -429,8 +472,10 @@ class PathCNPLocalPlanner:
     Each step the context is :func:`path_context` of the view's path, so r says which way round
     the path goes and one network follows either side. Without a path (or past its end) the
     context is empty and r is 0, which training also shows it (context dropout): the model then
-    drives towards the goal. Same output rules and ``last_sigma``/``last_input_z`` as
-    :class:`LearnedLocalPlanner`; no state between steps.
+    drives towards the goal. A checkpoint whose CNP has an agent set (``agent_dim``) also sees
+    every disc within :data:`AGENT_RANGE` with its velocity (:func:`agent_tokens`), pooled
+    permutation-invariantly (``last_agents`` counts them). Same output rules and
+    ``last_sigma``/``last_input_z`` as :class:`LearnedLocalPlanner`; no state between steps.
     """
 
     kind = "cnp"
@@ -453,6 +498,7 @@ class PathCNPLocalPlanner:
         self._low = np.array(meta["input_low"], dtype=np.float64) if ranged else None
         self._high = np.array(meta["input_high"], dtype=np.float64) if ranged else None
         self._encoder, self._decoder = _linears(model.encoder), _linears(model.decoder)
+        self._agents = _linears(model.agents) if model.config.agent_dim else None
         self.reset()
 
     def reset(self) -> None:
@@ -460,6 +506,7 @@ class PathCNPLocalPlanner:
         self.last_input_z = math.nan
         self.last_support_gap = math.nan
         self.last_context = 0
+        self.last_agents = 0
 
     def support_gap(self, u: np.ndarray) -> float:
         """How far ``u`` lies outside the training inputs' range, in standard deviations of the
@@ -484,8 +531,19 @@ class PathCNPLocalPlanner:
         z = np.concatenate([(context_u - self._u_mean) / self._u_std, (context_y - self._y_mean) / self._y_std], 1)
         return self._mlp(self._encoder, z).mean(axis=0)
 
+    def pool_agents(self, view: WorldView) -> np.ndarray:
+        """The pooled agent set of ``view`` (max and mean of the tokens' features); empty without agents."""
+        if self._agents is None:
+            return np.zeros(0)
+        tokens, mask = agent_tokens(view.robot, view.obstacles, view.pedestrians)
+        self.last_agents = int(mask.sum())
+        h = np.maximum(self._mlp(self._agents, tokens[0][mask[0]]), 0.0)
+        if not len(h):
+            return np.zeros(2 * self._agents[-1][0].shape[0])
+        return np.concatenate([h.max(axis=0), h.mean(axis=0)])
+
     def predict(self, u: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (vx, vy) and sigma (m/s) for one input row given r."""
+        """Mean (vx, vy) and sigma (m/s) for one input row given r (the path's, then the pooled agents')."""
         out = self._mlp(self._decoder, np.concatenate([r, (u - self._u_mean) / self._u_std]))
         mean, raw = out[:2], out[2:]
         return mean * self._y_std + self._y_mean, (self._sigma_floor + np.logaddexp(0.0, raw)) * self._y_std
@@ -507,5 +565,6 @@ class PathCNPLocalPlanner:
             return Twist(0.0, 0.0, 0.0)
         self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
         self.last_support_gap = self.support_gap(u)
-        mean, self.last_sigma = self.predict(u, self.represent(context_u, context_y))
+        r = np.concatenate([self.represent(context_u, context_y), self.pool_agents(view)])
+        mean, self.last_sigma = self.predict(u, r)
         return limited_twist(mean, self.max_speed)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, collect
+from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, EXPERTS, collect
 from services.tools.scenarios_cmd import add_family_options, family_options
 from shared import scenarios
 from shared.cli import command_parser, known_names
@@ -33,6 +33,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="batch (numpy, all episodes at once; no pedestrians) or sim (the pymunk "
                              "simulator per episode); default: batch unless the suite has pedestrians")
     parser.add_argument("--workers", type=int, default=None, help="worker processes of --engine sim (default: CPUs)")
+    parser.add_argument("--expert", choices=EXPERTS, default="sfm",
+                        help="demonstrator / DAgger labeller: sfm (the paper's) or vo (the crowd expert)")
     parser.add_argument("--keep-failures", action="store_true", help="keep collisions and timeouts")
     parser.add_argument("--driver", default=None, metavar="NAVIGATOR",
                         help="DAgger: this navigator drives, the SFM expert labels its states")
@@ -58,9 +60,9 @@ def run(args: argparse.Namespace) -> int:
         return run_dagger(args, suite, meta)
     if args.driver_weights is not None or args.global_planner is not None:
         raise ConfigError("--driver-weights/--global-planner: only with --driver")
-    engine = args.engine or ("sim" if any(s.pedestrians for s in suite) else "batch")
+    engine = args.engine or ("sim" if args.expert != "sfm" or any(s.pedestrians for s in suite) else "batch")
     data = collect(suite, args.noise_std, args.workers, args.keep_failures, not args.no_progress, meta,
-                   engine=engine)
+                   engine=engine, expert=args.expert)
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations ({data.samples} samples; "
           f"{data.meta['episodes_run'] - len(data)} failures dropped; engine {engine}) to {args.out}")
@@ -78,7 +80,7 @@ def run_dagger(args: argparse.Namespace, suite: list[scenarios.Scenario], meta: 
     if args.engine == "batch":
         raise ConfigError("--engine batch: a --driver runs in the simulator (--engine sim)")
     data = collect_dagger(suite, args.driver, args.global_planner, args.driver_weights, args.workers,
-                          not args.no_progress, meta)
+                          not args.no_progress, meta, expert=args.expert)
     data.save(args.out)
     print(f"wrote {len(data)} labelled episodes ({data.samples} samples; driver {args.driver} "
           f"succeeded in {data.meta['driver_success_rate']:.3f}) to {args.out}")

@@ -1,4 +1,4 @@
-"""``socnav train {global,local,ffnn-global,ffnn-local,path-local} --data FILE [FILE ...] --out CKPT``.
+"""``socnav train {global,local,ffnn-global,ffnn-local,path-local,crowd-local} --data FILE [FILE ...] --out CKPT``.
 
 Trains one model from demonstration datasets (``socnav collect``): seeded, with a progress bar,
 validation on held-out demonstrations, and an atomically written checkpoint holding the config,
@@ -16,7 +16,7 @@ import json
 
 from shared.cli import command_parser
 
-KINDS = ("global", "local", "ffnn-global", "ffnn-local", "path-local")
+KINDS = ("global", "local", "ffnn-global", "ffnn-local", "path-local", "crowd-local")
 
 
 def train_option(text: str) -> tuple[str, object]:

@@ -1,0 +1,98 @@
+"""The crowd-aware local CNP: the agent set (every disc near the robot with its velocity), pooled
+permutation-invariantly, trained end to end from a tiny crowd dataset, same in numpy and torch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.learning.collect import collect
+from services.learning.train import train
+from services.local_planner.learned import (
+    AGENT_DIM,
+    AGENT_RANGE,
+    AGENT_SCALE,
+    PathCNPLocalPlanner,
+    agent_tokens,
+    path_context,
+    view_features,
+)
+from shared import scenarios
+from shared.checks import check_local_planner, view
+from shared.errors import ConfigError
+from shared.model import CNP, CNPConfig
+
+FEW = {"steps": 12, "batch": 64, "hidden": (16, 16), "latent": 16, "eval_every": 5, "path_blend": 0.5}
+ROBOT = np.array([[0.0, 0.0, 0.0, 0.3, 0.1, 0.0]])
+
+
+def test_tokens_hold_every_near_disc_with_its_velocity_and_kind():
+    obstacles = np.array([[[2.0, 0.0, 0.4, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0]]])
+    pedestrians = np.array([[[0.0, 1.0, 0.3, 1.0, -0.5], [0.0, AGENT_RANGE + 1.0, 0.3, 0.0, 0.0]]])
+    tokens, mask = agent_tokens(ROBOT, obstacles, pedestrians, count=4)
+    assert tokens.shape == (1, 4, AGENT_DIM) and mask.tolist() == [[True, True, False, False]]
+    np.testing.assert_allclose(tokens[0, 0] * AGENT_SCALE, [0.0, 1.0, 1.0, -0.5, 0.3, 0.7, 1.0])
+    np.testing.assert_allclose(tokens[0, 1] * AGENT_SCALE, [2.0, 0.0, 0.0, 0.0, 0.4, 1.6, 0.0])
+    assert not tokens[0, 2:].any()
+    kept, kept_mask = agent_tokens(ROBOT, obstacles, pedestrians, count=1)
+    assert kept_mask.tolist() == [[True]] and kept[0, 0, 1] * AGENT_SCALE[1] == 1.0
+
+
+def test_the_pooled_set_ignores_order_and_padding():
+    torch.manual_seed(0)
+    model = CNP(CNPConfig(in_dim=3, out_dim=2, hidden=(8,), latent=4, agent_dim=AGENT_DIM, agent_hidden=(8,),
+                          agent_latent=5))
+    agents = torch.randn(1, 6, AGENT_DIM)
+    mask = torch.tensor([[True, True, True, False, False, False]])
+    pooled = model.encode_agents(agents, mask)
+    shuffled = model.encode_agents(agents[:, [2, 0, 1, 5, 4, 3]], mask[:, [2, 0, 1, 5, 4, 3]])
+    torch.testing.assert_close(pooled, shuffled)
+    garbage = agents.clone()
+    garbage[:, 3:] = 100.0
+    torch.testing.assert_close(model.encode_agents(garbage, mask), pooled)
+    assert not model.encode_agents(agents, torch.zeros_like(mask)).any()
+    with pytest.raises(ValueError, match="agent set"):
+        model(torch.zeros(1, 1, 3), torch.zeros(1, 1, 2), torch.zeros(1, 1, 3))
+
+
+@pytest.fixture(scope="module")
+def crowd_data(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("crowd") / "crowd.npz"
+    suite = scenarios.generate("crowd", 4, 9)
+    collect(suite, progress=False, workers=1, expert="vo", keep_failures=True).save(path)
+    return str(path)
+
+
+def test_a_tiny_crowd_model_trains_and_the_planner_matches_torch(crowd_data, tmp_path):
+    out = tmp_path / "crowd.pt"
+    meta = train("crowd-local", crowd_data, out, seed=2, progress=False, features=("goal", "walls"), **FEW)
+    assert np.isfinite(meta["metrics"]["val_rmse"])
+    planner = PathCNPLocalPlanner(out)
+    assert planner.checkpoint.meta["agents"] is True and planner.checkpoint.model.config.agent_dim == AGENT_DIM
+    check_local_planner(lambda: PathCNPLocalPlanner(out))
+    pedestrians = np.array([[0.5, 2.0, 0.3, 0.0, -1.0], [-1.0, 3.0, 0.3, 1.0, 0.0]])
+    scene = view(pedestrians=pedestrians)
+    twist = planner.step(scene)
+    assert planner.last_agents == 2
+    tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians)
+    u = view_features(scene, planner.features)
+    cu, cy = path_context(None, scene.robot, scene.goal, pedestrians, planner.features, scene.room)
+    norm = planner.checkpoint.normaliser
+    model = planner.checkpoint.model.double()
+    with torch.no_grad():
+        mean, _ = model(
+            torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
+            norm.u(torch.from_numpy(u)[None, None]),
+            torch.zeros(1, 1, dtype=torch.bool), torch.from_numpy(tokens), torch.from_numpy(mask))
+        expected = norm.y_back(mean)[0, 0].numpy()
+    assert len(cu) == 0
+    speed = np.hypot(*expected)
+    np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
+
+
+def test_the_crowd_expert_is_named_where_data_is_collected():
+    with pytest.raises(ConfigError, match="--expert"):
+        collect(scenarios.generate("crowd", 1, 1), progress=False, expert="oracle")
+    with pytest.raises(ConfigError, match="--engine batch"):
+        collect(scenarios.generate("paper", 1, 1), progress=False, expert="vo", engine="batch")
