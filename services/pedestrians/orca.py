@@ -161,8 +161,8 @@ class OrcaCrowd:
     def step(self, dt: float, robot: np.ndarray | None, obstacles: np.ndarray | None) -> np.ndarray:
         """Advance every pedestrian by ``dt`` s and return the new states (M, 5).
 
-        robot: (6,) x, y, theta, vx, vy, omega, or None for no robot. obstacles: (N, 5) rows
-        x, y, radius, vx, vy (rows of radius 0 are padding and ignored), or None.
+        robot: (6,) x, y, theta, vx, vy, omega, or None for no robot. obstacles: (N, >=3) rows
+        x, y, radius, vx, vy (velocity 0 when absent; rows of radius 0 are padding and ignored), or None.
         """
         m = self._m
         if m == 0:
@@ -176,7 +176,9 @@ class OrcaCrowd:
         scale = np.where(self._arrived, 0.0, self._speed / np.maximum(dist, self.params.slow_radius))
         pref = delta * scale[:, None]
 
-        rows = np.zeros((0, 5)) if obstacles is None else np.asarray(obstacles, dtype=float).reshape(-1, 5)
+        rows = np.zeros((0, 5)) if obstacles is None else np.asarray(obstacles, dtype=float)
+        if rows.shape[1] < 5:     # x, y, radius only: standing still
+            rows = np.hstack([rows, np.zeros((len(rows), 5 - rows.shape[1]))])
         rows = rows[rows[:, 2] > 0.0]
         obstacle_states = rows[:, [0, 1, 3, 4]]
         new = np.empty((m, 2))
