@@ -16,8 +16,9 @@ Per control tick (period dt from ``view.time``, :class:`shared.planning.ControlP
    ``margin``) under constant velocities, exactly (the first root of the relative motion's
    quadratic), and with each wall it moves towards. A candidate whose disc already overlaps one
    (the margin breached) counts as colliding now unless it moves apart.
-3. **Cost** ``|v - v_pref| + safety / ttc + personal / ttc_personal + smooth |v - v_now|``, each
-   time beyond ``horizon`` costing nothing; ttc_personal is the time until the robot enters a
+3. **Cost** ``goal + safety / ttc + personal (1 - t_personal / horizon) + smooth |v - v_now|``,
+   times beyond ``horizon`` costing nothing; goal is the speed not made towards the target plus
+   ``lateral`` times the speed across it; t_personal is the time until the robot enters a
    pedestrian's personal space (``personal_space`` from the disc), so it passes people wider than
    obstacles; v_pref points at the target (a look-ahead point on ``view.path`` if one
    is given, else the goal) with the arrival profile ``min(max_speed, sqrt(2 stop_decel d))``.
@@ -50,7 +51,14 @@ class VOConfig:
     margin: m, clearance added to every disc and wall. safety: m/s * s, weight of 1 / ttc.
     smooth: weight of the change from the current velocity.
     personal_space: m, the zone around a pedestrian's disc the robot should keep out of (the
-        metric's 0.5 m); personal: weight of 1 / (time until entering it).
+        metric's 0.5 m); personal: the cost of entering it now at full speed, falling linearly to 0
+        at ``horizon`` and with the speed (bounded, so a person standing by the goal cannot hold the
+        robot off it, and slowly is the way in).
+    lateral: weight of the speed across the direction to the target.
+    standing_speed: m/s, discs slower than this count as standing: they get ``standing_margin``
+        instead of ``margin`` (people who stopped at their goals may ring the robot's, closer than
+        the moving margin allows) and the wished direction goes round those within
+        ``detour_range`` m, ``detour_clearance`` m wider than their margin.
     stop_decel: m/s^2, arrival profile.
     lookahead: m, distance along the global path of the followed point.
     """
@@ -61,11 +69,16 @@ class VOConfig:
     headings: int = 32
     speeds: int = 6
     horizon: float = 4.0
-    margin: float = 0.08
-    safety: float = 2.0
+    margin: float = 0.12
+    safety: float = 3.0
     smooth: float = 0.1
     personal_space: float = 0.5
     personal: float = 0.5
+    lateral: float = 0.25
+    standing_speed: float = 0.1
+    standing_margin: float = 0.02
+    detour_range: float = 3.0
+    detour_clearance: float = 0.05
     stop_decel: float = 0.5
     lookahead: float = 1.0
 
@@ -73,7 +86,8 @@ class VOConfig:
         require_numbers("vo", {name: getattr(self, name) for name in (
             "max_speed", "max_accel", "dt_control", "horizon", "stop_decel", "lookahead")})
         require_numbers("vo", {name: getattr(self, name) for name in (
-            "margin", "safety", "smooth", "personal_space", "personal")}, strict=False)
+            "margin", "safety", "smooth", "personal_space", "personal", "lateral", "standing_speed", "standing_margin",
+            "detour_range", "detour_clearance")}, strict=False)
         for name in ("headings", "speeds"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
@@ -108,20 +122,21 @@ class VOPlanner:
         robot = np.asarray(view.robot, dtype=float).reshape(6)
         position, velocity = robot[:2], robot[3:5]
         goal = np.asarray(view.goal, dtype=float).reshape(2)
-        preferred = self.preferred(position, goal, view.path)
+        preferred = self.preferred(position, goal, view.path, view)
         candidates = np.vstack([self._grid, preferred[None], velocity[None]])
         speed = np.hypot(candidates[:, 0], candidates[:, 1])
         over = speed > cfg.max_speed
         candidates[over] *= (cfg.max_speed / speed[over])[:, None]
+        speed = np.minimum(speed, cfg.max_speed)
         ttc = self.time_to_collision(position, candidates, view)
-        cost = (np.hypot(*(candidates - preferred).T)
+        cost = (self.goal_cost(candidates, preferred)
                 + cfg.safety / np.maximum(ttc, 1e-3) * (ttc < cfg.horizon)
                 + cfg.smooth * np.hypot(*(candidates - velocity).T))
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
         if cfg.personal > 0.0 and len(pedestrians):
             intrusion = disc_collision_times(position, candidates, pedestrians,
                                              ROBOT_RADIUS + cfg.personal_space).min(axis=1)
-            cost += cfg.personal / np.maximum(intrusion, 1e-3) * (intrusion < cfg.horizon)
+            cost += cfg.personal * np.maximum(0.0, 1.0 - intrusion / cfg.horizon) * speed / cfg.max_speed
         chosen = candidates[int(np.argmin(cost))]
         change = chosen - velocity
         reach = cfg.max_accel * dt
@@ -132,15 +147,65 @@ class VOPlanner:
             return Twist(0.0, 0.0, 0.0)
         return Twist(float(chosen[0]), float(chosen[1]), 0.0)
 
-    def preferred(self, position: np.ndarray, goal: np.ndarray, path: np.ndarray | None) -> np.ndarray:
-        """The velocity wanted with nobody around: towards the target, slowing onto the goal."""
+    def goal_cost(self, candidates: np.ndarray, preferred: np.ndarray) -> np.ndarray:
+        """Speed not made towards the target plus ``lateral`` times the speed across it (m/s).
+
+        Unlike |v - v_pref|, a detour at 45 degrees costs less than stopping, so a person standing
+        on the straight line cannot hold the robot still."""
+        speed = float(np.hypot(*preferred))
+        if speed < 1e-9:
+            return np.hypot(*candidates.T)
+        direction = preferred / speed
+        along = candidates @ direction
+        across = np.abs(candidates @ np.array([-direction[1], direction[0]]))
+        return np.abs(speed - along) + self.config.lateral * across
+
+    def preferred(self, position: np.ndarray, goal: np.ndarray, path: np.ndarray | None,
+                  view: WorldView | None = None) -> np.ndarray:
+        """The velocity wanted: towards the target, slowing onto the goal, and round the standing
+        discs on the way (:meth:`around_standing`)."""
         cfg = self.config
         to_target = lookahead_point(position, goal, path, cfg.lookahead) - position
         norm = float(np.hypot(*to_target))
         if norm < 1e-9:
             return np.zeros(2)
+        direction = to_target / norm
+        if view is not None:
+            direction = self.around_standing(position, direction, float(np.hypot(*(goal - position))), view)
         goal_dist = float(np.hypot(*(goal - position)))
-        return to_target / norm * min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
+        return direction * min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
+
+    def around_standing(self, position: np.ndarray, direction: np.ndarray, distance: float,
+                        view: WorldView) -> np.ndarray:
+        """``direction`` turned to graze the nearest standing disc (speed below ``standing_speed``)
+        that blocks it within ``distance`` and ``detour_range``, on the side its centre leaves more
+        room; repeated for the next blocker, a few times.
+
+        A cost over velocities alone has a local minimum in front of someone standing on the
+        straight line (stopping costs less than stepping sideways). Turning the wish itself, as a
+        function of the view only, keeps the planner stateless and so something a model can learn.
+        """
+        cfg = self.config
+        discs = np.vstack([np.asarray(view.obstacles, dtype=float).reshape(-1, 5),
+                           np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)])
+        standing = discs[(discs[:, 2] > 0.0) & (np.hypot(discs[:, 3], discs[:, 4]) < cfg.standing_speed)]
+        if not len(standing):
+            return direction
+        offset = standing[:, :2] - position
+        reach = standing[:, 2] + ROBOT_RADIUS + cfg.standing_margin + cfg.detour_clearance
+        centre = np.hypot(offset[:, 0], offset[:, 1])
+        for _ in range(3):
+            along = offset @ direction
+            lateral = offset @ np.array([-direction[1], direction[0]])
+            blocking = (along > 0.0) & (along < min(distance, cfg.detour_range)) & (np.abs(lateral) < reach)
+            if not blocking.any():
+                break
+            k = int(np.flatnonzero(blocking)[np.argmin(along[blocking])])
+            side = -1.0 if lateral[k] > 0.0 else 1.0
+            half = math.asin(min(1.0, reach[k] / max(centre[k], 1e-9)))
+            angle = math.atan2(offset[k, 1], offset[k, 0]) + side * half
+            direction = np.array([math.cos(angle), math.sin(angle)])
+        return direction
 
     def time_to_collision(self, position: np.ndarray, candidates: np.ndarray, view: WorldView) -> np.ndarray:
         """Per candidate (S,): the first time (s) the robot disc plus margin touches a disc or wall, inf if never."""
@@ -150,7 +215,9 @@ class VOPlanner:
         discs = discs[discs[:, 2] > 0.0]
         ttc = np.full(len(candidates), np.inf)
         if len(discs):
-            ttc = disc_collision_times(position, candidates, discs, ROBOT_RADIUS + margin).min(axis=1)
+            standing = np.hypot(discs[:, 3], discs[:, 4]) < self.config.standing_speed
+            reach = ROBOT_RADIUS + np.where(standing, self.config.standing_margin, margin)
+            ttc = disc_collision_times(position, candidates, discs, reach).min(axis=1)
         x_min, x_max, y_min, y_max = np.asarray(view.room, dtype=float).reshape(4)
         reach = ROBOT_RADIUS + margin
         for axis, low, high in ((0, x_min, x_max), (1, y_min, y_max)):
@@ -163,8 +230,8 @@ class VOPlanner:
 
 
 def disc_collision_times(position: np.ndarray, candidates: np.ndarray, discs: np.ndarray,
-                         radius: float) -> np.ndarray:
-    """(S, N): first contact time of a disc of ``radius`` at ``position`` moving at each candidate
+                         radius: float | np.ndarray) -> np.ndarray:
+    """(S, N): first contact time of a disc of ``radius`` (or one per disc, (N,)) at ``position`` moving at each candidate
     velocity with each disc (rows x, y, r, vx, vy, moving at its velocity); 0 when already
     overlapping and not separating, inf when they never touch."""
     offset = (position - discs[:, :2])[None, :, :]
