@@ -76,6 +76,24 @@ def test_it_drives_straight_when_nobody_is_near():
     assert math.hypot(robot[0], robot[1] - 4.0) < 0.3
 
 
+def test_a_person_standing_on_the_way_is_walked_round_not_waited_for():
+    robot, closest = _roll(VOPlanner(), [(0.0, 0.0, 0.3, 0.0, 0.0)])
+    assert closest > 0.0 and math.hypot(robot[0], robot[1] - 4.0) < 0.3
+    planner = VOPlanner()
+    wish = planner.preferred(np.array([0.0, -4.0]), np.array([0.0, 4.0]), None,
+                             _view(0.0, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0], [(0.0, -2.0, 0.3, 0.0, 0.0)]))
+    assert abs(wish[0]) > 0.1, "the wish turns to graze the standing person"
+    walking = planner.preferred(np.array([0.0, -4.0]), np.array([0.0, 4.0]), None,
+                                _view(0.0, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0], [(0.0, -2.0, 0.3, 0.0, -1.0)]))
+    assert walking[0] == 0.0, "a walking person is left to the velocity obstacles"
+
+
+def test_people_standing_round_the_goal_do_not_keep_the_robot_off_it():
+    ring = [(0.7 * math.cos(a), 4.0 + 0.7 * math.sin(a), 0.3, 0.0, 0.0) for a in (0.0, 2.1, 4.2)]
+    robot, closest = _roll(VOPlanner(), ring, ticks=600)
+    assert closest > 0.0 and math.hypot(robot[0], robot[1] - 4.0) < 0.2
+
+
 def test_the_acceleration_limit_is_per_second_at_any_control_period():
     for dt in (0.05, 0.25):
         planner = VOPlanner()
