@@ -56,7 +56,9 @@ class PathLocalConfig(TrainConfig):
     of each training episode whose samples are no targets (the expert is still accelerating from
     rest there, and without the velocity as input those small commands make the model creep);
     ``agents``: the CNP also reads the agent set (every disc near the robot with its velocity,
-    :func:`services.local_planner.learned.agent_tokens`), built per batch from the stored discs."""
+    :func:`services.local_planner.learned.agent_tokens`), built per batch from the stored discs;
+    ``max_speed``: m/s, the planner's speed limit and the cruise speed of the path velocities in
+    the context (the demonstrator's: 0.8 for the SFM expert, 1.0 for ``vo``)."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
@@ -65,6 +67,7 @@ class PathLocalConfig(TrainConfig):
     path_blend: float = 0.9
     skip_start: float = 1.0
     agents: bool = False
+    max_speed: float = MAX_SPEED
 
 
 INPUT_QUANTILE = 0.001
@@ -73,11 +76,13 @@ every state of the training episodes (those of the first ``skip_start`` s too: t
 at run time, and the model does well there)."""
 
 DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig(),
-                                         "crowd-local": PathLocalConfig(agents=True)}
+                                         "crowd-local": PathLocalConfig(features=("goal", "goal_direction", "discs", "walls"),
+                                                                        agents=True, max_speed=1.0)}
 
 
 def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: float, count: int,
-                       blend: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       blend: np.ndarray | None = None, max_speed: float = MAX_SPEED
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every sample's context from its own episode's future path: u (S, count, in_dim), y (S, count, 2),
     mask (S, count) (False past the trajectory's end).
 
@@ -112,7 +117,7 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
         discs = np.repeat(discs_all[a:b], count, axis=0)
         u = features(rows, np.broadcast_to(goal, (len(rows), 2)), discs, names, data.room[e])
         context_u[a:b] = u.reshape(b - a, count, width)
-        context_y[a:b] = path_velocities(points, tangents, goal, MAX_SPEED, STOP_DECEL)
+        context_y[a:b] = path_velocities(points, tangents, goal, max_speed, STOP_DECEL)
         mask[a:b] = query <= s[-1]
     return context_u, context_y, mask
 
@@ -173,7 +178,8 @@ class PathLocalTask:
         norm, c = self.normaliser, self.config
         u, y = pairs(data, self.names)
         fractions = self.rng.uniform(0.0, blend, data.samples) if blend > 0 else None
-        cu, cy, mask = trajectory_context(data, self.names, c.context_spacing, c.context_points, fractions)
+        cu, cy, mask = trajectory_context(data, self.names, c.context_spacing, c.context_points, fractions,
+                                          c.max_speed)
         return (norm.u(torch.from_numpy(u)).float(), norm.y(torch.from_numpy(y)).float(),
                 norm.u(torch.from_numpy(cu)).float(), norm.y(torch.from_numpy(cy)).float(), torch.from_numpy(mask))
 
@@ -218,7 +224,7 @@ class PathLocalTask:
         low, high = self.input_range
         checkpoint.meta.update({"input_low": low, "input_high": high, "input_quantile": INPUT_QUANTILE})
         checkpoint.meta.update({"planner": "cnp-path", "features": list(self.names), "outputs": ["vx", "vy"],
-                                "max_speed": MAX_SPEED, "context": "path", "context_spacing": c.context_spacing,
+                                "max_speed": c.max_speed, "context": "path", "context_spacing": c.context_spacing,
                                 "context_points": c.context_points, "context_drop": c.context_drop,
                                 "path_blend": c.path_blend, "skip_start": c.skip_start,
                                 "stop_decel": STOP_DECEL, "agents": c.agents})
