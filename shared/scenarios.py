@@ -409,6 +409,10 @@ CROSSING_DISCOMFORT = 0.2
 """m: spawn spacing beyond touching, as CrowdNav's ``discomfort_dist``."""
 CROSSING_TIME_LIMIT = 25.0
 SQUARE_WIDTH = 10.0
+CROSSING_DRAWS = 5000
+CROSSING_ATTEMPTS = 100
+"""Humans are placed by rejection, ``CROSSING_DRAWS`` draws per attempt; an attempt whose early
+humans leave no room for the rest starts the scene afresh."""
 
 
 def _crossing(rng: np.random.Generator, options: FamilyOptions, draw: Callable) -> dict:
@@ -416,16 +420,19 @@ def _crossing(rng: np.random.Generator, options: FamilyOptions, draw: Callable) 
     options = options.resolve(5, False, "orca")
     start, goal = (0.0, -CROSSING_RADIUS), (0.0, CROSSING_RADIUS)
     radius = DEFAULT_PEDESTRIAN_RADIUS
-    taken = [(start, ROBOT_RADIUS), (goal, ROBOT_RADIUS)]
-    pedestrians: list[dict] = []
-    for _ in range(100_000):
+    for _ in range(CROSSING_ATTEMPTS):
+        taken = [(start, ROBOT_RADIUS), (goal, ROBOT_RADIUS)]
+        pedestrians: list[dict] = []
+        for _ in range(CROSSING_DRAWS):
+            if len(pedestrians) == options.humans:
+                break
+            p_start, p_goal = draw(rng)
+            if any(_dist(p, q) < radius + r + CROSSING_DISCOMFORT for q, r in taken for p in (p_start, p_goal)):
+                continue
+            taken += [(p_start, radius), (p_goal, radius)]
+            pedestrians.append({"start": p_start, "goal": p_goal, "speed": CROSSING_HUMAN_SPEED, "radius": radius})
         if len(pedestrians) == options.humans:
             break
-        p_start, p_goal = draw(rng)
-        if any(_dist(p, q) < radius + r + CROSSING_DISCOMFORT for q, r in taken for p in (p_start, p_goal)):
-            continue
-        taken += [(p_start, radius), (p_goal, radius)]
-        pedestrians.append({"start": p_start, "goal": p_goal, "speed": CROSSING_HUMAN_SPEED, "radius": radius})
     else:
         raise ScenarioError(f"--humans: cannot place {options.humans} humans apart in this family's space")
     body = {"room": dict(CROSSING_ROOM), "robot": {"start": start, "goal": goal, "start_theta": _r(math.pi / 2)},
