@@ -568,3 +568,16 @@ class PathCNPLocalPlanner:
         r = np.concatenate([self.represent(context_u, context_y), self.pool_agents(view)])
         mean, self.last_sigma = self.predict(u, r)
         return limited_twist(mean, self.max_speed)
+
+
+class CrowdCNPLocalPlanner(PathCNPLocalPlanner):
+    """``cnp-crowd``: the path-conditioned local CNP that also sees every agent near the robot with
+    its velocity (a ``crowd-local`` checkpoint, trained on the velocity-obstacle expert ``vo``)."""
+
+    name = "cnp-crowd"
+
+    def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
+        path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_crowd.pt"
+        super().__init__(path, max_speed)
+        if self._agents is None:
+            raise CheckpointError(f"{path}: a cnp-crowd checkpoint needs an agent set (train crowd-local)")

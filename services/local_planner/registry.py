@@ -58,12 +58,19 @@ def _orca(**options: Any) -> LocalPlanner:
     return ORCAPlanner(**options)
 
 
-def _guarded(learned_factory: PlannerFactory, **thresholds: float) -> PlannerFactory:
-    """``learned_factory``'s planner behind the SFM fallback; ``thresholds`` replace FallbackConfig defaults."""
+def _cnp_crowd(**options: Any) -> LocalPlanner:
+    from services.local_planner.learned import CrowdCNPLocalPlanner
+    return CrowdCNPLocalPlanner(**options)
+
+
+def _guarded(learned_factory: PlannerFactory, expert_factory: PlannerFactory = _sfm,
+             **thresholds: float) -> PlannerFactory:
+    """``learned_factory``'s planner behind the fallback ``expert_factory`` (the SFM expert unless
+    given); ``thresholds`` replace FallbackConfig defaults."""
     def factory(**options: Any) -> LocalPlanner:
         from services.local_planner.fallback import FallbackConfig, FallbackPlanner
         config = options.pop("fallback", None) or FallbackConfig(**thresholds)
-        return FallbackPlanner(learned_factory(**options), _sfm(), config)
+        return FallbackPlanner(learned_factory(**options), expert_factory(), config)
     return factory
 
 
