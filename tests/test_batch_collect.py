@@ -159,6 +159,15 @@ def test_rollout_does_not_depend_on_the_chunk_size():
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
 
+def test_rollout_refuses_an_expert_integrating_over_another_period():
+    suite = scenarios.generate("paper", 2, 4)
+    with pytest.raises(ValueError, match="dt_control"):
+        rollout(suite, BatchSFMExpert(), dt=0.1)
+    slow = rollout(suite, BatchSFMExpert(dt_control=0.1), dt=0.1)
+    assert [e.outcome.value for e in slow] == ["success", "success"]
+    assert np.diff(slow[0].times[:3]) == pytest.approx([0.1, 0.1])
+
+
 def test_collect_engines_give_the_same_dataset():
     suite = scenarios.generate("multi", 4, 12)
     batch = collect(suite, progress=False, engine="batch", keep_failures=True)

@@ -216,11 +216,17 @@ def rollout(suite: list[Scenario], expert: BatchPlanner, dt: float = DEFAULT_DT,
     """Every scenario's episode driven by ``expert`` (seeded per scenario), in suite order.
 
     Runs ``chunk`` episodes at a time; ``progress(n)`` is called as n more episodes end (e.g. a
-    tqdm bar's ``update``). Raises ValueError for a scenario with pedestrians.
+    tqdm bar's ``update``). Raises ValueError for a scenario with pedestrians, or an expert whose
+    fixed control period (``config.dt_control``: the batch expert has no view times to measure it
+    from) is not ``dt``.
     """
     crowded = [s.name for s in suite if s.pedestrians]
     if crowded:
         raise ValueError(f"the batch rollout has no pedestrians; scenario {crowded[0]!r} has some")
+    period = getattr(getattr(expert, "config", None), "dt_control", dt)
+    if abs(period - dt) > 1e-12:
+        raise ValueError(f"dt: the batch expert integrates over its dt_control {period} s, not this rollout's "
+                         f"{dt} s; build it with dt_control={dt}")
     kinematics = kinematics or RobotinoKinematics()
     episodes: list[RolloutEpisode] = []
     for first in range(0, len(suite), chunk):
