@@ -72,11 +72,26 @@ class Zenoh(_Strict):
     multicast: bool = False
 
 
+class ComposeVariant(_Strict):
+    node: str
+    """The node it stands in for: its command (with ``params`` over the compose ones), keys and
+    liveliness name."""
+    profile: str
+    """It starts only with this compose profile."""
+    params: dict[str, ParamValue] = {}
+
+
 class Compose(_Strict):
     params: dict[str, ParamValue] = {}
     profiles: dict[str, str] = {}
     ports: dict[str, list[str]] = {}
     volumes: list[str] = []
+    environment: dict[str, str] = {}
+    """Set in every service but the router, besides the Zenoh variables."""
+    restart: dict[str, str] = {}
+    """A node's restart policy in compose instead of its own (a value may name ``${VARIABLE}``)."""
+    variants: dict[str, ComposeVariant] = {}
+    """Extra services, each another instance of a node, started only with its profile."""
 
 
 class Stack(_Strict):
@@ -223,10 +238,18 @@ def _check(stack: Stack) -> None:
         for param in stack.compose.params:
             if param not in stack.params:
                 raise StackError(f"{src}: compose.params.{param}: not a parameter of this stack")
-        for field in ("profiles", "ports"):
+        for field in ("profiles", "ports", "restart"):
             for name in getattr(stack.compose, field):
                 if name not in stack.nodes:
                     raise StackError(f"{src}: compose.{field}.{name}: not a node")
+        for name, variant in stack.compose.variants.items():
+            if name in stack.nodes:
+                raise StackError(f"{src}: compose.variants.{name}: a node has that name")
+            if variant.node not in stack.nodes or variant.node == stack.zenoh.router:
+                raise StackError(f"{src}: compose.variants.{name}.node: {variant.node!r} is not a client node")
+            for param in variant.params:
+                if param not in stack.params:
+                    raise StackError(f"{src}: compose.variants.{name}.params.{param}: not a parameter of this stack")
 
 
 def parse(data: Any, source: str = "<stack>") -> Stack:
