@@ -6,21 +6,30 @@ file order, as a client of the router. When the clock node (the sim) has finishe
 exited, the other nodes get SIGTERM, the reporting ones (the recorder) after the rest, the router
 last. Children run in their own process groups and are always killed on any error or timeout.
 Each child's output goes to ``DIR/<node>.log``.
+
+:class:`Launch` is ``socnav launch STACK.yaml``: the same nodes supervised for a user, on one host
+or, with ``only``/``skip``, the part of a stack one host runs: output prefixed by node, restart
+policies, an ordered shutdown on the episode's end, a failed node or a signal, and the episode's
+outcome as the exit status (:data:`OUTCOME_STATUS`).
 """
 
 from __future__ import annotations
 
+import collections
 import json
+import math
 import os
 import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
 
 from services.planners import navigator
+from shared import keys
 from shared import stack as stacks
 from shared.errors import SocnavError
 
@@ -258,3 +267,401 @@ def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_
         return json.loads(metrics_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise DistributedRunError(f"sim wrote no readable {metrics_path}: {exc}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# socnav launch: a stack's nodes as supervised local processes
+
+
+OUTCOME_STATUS = {"success": 0, "collision": 3, "timeout": 4, "stopped": 5}
+"""``socnav launch``'s exit status for each episode outcome; 1 is a failed node or a run that
+ended without an outcome, 2 a bad stack or parameter, 128 + N a stop by signal N (130: Ctrl-C)."""
+FAILED = 1
+RESTART_DELAY = (0.5, 8.0)
+"""A restarted node waits 0.5 s, doubling per restart up to 8 s."""
+MAX_RESTARTS = 5
+GRACE = 5.0
+"""Seconds a node gets after SIGTERM before SIGKILL."""
+OUTCOME_WAIT = 3.0
+"""Seconds to wait for the outcome event after the clock node exited cleanly."""
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """SIGTERM the child when the launcher dies, however it dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        _LIBC.prctl(1, signal.SIGTERM)
+    except Exception:  # noqa: BLE001 - best effort, not every platform has prctl
+        pass
+
+
+try:
+    import ctypes
+    _LIBC = ctypes.CDLL(None, use_errno=True)
+except OSError:  # pragma: no cover
+    _LIBC = None
+
+
+class Output:
+    """Lines from many threads to one stream, each whole and prefixed by its source."""
+
+    def __init__(self, stream, width: int):
+        self.stream, self.width = stream, width
+        self._lock = threading.Lock()
+
+    def line(self, source: str, text: str) -> None:
+        with self._lock:
+            self.stream.write(f"{source:<{self.width}} | {text.rstrip()}\n")
+            self.stream.flush()
+
+
+class NodeProcess:
+    """One node of a launch: its ``socnav`` process (started again on restart), whose stdout and
+    stderr go, line by line and prefixed by the node's name, to the launcher's output (and to
+    ``DIR/<node>.log``)."""
+
+    def __init__(self, name: str, argv: list[str], node: stacks.Node, output: Output, log_level: str,
+                 log_dir: Path | None, on_line: Callable[[str], None] | None = None):
+        self.name, self.argv, self.node = name, argv, node
+        self.output, self.log_level, self.log_dir, self.on_line = output, log_level, log_dir, on_line
+        self.child: subprocess.Popen | None = None
+        self.restarts = 0
+        self.restart_at: float | None = None
+        self.done = False
+        """Exited cleanly and not to be restarted."""
+        self.tail: collections.deque[str] = collections.deque(maxlen=40)
+        self.pids: list[int] = []
+        self._reader: threading.Thread | None = None
+        self._log = open(log_dir / f"{name}.log", "a", encoding="utf-8") if log_dir else None  # noqa: SIM115
+
+    def start(self) -> None:
+        self.restart_at = None
+        self.child = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "--log-level", self.log_level, *self.argv],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            errors="replace", env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=REPO, start_new_session=True,
+            preexec_fn=_die_with_parent if _LIBC is not None else None)  # noqa: PLW1509 - one libc call
+        self.pids.append(self.child.pid)
+        self.output.line("launch", f"started {self.name} (pid {self.child.pid}): socnav {' '.join(self.argv)}")
+        self._reader = threading.Thread(target=self._read, args=(self.child,), name=f"{self.name}-output",
+                                        daemon=True)
+        self._reader.start()
+
+    def _read(self, child: subprocess.Popen) -> None:
+        for line in child.stdout:
+            self.tail.append(line.rstrip("\n"))
+            self.output.line(self.name, line)
+            if self._log is not None:
+                self._log.write(line)
+                self._log.flush()
+            if self.on_line is not None:
+                self.on_line(line)
+
+    @property
+    def running(self) -> bool:
+        return self.child is not None and self.child.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.child is None else self.child.poll()
+
+    def signal(self, sig: int) -> None:
+        if self.running:
+            kill_group(self.child, sig)
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the process to end (and its output to be read); True if it did."""
+        if self.child is None:
+            return True
+        try:
+            self.child.wait(timeout=max(0.0, timeout))
+        except subprocess.TimeoutExpired:
+            return False
+        if self._reader is not None:
+            self._reader.join(timeout=2.0)
+        return True
+
+    def report(self) -> dict | None:
+        """The JSON report a reporting node printed last, if any."""
+        for line in reversed(self.tail):
+            try:
+                value = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(value, dict):
+                return value
+        return None
+
+    def close(self) -> None:
+        if self.child is not None:
+            if self.child.poll() is None:  # never signal a reaped pid's group: it may be reused
+                kill_group(self.child, signal.SIGKILL)
+            self.wait(5.0)
+            if self.child.stdout is not None:
+                self.child.stdout.close()
+        if self._log is not None:
+            self._log.close()
+
+
+class Launch:
+    """A stack's nodes as supervised local processes: ``socnav launch STACK.yaml``.
+
+    The nodes that run here are the ones active with ``params`` (``when``), narrowed by ``only``
+    and ``skip``; a node left out still counts for the sim's ``--participants`` (it runs on another
+    host, which connects to this one's router or the one ``connect`` names). The router starts first
+    (when it runs here) and the others once it listens; each node's output goes to ``output``, line
+    by line, prefixed by its name. A node that exits is restarted by its policy (``on-failure``:
+    when its code is not 0, ``unless-stopped``: always; after a delay that doubles from 0.5 s to
+    8 s, at most ``max_restarts`` times), except the clock node: its exit ends the episode. A node
+    that exits non-zero without a restart fails the run. The launcher follows the robot's
+    ``events`` as a client of the router; the episode's outcome, the clock node's clean exit, a
+    failure, ``stop`` (a signal) or ``timeout`` end the run, and every node is stopped in order (the
+    clock node first, the reporting ones after the rest, the router last), SIGKILL after ``grace``
+    s. :meth:`run` returns the exit status (:data:`OUTCOME_STATUS`).
+    """
+
+    def __init__(self, stack: stacks.Stack, params: dict[str, Any], *, only: list[str] | None = None,
+                 skip: list[str] = (), output=None, log_level: str = "INFO", log_dir: Path | None = None,
+                 max_restarts: int = MAX_RESTARTS, grace: float = GRACE):
+        self.stack, self.max_restarts, self.grace = stack, max_restarts, grace
+        self.params = dict(params)
+        for flag, names in (("--only", only or []), ("--skip", skip)):
+            for name in names:
+                if name not in stack.nodes:
+                    raise stacks.StackError(f"{flag}: {name!r} is not a node of {stack.source} "
+                                            f"(known: {', '.join(stack.nodes)})")
+        active = stack.active(self.params)
+        for name in only or []:
+            if name not in active:
+                raise stacks.StackError(f"--only: {name} does not run with these parameters "
+                                        f"(its when parameter {stack.nodes[name].when} is unset)")
+        self.here = [name for name in active if (only is None or name in only) and name not in skip]
+        self.elsewhere = [name for name in active if name not in self.here]
+        if not self.here:
+            raise stacks.StackError(f"{stack.source}: no node left to run here")
+        router = stack.zenoh.router
+        if router in self.here and self.params.get("listen") is None:
+            self.params["listen"] = "tcp/127.0.0.1:0"
+        values = stack.resolve(self.params)
+        self.robot = str(values.get("robot") or keys.DEFAULT_ROBOT)
+        probe = dict(self.params)
+        if router in self.here and values.get("connect") is None:
+            probe["connect"] = "tcp/127.0.0.1:0"  # the router's endpoint, known once it listens
+        for name in self.here:  # every command expands before anything starts
+            stack.argv(name, probe)
+        width = max(len(name) for name in [*self.here, "launch"])
+        self.output = Output(output if output is not None else sys.stdout, width)
+        self.log_level = log_level
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.nodes: dict[str, NodeProcess] = {}
+        self.outcome: str | None = None
+        self.status_reason = ""
+        self._endpoints: list[str] | None = None
+        self._ready = threading.Event()
+        self._outcome_seen = threading.Event()
+        self._observer_stop = threading.Event()
+        self._observer: threading.Thread | None = None
+
+    def say(self, text: str) -> None:
+        self.output.line("launch", text)
+
+    # Router and observer ------------------------------------------------------------------------
+
+    def _router_line(self, line: str) -> None:
+        if self._ready.is_set():
+            return
+        try:
+            endpoints = json.loads(line)["router"]
+        except (ValueError, KeyError, TypeError):
+            return
+        self._endpoints = [str(e) for e in endpoints]
+        self._ready.set()
+
+    def _start_router(self, deadline: float) -> bool:
+        router = self.stack.zenoh.router
+        node = self._node(router, on_line=self._router_line)
+        node.start()
+        while not self._ready.wait(0.05):
+            if not node.running or time.monotonic() > deadline:
+                self.status_reason = (f"{router} exited with code {node.returncode}" if not node.running
+                                      else f"{router} did not start listening in time")
+                return False
+        endpoints = self._endpoints or []
+        self.say(f"{router} listening on {', '.join(endpoints)}")
+        listen = str(self.params["listen"])
+        if endpoints and listen.endswith(":0"):  # a restarted router must come back on the same port
+            self.params["listen"] = listen[:-2] + ":" + endpoints[0].rsplit(":", 1)[-1]
+            node.argv = self.stack.argv(router, self.params)
+        if self.params.get("connect") is None:
+            loopback = [e for e in endpoints if e.startswith("tcp/127.0.0.1:")]
+            self.params["connect"] = (loopback or endpoints)[0]
+        return True
+
+    def _observe(self) -> None:
+        """Follow the robot's events as a client of the router (retrying until it is reachable)."""
+        from shared.bus import Bus, ZenohOptions
+        from shared.messages import EpisodeEvent
+
+        def on_event(_key: str, event: EpisodeEvent) -> None:
+            if event.kind == "started":
+                self.say(f"episode {event.scenario} started")
+                return
+            if self.outcome is None:
+                self.outcome = event.kind
+                self.say(f"episode {event.scenario}: {event.kind}" + (f" ({event.detail})" if event.detail else ""))
+                self._outcome_seen.set()
+
+        options = ZenohOptions(mode="client", connect=[str(self.params["connect"])],
+                               multicast=self.stack.zenoh.multicast)
+        while not self._observer_stop.is_set():
+            try:
+                bus = Bus.open(options)
+            except Exception:  # noqa: BLE001 - the router (maybe on another host) is not up yet
+                self._observer_stop.wait(0.5)
+                continue
+            with bus:
+                bus.subscribe(keys.RobotKeys(self.robot).events, EpisodeEvent, on_event)
+                self._observer_stop.wait()
+            return
+
+    # Nodes --------------------------------------------------------------------------------------
+
+    def _node(self, name: str, on_line=None) -> NodeProcess:
+        node = self.nodes.get(name)
+        if node is None:
+            node = self.nodes[name] = NodeProcess(name, self.stack.argv(name, self.params), self.stack.nodes[name],
+                                                  self.output, self.log_level, self.log_dir, on_line)
+        return node
+
+    def _outcome_from_files(self) -> bool:
+        """The outcome from the sim's metrics.json (``out``), when its event was not heard."""
+        out = self.params.get("out")
+        try:
+            self.outcome = json.loads((Path(str(out)) / "metrics.json").read_text(encoding="utf-8"))["outcome"]
+        except (TypeError, OSError, ValueError, KeyError):
+            return False
+        self.say(f"outcome {self.outcome} (from {out}/metrics.json; its event was not heard)")
+        return True
+
+    def _restart_or_fail(self, node: NodeProcess, code: int) -> str | None:
+        """Schedule a restart by the node's policy; returns why the run fails, or None."""
+        policy = node.node.restart
+        if policy == "unless-stopped" or (policy == "on-failure" and code != 0):
+            if node.restarts >= self.max_restarts:
+                return f"{node.name} exited with code {code} after {node.restarts} restarts"
+            delay = min(RESTART_DELAY[1], RESTART_DELAY[0] * 2 ** node.restarts)
+            node.restarts += 1
+            node.restart_at = time.monotonic() + delay
+            self.say(f"{node.name} exited with code {code}; restart {node.restarts} of {self.max_restarts} "
+                     f"in {delay:.1f} s (restart: {policy})")
+            return None
+        if code != 0:
+            return f"{node.name} exited with code {code} (restart: {policy})"
+        node.done = True
+        self.say(f"{node.name} finished (code 0, restart: {policy})")
+        return None
+
+    def run(self, stop: threading.Event | None = None, timeout: float | None = None,
+            signalled: Callable[[], int | None] = lambda: None) -> int:
+        """Start, supervise, stop; the exit status. ``signalled()`` gives the signal that set ``stop``."""
+        stop = stop or threading.Event()
+        deadline = math.inf if timeout is None else time.monotonic() + timeout
+        stack, router = self.stack, self.stack.zenoh.router
+        self.say(f"stack {stack.name}: here {', '.join(self.here)}"
+                 + (f"; elsewhere {', '.join(self.elsewhere)}" if self.elsewhere else "")
+                 + f"; robot {self.robot}")
+        status: int | None = None
+        try:
+            if router in self.here and not self._start_router(min(deadline, time.monotonic() + 30.0)):
+                status = FAILED
+            else:
+                self._observer = threading.Thread(target=self._observe, name="launch-observer", daemon=True)
+                self._observer.start()
+                for name in self.here:
+                    if name not in self.nodes:
+                        self._node(name).start()
+                status = self._supervise(stop, deadline, signalled)
+        finally:
+            self._shutdown(stop)
+        if status == FAILED:
+            self.say(f"failed: {self.status_reason}")
+        elif status in OUTCOME_STATUS.values():
+            self.say(f"done: {self.outcome} (exit status {status})")
+        else:
+            self.say(f"stopped: {self.status_reason} (exit status {status})")
+        return status
+
+    def _supervise(self, stop: threading.Event, deadline: float, signalled) -> int:
+        clock_here = self.stack.clock in self.here
+        while True:
+            if stop.is_set():
+                sig = signalled() or signal.SIGINT
+                self.status_reason = f"signal {sig}"
+                return 128 + sig
+            if time.monotonic() > deadline:
+                self.status_reason = "the run did not finish in time"
+                return FAILED
+            if not clock_here and self._outcome_seen.is_set():
+                return OUTCOME_STATUS.get(self.outcome, FAILED)
+            for node in self.nodes.values():
+                if node.running or node.done:
+                    continue
+                if node.restart_at is not None:
+                    if time.monotonic() >= node.restart_at:
+                        node.start()
+                    continue
+                code = node.returncode
+                if node.name == self.stack.clock:
+                    if code != 0:
+                        self.status_reason = f"{node.name} exited with code {code}"
+                        return FAILED
+                    if not self._outcome_seen.wait(OUTCOME_WAIT) and not self._outcome_from_files():
+                        self.status_reason = f"{node.name} exited but no outcome was heard"
+                        return FAILED
+                    return OUTCOME_STATUS.get(self.outcome, FAILED)
+                failure = self._restart_or_fail(node, code)
+                if failure is not None:
+                    self.status_reason = failure
+                    return FAILED
+            stop.wait(0.05)
+
+    def _shutdown(self, stop: threading.Event) -> None:
+        """SIGTERM in order (clock, the rest, reporting nodes, router), SIGKILL after the grace."""
+        stack = self.stack
+        reporting = [n for n in self.nodes if stack.nodes[n].report]
+        order = [[n for n in self.nodes if n == stack.clock],
+                 [n for n in self.nodes if n not in (stack.clock, stack.zenoh.router, *reporting)],
+                 reporting, [n for n in self.nodes if n == stack.zenoh.router]]
+        try:
+            for group in order:
+                if group and group[-1] == stack.zenoh.router:
+                    self._stop_observer()
+                nodes = [self.nodes[n] for n in group]
+                for node in nodes:
+                    node.restart_at = None
+                    node.signal(signal.SIGTERM)
+                began = time.monotonic()
+                for node in nodes:  # polled, so a second Ctrl-C (grace 0) ends the wait at once
+                    while not node.wait(0.1) and time.monotonic() - began < self.grace:
+                        pass
+                    if not node.wait(0.0):
+                        self.say(f"{node.name} did not stop within {self.grace:.0f} s: SIGKILL")
+                        node.signal(signal.SIGKILL)
+                        node.wait(5.0)
+                for node in nodes:
+                    if stack.nodes[node.name].report and node.child is not None:
+                        report = node.report()
+                        if report is not None:
+                            self.say(f"{node.name} report: {json.dumps(report)}")
+        finally:
+            self._stop_observer()
+            for node in self.nodes.values():
+                node.close()
+
+    def _stop_observer(self) -> None:
+        """Close the observer's session before the process ends (a session closed by the
+        interpreter's exit can abort it)."""
+        self._observer_stop.set()
+        if self._observer is not None:
+            self._observer.join(timeout=10.0)
