@@ -1,6 +1,13 @@
 """Zenoh key expressions, defined once.
 
 Every variable part is a whole segment, so ``socnav/*/state`` and ``socnav/**`` work.
+
+Robots are namespaced by id: ``socnav/<robot>/{state,cmd_vel,goal,path,events}``. The world a
+robot's sim runs (``world/pedestrians``, ``world/obstacles``, ``clock``) and the liveliness tokens
+its sim waits for (``alive/<service>``) sit at ``socnav/`` for the default robot (the single-robot
+layout every stack, recording and golden uses) and under ``socnav/<robot>/`` for any other robot
+(:attr:`RobotKeys.world_prefix`), so robots with sims of their own share one Zenoh network without
+hearing each other's commands, crowds, clocks or participants.
 """
 
 from __future__ import annotations
@@ -72,3 +79,30 @@ class RobotKeys:
     @property
     def events(self) -> str:
         return f"{self.prefix}/events"
+
+    @property
+    def world_prefix(self) -> str:
+        """Where this robot's world and liveliness live: ``socnav`` for the default robot,
+        ``socnav/<robot>`` for any other."""
+        return ROOT if self.robot == DEFAULT_ROBOT else self.prefix
+
+    @property
+    def pedestrians(self) -> str:
+        return f"{self.world_prefix}/world/pedestrians"
+
+    @property
+    def obstacles(self) -> str:
+        return f"{self.world_prefix}/world/obstacles"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.world_prefix}/clock"
+
+    def alive(self, service: str) -> str:
+        """Liveliness token of one of this robot's services (``socnav/alive/sim`` for the default robot)."""
+        return f"{self.world_prefix}/alive/{check_segment(service, 'service')}"
+
+    @property
+    def alive_all(self) -> str:
+        """Every liveliness token of this robot's services."""
+        return f"{self.world_prefix}/alive/*"

@@ -165,8 +165,10 @@ class Participant:
 
     service = "participant"
 
-    def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event):
+    def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event,
+                 robot: str = keys.DEFAULT_ROBOT):
         self.bus = bus
+        self.alive_key = keys.RobotKeys(robot).alive(self.service)
         self.timing = timing
         self.mode: str | None = None if timing == "auto" else timing
         self.default_dt = dt
@@ -245,7 +247,7 @@ class Participant:
             if time.monotonic() > deadline:
                 log.warning("%s: not ready after %.0f s, declaring the token anyway", self.service, READY_TIMEOUT)
                 break
-        self.bus.liveliness_token(keys.alive(self.service))
+        self.bus.liveliness_token(self.alive_key)
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()
         worker = threading.Thread(target=self._work, name=f"{self.service}-worker", daemon=True)

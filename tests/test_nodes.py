@@ -10,6 +10,7 @@ import json
 import math
 import os
 import signal
+import threading
 
 from helpers import QUIET, Collector, connect_flags, speed, wait_alive, wait_until
 from shared import keys
@@ -102,12 +103,15 @@ def test_nodes_survive_garbage_and_keep_answering(processes, zenoh_hub, tmp_path
                            "--participants", "", "--max-ticks", "20000", *connect_flags(endpoint))
     planner = processes.socnav(*QUIET, "local-planner", "--timing", "realtime", "--robot", "probe",
                                *connect_flags(endpoint))
-    wait_alive(bus, "local-planner")
+    alive = threading.Event()  # robot "probe" has its own namespace: socnav/probe/alive/local-planner
+    bus.watch_liveliness(probe.alive("local-planner"), lambda _k, up: up and alive.set())
+    assert alive.wait(30.0), "local-planner never came alive"
     assert states.wait_for(lambda s: True, 60.0), "sim publishes no state"
     garbage = [b"", b"\x00\xff\xfe", b"\x93not msgpack", json.dumps({"x": 1}).encode(),
                VelocityCommand(stamp=0.0, seq=0, vx=1.0, vy=0.0, omega=0.0).to_msgpack()[:-3],
                Goal(stamp=0.0, seq=0, x=1.0, y=1.0).to_msgpack()]
-    for key in (ROBOT.cmd_vel, keys.PEDESTRIANS, probe.state, probe.goal, keys.OBSTACLES, keys.CLOCK):
+    for key in (ROBOT.cmd_vel, keys.PEDESTRIANS, probe.state, probe.goal, probe.obstacles, probe.pedestrians,
+                probe.clock):
         for payload in garbage:
             bus.session.put(key, payload)
 

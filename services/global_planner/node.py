@@ -60,8 +60,8 @@ class GlobalPlannerNode(Participant):
         robot_keys = self.keys = keys.RobotKeys(robot)
         super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
                                "goal": Input(robot_keys.goal, Goal),
-                               "obstacles": Input(keys.OBSTACLES, Obstacles),
-                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+                               "obstacles": Input(robot_keys.obstacles, Obstacles),
+                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
         self.replanner = replanner
         self.published = 0
         self._sent_at = -np.inf

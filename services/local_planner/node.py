@@ -39,10 +39,10 @@ class LocalPlannerNode(Participant):
         robot_keys = self.keys = keys.RobotKeys(robot)
         super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
                                "goal": Input(robot_keys.goal, Goal),
-                               "obstacles": Input(keys.OBSTACLES, Obstacles),
-                               "pedestrians": Input(keys.PEDESTRIANS, Pedestrians),
+                               "obstacles": Input(robot_keys.obstacles, Obstacles),
+                               "pedestrians": Input(robot_keys.pedestrians, Pedestrians),
                                "path": Input(robot_keys.path, Path),
-                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
         self.planner = planner
         self.wait_for_pedestrians = wait_for_pedestrians
         self.wait_for_path = wait_for_path

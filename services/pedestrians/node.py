@@ -35,8 +35,9 @@ class PedestriansNode(Participant):
     def __init__(self, bus: Bus, scenario, robot: str, timing: str, dt: float, stop):
         robot_keys = keys.RobotKeys(robot)
         super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
-                               "obstacles": Input(keys.OBSTACLES, Obstacles),
-                               "clock": Input(keys.CLOCK, ClockTick)}, timing, dt, stop)
+                               "obstacles": Input(robot_keys.obstacles, Obstacles),
+                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
+        self.keys = robot_keys
         self.scenario = scenario
         self._announced = float("-inf")
         self.reset()
@@ -48,7 +49,7 @@ class PedestriansNode(Participant):
         self._seq = 0
 
     def _publisher(self):
-        return self.publisher(keys.PEDESTRIANS, Pedestrians)
+        return self.publisher(self.keys.pedestrians, Pedestrians)
 
     def on_ready(self) -> None:
         self._announce()

@@ -108,7 +108,7 @@ def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> 
     """The episodes of one robot in a recording (log-time order), each with at least one state."""
     robot_keys = keys.RobotKeys(robot)
     wanted = {robot_keys.state, robot_keys.goal, robot_keys.cmd_vel, robot_keys.events, robot_keys.path,
-              keys.OBSTACLES, keys.PEDESTRIANS, keys.CLOCK}
+              robot_keys.obstacles, robot_keys.pedestrians, robot_keys.clock}
     episodes: list[RecordedEpisode] = []
     current = RecordedEpisode()
     for record in sorted(records, key=lambda r: r.log_time):

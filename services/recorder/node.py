@@ -5,8 +5,9 @@ deque (an append, no lock of ours); one writer thread drains it and owns the :cl
 never stalls Zenoh). A full queue drops the sample and counts it. Chunks close every ~1 s of data
 (also when idle), so after a SIGKILL the file holds everything up to the last closed chunk
 (readable with the non-seeking reader). SIGINT/SIGTERM drain the queue and finish the file
-(summary, index, footer). The liveliness token ``socnav/alive/recorder`` is declared after the
-subscriber, so a sim started with ``--participants ...,recorder`` waits until recording works.
+(summary, index, footer). The liveliness token ``socnav/alive/recorder`` (``--robot ID``: in that
+robot's namespace, one per robot) is declared after the subscriber, so a sim started with
+``--participants ...,recorder`` waits until recording works.
 Reports messages written and dropped in the log (every ``--report`` s) and as one final JSON line
 on stdout.
 """
@@ -44,7 +45,8 @@ class RecorderNode:
 
     def __init__(self, bus: Bus, out: Path, key_expr: str = keys.ALL, *, queue_size: int = DEFAULT_QUEUE,
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 validate: bool = False, metadata: dict[str, str] | None = None):
+                 validate: bool = False, metadata: dict[str, str] | None = None,
+                 robots: tuple[str, ...] = (keys.DEFAULT_ROBOT,)):
         self.bus, self.out, self.key_expr = bus, out, key_expr
         self.queue: collections.deque = collections.deque()
         self.queue_size = queue_size
@@ -59,7 +61,8 @@ class RecorderNode:
         self._writer = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer.start()
         self._subscriber = bus.session.declare_subscriber(key_expr, self._on_sample)
-        bus.liveliness_token(keys.alive(SERVICE))
+        for robot in robots:  # a sim waits for the token in its robot's namespace
+            bus.liveliness_token(keys.RobotKeys(robot).alive(SERVICE))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: copy and enqueue, nothing else."""
@@ -134,6 +137,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--metadata", action="append", default=[], metavar="NAME=VALUE",
                         help="store in the file's 'socnav' metadata record (repeatable)")
     parser.add_argument("--report", type=float, default=10.0, help="log the counts every this many s")
+    parser.add_argument("--robot", action="append", default=None, metavar="ID",
+                        help=f"declare the liveliness token in this robot's namespace, so its sim waits for "
+                             f"the recorder (repeatable, one recorder for many robots; default {keys.DEFAULT_ROBOT})")
     add_zenoh_arguments(parser)
     return parser
 
@@ -151,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
         node = RecorderNode(bus, out, args.keys, queue_size=args.queue, chunk_seconds=args.chunk_seconds,
-                            chunk_bytes=args.chunk_bytes, validate=args.validate, metadata=metadata)
+                            chunk_bytes=args.chunk_bytes, validate=args.validate, metadata=metadata,
+                            robots=tuple(args.robot or (keys.DEFAULT_ROBOT,)))
         log.info("recording %s into %s", args.keys, out)
         while not stop.wait(args.report):
             log.info("recorded %d, dropped %d", node.core.written, node.dropped)

@@ -75,15 +75,15 @@ class SimNode:
 
         world_qos = RELIABLE if timing == "lockstep" else STREAM
         self.pub_state = bus.publisher(self.keys.state, RobotState, world_qos)
-        self.pub_obstacles = bus.publisher(keys.OBSTACLES, Obstacles, world_qos)
+        self.pub_obstacles = bus.publisher(self.keys.obstacles, Obstacles, world_qos)
         self.pub_goal = bus.publisher(self.keys.goal, Goal, world_qos)
-        self.pub_clock = bus.publisher(keys.CLOCK, ClockTick, world_qos)
+        self.pub_clock = bus.publisher(self.keys.clock, ClockTick, world_qos)
         self.pub_events = bus.publisher(self.keys.events, EpisodeEvent, RELIABLE)
         self.store = SeqStore(["cmd", "peds"])
         bus.subscribe(self.keys.cmd_vel, VelocityCommand, lambda _k, m: self.store.put("cmd", m))
-        bus.subscribe(keys.PEDESTRIANS, Pedestrians, lambda _k, m: self.store.put("peds", m))
+        bus.subscribe(self.keys.pedestrians, Pedestrians, lambda _k, m: self.store.put("peds", m))
         self._alive: set[str] = set()
-        bus.watch_liveliness(keys.ALIVE_ALL, self._on_alive)
+        bus.watch_liveliness(self.keys.alive_all, self._on_alive)
 
     # Bus ---------------------------------------------------------------------------------------
 
