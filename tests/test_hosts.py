@@ -104,9 +104,10 @@ def test_an_episode_with_the_planner_on_another_host_equals_the_in_process_run(n
     assert np.array_equal(np.load(out / "trajectory.npz")["robot"], local.robot), "bit for bit across hosts"
 
 
+@pytest.mark.parametrize("cut_for", [2.5, pytest.param(1.5, marks=pytest.mark.slow)])
 def test_cutting_the_link_stops_the_robot_and_restoring_it_resumes_without_restarts(namespaces, tmp_path,
-                                                                                    processes):
-    cut_for = 2.5  # longer than the lease (2 s): the sessions drop and the client must reconnect
+                                                                                    processes, cut_for):
+    """2.5 s is longer than the lease (2 s): the sessions drop and the client must reconnect."""
     _, path = _scenario(tmp_path, goal_y=4.5, time_limit=40.0)
     out = tmp_path / "out"
     with netns.Hosts(["a", "b"], [("a", "b")]) as hosts:
@@ -131,7 +132,8 @@ def test_cutting_the_link_stops_the_robot_and_restoring_it_resumes_without_resta
     assert all(r["speed"] < 1e-3 for r in states if stopped["t"] <= r["t"] <= restored), "moved while cut off"
     assert resumed, "the robot never moved again after the link came back"
     stop_latency, resume_time = stopped["t"] - cut, resumed[0]["t"] - restored
-    print(f"\nlink cut for {cut_for:.1f} s while driving at {moving[0]['speed']:.2f} m/s: the robot stopped "
+    at_cut = [r for r in states if r["t"] < cut][-1]
+    print(f"\nlink cut for {cut_for:.1f} s while driving at {at_cut['speed']:.2f} m/s: the robot stopped "
           f"{stop_latency:.3f} s after the cut and moved again {resume_time:.3f} s after the restore")
     stop_bound = WATCHDOG + DEFAULT_DT + SCHEDULING_SLACK
     assert stop_latency <= stop_bound, f"stopped {stop_latency:.3f} s after the cut (bound {stop_bound:.2f} s)"

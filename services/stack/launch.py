@@ -280,6 +280,8 @@ FAILED = 1
 RESTART_DELAY = (0.5, 8.0)
 """A restarted node waits 0.5 s, doubling per restart up to 8 s."""
 MAX_RESTARTS = 5
+"""Restarts in a row before the run fails; a node that ran ``STABLE`` s before it exited counts afresh."""
+STABLE = 30.0
 GRACE = 5.0
 """Seconds a node gets after SIGTERM before SIGKILL."""
 OUTCOME_WAIT = 3.0
@@ -310,8 +312,11 @@ class Output:
 
     def line(self, source: str, text: str) -> None:
         with self._lock:
-            self.stream.write(f"{source:<{self.width}} | {text.rstrip()}\n")
-            self.stream.flush()
+            try:
+                self.stream.write(f"{source:<{self.width}} | {text.rstrip()}\n")
+                self.stream.flush()
+            except (OSError, ValueError):  # a closed stdout (`| head`): keep draining the children
+                pass
 
 
 class NodeProcess:
@@ -326,6 +331,7 @@ class NodeProcess:
         self.child: subprocess.Popen | None = None
         self.restarts = 0
         self.restart_at: float | None = None
+        self.started_at = 0.0
         self.done = False
         """Exited cleanly and not to be restarted."""
         self.tail: collections.deque[str] = collections.deque(maxlen=40)
@@ -335,6 +341,7 @@ class NodeProcess:
 
     def start(self) -> None:
         self.restart_at = None
+        self.started_at = time.monotonic()
         self.child = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "--log-level", self.log_level, *self.argv],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -411,12 +418,13 @@ class Launch:
     (when it runs here) and the others once it listens; each node's output goes to ``output``, line
     by line, prefixed by its name. A node that exits is restarted by its policy (``on-failure``:
     when its code is not 0, ``unless-stopped``: always; after a delay that doubles from 0.5 s to
-    8 s, at most ``max_restarts`` times), except the clock node: its exit ends the episode. A node
-    that exits non-zero without a restart fails the run. The launcher follows the robot's
-    ``events`` as a client of the router; the episode's outcome, the clock node's clean exit, a
-    failure, ``stop`` (a signal) or ``timeout`` end the run, and every node is stopped in order (the
-    clock node first, the reporting ones after the rest, the router last), SIGKILL after ``grace``
-    s. :meth:`run` returns the exit status (:data:`OUTCOME_STATUS`).
+    8 s, at most ``max_restarts`` times in a row: one that ran :data:`STABLE` s counts afresh),
+    except the clock node: its exit ends the episode. A node that exits non-zero without a restart
+    fails the run. The launcher follows the robot's ``events`` as a client of the router; the
+    clock node's clean exit (or, when it runs elsewhere, the outcome event), a failure, ``stop``
+    (a signal) or ``timeout`` end the run, and every node is stopped in order (the clock node first,
+    the reporting ones after the rest, the router last), SIGKILL after ``grace`` s. :meth:`run`
+    returns the exit status (:data:`OUTCOME_STATUS`).
     """
 
     def __init__(self, stack: stacks.Stack, params: dict[str, Any], *, only: list[str] | None = None,
@@ -548,6 +556,8 @@ class Launch:
         """Schedule a restart by the node's policy; returns why the run fails, or None."""
         policy = node.node.restart
         if policy == "unless-stopped" or (policy == "on-failure" and code != 0):
+            if time.monotonic() - node.started_at >= STABLE:
+                node.restarts = 0
             if node.restarts >= self.max_restarts:
                 return f"{node.name} exited with code {code} after {node.restarts} restarts"
             delay = min(RESTART_DELAY[1], RESTART_DELAY[0] * 2 ** node.restarts)

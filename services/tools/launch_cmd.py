@@ -5,8 +5,10 @@ the router first (``listen`` unset: a loopback port the OS picks), then every ot
 with the given ``--param NAME=VALUE`` as a client of it. Each node's output is printed line by line,
 prefixed by its name (``--logs DIR`` also keeps ``DIR/<node>.log``). A node that exits is restarted
 by its ``restart`` policy (``on-failure``, ``unless-stopped``; the delay doubles from 0.5 s to 8 s,
-``--max-restarts`` times at most); one that fails otherwise stops the run. The sim's exit (or, when
-it runs elsewhere, the outcome it publishes) ends the episode; Ctrl-C (SIGINT) or SIGTERM stops
+``--max-restarts`` times in a row at most, a node that ran 30 s counting afresh); one that fails
+otherwise stops the run. The sim is never
+restarted: its exit (or, when it runs elsewhere, the outcome it publishes) ends the episode, as
+``compose up --abort-on-container-exit --exit-code-from sim`` does. Ctrl-C (SIGINT) or SIGTERM stops
 every node in order (sim, the others, the recorder, the router; SIGKILL after ``--grace`` s, or at a
 second Ctrl-C).
 
@@ -15,8 +17,9 @@ Exit status: the episode's outcome: 0 success, 3 collision, 4 timeout, 5 stopped
 
 Other hosts: every host launches the same stack file with the same parameters and picks its nodes
 with ``--only`` / ``--skip``; a node left out still counts as a participant the sim waits for. The
-host with the router sets ``listen`` (e.g. ``tcp/0.0.0.0:7447``), the others ``connect`` (e.g.
-``tcp/HOST:7447``) and ``--skip router``::
+host with the router sets ``listen`` (e.g. ``tcp/0.0.0.0:7447``), the others leave the router out
+and set ``connect`` (e.g. ``tcp/HOST:7447``); a node started before the router listens fails and is
+restarted by its policy until it connects::
 
     socnav launch deploy/stacks/episode.yaml --param scenario=S.json --param timing=realtime \\
         --param listen=tcp/0.0.0.0:7447 --skip local-planner              # on the laptop
@@ -24,7 +27,7 @@ host with the router sets ``listen`` (e.g. ``tcp/0.0.0.0:7447``), the others ``c
         --param connect=tcp/LAPTOP:7447 --only local-planner              # on the robot
 
 A list parameter (its default is a list, e.g. ``metadata``, ``peers``) takes one item per
-``--param``; ``NAME=`` alone makes it empty.
+``--param``; ``NAME=`` alone makes a list empty and any other parameter unset.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="stop everything after S s of wall time (exit status 1)")
     parser.add_argument("--max-restarts", type=int, default=MAX_RESTARTS,
-                        help=f"restarts per node before the run fails (default {MAX_RESTARTS})")
+                        help=f"restarts of a node in a row before the run fails (default {MAX_RESTARTS})")
     parser.add_argument("--grace", type=float, default=GRACE,
                         help=f"seconds between SIGTERM and SIGKILL at shutdown (default {GRACE:g})")
     return parser
@@ -73,7 +76,7 @@ def parse_params(stack: stacks.Stack, items: list[str]) -> dict:
         elif name in given:
             raise ConfigError(f"--param: {name} given twice (not a list parameter)")
         else:
-            given[name] = value
+            given[name] = value if value else None
     stack.resolve(given)  # undeclared names are errors naming the file
     return given
 
