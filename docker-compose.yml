@@ -3,51 +3,118 @@
 # Every service is a Zenoh client of the router; any planner can be swapped by replacing
 # its service (same keys), or run on another host that connects to the router's port.
 # `docker compose --profile record up` also starts recorder.
+# `--profile alt-planner` adds local-planner-alt, another local-planner; with `--scale local-planner=0` instead of it.
+# Environment: SOCNAV_PORT (default 7447); SOCNAV_SCENARIOS (default ./deploy/scenarios);
+# SOCNAV_RECORDINGS (default ./recordings); SOCNAV_RECORDING (default session.mcap);
+# SOCNAV_RESTART (default no); SOCNAV_SCENARIO (default one-obstacle.json); SOCNAV_TIMING (default
+# realtime); SOCNAV_EPISODE (default episode); SOCNAV_PLANNER (default sfm); SOCNAV_GLOBAL_PLANNER
+# (default cnp); SOCNAV_ALT_PLANNER (default dwa).
 services:
   router:
     build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
-    restart: unless-stopped
+    init: true
+    restart: on-failure
     command: [router, --listen, 'tcp/0.0.0.0:7447', --no-multicast]
-    ports: ['7447:7447']
+    ports: ['${SOCNAV_PORT:-7447}:7447']
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, --mode, client, --connect, 'tcp/127.0.0.1:7447', --no-multicast]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
   recorder:
-    build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
+    init: true
     restart: 'no'
     depends_on: [router]
-    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
-    volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [recorder, --out, /recordings/session.mcap]
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [recorder, --out, '/recordings/${SOCNAV_RECORDING:-session.mcap}']
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, recorder]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
     profiles: [record]
   sim:
-    build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
-    restart: unless-stopped
+    init: true
+    restart: ${SOCNAV_RESTART:-no}
     depends_on: [router]
-    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
-    volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [sim, --scenario, /scenarios/one-obstacle.json, --timing, realtime, --participants, 'pedestrians,local-planner,global-planner']
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [sim, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}',
+      --participants, 'pedestrians,local-planner,global-planner', --out, '/recordings/${SOCNAV_EPISODE:-episode}']
+    healthcheck:
+      test: [CMD, socnav, bus, echo, socnav/clock, --count, '1']
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
   pedestrians:
-    build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
-    restart: unless-stopped
+    init: true
+    restart: on-failure
     depends_on: [router]
-    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
-    volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [pedestrians, --scenario, /scenarios/one-obstacle.json, --timing, realtime]
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [pedestrians, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}']
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, pedestrians]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
   local-planner:
-    build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
-    restart: unless-stopped
+    init: true
+    restart: on-failure
     depends_on: [router]
-    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
-    volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [local-planner, --planner, sfm, --timing, realtime, --path]
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [local-planner, --planner, '${SOCNAV_PLANNER:-sfm}', --timing, '${SOCNAV_TIMING:-realtime}',
+      --path]
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, local-planner]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
   global-planner:
-    build: {context: ., dockerfile: deploy/Dockerfile}
     image: socnav:latest
-    restart: unless-stopped
+    init: true
+    restart: on-failure
     depends_on: [router]
-    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1'}
-    volumes: ['./deploy/scenarios:/scenarios:ro', './recordings:/recordings']
-    command: [global-planner, --planner, cnp, --timing, realtime]
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [global-planner, --planner, '${SOCNAV_GLOBAL_PLANNER:-cnp}', --timing, '${SOCNAV_TIMING:-realtime}']
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, global-planner]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
+  local-planner-alt:
+    image: socnav:latest
+    init: true
+    restart: on-failure
+    depends_on: [router]
+    environment: {SOCNAV_ZENOH_MODE: client, SOCNAV_ZENOH_CONNECT: 'tcp/router:7447', SOCNAV_ZENOH_NO_MULTICAST: '1',
+      SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
+    volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
+    command: [local-planner, --planner, '${SOCNAV_ALT_PLANNER:-dwa}', --timing, '${SOCNAV_TIMING:-realtime}',
+      --path]
+    healthcheck:
+      test: [CMD, socnav, bus, alive, --check, local-planner]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 3
+    profiles: [alt-planner]

@@ -86,22 +86,43 @@ nodes:
     lockstep: true
     restart: unless-stopped
 
-# docker-compose.yml is generated from this file: the values below, one image, the router's port
-# published, the scenarios and recordings mounted; nodes with a profile start only with
-# `docker compose --profile NAME up` and the sim does not wait for them.
+# docker-compose.yml is generated from this file: the values below, one image (built by the
+# router's service, named by the others), the router's port published, the scenarios and
+# recordings mounted, health checks from liveliness; nodes with a profile start only with
+# `docker compose --profile NAME up` and the sim does not wait for them. ${VARIABLE:-default}
+# is left for compose to fill in from the environment. One episode ends the stack (`up
+# --abort-on-container-exit --exit-code-from sim`); SOCNAV_RESTART=always loops episodes.
 compose:
   params:
     listen: tcp/0.0.0.0:7447
     connect: tcp/router:7447
-    scenario: /scenarios/one-obstacle.json
-    planner: sfm
-    global_planner: cnp
-    timing: realtime
-    recording: /recordings/session.mcap
+    scenario: /scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}
+    planner: ${SOCNAV_PLANNER:-sfm}
+    global_planner: ${SOCNAV_GLOBAL_PLANNER:-cnp}
+    timing: ${SOCNAV_TIMING:-realtime}
+    out: /recordings/${SOCNAV_EPISODE:-episode}
+    recording: /recordings/${SOCNAV_RECORDING:-session.mcap}
   profiles:
     recorder: record
+  # In compose a node that exits 0 has been told to stop (the episode ended, `down`): only a
+  # failure restarts one; the sim restarts (the next episode) only when asked.
+  restart:
+    router: on-failure
+    sim: ${SOCNAV_RESTART:-no}
+    pedestrians: on-failure
+    local-planner: on-failure
+    global-planner: on-failure
+  variants:
+    # Another local planner: `--profile alt-planner up --scale local-planner=0` drives with it
+    # instead; started beside a running stack after `stop local-planner`, it takes over.
+    local-planner-alt:
+      node: local-planner
+      profile: alt-planner
+      params: {planner: "${SOCNAV_ALT_PLANNER:-dwa}"}
   ports:
-    router: ["7447:7447"]
+    router: ["${SOCNAV_PORT:-7447}:7447"]
+  environment:
+    SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5
   volumes:
-    - ./deploy/scenarios:/scenarios:ro
-    - ./recordings:/recordings
+    - ${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro
+    - ${SOCNAV_RECORDINGS:-./recordings}:/recordings

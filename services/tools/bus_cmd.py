@@ -26,6 +26,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     add_zenoh_arguments(echo)
     alive = sub.add_parser("alive", help="print liveliness changes of services as JSON lines")
     alive.add_argument("--count", type=int, default=0, help="exit after this many changes (0: never)")
+    alive.add_argument("--check", nargs="*", default=None, metavar="SERVICE",
+                       help="a health check instead: exit 0 when the session opens and every SERVICE's "
+                            "liveliness token is there, 1 when one is missing (prints one JSON line)")
+    alive.add_argument("--timeout", type=float, default=3.0, help="--check: wait this long for the tokens, s")
     add_zenoh_arguments(alive)
     pong = sub.add_parser("pong", help=f"echo every probe on {keys.DIAG_PING} back on {keys.DIAG_PONG}")
     add_zenoh_arguments(pong)
@@ -71,6 +75,18 @@ def _print_line(record: dict) -> None:
     sys.stdout.flush()
 
 
+def check_alive(args: argparse.Namespace) -> int:
+    """``--check``: the container health check of a stack's services (docker-compose.yml): the
+    router answers (the session opens) and each named service holds its liveliness token."""
+    with Bus.open(options_from_args(args)) as bus:
+        alive = [name for name in args.check
+                 if any(reply.ok is not None for reply in
+                        bus.session.liveliness().get(keys.alive(name), timeout=args.timeout))]
+    missing = [name for name in args.check if name not in alive]
+    _print_line({"alive": alive, "missing": missing})
+    return 1 if missing else 0
+
+
 def run(args: argparse.Namespace) -> int:
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -84,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
             if args.count and counter["n"] >= args.count:
                 done.set()
 
+    if args.action == "alive" and args.check is not None:
+        return check_alive(args)
     if args.action == "ping":
         with Bus.open(options_from_args(args)) as bus:
             _print_line(measure_round_trips(bus, args.count, args.size, args.timeout))

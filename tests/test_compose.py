@@ -1,0 +1,197 @@
+"""docker-compose.yml brought up for real: the image built with the engine that
+``deploy/container-engine.sh`` finds (docker, else podman; ``.ci/run`` prepares podman on a fresh
+machine), ``compose up`` on deploy/scenarios/one-obstacle.json with the recorder until the sim
+reports the outcome, the health checks run, the recording it left read back, and ``down``.
+
+Skipped with the reason where no engine can be had, except under CI (the CI variable set and not
+0/false), where a skip would hide a broken deployment and is a failure instead. The measured
+figures (build, up to the first command, episode, down) are printed on stderr."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from helpers import REPO
+from services.recorder.core import read_recording
+from services.recorder.episodes import split_episodes
+
+ENGINE = REPO / "deploy" / "container-engine.sh"
+COMPOSE_FILE = REPO / "docker-compose.yml"
+UP_TIMEOUT = 300.0
+OUTCOME = re.compile(r"socnav\.sim: episode (\S+): (\w+) after (\d+) ticks in ([0-9.]+) s")
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _report(config: pytest.Config, text: str) -> None:
+    """Figures for the CI log, past pytest's capture."""
+    with config.pluginmanager.getplugin("capturemanager").global_and_fixture_disabled():
+        sys.stderr.write(f"\n[compose] {text}\n")
+        sys.stderr.flush()
+
+
+@pytest.fixture(scope="module")
+def engine() -> tuple[str, list[str]]:
+    """(engine, compose command line) from ``container-engine.sh env``; skip, or fail in CI."""
+    done = subprocess.run(["bash", str(ENGINE), "env"], capture_output=True, text=True, timeout=180)
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines()
+        reason = lines[-1] if lines else "no container engine"
+        if in_ci():
+            pytest.fail(f"CI is set, so the compose test may not be skipped: {reason}")
+        pytest.skip(reason)
+    values = dict(line.split("=", 1) for line in done.stdout.splitlines() if "=" in line)
+    return values["engine"], shlex.split(values["compose"])
+
+
+@pytest.fixture(scope="module")
+def image(engine, pytestconfig) -> str:
+    """socnav:latest built from this tree (layers cached: only what changed is redone)."""
+    start = time.monotonic()
+    done = subprocess.run(["bash", str(ENGINE), "build"], capture_output=True, text=True, timeout=3000)
+    seconds = time.monotonic() - start
+    assert done.returncode == 0, f"image build failed:\n{done.stdout[-4000:]}\n{done.stderr[-4000:]}"
+    size = subprocess.run([engine[0], "image", "inspect", "socnav:latest", "--format", "{{.Size}}"],
+                          capture_output=True, text=True).stdout.strip()
+    _report(pytestconfig, f"{engine[0]}: image built in {seconds:.1f} s, {int(size) / 1e9:.2f} GB" if size.isdigit()
+            else f"{engine[0]}: image built in {seconds:.1f} s")
+    return "socnav:latest"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Stack:
+    """One compose project: ``up`` read line by line with arrival times, then ``down``."""
+
+    def __init__(self, engine: tuple[str, list[str]], project: str, env: dict[str, str], profiles: list[str]):
+        self.engine, self.compose = engine
+        self.project, self.env = project, env
+        self.base = [*self.compose, "-p", project, "-f", str(COMPOSE_FILE)]
+        for profile in profiles:
+            self.base += ["--profile", profile]
+        self.lines: list[tuple[float, str]] = []
+        self.started = 0.0
+
+    def up(self, *extra: str) -> subprocess.Popen:
+        self.started = time.monotonic()
+        child = subprocess.Popen([*self.base, "up", *extra], cwd=REPO, env=self.env, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True, errors="replace", start_new_session=True)
+
+        def read() -> None:
+            for line in child.stdout:
+                self.lines.append((time.monotonic() - self.started, line.rstrip()))
+
+        threading.Thread(target=read, daemon=True).start()
+        return child
+
+    def first(self, pattern: str) -> tuple[float, re.Match] | None:
+        regex = re.compile(pattern)
+        for at, line in list(self.lines):
+            match = regex.search(line)
+            if match:
+                return at, match
+        return None
+
+    def wait_for(self, pattern: str, timeout: float, child: subprocess.Popen):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            found = self.first(pattern)
+            if found or child.poll() is not None:
+                return found or self.first(pattern)
+            time.sleep(0.1)
+        return None
+
+    def containers(self) -> dict[str, str]:
+        """service -> container name (both compose tools label the containers alike)."""
+        done = subprocess.run([self.engine, "ps", "--filter", f"label=com.docker.compose.project={self.project}",
+                               "--format", '{{.Names}} {{index .Labels "com.docker.compose.service"}}'],
+                              capture_output=True, text=True, timeout=60)
+        return {service: name for name, service in (line.split() for line in done.stdout.splitlines() if " " in line)}
+
+    def health(self, container: str) -> str:
+        """podman without systemd runs a health check only when asked; docker runs them itself."""
+        if self.engine == "podman":
+            done = subprocess.run(["podman", "healthcheck", "run", container], capture_output=True, text=True,
+                                  timeout=60)
+            return "healthy" if done.returncode == 0 else f"unhealthy: {(done.stdout + done.stderr).strip()}"
+        done = subprocess.run(["docker", "inspect", container, "--format", "{{.State.Health.Status}}"],
+                              capture_output=True, text=True, timeout=60)
+        return done.stdout.strip()
+
+    def down(self) -> float:
+        start = time.monotonic()
+        subprocess.run([*self.base, "down", "-t", "10"], cwd=REPO, env=self.env, capture_output=True, timeout=300)
+        return time.monotonic() - start
+
+    def log(self) -> str:
+        return "\n".join(line for _, line in self.lines if "systemd" not in line)[-8000:]
+
+
+@pytest.mark.timeout(3600)
+def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp_path, pytestconfig):
+    recordings = tmp_path / "recordings"
+    recordings.mkdir()
+    recordings.chmod(0o777)  # the services run as uid 1000 in the image
+    env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(_free_port()),
+               SOCNAV_SCENARIO="one-obstacle.json")
+    stack = Stack(engine, f"socnav-test-{os.getpid()}", env, ["record"])
+    child = stack.up("--abort-on-container-exit", "--exit-code-from", "sim")
+    health: dict[str, str] = {}
+    try:
+        first = stack.wait_for(r"socnav\.sim: cmd_vel from \S+: driving", 180, child)
+        assert first, f"no command reached the sim:\n{stack.log()}"
+        for service, container in sorted(stack.containers().items()):
+            health[service] = stack.health(container)
+        outcome = stack.wait_for(OUTCOME.pattern, UP_TIMEOUT, child)
+        assert outcome, f"the sim reported no outcome:\n{stack.log()}"
+        code = child.wait(timeout=120)
+        ended = time.monotonic() - stack.started
+    finally:
+        if child.poll() is None:
+            child.kill()
+        down = stack.down()
+    at_outcome, match = outcome
+    _report(pytestconfig, f"{engine[0]}: up to the first command {first[0]:.1f} s; episode {match.group(1)} "
+            f"{match.group(2)} in {float(match.group(4)):.2f} s ({match.group(3)} ticks); up returned "
+            f"{ended - at_outcome:.1f} s after the outcome ({ended:.1f} s in all); down {down:.1f} s; "
+            f"health {health}")
+    assert code == 0, f"compose up exited {code} (the sim's status):\n{stack.log()}"
+    assert match.group(2) == "success", stack.log()
+    assert {"router", "sim", "pedestrians", "local-planner", "global-planner", "recorder"} <= set(health), health
+    if engine[0] == "podman":
+        assert all(status == "healthy" for service, status in health.items() if service != "sim"), health
+    else:
+        assert not any(status == "unhealthy" for status in health.values()), health
+
+    metrics = json.loads((recordings / "episode" / "metrics.json").read_text())
+    assert metrics["outcome"] == "success" and metrics["timing"] == "realtime", metrics
+    records = read_recording(recordings / "session.mcap")
+    kinds = [r.decode().kind for r in records if r.topic.endswith("/events")]
+    assert kinds[-1] == "success", kinds
+    episode = split_episodes(records)[-1]
+    assert episode.outcome == "success" and episode.scenario == match.group(1), (episode.outcome, episode.scenario)
+    assert len(episode.seqs) >= 100 and len(episode.commands) >= 100 and episode.paths, \
+        (len(episode.seqs), len(episode.commands), len(episode.paths))
+
+
+def test_no_engine_is_a_skip_outside_ci_and_a_failure_in_it(monkeypatch):
+    for value, expected in (("", False), ("0", False), ("false", False), ("true", True), ("1", True)):
+        monkeypatch.setenv("CI", value)
+        assert in_ci() is expected, value
