@@ -96,10 +96,11 @@ def test_people_standing_round_the_goal_do_not_keep_the_robot_off_it():
 
 def test_the_acceleration_limit_is_per_second_at_any_control_period():
     for dt in (0.05, 0.25):
-        planner = VOPlanner()
+        planner = VOPlanner(max_accel=2.0)
         planner.step(_view(0.0, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0]))
         twist = planner.step(_view(dt, [0.0, -4.0, 0.0, 0.0, 0.0, 0.0]))
-        assert math.hypot(twist.vx, twist.vy) == pytest.approx(min(1.0, VOConfig().max_accel * dt))
+        assert math.hypot(twist.vx, twist.vy) == pytest.approx(min(1.0, 2.0 * dt))
+    assert math.hypot(*VOPlanner().preferred(np.zeros(2), np.array([0.0, 4.0]), None)) == VOConfig().max_speed
 
 
 def test_bad_settings_name_the_field():

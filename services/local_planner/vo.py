@@ -11,10 +11,12 @@ make room, so it also holds against people who do not see the robot.
 Per control tick (period dt from ``view.time``, :class:`shared.planning.ControlPeriod`):
 
 1. **Candidates**: velocities on a polar grid (``headings`` directions x ``speeds`` magnitudes up
-   to ``max_speed``), zero, the preferred velocity and the current one.
+   to ``max_speed``), zero, the preferred velocity at four fractions of its speed, and the current
+   velocity.
 2. **Time to collision** of each candidate with every disc (pedestrians, obstacles; radius plus
    ``margin``) under constant velocities, exactly (the first root of the relative motion's
-   quadratic), and with each wall it moves towards. A candidate whose disc already overlaps one
+   quadratic), and with each wall it moves towards; a contact after the candidate would have
+   reached the goal does not count (the episode ends there). A candidate whose disc already overlaps one
    (the margin breached) counts as colliding now unless it moves apart.
 3. **Cost** ``goal + safety / ttc + personal (1 - t_personal / horizon) + smooth |v - v_now|``,
    times beyond ``horizon`` costing nothing; goal is the speed not made towards the target plus
@@ -22,8 +24,7 @@ Per control tick (period dt from ``view.time``, :class:`shared.planning.ControlP
    pedestrian's personal space (``personal_space`` from the disc), so it passes people wider than
    obstacles; v_pref points at the target (a look-ahead point on ``view.path`` if one
    is given, else the goal) with the arrival profile ``min(max_speed, sqrt(2 stop_decel d))``.
-4. The cheapest candidate is the command, limited to ``max_accel`` per period like the SFM
-   expert's, so what it asks is what the Robotino can do.
+4. The cheapest candidate is the command (limited to ``max_accel`` per period when one is set).
 
 All candidates are scored at once in numpy (a few hundred candidates x agents). Omega is 0.
 """
@@ -40,12 +41,23 @@ from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
 
+PREFERRED_FRACTIONS = np.array([0.25, 0.5, 0.75, 1.0])
+"""The preferred velocity enters the candidates at these fractions of its speed, so a narrow gap on
+the wished line can be threaded slowly even where no grid heading fits it."""
+
+
+ARRIVAL_MISS = 0.1
+"""m: a candidate whose straight line passes this close to the goal arrives there."""
+
 
 @dataclass(frozen=True)
 class VOConfig:
     """Settings of the velocity-obstacle planner (SI units).
 
-    max_speed: m/s, speed limit. max_accel: m/s^2, limit on the change of the command per second.
+    max_speed: m/s, speed limit. max_accel: m/s^2, limit on the change of the command per second;
+        0 (the default) commands the chosen velocity and leaves the ramp to the robot (the Robotino's
+        wheels ramp at 2 m/s^2), so the command is a function of the view a model can learn rather
+        than a small step from the current velocity, which a model that does not see it cannot.
     dt_control: s, the period of the first step after a reset (later ones come from view.time).
     headings, speeds: the polar candidate grid. horizon: s, collision times beyond it cost nothing.
     margin: m, clearance added to every disc and wall. safety: m/s * s, weight of 1 / ttc.
@@ -64,7 +76,7 @@ class VOConfig:
     """
 
     max_speed: float = 1.0
-    max_accel: float = 2.0
+    max_accel: float = 0.0
     dt_control: float = DEFAULT_DT
     headings: int = 32
     speeds: int = 6
@@ -84,9 +96,9 @@ class VOConfig:
 
     def __post_init__(self) -> None:
         require_numbers("vo", {name: getattr(self, name) for name in (
-            "max_speed", "max_accel", "dt_control", "horizon", "stop_decel", "lookahead")})
+            "max_speed", "dt_control", "horizon", "stop_decel", "lookahead")})
         require_numbers("vo", {name: getattr(self, name) for name in (
-            "margin", "safety", "smooth", "personal_space", "personal", "lateral", "standing_speed", "standing_margin",
+            "max_accel", "margin", "safety", "smooth", "personal_space", "personal", "lateral", "standing_speed", "standing_margin",
             "detour_range", "detour_clearance")}, strict=False)
         for name in ("headings", "speeds"):
             value = getattr(self, name)
@@ -123,12 +135,13 @@ class VOPlanner:
         position, velocity = robot[:2], robot[3:5]
         goal = np.asarray(view.goal, dtype=float).reshape(2)
         preferred = self.preferred(position, goal, view.path, view)
-        candidates = np.vstack([self._grid, preferred[None], velocity[None]])
+        candidates = np.vstack([self._grid, preferred[None] * PREFERRED_FRACTIONS[:, None], velocity[None]])
         speed = np.hypot(candidates[:, 0], candidates[:, 1])
         over = speed > cfg.max_speed
         candidates[over] *= (cfg.max_speed / speed[over])[:, None]
         speed = np.minimum(speed, cfg.max_speed)
         ttc = self.time_to_collision(position, candidates, view)
+        ttc = np.where(ttc > self.arrival_time(position, goal, candidates), np.inf, ttc)
         cost = (self.goal_cost(candidates, preferred)
                 + cfg.safety / np.maximum(ttc, 1e-3) * (ttc < cfg.horizon)
                 + cfg.smooth * np.hypot(*(candidates - velocity).T))
@@ -141,11 +154,22 @@ class VOPlanner:
         change = chosen - velocity
         reach = cfg.max_accel * dt
         norm = float(np.hypot(*change))
-        if norm > reach:
+        if cfg.max_accel > 0.0 and norm > reach:
             chosen = velocity + change * (reach / norm)
         if not np.all(np.isfinite(chosen)):
             return Twist(0.0, 0.0, 0.0)
         return Twist(float(chosen[0]), float(chosen[1]), 0.0)
+
+    def arrival_time(self, position: np.ndarray, goal: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+        """Per candidate (S,): when it would reach the goal (its closest approach within
+        ``ARRIVAL_MISS`` of it), inf for one that misses. The episode ends there, so a contact
+        predicted later (someone standing beyond the goal) is no reason to keep off it."""
+        to_goal = goal - position
+        speed_sq = (candidates ** 2).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(speed_sq > 1e-12, (candidates @ to_goal) / speed_sq, np.inf)
+        miss = np.hypot(*(position + candidates * np.where(np.isfinite(t), t, 0.0)[:, None] - goal).T)
+        return np.where((t > 0.0) & np.isfinite(t) & (miss < ARRIVAL_MISS), t, np.inf)
 
     def goal_cost(self, candidates: np.ndarray, preferred: np.ndarray) -> np.ndarray:
         """Speed not made towards the target plus ``lateral`` times the speed across it (m/s).
