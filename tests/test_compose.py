@@ -144,51 +144,76 @@ class Stack:
         return "\n".join(line for _, line in self.lines if "systemd" not in line)[-8000:]
 
 
-@pytest.mark.timeout(3600)
-def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp_path, pytestconfig):
+def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool = False) -> dict:
+    """One ``compose up`` until the sim's outcome and compose's own exit, then ``down``; the
+    figures, the log, and the recordings folder."""
     recordings = tmp_path / "recordings"
     recordings.mkdir()
     recordings.chmod(0o777)  # the services run as uid 1000 in the image
     env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(_free_port()),
                SOCNAV_SCENARIO="one-obstacle.json")
-    stack = Stack(engine, f"socnav-test-{os.getpid()}", env, ["record"])
-    child = stack.up("--abort-on-container-exit", "--exit-code-from", "sim")
-    health: dict[str, str] = {}
+    stack = Stack(engine, f"socnav-test-{os.getpid()}-{'-'.join(profiles) or 'default'}", env, profiles)
+    child = stack.up(*up, "--abort-on-container-exit", "--exit-code-from", "sim")
+    result: dict = {"recordings": recordings, "health": {}}
     try:
-        first = stack.wait_for(r"socnav\.sim: cmd_vel from \S+: driving", 180, child)
+        first = stack.wait_for(r"socnav\.sim: cmd_vel from (\S+): driving", 180, child)
         assert first, f"no command reached the sim:\n{stack.log()}"
-        for service, container in sorted(stack.containers().items()):
-            health[service] = stack.health(container)
+        if health:
+            for service, container in sorted(stack.containers().items()):
+                result["health"][service] = stack.health(container)
         outcome = stack.wait_for(OUTCOME.pattern, UP_TIMEOUT, child)
         assert outcome, f"the sim reported no outcome:\n{stack.log()}"
-        code = child.wait(timeout=120)
+        result["code"] = child.wait(timeout=120)
         ended = time.monotonic() - stack.started
     finally:
         if child.poll() is None:
             child.kill()
-        down = stack.down()
-    at_outcome, match = outcome
-    _report(pytestconfig, f"{engine[0]}: up to the first command {first[0]:.1f} s; episode {match.group(1)} "
-            f"{match.group(2)} in {float(match.group(4)):.2f} s ({match.group(3)} ticks); up returned "
-            f"{ended - at_outcome:.1f} s after the outcome ({ended:.1f} s in all); down {down:.1f} s; "
-            f"health {health}")
-    assert code == 0, f"compose up exited {code} (the sim's status):\n{stack.log()}"
-    assert match.group(2) == "success", stack.log()
+        result["down"] = stack.down()
+    (at_outcome, match), log = outcome, stack.log()
+    result.update(first=first[0], driver=first[1].group(1), scenario=match.group(1), outcome=match.group(2),
+                  ticks=int(match.group(3)), episode=float(match.group(4)), after=ended - at_outcome,
+                  total=ended, log=log)
+    return result
+
+
+def _figures(engine, run: dict) -> str:
+    return (f"{engine[0]}: up to the first command {run['first']:.1f} s (driver {run['driver']}); episode "
+            f"{run['scenario']} {run['outcome']} in {run['episode']:.2f} s ({run['ticks']} ticks); up returned "
+            f"{run['after']:.1f} s after the outcome ({run['total']:.1f} s in all); down {run['down']:.1f} s")
+
+
+@pytest.mark.timeout(3600)
+def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp_path, pytestconfig):
+    run = _episode(engine, tmp_path, ["record"], health=True)
+    health = run["health"]
+    _report(pytestconfig, f"{_figures(engine, run)}; health {health}")
+    assert run["code"] == 0, f"compose up exited {run['code']} (the sim's status):\n{run['log']}"
+    assert run["outcome"] == "success" and run["driver"] == "sfm", run["log"]
     assert {"router", "sim", "pedestrians", "local-planner", "global-planner", "recorder"} <= set(health), health
     if engine[0] == "podman":
-        assert all(status == "healthy" for service, status in health.items() if service != "sim"), health
+        assert all(status == "healthy" for status in health.values()), health
     else:
         assert not any(status == "unhealthy" for status in health.values()), health
 
+    recordings = run["recordings"]
     metrics = json.loads((recordings / "episode" / "metrics.json").read_text())
     assert metrics["outcome"] == "success" and metrics["timing"] == "realtime", metrics
     records = read_recording(recordings / "session.mcap")
     kinds = [r.decode().kind for r in records if r.topic.endswith("/events")]
     assert kinds[-1] == "success", kinds
     episode = split_episodes(records)[-1]
-    assert episode.outcome == "success" and episode.scenario == match.group(1), (episode.outcome, episode.scenario)
+    assert episode.outcome == "success" and episode.scenario == run["scenario"], (episode.outcome, episode.scenario)
     assert len(episode.seqs) >= 100 and len(episode.commands) >= 100 and episode.paths, \
         (len(episode.seqs), len(episode.commands), len(episode.paths))
+
+
+@pytest.mark.timeout(1200)
+def test_the_alt_planner_profile_drives_instead_of_the_local_planner(engine, image, tmp_path, pytestconfig):
+    run = _episode(engine, tmp_path, ["alt-planner"], "--scale", "local-planner=0")
+    _report(pytestconfig, _figures(engine, run))
+    assert run["code"] == 0 and run["outcome"] == "success", run["log"]
+    assert run["driver"] == "dwa" and "cmd_vel from sfm" not in run["log"], run["log"]
+    assert not (run["recordings"] / "session.mcap").exists()  # no recorder without its profile
 
 
 def test_no_engine_is_a_skip_outside_ci_and_a_failure_in_it(monkeypatch):
