@@ -216,6 +216,34 @@ def test_the_alt_planner_profile_drives_instead_of_the_local_planner(engine, ima
     assert not (run["recordings"] / "session.mcap").exists()  # no recorder without its profile
 
 
+@pytest.mark.timeout(1200)
+def test_episodes_loop_only_when_asked(engine, image, tmp_path, pytestconfig):
+    """SOCNAV_RESTART=always: the sim starts the next episode by itself (the others stay up) until
+    ``down``; detached, since a compose tool may not re-attach a restarted container's log."""
+    recordings = tmp_path / "recordings"
+    recordings.mkdir()
+    recordings.chmod(0o777)
+    env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(_free_port()), SOCNAV_RESTART="always")
+    stack = Stack(engine, f"socnav-test-{os.getpid()}-loop", env, [])
+    try:
+        assert stack.up("-d").wait(timeout=300) == 0, stack.log()
+        sim = stack.containers()["sim"]
+        deadline, outcomes, log = time.monotonic() + 240, [], ""
+        while len(outcomes) < 2 and time.monotonic() < deadline:
+            time.sleep(1.0)
+            done = subprocess.run([engine[0], "logs", sim], capture_output=True, text=True, timeout=60)
+            log = done.stdout + done.stderr
+            outcomes = OUTCOME.findall(log)
+        restarts = subprocess.run([engine[0], "inspect", sim, "--format", "{{.RestartCount}}"],
+                                  capture_output=True, text=True, timeout=60).stdout.strip()
+    finally:
+        down = stack.down()
+    _report(pytestconfig, f"{engine[0]}: looping: {[(o[1], float(o[3])) for o in outcomes]}, sim restarted "
+                          f"{restarts} times; down {down:.1f} s")
+    assert [o[1] for o in outcomes[:2]] == ["success", "success"], log[-4000:]
+    assert restarts.isdigit() and int(restarts) >= 1, restarts
+
+
 def test_no_engine_is_a_skip_outside_ci_and_a_failure_in_it(monkeypatch):
     for value, expected in (("", False), ("0", False), ("false", False), ("true", True), ("1", True)):
         monkeypatch.setenv("CI", value)
