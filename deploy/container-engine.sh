@@ -27,6 +27,7 @@ PODMAN_COMPOSE="podman-compose>=1.6,<1.7"
 DROP_IN=/etc/containers/containers.conf.d/50-socnav.conf
 
 log() { echo "container-engine: $*" >&2; }
+trap 'log "failed (status $?) at line $LINENO: $BASH_COMMAND"' ERR
 
 docker_ok() {
   [[ "${SOCNAV_ENGINE:-docker}" == docker ]] && command -v docker >/dev/null \
@@ -72,8 +73,8 @@ EOF
 # this machine's added CA certificates (so pip inside a build trusts a proxy's CA).
 make_local_base() {
   local mirror rootfs
-  mirror=$(grep -h -v '^[[:space:]]*#' /etc/apt/sources.list /etc/apt/sources.list.d/* 2>/dev/null | grep -o -E 'https?://[^ ]+/debian/?' \
-    | grep -v -- '-security' | head -1)
+  mirror=$(cat /etc/apt/sources.list /etc/apt/sources.list.d/*.list /etc/apt/sources.list.d/*.sources 2>/dev/null \
+    | grep -v '^[[:space:]]*#' | grep -o -E 'https?://[^ ]+/debian/?' | grep -v -- '-security' | head -1 || true)
   mirror=${mirror:-http://deb.debian.org/debian}
   rootfs=$(mktemp -d /var/tmp/socnav-rootfs.XXXXXX)
   log "making $LOCAL_BASE with debootstrap from $mirror"
@@ -81,10 +82,10 @@ make_local_base() {
     >"$rootfs.log" 2>&1 || { tail -20 "$rootfs.log" >&2; rm -rf "$rootfs"; return 1; }
   if compgen -G "/usr/local/share/ca-certificates/*.crt" >/dev/null; then
     cp /usr/local/share/ca-certificates/*.crt "$rootfs/usr/local/share/ca-certificates/"
-    chroot "$rootfs" update-ca-certificates >/dev/null
+    chroot "$rootfs" update-ca-certificates >/dev/null 2>&1
   fi
   rm -rf "$rootfs"/var/cache/apt/* "$rootfs"/var/lib/apt/lists/* "$rootfs"/usr/share/doc/* "$rootfs"/usr/share/man/*
-  tar -C "$rootfs" -c . | podman import --change 'CMD ["/bin/bash"]' - "$LOCAL_BASE" >/dev/null
+  tar -C "$rootfs" -c . | podman import -q --change 'CMD ["/bin/bash"]' - "$LOCAL_BASE" >/dev/null
   rm -rf "$rootfs" "$rootfs.log"
 }
 
