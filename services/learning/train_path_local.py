@@ -88,13 +88,18 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
 
     ``blend`` (S,) in [0, 1) pulls each sample's context points that fraction of the way towards
     the episode's start-goal line, keeping the side they pass on: a global path cuts closer to
-    obstacles than the expert drives, and the model must not follow it into them.
+    obstacles than the expert drives, and the model must not follow it into them. An episode with
+    pedestrians takes the start-goal line itself: the global planner does not see people, and a
+    context from the trajectory, which went round them, would hand the model its answer (it then
+    follows the context and ignores the crowd).
     """
     samples, width = data.samples, in_dim(names)
     context_u = np.zeros((samples, count, width), dtype=np.float32)
     context_y = np.zeros((samples, count, 2), dtype=np.float32)
     mask = np.zeros((samples, count), dtype=bool)
     discs_all = np.concatenate([data.obstacles, data.pedestrians], axis=1).astype(np.float64)
+    crowded = [bool((data.pedestrians[int(data.offsets[e]):int(data.offsets[e + 1]), :, 2] > 0).any())
+               for e in range(len(data))]
     offsets = spacing * np.arange(1, count + 1)
     for e in range(len(data)):
         a, b = int(data.offsets[e]), int(data.offsets[e + 1])
@@ -103,7 +108,12 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
         query = s[:, None] + offsets[None, :]
         points, tangents = along(path, s, query)
         goal = data.goal[e].astype(np.float64)
-        if blend is not None:
+        if crowded[e]:
+            start = data.start[e].astype(np.float64)
+            line = (goal - start) / max(float(np.hypot(*(goal - start))), 1e-9)
+            points = start + np.maximum((points - start) @ line, 0.0)[..., None] * line
+            tangents = np.broadcast_to(line, tangents.shape).copy()
+        elif blend is not None:
             start = data.start[e].astype(np.float64)
             line = (goal - start) / max(float(np.hypot(*(goal - start))), 1e-9)
             rel = points - start
