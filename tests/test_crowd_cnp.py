@@ -9,6 +9,7 @@ import torch
 
 from services.learning.collect import collect
 from services.learning.train import train
+from services.learning.train_path_local import trajectory_context
 from services.local_planner.learned import (
     AGENT_DIM,
     AGENT_RANGE,
@@ -20,6 +21,7 @@ from services.local_planner.learned import (
 )
 from shared import scenarios
 from shared.checks import check_local_planner, view
+from shared.dataset import Demonstrations
 from shared.errors import ConfigError
 from shared.model import CNP, CNPConfig
 
@@ -62,6 +64,24 @@ def crowd_data(tmp_path_factory) -> str:
     suite = scenarios.generate("crowd", 4, 9)
     collect(suite, progress=False, workers=1, expert="vo", keep_failures=True).save(path)
     return str(path)
+
+
+def test_a_crowd_episode_is_conditioned_on_its_start_goal_line_not_its_detours(crowd_data):
+    """The global planner does not see people, so the context path of an episode with pedestrians
+    is the straight line, whichever way round them the demonstration went."""
+    data = Demonstrations.load(crowd_data)
+    cu, cy, mask = trajectory_context(data, ("goal", "walls"), 0.5, 6)
+    for e in range(len(data)):
+        a, b = int(data.offsets[e]), int(data.offsets[e + 1])
+        line = (data.goal[e] - data.start[e]) / np.hypot(*(data.goal[e] - data.start[e]))
+        heading = cy[a:b][mask[a:b]]
+        heading = heading / np.hypot(heading[:, 0], heading[:, 1])[:, None]
+        np.testing.assert_allclose(heading, np.broadcast_to(line, heading.shape), atol=1e-5)
+    e = 0
+    a, b = int(data.offsets[e]), int(data.offsets[e + 1])
+    line = (data.goal[e] - data.start[e]) / np.hypot(*(data.goal[e] - data.start[e]))
+    lateral = (data.robot[a:b, :2] - data.start[e]) @ np.array([-line[1], line[0]])
+    assert np.abs(lateral).max() > 0.05, "the demonstration itself left the line"
 
 
 def test_a_tiny_crowd_model_trains_and_the_planner_matches_torch(crowd_data, tmp_path):
