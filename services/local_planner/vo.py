@@ -73,6 +73,11 @@ class VOConfig:
         ``detour_range`` m, ``detour_clearance`` m wider than their margin.
     stop_decel: m/s^2, arrival profile.
     lookahead: m, distance along the global path of the followed point.
+    temperature: > 0 (the default 0.1) commands the average of the candidates within
+        ``soft_radius`` m/s of the cheapest one, weighted by exp(-cost / temperature), instead of
+        the cheapest alone: a smoother function of the view, which a model can fit where the
+        cheapest candidate jumps between near-ties from one tick to the next. Only neighbours of the
+        cheapest are averaged, so passing left and passing right never blend into straight ahead.
     """
 
     max_speed: float = 1.0
@@ -93,13 +98,15 @@ class VOConfig:
     detour_clearance: float = 0.05
     stop_decel: float = 0.5
     lookahead: float = 1.0
+    temperature: float = 0.1
+    soft_radius: float = 0.35
 
     def __post_init__(self) -> None:
         require_numbers("vo", {name: getattr(self, name) for name in (
             "max_speed", "dt_control", "horizon", "stop_decel", "lookahead")})
         require_numbers("vo", {name: getattr(self, name) for name in (
             "max_accel", "margin", "safety", "smooth", "personal_space", "personal", "lateral", "standing_speed", "standing_margin",
-            "detour_range", "detour_clearance")}, strict=False)
+            "detour_range", "detour_clearance", "temperature", "soft_radius")}, strict=False)
         for name in ("headings", "speeds"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
@@ -151,6 +158,10 @@ class VOPlanner:
                                              ROBOT_RADIUS + cfg.personal_space).min(axis=1)
             cost += cfg.personal * np.maximum(0.0, 1.0 - intrusion / cfg.horizon) * speed / cfg.max_speed
         chosen = candidates[int(np.argmin(cost))]
+        if cfg.temperature > 0.0:
+            near = np.hypot(*(candidates - chosen).T) <= cfg.soft_radius
+            weights = np.exp(-(cost[near] - cost.min()) / cfg.temperature)
+            chosen = weights @ candidates[near] / weights.sum()
         change = chosen - velocity
         reach = cfg.max_accel * dt
         norm = float(np.hypot(*change))
