@@ -89,8 +89,8 @@ class Navigator:
 
 
 NAVIGATORS: dict[str, Navigator] = {navigator.name: navigator for navigator in (
-    Navigator("cnp", "cnp-path-fallback", "cnp"),
-    Navigator("cnp-nofallback", "cnp-path", "cnp"),
+    Navigator("cnp", "cnp-crowd-fallback", "cnp"),
+    Navigator("cnp-nofallback", "cnp-crowd", "cnp"),
     Navigator("ffnn", "ffnn-local", "ffnn"),
     Navigator("astar+dwa", "dwa", "astar"),
 )}

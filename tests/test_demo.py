@@ -29,10 +29,10 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
     assert summary["planner"] == metrics["planner"] == "cnp"
-    assert summary["local_planner"] == "cnp-path-fallback" and summary["global_planner"] == "cnp"
+    assert summary["local_planner"] == "cnp-crowd-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
-    assert metrics["time"] == pytest.approx(17.8, abs=1e-9) and metrics["collided_with"] is None
-    assert summary["drivers"] == {"cnp-path": 241, "sfm": 115}  # sfm: people at 1.2 m/s, beyond the training data
+    assert metrics["time"] == pytest.approx(14.175, abs=1e-9) and metrics["collided_with"] is None
+    assert summary["drivers"] == {"cnp-crowd": 284}  # trained on crowds, the people here are in its support
     assert sum(summary["drivers"].values()) == metrics["ticks"]
     topics = {record.topic for record in read_recording(out / "session.mcap")}
     assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics

@@ -4,8 +4,9 @@
 weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
 ``fallback=FallbackConfig(...)`` sets its thresholds), ``cnp-path`` / ``cnp-path-fallback`` (the
-local CNP conditioned on the global path it is given), ``dwa`` (the Dynamic Window Approach,
-services.local_planner.dwa), ``vo`` (sampling velocity obstacles with predicted motion, the
+local CNP conditioned on the global path it is given), ``cnp-crowd`` / ``cnp-crowd-fallback`` (the
+same that also sees every agent near it with its velocity, learned from and guarded by ``vo``),
+``dwa`` (the Dynamic Window Approach, services.local_planner.dwa), ``vo`` (sampling velocity obstacles with predicted motion, the
 crowd expert, services.local_planner.vo) and ``orca`` (the robot as an ORCA agent, CrowdNav's
 baseline, services.local_planner.orca). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
@@ -83,6 +84,10 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 ``multi-static`` scenes, with no collision either way."""
 
 
+CROWD_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45, "margin": 0.0}
+"""``cnp-crowd-fallback``'s thresholds (the velocity-obstacle expert ``vo`` takes over)."""
+
+
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
 PLANNERS = REGISTRY.factories
 """name -> factory (the registry's table)."""
@@ -100,3 +105,5 @@ register("cnp-local-fallback", _guarded(_cnp_local))
 register("ffnn-local-fallback", _guarded(_ffnn_local))
 register("cnp-path", _cnp_path)
 register("cnp-path-fallback", _guarded(_cnp_path, **PATH_FALLBACK))
+register("cnp-crowd", _cnp_crowd)
+register("cnp-crowd-fallback", _guarded(_cnp_crowd, _vo, **CROWD_FALLBACK))
