@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import struct
+import zipfile
+
 import pytest
 import torch
 
@@ -86,6 +89,16 @@ def test_checkpoint_round_trips_with_normalisation(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def _largest_tensor_bytes(path) -> tuple[int, int]:
+    """File offset and size of the largest tensor's stored bytes in a torch checkpoint (a zip), so a
+    test corrupts weights rather than whatever happens to sit in the middle of the file."""
+    with zipfile.ZipFile(path) as archive:
+        info = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    header = path.read_bytes()[info.header_offset:info.header_offset + 30]
+    name_length, extra_length = struct.unpack("<HH", header[26:30])
+    return info.header_offset + 30 + name_length + extra_length, info.file_size
+
+
 def test_bad_checkpoints_give_clear_errors(tmp_path):
     path = tmp_path / "global.pt"
     save_checkpoint(path, _checkpoint())
@@ -95,7 +108,8 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
         load_checkpoint(path, kind="ffnn")
     corrupt = tmp_path / "corrupt.pt"
     data = bytearray(path.read_bytes())
-    data[len(data) // 2: len(data) // 2 + 64] = b"\xff" * 64
+    start, size = _largest_tensor_bytes(path)
+    data[start + size // 2: start + size // 2 + 64] = b"\xff" * 64
     corrupt.write_bytes(bytes(data))
     with pytest.raises(CheckpointError):
         load_checkpoint(corrupt)
