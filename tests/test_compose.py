@@ -207,6 +207,7 @@ def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp
         (len(episode.seqs), len(episode.commands), len(episode.paths))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_the_alt_planner_profile_drives_instead_of_the_local_planner(engine, image, tmp_path, pytestconfig):
     run = _episode(engine, tmp_path, ["alt-planner"], "--scale", "local-planner=0")
@@ -216,6 +217,7 @@ def test_the_alt_planner_profile_drives_instead_of_the_local_planner(engine, ima
     assert not (run["recordings"] / "session.mcap").exists()  # no recorder without its profile
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_episodes_loop_only_when_asked(engine, image, tmp_path, pytestconfig):
     """SOCNAV_RESTART=always: the sim starts the next episode by itself (the others stay up) until
