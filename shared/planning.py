@@ -56,6 +56,13 @@ class WorldView:
     path: np.ndarray | None = None
     path_sigma: np.ndarray | None = None
 
+    def discs(self) -> np.ndarray:
+        """(K, 5) every obstacle then every pedestrian (rows x, y, radius, vx, vy); padding rows
+        (radius <= 0) left out. What a planner that treats both alike avoids."""
+        discs = np.concatenate([np.asarray(self.obstacles, dtype=np.float64).reshape(-1, 5),
+                                np.asarray(self.pedestrians, dtype=np.float64).reshape(-1, 5)])
+        return discs[discs[:, 2] > 0.0]
+
 
 class ControlPeriod:
     """The control period from consecutive view times, for planners that integrate over it.

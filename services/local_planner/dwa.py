@@ -121,9 +121,7 @@ class DWAPlanner:
     def _gap(self, position: np.ndarray, samples: np.ndarray, view: WorldView) -> np.ndarray:
         """Per sample (S,): the smallest gap (m) between the robot disc and any disc or wall over the horizon."""
         horizon = self.config.horizon
-        discs = np.vstack([np.asarray(view.obstacles, dtype=float).reshape(-1, 5),
-                           np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)])
-        discs = discs[discs[:, 2] > 0.0]
+        discs = view.discs()
         gap = np.full(len(samples), np.inf)
         if len(discs):
             offset = (position - discs[:, :2])[None, :, :]

@@ -185,9 +185,7 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
     robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
     x, y = robot[0], robot[1]
     gx, gy = float(view.goal[0]) - x, float(view.goal[1]) - y
-    discs = np.concatenate([np.asarray(view.obstacles, dtype=np.float64).reshape(-1, 5),
-                            np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)])
-    discs = discs[discs[:, 2] > 0]
+    discs = view.discs()
     norm = max(math.hypot(gx, gy), 1e-9)
     ux, uy = gx / norm, gy / norm
     if norm > GOAL_RANGE:
@@ -552,10 +550,8 @@ class PathCNPLocalPlanner:
         """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
         u = view_features(view, self.features)
         robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
-        discs = np.concatenate([np.asarray(view.obstacles, dtype=np.float64).reshape(-1, 5),
-                                np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)])
         context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
-                                            discs[discs[:, 2] > 0], self.features, view.room, self.spacing,
+                                            view.discs(), self.features, view.room, self.spacing,
                                             self.count, self.max_speed, self.stop_decel)
         keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
         context_u, context_y = context_u[keep], context_y[keep]

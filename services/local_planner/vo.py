@@ -221,9 +221,8 @@ class VOPlanner:
         function of the view only, keeps the planner stateless and so something a model can learn.
         """
         cfg = self.config
-        discs = np.vstack([np.asarray(view.obstacles, dtype=float).reshape(-1, 5),
-                           np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)])
-        standing = discs[(discs[:, 2] > 0.0) & (np.hypot(discs[:, 3], discs[:, 4]) < cfg.standing_speed)]
+        discs = view.discs()
+        standing = discs[np.hypot(discs[:, 3], discs[:, 4]) < cfg.standing_speed]
         if not len(standing):
             return direction
         offset = standing[:, :2] - position
@@ -245,9 +244,7 @@ class VOPlanner:
     def time_to_collision(self, position: np.ndarray, candidates: np.ndarray, view: WorldView) -> np.ndarray:
         """Per candidate (S,): the first time (s) the robot disc plus margin touches a disc or wall, inf if never."""
         margin = self.config.margin
-        discs = np.vstack([np.asarray(view.obstacles, dtype=float).reshape(-1, 5),
-                           np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)])
-        discs = discs[discs[:, 2] > 0.0]
+        discs = view.discs()
         ttc = np.full(len(candidates), np.inf)
         if len(discs):
             standing = np.hypot(discs[:, 3], discs[:, 4]) < self.config.standing_speed

@@ -29,30 +29,49 @@ _EMPTY_ROBOT = np.zeros(0)
 _NO_OBSTACLES = np.zeros((0, 5))
 
 
-def routes(pedestrians, waypoint_tolerance: float, goal_tolerance: float):
-    """Each pedestrian's route as padded arrays: points (M, L, 2), tolerances (M, L), lengths (M,).
+class Routes:
+    """Where each pedestrian walks and how far along it is; shared by the SFM and ORCA crowds, so
+    both walk the same routes.
 
-    The route is the waypoints then the goal, and with ``loop`` the start again; a point is
-    reached within its tolerance (``waypoint_tolerance`` for waypoints, ``goal_tolerance`` else).
-    Shared by the SFM and ORCA crowds, so both walk the same routes.
+    A route is the waypoints then the goal, and with ``loop`` the start again; a point is reached
+    within its tolerance (``waypoint_tolerance`` for waypoints, ``goal_tolerance`` else). ``target``
+    (M, 2), ``tolerance`` (M,) and ``arrived`` (M,) are updated in place by :meth:`advance`, so
+    views of them stay valid; an arrived pedestrian's tolerance is -1 (nothing more to reach).
     """
-    points_of, tolerances = [], []
-    for p in pedestrians:
-        points = [tuple(w) for w in p.waypoints] + [tuple(p.goal)]
-        tol = [waypoint_tolerance] * len(p.waypoints) + [goal_tolerance]
-        if p.loop:
-            points.append(tuple(p.start))
-            tol.append(goal_tolerance)
-        points_of.append(points)
-        tolerances.append(tol)
-    m = len(points_of)
-    length = max((len(r) for r in points_of), default=1)
-    route = np.zeros((m, length, 2))
-    route_tol = np.zeros((m, length))
-    for i, (points, tol) in enumerate(zip(points_of, tolerances)):
-        route[i, :len(points)] = points
-        route_tol[i, :len(tol)] = tol
-    return route, route_tol, np.array([len(r) for r in points_of], dtype=np.int64)
+
+    def __init__(self, pedestrians, waypoint_tolerance: float, goal_tolerance: float):
+        points_of, tolerances = [], []
+        for p in pedestrians:
+            points = [tuple(w) for w in p.waypoints] + [tuple(p.goal)]
+            tol = [waypoint_tolerance] * len(p.waypoints) + [goal_tolerance]
+            if p.loop:
+                points.append(tuple(p.start))
+                tol.append(goal_tolerance)
+            points_of.append(points)
+            tolerances.append(tol)
+        m = len(points_of)
+        length = max((len(r) for r in points_of), default=1)
+        self._points = np.zeros((m, length, 2))
+        self._tolerances = np.zeros((m, length))
+        for i, (points, tol) in enumerate(zip(points_of, tolerances)):
+            self._points[i, :len(points)] = points
+            self._tolerances[i, :len(tol)] = tol
+        self._length = np.array([len(r) for r in points_of], dtype=np.int64)
+        self._loop = np.array([p.loop for p in pedestrians], dtype=bool)
+        self._rows = np.arange(m)
+        self._index = np.zeros(m, dtype=np.int64)
+        self.arrived = np.zeros(m, dtype=bool)
+        self.target = self._points[:, 0].copy()
+        self.tolerance = self._tolerances[:, 0].copy()
+
+    def advance(self, reached: np.ndarray) -> None:
+        """Move the reached pedestrians' targets on; a non-looping one at its goal has arrived."""
+        done = reached & (self._index == self._length - 1) & ~self._loop
+        self.arrived |= done
+        move = reached & ~done
+        self._index[move] = (self._index[move] + 1) % self._length[move]
+        self.target[:] = self._points[self._rows, self._index]
+        self.tolerance[:] = np.where(self.arrived, -1.0, self._tolerances[self._rows, self._index])
 
 
 class PedestrianCrowd:
@@ -73,14 +92,9 @@ class PedestrianCrowd:
         self._radius = np.array([p.radius for p in peds], dtype=float)
         self._speed = np.array([p.speed for p in peds], dtype=float)
         self._max_speed = params.max_speed_factor * self._speed
-        self._loop = np.array([p.loop for p in peds], dtype=bool)
         self._blind = np.array([not p.sees_robot for p in peds], dtype=bool)
-        self._route, self._route_tol, self._route_len = routes(peds, params.waypoint_tolerance, params.goal_tolerance)
-        self._rows = np.arange(m)
-        self._index = np.zeros(m, dtype=np.int64)
-        self._arrived = np.zeros(m, dtype=bool)
-        self._target = self._route[:, 0].copy()
-        self._tol = self._route_tol[:, 0].copy()
+        self._routes = Routes(peds, params.waypoint_tolerance, params.goal_tolerance)
+        self._arrived, self._target, self._tol = self._routes.arrived, self._routes.target, self._routes.tolerance
         self._zt = self._target.view(np.complex128)[:, 0]
         self._active = np.ones(m)
         self._radius_column = self._radius[:, None]
@@ -242,14 +256,8 @@ class PedestrianCrowd:
         return self._states.copy()
 
     def _advance(self, reached: np.ndarray) -> None:
-        """Move the reached pedestrians' targets on; a non-looping one at its goal has arrived."""
-        last = self._index == self._route_len - 1
-        done = reached & last & ~self._loop
-        self._arrived |= done
-        move = reached & ~done
-        self._index[move] = (self._index[move] + 1) % self._route_len[move]
-        self._target[:] = self._route[self._rows, self._index]
-        self._tol[:] = np.where(self._arrived, -1.0, self._route_tol[self._rows, self._index])
+        """Move the reached pedestrians' targets on (:class:`Routes`) and tell the kernel who still walks."""
+        self._routes.advance(reached)
         self._active[:] = np.where(self._arrived, 0.0, 1.0)
         self._agent[kernel.AGENT_ACTIVE] = self._active
         self._agent[kernel.AGENT_TOLERANCE] = self._tol

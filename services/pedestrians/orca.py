@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.pedestrians.core import routes
+from services.pedestrians.core import Routes
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import Scenario
 from shared.sfm import DEFAULT_PARAMS
@@ -119,15 +119,10 @@ class OrcaCrowd:
         self._vel = np.zeros((m, 2))
         self._radius = np.array([p.radius for p in peds], dtype=float)
         self._speed = np.array([p.speed for p in peds], dtype=float)
-        self._loop = np.array([p.loop for p in peds], dtype=bool)
         self._sees = np.array([p.sees_robot for p in peds], dtype=bool)
-        self._route, self._route_tol, self._route_len = routes(peds, params.waypoint_tolerance,
-                                                               params.goal_tolerance)
         self._rows = np.arange(m)
-        self._index = np.zeros(m, dtype=np.int64)
-        self._arrived = np.zeros(m, dtype=bool)
-        self._target = self._route[:, 0].copy()
-        self._tol = self._route_tol[:, 0].copy()
+        self._routes = Routes(peds, params.waypoint_tolerance, params.goal_tolerance)
+        self._arrived, self._target, self._tol = self._routes.arrived, self._routes.target, self._routes.tolerance
         self._walls = room_polygon(*scenario.room.bounds())
         self._layouts: dict[tuple[bool, bytes], _Layout] = {}
 
@@ -170,7 +165,7 @@ class OrcaCrowd:
         delta = self._target - self._pos
         reached = np.hypot(delta[:, 0], delta[:, 1]) < self._tol
         if reached.any():
-            self._advance(reached)
+            self._routes.advance(reached)
             delta = self._target - self._pos
         dist = np.hypot(delta[:, 0], delta[:, 1])
         scale = np.where(self._arrived, 0.0, self._speed / np.maximum(dist, self.params.slow_radius))
@@ -194,13 +189,3 @@ class OrcaCrowd:
         self._vel[:] = new
         self._pos += new * dt
         return self.states()
-
-    def _advance(self, reached: np.ndarray) -> None:
-        """Move the reached pedestrians' targets on; a non-looping one at its goal has arrived."""
-        last = self._index == self._route_len - 1
-        done = reached & last & ~self._loop
-        self._arrived |= done
-        move = reached & ~done
-        self._index[move] = (self._index[move] + 1) % self._route_len[move]
-        self._target[:] = self._route[self._rows, self._index]
-        self._tol[:] = np.where(self._arrived, -1.0, self._route_tol[self._rows, self._index])
