@@ -84,8 +84,10 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 ``multi-static`` scenes, with no collision either way."""
 
 
-CROWD_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45, "margin": 0.0}
-"""``cnp-crowd-fallback``'s thresholds (the velocity-obstacle expert ``vo`` takes over)."""
+CROWD_FALLBACK = PATH_FALLBACK
+"""``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, not tuned
+further; on 200 validation ``circle-crossing`` scenes (seed 3030) they gave 0.960 success with
+``vo`` driving 7.4 % of ticks."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
