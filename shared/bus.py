@@ -8,9 +8,15 @@ equivalents for containers::
     --listen ENDPOINT (repeat)    SOCNAV_ZENOH_LISTEN    (comma-separated)
     --config FILE                 SOCNAV_ZENOH_CONFIG    (a Zenoh JSON5 config file)
     --no-multicast                SOCNAV_ZENOH_NO_MULTICAST=1
+    --tls-ca FILE                 SOCNAV_ZENOH_TLS_CA    (the CA every TLS peer's certificate must chain to)
+    --tls-cert FILE               SOCNAV_ZENOH_TLS_CERT  (this node's certificate: mutual TLS)
+    --tls-key FILE                SOCNAV_ZENOH_TLS_KEY   (its private key)
 
 Flags win over environment variables, which win over the config file. The transport lease is
-lowered to 2 s so a dead peer is noticed quickly.
+lowered to 2 s so a dead peer is noticed quickly. With a certificate the session does mutual TLS
+on ``tls/`` endpoints, as client and as listener: the router of the secure profile
+(``deploy/secure/``) admits only peers whose certificate its CA signed, and its ACL
+(:func:`load_acl`, ``socnav router --acl``) decides by the certificate's common name what each may do.
 
 Subscribers decode and validate every sample; a bad payload is counted and logged (rate-limited)
 and never raised into the caller. Handler exceptions are caught, counted and logged too.
@@ -27,6 +33,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Generic, NamedTuple, TypeVar
 
+import yaml
 import zenoh
 
 from shared.errors import ConfigError, DecodeError
@@ -67,6 +74,11 @@ class ZenohOptions:
     config_file: str | None = None
     multicast: bool = True
     lease_ms: int = DEFAULT_LEASE_MS
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    acl_file: str | None = None
+    """A router's access control (``socnav router --acl``), see :func:`load_acl`."""
 
     def to_config(self) -> zenoh.Config:
         if self.mode is not None and self.mode not in MODES:
@@ -87,7 +99,48 @@ class ZenohOptions:
         if not self.multicast:
             _insert(config, "scouting/multicast/enabled", False, "--no-multicast")
         _insert(config, "transport/link/tx/lease", int(self.lease_ms), "lease")
+        self._insert_tls(config)
+        if self.acl_file:
+            _insert(config, "access_control", load_acl(self.acl_file), "--acl")
         return config
+
+    def _insert_tls(self, config: zenoh.Config) -> None:
+        """Mutual TLS: the CA, and this node's certificate both to connect and to listen with."""
+        given = {"--tls-ca": self.tls_ca, "--tls-cert": self.tls_cert, "--tls-key": self.tls_key}
+        if not any(given.values()):
+            return
+        for flag, path in given.items():
+            if path and not os.path.isfile(path):
+                raise ConfigError(f"{flag}: {path}: no such file")
+        if not self.tls_ca:
+            raise ConfigError("--tls-ca: a TLS session needs the CA certificate (with --tls-cert/--tls-key)")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ConfigError("--tls-cert and --tls-key: give both (a certificate and its private key) or neither")
+        _insert(config, "transport/link/tls/root_ca_certificate", self.tls_ca, "--tls-ca")
+        if self.tls_cert:
+            _insert(config, "transport/link/tls/enable_mtls", True, "--tls-cert")
+            for role in ("connect", "listen"):
+                _insert(config, f"transport/link/tls/{role}_certificate", self.tls_cert, "--tls-cert")
+                _insert(config, f"transport/link/tls/{role}_private_key", self.tls_key, "--tls-key")
+
+
+def load_acl(path: str) -> dict:
+    """A Zenoh ``access_control`` section from a YAML (or JSON) file, e.g. ``deploy/secure/acl.yaml``:
+    ``enabled``, ``default_permission``, ``rules``, ``subjects``, ``policies`` as Zenoh documents them."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            acl = yaml.safe_load(handle)
+    except OSError as exc:
+        raise ConfigError(f"--acl: cannot read {path}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--acl: {path} is not valid YAML: {exc}") from None
+    if not isinstance(acl, dict):
+        raise ConfigError(f"--acl: {path}: expected a mapping (enabled, default_permission, rules, subjects, "
+                          "policies)")
+    for section in ("rules", "subjects", "policies"):
+        if not isinstance(acl.get(section), list):
+            raise ConfigError(f"--acl: {path}: {section}: expected a list")
+    return acl
 
 
 def _insert(config: zenoh.Config, key: str, value: object, flag: str) -> None:
@@ -121,6 +174,12 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, timing_aliases: tuple[s
                        help="Zenoh JSON5 config file (env SOCNAV_ZENOH_CONFIG)")
     group.add_argument("--no-multicast", action="store_true", default=None,
                        help="disable multicast scouting (env SOCNAV_ZENOH_NO_MULTICAST=1)")
+    group.add_argument("--tls-ca", default=None, metavar="FILE",
+                       help="CA certificate for tls/ endpoints (env SOCNAV_ZENOH_TLS_CA)")
+    group.add_argument("--tls-cert", default=None, metavar="FILE",
+                       help="this node's certificate, for mutual TLS (env SOCNAV_ZENOH_TLS_CERT)")
+    group.add_argument("--tls-key", default=None, metavar="FILE",
+                       help="the certificate's private key (env SOCNAV_ZENOH_TLS_KEY)")
 
 
 def resolve_timing_alias(args: argparse.Namespace) -> None:
@@ -144,6 +203,9 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         listen=args.listen if args.listen else _env_list("SOCNAV_ZENOH_LISTEN"),
         config_file=args.config or os.environ.get("SOCNAV_ZENOH_CONFIG") or None,
         multicast=not no_multicast,
+        tls_ca=getattr(args, "tls_ca", None) or os.environ.get("SOCNAV_ZENOH_TLS_CA") or None,
+        tls_cert=getattr(args, "tls_cert", None) or os.environ.get("SOCNAV_ZENOH_TLS_CERT") or None,
+        tls_key=getattr(args, "tls_key", None) or os.environ.get("SOCNAV_ZENOH_TLS_KEY") or None,
     )
 
 
@@ -310,6 +372,10 @@ class Bus:
             raise ConfigError(f"--mode: a router runs in router mode, not {options.mode!r}")
         if not options.listen:
             raise ConfigError("--listen: a router needs an endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+        plain = [e for e in options.listen if not e.startswith("tls/")]
+        if options.tls_cert and plain:
+            raise ConfigError(f"--listen: {plain[0]}: a router with a certificate listens on tls/ only "
+                              "(a plain endpoint would admit clients without one)")
         config = replace(options, mode="router").to_config()
         _insert(config, "adminspace", {"enabled": True, "permissions": {"read": True, "write": False}},
                 "adminspace")
