@@ -39,6 +39,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("services.tools.router_cmd", "a Zenoh router (the hub every node of a stack connects to)"),
     "stack": ("services.tools.stack_cmd", "stack files (deploy/stacks): check one, draw its dataflow, generate docker compose"),
     "launch": ("services.tools.launch_cmd", "a stack file's nodes as local processes: prefixed logs, restarts, exit status = outcome"),
+    "certs": ("services.tools.certs_cmd", "make a CA and one certificate per service for the secure profile (deploy/secure)"),
 }
 
 

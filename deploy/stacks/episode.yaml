@@ -31,15 +31,23 @@ params:
   out: ~             # where the sim writes metrics.json, trajectory.npz, trajectory.png
   recording: ~       # the recorder's MCAP file; unset: no recorder
   metadata: []       # NAME=VALUE pairs the recorder stores in the file
+  certs: ~           # the secure profile (deploy/secure/): a directory made by `socnav certs make`; every
+                     # node then reaches the router over mutual TLS with its own certificate and the router
+                     # enforces deploy/secure/acl.yaml (listen and connect must be tls/ endpoints)
 
 nodes:
   router:
     command: [router, --listen, "{listen}"]
+    options:
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/router.pem", --tls-key, "{certs}/router.key",
+              --acl, deploy/secure/acl.yaml]
     restart: unless-stopped
 
   recorder:
     when: recording
     command: [recorder, --out, "{recording}", "--metadata={metadata}"]
+    options:
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/recorder.pem", --tls-key, "{certs}/recorder.key"]
     reads: ["**"]
     lockstep: true     # the sim waits for it, so recording starts before tick 0
     report: true       # its last stdout line is a JSON report; stopped after the others
@@ -52,6 +60,7 @@ nodes:
       scenario_name: [--scenario-name, "{scenario_name}"]
       dt: [--dt, "{dt}"]
       out: [--out, "{out}"]
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/sim.pem", --tls-key, "{certs}/sim.key"]
     reads: [cmd_vel, world/pedestrians]
     writes: [state, goal, world/obstacles, clock, events]
     restart: unless-stopped
@@ -61,6 +70,7 @@ nodes:
     options:
       scenario_name: [--scenario-name, "{scenario_name}"]
       dt: [--dt, "{dt}"]
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/pedestrians.pem", --tls-key, "{certs}/pedestrians.key"]
     reads: [state, world/obstacles, clock]
     writes: [world/pedestrians]
     lockstep: true
@@ -71,6 +81,7 @@ nodes:
     options:
       dt: [--dt, "{dt}"]
       global_planner: [--path]   # wait for the global planner's path of every tick
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/local-planner.pem", --tls-key, "{certs}/local-planner.key"]
     reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
     writes: [cmd_vel]
     lockstep: true
@@ -81,6 +92,7 @@ nodes:
     command: [global-planner, --planner, "{global_planner}", --timing, "{timing}"]
     options:
       dt: [--dt, "{dt}"]
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/global-planner.pem", --tls-key, "{certs}/global-planner.key"]
     reads: [state, goal, world/obstacles, clock]
     writes: [path]
     lockstep: true

@@ -31,12 +31,43 @@ from typing import Any, Callable
 from services.planners import navigator
 from shared import keys
 from shared import stack as stacks
+from shared.bus import load_acl
 from shared.errors import SocnavError
 
 REPO = Path(__file__).resolve().parents[2]
 """The checkout (or installed tree) holding ``services/``, ``shared/`` and ``deploy/``."""
 STACKS = REPO / "deploy" / "stacks"
 """The stack files."""
+ACL = REPO / "deploy" / "secure" / "acl.yaml"
+"""The secure profile's access control: who may do what, by certificate name."""
+MONITOR = "monitor"
+"""The identity of read-only tools in the secure profile (the launcher's observer)."""
+CERTS = "certs"
+"""The stack parameter naming a certificate directory (``socnav certs make``): the secure profile."""
+
+
+def acl_identities(path: Path = ACL) -> list[str]:
+    """Every certificate name an ACL file's subjects list, in file order."""
+    acl = load_acl(str(path))
+    return list(dict.fromkeys(name for subject in acl["subjects"] for name in subject.get("cert_common_names", [])))
+
+
+def secure_options(certs, identity: str) -> dict[str, str]:
+    """The :class:`ZenohOptions` TLS fields of one identity of a certificate directory."""
+    certs = Path(str(certs))
+    return {"tls_ca": str(certs / "ca.pem"), "tls_cert": str(certs / f"{identity}.pem"),
+            "tls_key": str(certs / f"{identity}.key")}
+
+
+def default_listen(params: dict[str, Any]) -> str:
+    """A loopback port the OS picks: ``tls/`` in the secure profile (``certs`` set), else ``tcp/``."""
+    if params.get(CERTS) is not None:
+        certs = Path(str(params[CERTS]))
+        if not (certs / "ca.pem").is_file():
+            raise stacks.StackError(f"params.{CERTS}: {certs} holds no ca.pem (make it with "
+                                    f"`socnav certs make --out {certs}`)")
+        return "tls/127.0.0.1:0"
+    return "tcp/127.0.0.1:0"
 
 
 def load_stack(name: str) -> stacks.Stack:
@@ -170,7 +201,7 @@ class StackLauncher:
         self.stack, self.out, self.extra = stack, Path(out), extra or {}
         self.params = dict(params)
         if self.params.get("listen") is None:
-            self.params["listen"] = "tcp/127.0.0.1:0"
+            self.params["listen"] = default_listen(self.params)
         self.nodes = stack.active(self.params)
         self.group = ServiceGroup(self.out, log_level)
 
@@ -448,12 +479,18 @@ class Launch:
             raise stacks.StackError(f"{stack.source}: no node left to run here")
         router = stack.zenoh.router
         if router in self.here and self.params.get("listen") is None:
-            self.params["listen"] = "tcp/127.0.0.1:0"
+            self.params["listen"] = default_listen(self.params)
         values = stack.resolve(self.params)
+        self.certs = values.get(CERTS)
+        if self.certs is not None:
+            for name in ("listen", "connect"):
+                if values.get(name) is not None and not str(values[name]).startswith("tls/"):
+                    raise stacks.StackError(f"params.{name}: {values[name]}: with {CERTS} set (the secure "
+                                            "profile) the router is reached on a tls/ endpoint only")
         self.robot = str(values.get("robot") or keys.DEFAULT_ROBOT)
         probe = dict(self.params)
         if router in self.here and values.get("connect") is None:
-            probe["connect"] = "tcp/127.0.0.1:0"  # the router's endpoint, known once it listens
+            probe["connect"] = default_listen(self.params)  # the router's endpoint, known once it listens
         for name in self.here:  # every command expands before anything starts
             stack.argv(name, probe)
         width = max(len(name) for name in [*self.here, "launch"])
@@ -502,7 +539,7 @@ class Launch:
             self.params["listen"] = listen[:-2] + ":" + endpoints[0].rsplit(":", 1)[-1]
             node.argv = self.stack.argv(router, self.params)
         if self.params.get("connect") is None:
-            loopback = [e for e in endpoints if e.startswith("tcp/127.0.0.1:")]
+            loopback = [e for e in endpoints if e.split("/", 1)[-1].startswith("127.0.0.1:")]
             self.params["connect"] = (loopback or endpoints)[0]
         return True
 
@@ -520,8 +557,9 @@ class Launch:
                 self.say(f"episode {event.scenario}: {event.kind}" + (f" ({event.detail})" if event.detail else ""))
                 self._outcome_seen.set()
 
+        tls = secure_options(self.certs, MONITOR) if self.certs is not None else {}
         options = ZenohOptions(mode="client", connect=[str(self.params["connect"])],
-                               multicast=self.stack.zenoh.multicast)
+                               multicast=self.stack.zenoh.multicast, **tls)
         while not self._observer_stop.is_set():
             try:
                 bus = Bus.open(options)

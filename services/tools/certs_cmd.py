@@ -1,0 +1,156 @@
+"""``socnav certs make --out DIR``: a certificate authority and one certificate per identity, for
+the secure profile (``deploy/secure/``: mutual TLS to the router, an ACL by certificate name).
+
+Writes ``DIR/ca.pem`` and ``DIR/ca.key`` (the CA; its key stays in DIR to sign more later) and, for
+every identity, ``DIR/<name>.pem`` and ``DIR/<name>.key`` (ECDSA P-256, PKCS#8, keys mode 0600).
+The identities are the router and every ``cert_common_names`` of ``deploy/secure/acl.yaml``
+(``--acl`` another file), plus any ``--name``; the certificate's common name is the identity, which
+the router's ACL matches. The router's certificate is valid for ``localhost``, ``127.0.0.1``,
+``router`` (the compose service) and every ``--host``. A CA already in DIR is reused, so
+``--name intruder`` adds one more identity signed by it; an existing certificate is kept unless
+``--force``. Nothing here is committed: keep DIR out of the repository (``/certs/`` is ignored).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import ipaddress
+import json
+import os
+import sys
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from services.stack.launch import ACL, acl_identities
+from shared.cli import command_parser
+from shared.errors import ConfigError
+from shared.keys import check_segment
+
+ROUTER = "router"
+ROUTER_HOSTS = ("localhost", "127.0.0.1", ROUTER)
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    parser = command_parser(prog, __doc__)
+    parser.add_argument("action", choices=("make",))
+    parser.add_argument("--out", required=True, metavar="DIR", help="where the CA and the certificates go")
+    parser.add_argument("--acl", default=str(ACL), metavar="FILE",
+                        help="the ACL whose cert_common_names get a certificate (default deploy/secure/acl.yaml)")
+    parser.add_argument("--name", action="append", default=[], metavar="NAME",
+                        help="one more identity to certify (repeatable)")
+    parser.add_argument("--host", action="append", default=[], metavar="HOST",
+                        help="another DNS name or IP address the router is reached at (repeatable)")
+    parser.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    parser.add_argument("--force", action="store_true", help="replace existing certificates (the CA too)")
+    return parser
+
+
+def _write(path: Path, data: bytes, private: bool) -> None:
+    """Write a file; a private key is created mode 0600 (never readable by others, not even briefly)."""
+    if private:
+        if path.exists():
+            path.unlink()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+    else:
+        path.write_bytes(data)
+
+
+def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _cert_pem(cert: x509.Certificate) -> bytes:
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def _san(host: str) -> x509.GeneralName:
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
+
+
+def make_ca(out: Path, days: int, force: bool = False) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """The CA in ``out`` (``ca.pem``, ``ca.key``): loaded when present, else made."""
+    cert_path, key_path = out / "ca.pem", out / "ca.key"
+    if cert_path.exists() and key_path.exists() and not force:
+        try:
+            cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+            key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        except ValueError as exc:
+            raise ConfigError(f"--out: {cert_path} or {key_path} is not a PEM certificate/key: {exc}") from None
+        return cert, key
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "socnav CA")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .sign(key, hashes.SHA256()))
+    _write(key_path, _key_pem(key), private=True)
+    _write(cert_path, _cert_pem(cert), private=False)
+    return cert, key
+
+
+def make_identity(out: Path, name: str, ca: tuple[x509.Certificate, ec.EllipticCurvePrivateKey], days: int,
+                  hosts: tuple[str, ...] = ()) -> None:
+    """``out/<name>.pem`` and ``.key``: CN=name, signed by the CA, usable as TLS client and server."""
+    ca_cert, ca_key = ca
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    alt_names = [_san(host) for host in dict.fromkeys((name, *hosts))]
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=True, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(x509.SubjectAlternativeName(alt_names), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    _write(out / f"{name}.key", _key_pem(key), private=True)
+    _write(out / f"{name}.pem", _cert_pem(cert), private=False)
+
+
+def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = (), force: bool = False) -> list[str]:
+    """The CA and a certificate for the router and each name (kept when present, unless ``force``);
+    returns the identities written."""
+    if days <= 0:
+        raise ConfigError(f"--days: must be positive, got {days}")
+    for name in names:
+        check_segment(name, "--name")
+    out.mkdir(parents=True, exist_ok=True)
+    ca = make_ca(out, days, force)
+    written = []
+    for name in dict.fromkeys((ROUTER, *names)):
+        if (out / f"{name}.pem").exists() and (out / f"{name}.key").exists() and not force:
+            continue
+        make_identity(out, name, ca, days, (*ROUTER_HOSTS, *hosts) if name == ROUTER else ())
+        written.append(name)
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    names = [*acl_identities(Path(args.acl)), *args.name]
+    out = Path(args.out)
+    written = make(out, names, args.days, tuple(args.host), args.force)
+    sys.stdout.write(json.dumps({"certs": str(out), "written": written,
+                                 "identities": list(dict.fromkeys((ROUTER, *names)))}) + "\n")
+    return 0
