@@ -28,6 +28,11 @@ restarted by its policy until it connects::
 
 A list parameter (its default is a list, e.g. ``metadata``, ``peers``) takes one item per
 ``--param``; ``NAME=`` alone makes a list empty and any other parameter unset.
+
+Secure profile: ``--secure DIR`` (the same as ``--param certs=DIR``, for a stack with a ``certs``
+parameter) runs every node over mutual TLS with its own certificate from DIR (``socnav certs make
+--out DIR``) and the router with ``deploy/secure/acl.yaml``; the router listens on ``tls/`` (by
+default a loopback port the OS picks) and the launcher follows the events as ``monitor``.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ import signal
 import threading
 from pathlib import Path
 
-from services.stack.launch import GRACE, MAX_RESTARTS, Launch
+from services.stack.launch import CERTS, GRACE, MAX_RESTARTS, Launch
 from shared import stack as stacks
 from shared.cli import command_parser
 from shared.errors import ConfigError
@@ -52,6 +57,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--only", default=None, metavar="NODE,...", help="run only these nodes here")
     parser.add_argument("--skip", default="", metavar="NODE,...",
                         help="do not run these nodes here (they run on another host)")
+    parser.add_argument("--secure", default=None, metavar="DIR",
+                        help="mutual TLS and the ACL with the certificates in DIR (socnav certs make): --param certs=DIR")
     parser.add_argument("--logs", default=None, metavar="DIR", help="also write each node's output to DIR/<node>.log")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="stop everything after S s of wall time (exit status 1)")
@@ -89,7 +96,14 @@ def run(args: argparse.Namespace) -> int:
     if args.max_restarts < 0 or args.grace <= 0 or (args.timeout is not None and args.timeout <= 0):
         raise ConfigError("--max-restarts must be >= 0, --grace and --timeout positive")
     stack = stacks.load(args.file)
-    launch = Launch(stack, parse_params(stack, args.param), only=_names(args.only), skip=_names(args.skip) or [],
+    params = parse_params(stack, args.param)
+    if args.secure is not None:
+        if CERTS not in stack.params:
+            raise ConfigError(f"--secure: {stack.source} has no {CERTS} parameter (no secure profile)")
+        if params.get(CERTS) not in (None, args.secure):
+            raise ConfigError(f"--secure: {args.secure} and --param {CERTS}={params[CERTS]} disagree")
+        params[CERTS] = args.secure
+    launch = Launch(stack, params, only=_names(args.only), skip=_names(args.skip) or [],
                     log_level=logging.getLevelName(logging.getLogger().getEffectiveLevel()),
                     log_dir=Path(args.logs) if args.logs else None, max_restarts=args.max_restarts,
                     grace=args.grace)
