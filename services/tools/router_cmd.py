@@ -58,6 +58,16 @@ def writable_keys(acl: dict) -> dict[str, list[zenoh.KeyExpr]]:
     return allowed
 
 
+def may_write(writable: dict[str, list[zenoh.KeyExpr]], identity: str | None, key: str,
+              default_allow: bool = False) -> bool:
+    """Whether the identity may ``put`` on ``key`` (:func:`writable_keys`); an identity no subject
+    names gets the default permission."""
+    exprs = writable.get(identity or "")
+    if exprs is None:
+        return default_allow
+    return any(expr.includes(zenoh.KeyExpr(key)) for expr in exprs)
+
+
 class Guard:
     """Publisher declarations the ACL denies, read from the router's admin space (who declared a
     publisher on which key) and its links (the certificate name each client presented)."""
@@ -71,12 +81,6 @@ class Guard:
         self.identities: dict[str, str | None] = {}
         self.denied: dict[tuple[str, str], dict] = {}
         self.denied_declarations = 0
-
-    def allowed(self, identity: str | None, key: str) -> bool:
-        exprs = self.writable.get(identity or "")
-        if exprs is None:
-            return self.default_allow
-        return any(expr.includes(zenoh.KeyExpr(key)) for expr in exprs)
 
     def poll(self) -> None:
         """One look at the links and the publisher declarations; new denied ones are logged."""
@@ -93,7 +97,7 @@ class Guard:
                 continue
             for zid in clients:
                 identity = identities.get(zid)
-                if self.allowed(identity, key):
+                if may_write(self.writable, identity, key, self.default_allow):
                     continue
                 seen.add((zid, key))
                 with self._lock:
