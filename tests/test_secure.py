@@ -1,0 +1,191 @@
+"""The secure profile (deploy/secure/): mutual TLS between every node and the router, and Zenoh's ACL
+by certificate name. Real certificates made by ``socnav certs make`` in tmp_path, real processes,
+real Zenoh sessions on loopback, multicast off."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+
+from helpers import socnav, wait_until
+from services import cli
+from services.stack.launch import ACL, STACKS, StackLauncher, acl_identities, load_stack, secure_options
+from services.tools.router_cmd import GUARD_KEY, may_write, writable_keys
+from shared import scenarios
+from shared.bus import CONTROL, Bus, ZenohOptions, load_acl
+from shared.errors import ConfigError
+from shared.keys import RobotKeys
+from shared.messages import VelocityCommand
+
+EPISODE = str(STACKS / "episode.yaml")
+ROBOT = RobotKeys()
+SERVICES = ("sim", "pedestrians", "local-planner", "global-planner", "recorder", "monitor")
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    """The CA and every identity's certificate, plus ``intruder``: valid, signed by the CA, named in no
+    ACL subject."""
+    out = tmp_path_factory.mktemp("certs")
+    done = socnav("certs", "make", "--out", str(out), "--name", "intruder", timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["identities"] == ["router", *SERVICES, "intruder"]
+    return out
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("scenario") / "crowd.json"
+    scenarios.save([scenarios.generate("crowd", 1, 3)[0]], path)
+    return path
+
+
+def _client(certs: Path, identity: str | None, endpoint: str) -> ZenohOptions:
+    tls = secure_options(certs, identity) if identity else {"tls_ca": str(certs / "ca.pem")}
+    return ZenohOptions(mode="client", connect=[endpoint], multicast=False, **tls)
+
+
+def _guard(certs: Path, endpoint: str) -> dict:
+    """The router's guard report, asked for as the read-only ``monitor``."""
+    with Bus.open(_client(certs, "monitor", endpoint)) as bus:
+        for reply in bus.session.get(GUARD_KEY, timeout=5.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_string())
+    raise AssertionError("the router did not answer on " + GUARD_KEY)
+
+
+def test_certs_make_one_certificate_per_identity_signed_by_the_ca_with_private_keys(certs):
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    for name in ("router", *SERVICES, "intruder"):
+        cert = x509.load_pem_x509_certificate((certs / f"{name}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        assert cert.issuer == ca.subject
+        cert.verify_directly_issued_by(ca)
+        assert stat.S_IMODE(os.stat(certs / f"{name}.key").st_mode) == 0o600, name
+    sans = x509.load_pem_x509_certificate((certs / "router.pem").read_bytes()).extensions.get_extension_for_class(
+        x509.SubjectAlternativeName).value
+    assert {"localhost", "router"} <= set(sans.get_values_for_type(x509.DNSName))
+    assert acl_identities(ACL) == list(SERVICES)
+    again = socnav("certs", "make", "--out", str(certs), timeout=60)
+    assert again.returncode == 0 and json.loads(again.stdout)["written"] == [], "existing certificates are kept"
+
+
+def test_the_acl_lets_each_identity_write_only_its_own_keys():
+    """deploy/secure/acl.yaml as the issue states it: only the local planner drives (cmd_vel), only the
+    sim writes the world it owns, the recorder and the monitor write nothing."""
+    writable = writable_keys(load_acl(str(ACL)))
+    other = RobotKeys("alpha")
+    owned = {"sim": [ROBOT.state, ROBOT.goal, ROBOT.events, ROBOT.obstacles, ROBOT.clock,
+                     other.state, other.obstacles, other.clock],
+             "pedestrians": [ROBOT.pedestrians, other.pedestrians],
+             "local-planner": [ROBOT.cmd_vel, other.cmd_vel],
+             "global-planner": [ROBOT.path, other.path],
+             "recorder": [], "monitor": [], "intruder": []}
+    every = sorted({key for keys in owned.values() for key in keys})
+    for identity, keys in owned.items():
+        assert sorted(k for k in every if may_write(writable, identity, k)) == sorted(keys), identity
+    assert not may_write(writable, "sim", ROBOT.alive("local-planner"))
+
+
+def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_tls_only(certs, tmp_path, processes):
+    router = processes.socnav("router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
+                              *[arg for flag, value in secure_options(certs, "router").items()
+                                for arg in (f"--{flag.replace('_', '-')}", value)])
+    endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
+    port = endpoint.rsplit(":", 1)[-1]
+    with Bus.open(_client(certs, "monitor", endpoint)) as bus:  # the control: a valid certificate connects
+        assert bus.session.info.routers_zid(), "a client with a certificate reached the router"
+    stranger = tmp_path / "stranger"
+    assert socnav("certs", "make", "--out", str(stranger), timeout=60).returncode == 0
+    refused = {"plain tcp": ZenohOptions(mode="client", connect=[f"tcp/127.0.0.1:{port}"], multicast=False),
+               "tls without a client certificate": _client(certs, None, endpoint),
+               "a certificate of another CA": ZenohOptions(mode="client", connect=[endpoint], multicast=False,
+                                                           **{**secure_options(stranger, "local-planner"),
+                                                              "tls_ca": str(certs / "ca.pem")})}
+    for what, options in refused.items():
+        with pytest.raises(ConfigError, match="cannot open Zenoh session"):
+            Bus.open(options).close()
+            pytest.fail(f"{what}: connected")
+    assert router.poll() is None
+    code = cli.main(["router", "--listen", "tcp/127.0.0.1:0", *[arg for flag, value in secure_options(certs, "router")
+                                                                 .items() for arg in (f"--{flag.replace('_', '-')}", value)]])
+    assert code == 2
+
+
+class Intruder:
+    """A client with a valid certificate of another identity publishing ``cmd_vel`` at 1 kHz: commands
+    that, delivered, would drive the robot and answer lockstep ticks (their seqs are tick numbers)."""
+
+    def __init__(self, bus: Bus, rate: float = 1000.0):
+        self.publisher = bus.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
+        self.period, self.sent, self.saw_subscriber = 1.0 / rate, 0, False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            seq = self.sent % 400
+            self.publisher.put(VelocityCommand(stamp=seq * 0.05, seq=seq, vx=0.8, vy=-0.5, omega=1.5, source="intruder"))
+            self.sent += 1
+            self.saw_subscriber |= self.publisher.has_subscribers()
+            next_at += self.period
+            time.sleep(max(0.0, next_at - time.monotonic()))
+
+    def __enter__(self) -> "Intruder":
+        self.started = time.monotonic()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.elapsed = time.monotonic() - self.started
+
+
+def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_changes_nothing(certs, scenario, tmp_path):
+    started = time.monotonic()
+    clean = socnav("launch", EPISODE, "--secure", str(certs), "--param", f"scenario={scenario}",
+                   "--param", f"out={tmp_path / 'clean'}", timeout=120)
+    assert clean.returncode == 0, clean.stdout[-3000:]
+    assert "router listening on tls/127.0.0.1:" in clean.stdout and "--tls-cert" in clean.stdout
+    assert "episode crowd-3-00000: success" in clean.stdout
+    clean_s = time.monotonic() - started
+
+    params = {"scenario": scenario, "out": tmp_path / "attacked", "certs": certs}
+    deadline = time.monotonic() + 120
+    with StackLauncher(load_stack("episode"), params, tmp_path / "attacked") as run:
+        run.start(deadline, nodes=[])  # the router alone: the intruders are on before tick 0
+        assert run.connect.startswith("tls/127.0.0.1:")
+        with Bus.open(_client(certs, "pedestrians", run.connect)) as known, \
+                Bus.open(_client(certs, "intruder", run.connect)) as unknown, Intruder(known) as a, Intruder(unknown) as b:
+            seen = wait_until(lambda: (r := _guard(certs, run.connect))["denied_publisher_declarations"] >= 2 and r, 10)
+            assert seen, "the router's guard did not see the intruders' publishers"
+            run.start(deadline)
+            run.group.wait_for(run.stack.clock, deadline)
+            report = _guard(certs, run.connect)
+            run.finish(deadline)
+    for intruder in (a, b):
+        assert intruder.sent >= 0.5 * 1000 * intruder.elapsed, (intruder.sent, intruder.elapsed)
+        assert not intruder.saw_subscriber, "the router never tells an identity that may not write cmd_vel of its subscribers"
+    denied = {(entry["identity"], entry["key"]) for entry in report["denied_publishers"]}
+    assert denied == {("pedestrians", ROBOT.cmd_vel), ("intruder", ROBOT.cmd_vel)}, report
+
+    metrics = {name: json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("clean", "attacked")}
+    assert metrics["clean"]["outcome"] == metrics["attacked"]["outcome"] == "success"
+    trajectories = {name: np.load(tmp_path / name / "trajectory.npz") for name in ("clean", "attacked")}
+    for field in ("times", "robot", "pedestrians", "commands", "twists"):
+        assert np.array_equal(trajectories["clean"][field], trajectories["attacked"][field], equal_nan=True), field
+    print(f"\nsecure stack (mTLS + ACL, lockstep, crowd-3-00000): socnav launch --secure {clean_s:.1f} s; "
+          f"two intruders sent {a.sent} and {b.sent} cmd_vel in {a.elapsed:.1f} s "
+          f"({a.sent / a.elapsed:.0f} and {b.sent / b.elapsed:.0f} Hz), trajectory bit-identical; "
+          f"router guard: {report['denied_publisher_declarations']} denied publisher declarations")
