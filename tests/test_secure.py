@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from helpers import socnav, wait_until
 from services import cli
-from services.stack.launch import ACL, STACKS, StackLauncher, acl_identities, load_stack, secure_options
+from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identities, load_stack, secure_options
 from services.tools.router_cmd import GUARD_KEY, may_write, writable_keys
 from shared import scenarios
 from shared.bus import CONTROL, Bus, ZenohOptions, load_acl
@@ -189,3 +190,23 @@ def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_change
           f"two intruders sent {a.sent} and {b.sent} cmd_vel in {a.elapsed:.1f} s "
           f"({a.sent / a.elapsed:.0f} and {b.sent / b.elapsed:.0f} Hz), trajectory bit-identical; "
           f"router guard: {report['denied_publisher_declarations']} denied publisher declarations")
+
+
+def test_the_secure_compose_file_is_generated_and_every_container_has_its_own_certificate():
+    done = socnav("stack", "compose", "deploy/stacks/episode.yaml", "--secure", timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert (REPO / "docker-compose.secure.yml").read_text() == done.stdout, \
+        "regenerate: socnav stack compose deploy/stacks/episode.yaml --secure > docker-compose.secure.yml"
+    services = yaml.safe_load(done.stdout)["services"]
+    nodes = {"local-planner-alt": "local-planner"}
+    for name, spec in services.items():
+        identity = nodes.get(name, name)
+        command = spec["command"]
+        assert command[command.index("--tls-cert") + 1] == f"/certs/{identity}.pem", name
+        assert command[command.index("--tls-key") + 1] == f"/certs/{identity}.key", name
+        assert "${SOCNAV_CERTS:-./certs}:/certs:ro" in spec["volumes"], name
+        assert spec["environment"]["SOCNAV_ZENOH_TLS_CERT"] == "/certs/monitor.pem", "health checks run as monitor"
+        if name == "router":
+            assert command[command.index("--listen") + 1].startswith("tls/") and "--acl" in command
+        else:
+            assert spec["environment"]["SOCNAV_ZENOH_CONNECT"] == "tls/router:7447", name

@@ -4,7 +4,11 @@
   with the given ``--param NAME=VALUE`` (placeholders left as ``{NAME}`` where unset).
 - ``graph``: the dataflow as a Mermaid flowchart: nodes, the keys they write and read.
 - ``compose``: the docker compose file of the stack (the committed ``docker-compose.yml`` is
-  this output for ``deploy/stacks/episode.yaml``, checked by a test).
+  this output for ``deploy/stacks/episode.yaml``, checked by a test). ``--secure``: the secure
+  profile (``deploy/secure/``, the committed ``docker-compose.secure.yml``): the stack's ``certs``
+  parameter set to ``/certs``, where ``${SOCNAV_CERTS:-./certs}`` (made by ``socnav certs make``)
+  is mounted read-only in every container; the router listens on ``tls/`` and enforces the ACL,
+  every node connects with its own certificate, the health checks as ``monitor``.
 """
 
 from __future__ import annotations
@@ -29,6 +33,12 @@ class _Dumper(yaml.SafeDumper):
 
 
 IMAGE = "socnav:latest"
+CERTS_MOUNT = "/certs"
+CERTS_VOLUME = f"${{SOCNAV_CERTS:-./certs}}:{CERTS_MOUNT}:ro"
+MONITOR_TLS = {"SOCNAV_ZENOH_TLS_CA": f"{CERTS_MOUNT}/ca.pem", "SOCNAV_ZENOH_TLS_CERT": f"{CERTS_MOUNT}/monitor.pem",
+               "SOCNAV_ZENOH_TLS_KEY": f"{CERTS_MOUNT}/monitor.key"}
+"""What the health checks (``socnav bus``) connect as in the secure profile; a node's own
+``--tls-*`` flags win over these variables."""
 BUILD = {"context": ".", "dockerfile": "deploy/Dockerfile"}
 
 
@@ -76,9 +86,9 @@ def _healthcheck(stack: stacks.Stack, name: str, listen: str) -> dict | None:
     """From liveliness: a lockstep node holds the token ``socnav/alive/<name>`` (the sim waits for
     it); the router is healthy when a session reaches it; the clock node when its clock ticks."""
     if name == stack.zenoh.router:
-        port = listen.rsplit(":", 1)[-1]
+        protocol, _, address = listen.partition("/")
         test = ["CMD", "socnav", "bus", "alive", "--check", "--mode", "client", "--connect",
-                f"tcp/127.0.0.1:{port}", "--no-multicast"]
+                f"{protocol}/127.0.0.1:{address.rsplit(':', 1)[-1]}", "--no-multicast"]
     elif stack.nodes[name].lockstep:
         test = ["CMD", "socnav", "bus", "alive", "--check", name]
     elif name == stack.clock:
@@ -88,23 +98,40 @@ def _healthcheck(stack: stacks.Stack, name: str, listen: str) -> dict | None:
     return {"test": test, **HEALTH}
 
 
-def compose(stack: stacks.Stack, file_name: str) -> str:
+def _secure(stack: stacks.Stack, params: dict) -> dict:
+    """Compose parameters of the secure profile: ``certs`` at the mount, the router's endpoints on tls/."""
+    if "certs" not in stack.params:
+        raise stacks.StackError(f"{stack.source}: params.certs: the stack has no secure profile (no certs parameter)")
+    secure = {**params, "certs": CERTS_MOUNT}
+    for name in ("listen", "connect"):
+        value = str(params.get(name) or "")
+        if not value.startswith(("tcp/", "tls/")):
+            raise stacks.StackError(f"{stack.source}: compose.params.{name}: {value!r} is not a tcp/ or tls/ endpoint")
+        secure[name] = "tls/" + value.split("/", 1)[1]
+    return secure
+
+
+def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
     """The docker compose file: one service per node (and per variant), the router published, the
-    others its clients; one image, built by the router's service and named by the others."""
+    others its clients; one image, built by the router's service and named by the others. ``secure``:
+    the secure profile (mutual TLS with the certificates mounted read-only, the router's ACL)."""
     spec = stack.compose
     if spec is None:
         raise stacks.StackError(f"{stack.source}: compose: the stack has no compose section")
-    params = stack.resolve(spec.params)
+    given = _secure(stack, dict(spec.params)) if secure else dict(spec.params)
+    params = stack.resolve(given)
     optional = tuple(spec.profiles)
     router = stack.zenoh.router
     client_env = {"SOCNAV_ZENOH_MODE": "client", "SOCNAV_ZENOH_CONNECT": str(params["connect"])}
     if not stack.zenoh.multicast:
         client_env["SOCNAV_ZENOH_NO_MULTICAST"] = "1"
     client_env.update(spec.environment)
+    if secure:
+        client_env.update(MONITOR_TLS)
     instances = [(name, name, params) for name in stack.nodes
                  if name in stack.active(params) or name in optional]
     for name, variant in spec.variants.items():
-        instances.append((name, variant.node, stack.resolve({**spec.params, **variant.params})))
+        instances.append((name, variant.node, stack.resolve({**given, **variant.params})))
     services = {}
     for name, node_name, values in instances:
         node = stack.nodes[node_name]
@@ -117,10 +144,13 @@ def compose(stack: stacks.Stack, file_name: str) -> str:
             service["command"] = stack.argv(node_name, values, leave_out=optional)
             if node_name in spec.ports:
                 service["ports"] = list(spec.ports[node_name])
+            if secure:
+                service["environment"] = dict(MONITOR_TLS)
+                service["volumes"] = [CERTS_VOLUME]
         else:
             service["depends_on"] = [router]
             service["environment"] = client_env
-            service["volumes"] = list(spec.volumes)
+            service["volumes"] = list(spec.volumes) + ([CERTS_VOLUME] if secure else [])
             service["command"] = stack.argv(node_name, values, zenoh=False, leave_out=optional)
         health = _healthcheck(stack, node_name, str(params["listen"]))
         if health:
@@ -137,9 +167,13 @@ def compose(stack: stacks.Stack, file_name: str) -> str:
     profiles = "".join(f"# `docker compose --profile {p} up` also starts {n}.\n" for n, p in spec.profiles.items())
     profiles += "".join(f"# `--profile {v.profile}` adds {n}, another {v.node}; with `--scale {v.node}=0` instead of it.\n"
                         for n, v in spec.variants.items())
-    header = (f"# Generated by `socnav stack compose {file_name}`: edit that file, not this one.\n"
+    header = (f"# Generated by `socnav stack compose {file_name}{' --secure' if secure else ''}`: edit that file, "
+              "not this one.\n"
               f"# {stack.summary}.\n"
-              "# Every service is a Zenoh client of the router; any planner can be swapped by replacing\n"
+              + ("# Secure profile (deploy/secure/): mutual TLS to the router, which enforces deploy/secure/acl.yaml;\n"
+                 "# the certificates of `socnav certs make --out certs` are mounted read-only from SOCNAV_CERTS\n"
+                 "# (their keys readable by the containers' user, uid 1000).\n" if secure else "")
+              + "# Every service is a Zenoh client of the router; any planner can be swapped by replacing\n"
               "# its service (same keys), or run on another host that connects to the router's port.\n"
               + profiles
               + "".join(f"# {line}\n" for line in textwrap.wrap("Environment: " + "; ".join(variables) + ".", 96)))
@@ -163,6 +197,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("file", metavar="FILE", help="a stack file, e.g. deploy/stacks/episode.yaml")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="a parameter for check (repeatable)")
+    parser.add_argument("--secure", action="store_true",
+                        help="compose: the secure profile (mutual TLS, the ACL, certificates mounted from SOCNAV_CERTS)")
     return parser
 
 
@@ -171,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "graph":
         sys.stdout.write(mermaid(stack))
     elif args.action == "compose":
-        sys.stdout.write(compose(stack, args.file))
+        sys.stdout.write(compose(stack, args.file, secure=args.secure))
     else:
         sys.stdout.write(json.dumps(check(stack, name_value_pairs(args.param, "--param")), indent=1) + "\n")
     return 0
