@@ -210,3 +210,17 @@ def test_the_secure_compose_file_is_generated_and_every_container_has_its_own_ce
             assert command[command.index("--listen") + 1].startswith("tls/") and "--acl" in command
         else:
             assert spec["environment"]["SOCNAV_ZENOH_CONNECT"] == "tls/router:7447", name
+
+
+def test_tls_and_acl_options_are_errors_naming_the_flag(certs, tmp_path):
+    tls = secure_options(certs, "sim")
+    for options, message in (
+            (ZenohOptions(tls_cert=tls["tls_cert"], tls_key=tls["tls_key"]), "--tls-ca: a TLS session needs the CA"),
+            (ZenohOptions(tls_ca=tls["tls_ca"], tls_cert=tls["tls_cert"]), "--tls-cert and --tls-key: give both"),
+            (ZenohOptions(**{**tls, "tls_key": str(tmp_path / "none.key")}), "--tls-key: .*none.key: no such file"),
+            (ZenohOptions(acl_file=str(tmp_path / "none.yaml")), "--acl: cannot read")):
+        with pytest.raises(ConfigError, match=message):
+            options.to_config()
+    (tmp_path / "bad.yaml").write_text("enabled: true\nrules: {}\n")
+    with pytest.raises(ConfigError, match="--acl: .*bad.yaml: rules: expected a list"):
+        load_acl(str(tmp_path / "bad.yaml"))
