@@ -110,13 +110,20 @@ def stop_event() -> threading.Event:
 
 class SeqStore:
     """Messages of several named inputs kept by seq (a window around the newest), plus the newest
-    arrival of each with its receive time (monotonic). Shares one condition variable."""
+    arrival of each with its receive time (monotonic). Shares one condition variable.
 
-    def __init__(self, names, condition: threading.Condition | None = None, keep: int = KEEP_SEQS):
+    A waiter in :meth:`wait_for` is woken only once everything it waits for is held (not by every
+    message: each wake-up is a thread switch on the control path); ``notify=False`` wakes no one.
+    """
+
+    def __init__(self, names, condition: threading.Condition | None = None, keep: int = KEEP_SEQS,
+                 notify: bool = True):
         self.cond = condition or threading.Condition()
         self._keep = keep
+        self._notify = notify
         self._by_seq: dict[str, dict[int, Message]] = {name: {} for name in names}
         self._newest: dict[str, tuple[Message, float]] = {}
+        self._awaited: list[tuple[str, int]] | None = None
 
     def put(self, name: str, message: Message) -> None:
         with self.cond:
@@ -126,7 +133,31 @@ class SeqStore:
                 for seq in [s for s in table if abs(s - message.seq) > self._keep]:
                     del table[seq]
             self._newest[name] = (message, time.monotonic())
-            self.cond.notify_all()
+            if self._notify and (self._awaited is None or self._holds(self._awaited)):
+                self.cond.notify_all()
+
+    def _holds(self, wanted: list[tuple[str, int]]) -> bool:
+        by_seq = self._by_seq
+        for name, seq in wanted:
+            if seq not in by_seq[name]:
+                return False
+        return True
+
+    def wait_for(self, wanted: list[tuple[str, int]], timeout: float, stop: threading.Event | None = None) -> bool:
+        """Block until every (name, seq) is held, ``stop`` is set or ``timeout`` passes (stop is
+        checked every 0.1 s); returns whether they are held."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            self._awaited = wanted
+            try:
+                while not self._holds(wanted):
+                    left = deadline - time.monotonic()
+                    if left <= 0 or (stop is not None and stop.is_set()):
+                        return False
+                    self.cond.wait(min(left, 0.1))
+                return True
+            finally:
+                self._awaited = None
 
     def get(self, name: str, seq: int) -> Message | None:
         with self.cond:
@@ -139,7 +170,7 @@ class SeqStore:
 
     def has(self, wanted: list[tuple[str, int]]) -> bool:
         with self.cond:
-            return all(seq in self._by_seq[name] for name, seq in wanted)
+            return self._holds(wanted)
 
     def missing(self, wanted: list[tuple[str, int]]) -> list[str]:
         with self.cond:
@@ -159,8 +190,12 @@ class Participant:
     """A service answering the simulator: per new state in realtime, per clock tick in lockstep.
 
     Subclasses set ``service`` and implement :meth:`needs`, :meth:`answer_tick`,
-    :meth:`answer_state` and :meth:`reset`; a worker thread calls them (never concurrently), and
-    the Zenoh callbacks only store messages. Inputs must include ``state`` and ``clock``.
+    :meth:`answer_state` and :meth:`reset`; they are never called concurrently. The answer is
+    computed in the Zenoh callback that stored the message completing it (a hand-off to another
+    thread cost a thread switch, about a tenth of a millisecond, on every command); a callback
+    that finds another answering leaves it a note to look again, so none waits. A worker thread
+    calls :meth:`idle` every 0.1 s and picks up anything left. Inputs must include ``state`` and
+    ``clock``.
     """
 
     service = "participant"
@@ -173,7 +208,10 @@ class Participant:
         self.mode: str | None = None if timing == "auto" else timing
         self.default_dt = dt
         self.stop = stop
-        self.store = SeqStore(list(inputs))
+        self.store = SeqStore(list(inputs), notify=False)
+        self._answering = threading.Lock()
+        self._pending = False
+        self._started = False
         self._requested: int | None = None
         self._answered: int | None = None
         self._cached: Answer = []
@@ -193,7 +231,8 @@ class Participant:
                         self.mode = message.mode
                     if message.mode == "lockstep":
                         self._requested = message.tick
-                    self.store.cond.notify_all()
+            if self._started:
+                self._answer()
         return store
 
     # Hooks --------------------------------------------------------------------------------------
@@ -250,6 +289,7 @@ class Participant:
         self.bus.liveliness_token(self.alive_key)
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()
+        self._started = True
         worker = threading.Thread(target=self._work, name=f"{self.service}-worker", daemon=True)
         worker.start()
         while not self.stop.wait(0.5):
@@ -288,19 +328,42 @@ class Participant:
                 return ("state", state)
         return None
 
-    def _work(self) -> None:
-        while not self.stop.is_set():
-            with self.store.cond:
-                job = self._next_job()
-                if job is None:
-                    self.store.cond.wait(0.1)
+    def _answer(self) -> None:
+        """Answer whatever can be answered now, unless another thread is answering (it is told
+        to look again, and does once it finishes)."""
+        while True:
+            self._pending = True
+            if not self._answering.acquire(blocking=False):
+                return
             try:
-                if job is None:
+                while self._pending and not self.stop.is_set():
+                    self._pending = False
+                    with self.store.cond:
+                        job = self._next_job()
+                    if job is not None:
+                        self._pending = True
+                        self._run_job(job)
+            finally:
+                self._answering.release()
+            if not self._pending or self.stop.is_set():
+                return
+
+    def _run_job(self, job) -> None:
+        try:
+            self._do(job)
+        except Exception:  # noqa: BLE001 - a bad tick must not kill the service
+            log.exception("%s failed to answer %s", self.service, job[0])
+
+    def _work(self) -> None:
+        """Every 0.1 s: what is left to answer (a tick still waiting is logged), then :meth:`idle`."""
+        self._answer()
+        while not self.stop.wait(0.1):
+            self._answer()
+            with self._answering:
+                try:
                     self.idle()
-                else:
-                    self._do(job)
-            except Exception:  # noqa: BLE001 - a bad tick must not kill the service
-                log.exception("%s failed to answer %s", self.service, job[0])
+                except Exception:  # noqa: BLE001
+                    log.exception("%s idle failed", self.service)
 
     def _do(self, job) -> None:
         kind = job[0]

@@ -96,14 +96,21 @@ class SimNode:
             log.info("participant %s %s", name, "alive" if alive else "GONE")
 
     def _publish_world(self, k: int, clock: bool = True) -> None:
+        """Tick k's world. Lockstep: state, obstacles, goal, clock (shared.node). Realtime: the
+        state last, as the participants answer each new state at once: the rest of the tick is
+        then decoded already (not competing with the answer) and the answer uses it."""
         sim = self.sim
         stamp = sim.time
-        self.pub_state.put(robot_message(sim.robot_state(), sim.wheel_speeds(), stamp, k))
+        state = robot_message(sim.robot_state(), sim.wheel_speeds(), stamp, k)
+        if self.timing == "lockstep":
+            self.pub_state.put(state)
         self.pub_obstacles.put(obstacles_message(sim.obstacles(), sim.room(), stamp, k))
         goal = self.scenario.robot.goal
         self.pub_goal.put(Goal(stamp=stamp, seq=k, x=float(goal[0]), y=float(goal[1])))
         if clock:
             self.pub_clock.put(ClockTick(stamp=stamp, seq=k, tick=k, dt=self.dt, mode=self.timing))
+        if self.timing != "lockstep":
+            self.pub_state.put(state)
 
     def _event(self, kind: str, detail: str = "") -> None:
         self.pub_events.put(EpisodeEvent(stamp=self.sim.time, seq=self.pub_events.next_seq(), kind=kind,
@@ -219,10 +226,7 @@ class SimNode:
         started = time.monotonic()
         resend_at = started + self.resend_timeout
         while True:
-            with self.store.cond:
-                self.store.cond.wait_for(lambda: self.stop.is_set() or self.store.has(wanted),
-                                         timeout=max(0.0, resend_at - time.monotonic()))
-            if self.store.has(wanted):
+            if self.store.wait_for(wanted, max(0.0, resend_at - time.monotonic()), self.stop):
                 break
             if self.stop.is_set():
                 return None
