@@ -74,8 +74,10 @@ def test_bench_recorder(tmp_path):
 
 def test_bench_lockstep(tmp_path):
     figures = _bench(tmp_path, "lockstep")
-    assert figures["lockstep_ticks_per_s"]["unit"] == "ticks/s"
-    _positive(figures, "lockstep_ticks_per_s")
+    for name in ("lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s"):
+        assert figures[name]["unit"] == "ticks/s" and figures[name]["floor"] == 2000.0, name
+    _positive(figures, "lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s", "lockstep_inprocess_ticks_per_s",
+              "lockstep_cnp_inprocess_ticks_per_s")
 
 
 @pytest.mark.slow
@@ -84,7 +86,26 @@ def test_bench_control(tmp_path):
     _positive(figures, "zenoh_rtt_median_ms", "zenoh_rtt_p99_ms", "control_latency_median_ms",
               "control_latency_p99_ms", "control_latency_sfm_median_ms")
     assert figures["zenoh_rtt_median_ms"]["value"] <= figures["zenoh_rtt_p99_ms"]["value"]
-    assert figures["control_latency_median_ms"]["value"] <= figures["control_latency_p99_ms"]["value"]
+    rtt = figures["zenoh_rtt_median_ms"]["value"]
+    for name in ("control_latency", "control_latency_sfm"):
+        assert figures[f"{name}_median_ms"]["value"] <= figures[f"{name}_p99_ms"]["value"], name
+        # the median's floor is the transport plus the model measured in the same run, capped
+        step = figures[f"{name}_step_ms"]["value"]
+        assert figures[f"{name}_median_ms"]["floor"] == pytest.approx(min(3 * (rtt + step), 0.5)), name
+        assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
+
+
+def test_bench_table_says_which_figures_meet_their_floor():
+    from services.tools.bench_cmd import figure, table
+
+    rows = table({"fast_ms": figure(0.4, "ms", 0.5), "slow_ms": figure(0.6, "ms", 0.5),
+                  "rate_ticks_per_s": figure(2500.0, "ticks/s", 2000.0), "low_rate": figure(100.0, "msgs/s", 200.0),
+                  "info_us": figure(7.0, "us")}).splitlines()
+    assert rows[0].startswith("| figure | value | unit | floor | ratio | meets |")
+    cells = {row.split("|")[1].strip(): [c.strip() for c in row.split("|")[2:-1]] for row in rows[2:]}
+    assert cells["fast_ms"] == ["0.4", "ms", "0.5", "0.80", "yes"]
+    assert cells["slow_ms"][-1] == "NO" and cells["rate_ticks_per_s"][-1] == "yes" and cells["low_rate"][-1] == "NO"
+    assert cells["info_us"] == ["7", "us", "", "", ""]
 
 
 def test_bench_refuses_an_unknown_group():

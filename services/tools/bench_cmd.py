@@ -1,7 +1,10 @@
 """``socnav bench``: speed benchmarks, written as ``{"NAME": {"value", "unit", "floor", "ratio"}}``.
 
-``floor`` is the target a value must reach (None when there is none) and ``ratio`` is
-value / floor. Benchmarks are grouped; name the groups to run (default: all).
+``floor`` is the target a value must reach (None when there is none; for a latency the bound
+it must stay under, for a rate the one it must reach), measured in the same run where it
+depends on the machine, and ``ratio`` is value / floor. The run prints a table of every figure
+with its floor, the ratio and whether it meets it. Benchmarks are grouped; name the groups to
+run (default: all).
 
 - ``sim``: in-process episode speed (simulator + SFM crowd + SFM expert) with 0, 10 and 20
   pedestrians, as a multiple of real time; target 200x with 10 pedestrians.
@@ -10,15 +13,19 @@ value / floor. Benchmarks are grouped; name the groups to run (default: all).
   ``Writer.add_message``), and a ``socnav recorder`` process fed over Zenoh at 10,000 msg/s
   (several times the lockstep stack's ~2,000 msg/s), which must drop nothing, and flooded by
   one Python publisher as fast as it can (reported).
-- ``lockstep``: ticks per second of a distributed lockstep episode (3 processes, 5 pedestrians),
-  from the first tick to the outcome.
+- ``lockstep``: ticks per second of a distributed lockstep episode (sim, pedestrians and the
+  SFM local planner as processes, 5 pedestrians), from the first tick to the outcome; the same
+  with ``cnp`` (the global planner a fourth process in the loop); both against the target of
+  2,000 ticks/s, beside the same episode in process.
 - ``collect``: seconds for 1000 ``paper`` demonstrations with the batch engine (file writing
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
 - ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, then
   ``sfm``) as processes: the state -> command latency (median, p99) seen by an observer, and the
-  Zenoh round trip to a ``socnav bus pong`` process.
+  Zenoh round trip to a ``socnav bus pong`` process. The median's floor is the transport and the
+  model measured here: min(3 x (round trip + the planner's step in process), 0.5 ms); the p99's
+  is 2 ms.
 """
 
 from __future__ import annotations
@@ -250,21 +257,46 @@ def bench_planners(repeat: int) -> Figures:
     return figures
 
 
+LOCKSTEP_TARGET = 2000.0
+"""ticks/s: a distributed lockstep tick at the transport's pace (about three round trips)."""
+
+
 def bench_lockstep(repeat: int) -> Figures:
-    """A distributed lockstep episode (sim, pedestrians and SFM local planner as processes):
-    ticks per second of wall time from the first tick to the outcome (the sim's own count)."""
+    """A distributed lockstep episode (sim, pedestrians and SFM local planner as processes; then
+    ``cnp``, whose global planner joins the loop): ticks per second of wall time from the first
+    tick to the outcome (the sim's own count); and the same episode in process."""
     import tempfile
 
+    from services.global_planner import registry as global_registry
+    from services.local_planner import registry
+    from services.planners import navigator
+    from services.stack.inprocess import run_episode
     from services.stack.launch import run_distributed
 
-    best = 0.0
+    scenario = crowd_scenario(5, 0)
+    figures: Figures = {}
     with tempfile.TemporaryDirectory() as tmp:
         scenario_file = Path(tmp) / "scenario.json"
-        scenarios.save([crowd_scenario(5, 0)], scenario_file)
-        for i in range(max(1, repeat)):
-            metrics = run_distributed(scenario_file, None, "sfm", Path(tmp) / f"run{i}", log_level="WARNING")
-            best = max(best, metrics["ticks_per_s"])
-    return {"lockstep_ticks_per_s": figure(best, "ticks/s")}
+        scenarios.save([scenario], scenario_file)
+        for planner, name in (("sfm", "lockstep_ticks_per_s"), ("cnp", "lockstep_cnp_ticks_per_s")):
+            best = 0.0
+            for i in range(max(1, repeat)):
+                metrics = run_distributed(scenario_file, None, planner, Path(tmp) / f"{planner}{i}",
+                                          log_level="WARNING")
+                best = max(best, metrics["ticks_per_s"])
+            figures[name] = figure(best, "ticks/s", LOCKSTEP_TARGET)
+    for planner, name in (("sfm", "lockstep_inprocess_ticks_per_s"), ("cnp", "lockstep_cnp_inprocess_ticks_per_s")):
+        spec = navigator(planner)
+        best = 0.0
+        for _ in range(max(1, repeat)):
+            local = registry.make(spec.local_planner)
+            replanner = (global_registry.make_replanner(spec.global_planner, None, 101, 0.0)
+                         if spec.global_planner else None)
+            began = time.perf_counter()
+            result = run_episode(scenario, local, global_planner=replanner)
+            best = max(best, (len(result.times) - 1) / (time.perf_counter() - began))
+        figures[name] = figure(best, "ticks/s")
+    return figures
 
 
 def bench_collect(repeat: int) -> Figures:
@@ -286,11 +318,56 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q))
 
 
+CONTROL_MEDIAN_CAP = 0.5
+"""ms: the state -> command median's floor is at most this."""
+CONTROL_P99 = 2.0
+"""ms: the state -> command p99's floor."""
+CONTROL_PLANNERS = (("cnp-local", "control_latency"), ("sfm", "control_latency_sfm"))
+
+
+def _step_times(planners: list[str], scenario: scenarios.Scenario) -> dict[str, float]:
+    """Median ``step`` time (ms) of each local planner in this process on one thread, on the world
+    views of an expert episode of the bench's scenario: the model's part of the control floor."""
+    import torch
+
+    from services.local_planner import registry
+    from services.stack.inprocess import run_episode
+
+    torch.set_num_threads(1)
+    expert, views = registry.make("sfm"), []
+
+    class Capturing:
+        """The expert, keeping every world view it is given."""
+
+        name = "sfm"
+
+        def reset(self) -> None:
+            expert.reset()
+
+        def step(self, view):
+            views.append(view)
+            return expert.step(view)
+
+    run_episode(scenario, Capturing())
+    medians = {}
+    for name in planners:
+        planner = registry.make(name)
+        planner.reset()
+        timings = []
+        for view in views:
+            began = time.perf_counter()
+            planner.step(view)
+            timings.append((time.perf_counter() - began) * 1e3)
+        medians[name] = _percentile(timings, 50)
+    return medians
+
+
 def bench_control(repeat: int) -> Figures:
     """The ``control`` stack (deploy/stacks/control.yaml) as OS processes over Zenoh (loopback):
     a realtime sim, a local planner and a ``socnav bus pong``, clients of the stack's router, as
     is this observer process. Control latency = time from a robot state to the planner's command
-    for it (matched by seq), both seen here; Zenoh RTT = ping to the pong (through the router)."""
+    for it (matched by seq), both seen here; Zenoh RTT = ping to the pong (through the router).
+    The floors come from the same run: the round trip and each planner's step in this process."""
     import tempfile
 
     from services.stack.launch import StackLauncher, load_stack
@@ -302,11 +379,12 @@ def bench_control(repeat: int) -> Figures:
     figures: Figures = {}
     robot = keys.RobotKeys()
     stack = load_stack("control")
+    scenario = scenarios.generate("paper", 1, 7)[0]
     with tempfile.TemporaryDirectory() as tmp:
         scenario_file = Path(tmp) / "scenario.json"
-        scenarios.save([scenarios.generate("paper", 1, 7)[0]], scenario_file)
+        scenarios.save([scenario], scenario_file)
         latencies: dict[str, list[float]] = {}
-        for planner in ("cnp-local", "sfm"):
+        for planner, _ in CONTROL_PLANNERS:
             state_at: dict[int, float] = {}
             command_at: dict[int, float] = {}
             params = {"scenario": scenario_file, "planner": planner, "max_ticks": 200 * max(1, repeat)}
@@ -325,15 +403,18 @@ def bench_control(repeat: int) -> Figures:
                         if not alive.wait(30.0):
                             raise SocnavError("bench control: the pong process never came alive")
                         rtt = measure_round_trips(bus, 500 * max(1, repeat))
-                        figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
-                        figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
                     run.finish(deadline)
             latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
             if len(latencies[planner]) < 50:
                 raise SocnavError(f"bench control: only {len(latencies[planner])} commands matched a state")
-        figures["control_latency_median_ms"] = figure(_percentile(latencies["cnp-local"], 50), "ms")
-        figures["control_latency_p99_ms"] = figure(_percentile(latencies["cnp-local"], 99), "ms")
-        figures["control_latency_sfm_median_ms"] = figure(_percentile(latencies["sfm"], 50), "ms")
+    steps = _step_times([planner for planner, _ in CONTROL_PLANNERS], scenario)
+    figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
+    figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
+    for planner, name in CONTROL_PLANNERS:
+        figures[f"{name}_step_ms"] = figure(steps[planner], "ms")
+        floor = min(3.0 * (rtt["median_ms"] + steps[planner]), CONTROL_MEDIAN_CAP)
+        figures[f"{name}_median_ms"] = figure(_percentile(latencies[planner], 50), "ms", floor)
+        figures[f"{name}_p99_ms"] = figure(_percentile(latencies[planner], 99), "ms", CONTROL_P99)
     return figures
 
 
@@ -362,9 +443,28 @@ def run(args: argparse.Namespace) -> int:
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(figures, indent=1) + "\n")
     os.replace(tmp, out)
-    for name, entry in figures.items():
-        target = f" (target {entry['floor']:g}, ratio {entry['ratio']:.2f})" if entry["floor"] else ""
-        value = entry["value"]
-        shown = f"{value:,.1f}" if abs(value) >= 100 else f"{value:.3g}"
-        print(f"{name}: {shown} {entry['unit']}{target}")
+    print(table(figures))
     return 0
+
+
+def higher_is_better(unit: str) -> bool:
+    """Rates and speed-ups must reach their floor; times, counts and fractions stay under it."""
+    return unit.endswith("/s") or unit.startswith("x ")
+
+
+def _shown(value: float) -> str:
+    return f"{value:,.1f}" if abs(value) >= 100 else f"{value:.3g}"
+
+
+def table(figures: Figures) -> str:
+    """A Markdown table: each figure, its unit, its floor, the ratio and whether it meets it."""
+    rows = ["| figure | value | unit | floor | ratio | meets |", "|---|---:|---|---:|---:|---|"]
+    for name, entry in figures.items():
+        floor, ratio = entry["floor"], entry["ratio"]
+        if floor:
+            meets = "yes" if (ratio >= 1.0 if higher_is_better(entry["unit"]) else ratio <= 1.0) else "NO"
+            cells = (_shown(floor), f"{ratio:.2f}", meets)
+        else:
+            cells = ("", "", "")
+        rows.append(f"| {name} | {_shown(entry['value'])} | {entry['unit']} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
