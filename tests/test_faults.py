@@ -1,0 +1,145 @@
+"""Faults with real processes: what the stack does when a part or the hub fails.
+
+Every service runs as its own process, a Zenoh client of a ``socnav router`` process on
+``tcp/127.0.0.1`` (multicast off), so the router itself can be killed and restarted; the test
+watches through a client session of its own. Realtime bounds are in sim time (state stamps).
+Elsewhere: the lost link across network namespaces (test_faults_link.py), the recorder killed
+(test_recorder_e2e.py), the slow but alive planner between its commands (test_nodes.py).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from helpers import QUIET, Collector, Processes, speed
+from services.local_planner.registry import make
+from services.sim.node import WATCHDOG
+from services.stack.inprocess import run_episode
+from services.stack.launch import REPO, kill_group
+from shared import keys, scenarios
+from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
+from shared.episode import DEFAULT_DT
+from shared.messages import RobotState, VelocityCommand
+
+RETRY_MAX = 4.0
+"""Zenoh's longest wait between reconnection attempts of a client (connect/retry/period_max_ms)."""
+ROBOT = keys.RobotKeys()
+SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
+
+
+def client(endpoint: str) -> list[str]:
+    return ["--mode", "client", "--connect", endpoint, "--no-multicast"]
+
+
+def start_router(processes: Processes, listen: str = "tcp/127.0.0.1:0"):
+    """A ``socnav router`` process; (child, its tcp endpoint) once it listens."""
+    router = processes.socnav(*QUIET, "router", "--listen", listen, "--no-multicast")
+    line = processes.lines(router, 1, timeout=30)[0]
+    endpoint = next(e for e in json.loads(line)["router"] if e.startswith("tcp/"))
+    return router, endpoint
+
+
+def watcher(endpoint: str) -> Bus:
+    return Bus.open(ZenohOptions(mode="client", connect=[endpoint], multicast=False))
+
+
+def test_a_router_restart_is_survived_by_every_service_without_restarting_them(processes, tmp_path):
+    """The router SIGKILLed while the robot drives and started again on its port 1 s later:
+    every client reconnects by itself, the robot drives again, the episode succeeds."""
+    router, endpoint = start_router(processes)
+    out = tmp_path / "out"
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(SCENARIO), "--timing", "realtime", "--out", str(out),
+                           *client(endpoint))
+    peds = processes.socnav(*QUIET, "pedestrians", "--scenario", str(SCENARIO), *client(endpoint))
+    planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *client(endpoint))
+    with watcher(endpoint) as bus:
+        states = Collector(bus, ROBOT.state, RobotState)
+        assert states.wait_for(lambda s: s.stamp > 3.0 and speed(s) > 0.3, 60), processes.text(sim)[-3000:]
+        killed = time.monotonic()
+        kill_group(router, signal.SIGKILL)
+        router.wait(10)
+        assert not states.wait_for(lambda s: True, 1.0, since=killed + 0.2), "states flowed without a router"
+        restarted = time.monotonic()
+        router, again = start_router(processes, endpoint)
+        assert again == endpoint
+        moving = states.wait_for(lambda s: speed(s) > 0.3, 30, since=restarted)
+        assert moving, f"the robot never drove again:\n{processes.text(sim)[-3000:]}"
+        assert processes.exit_code(sim, 90) == 0, processes.text(sim)[-3000:]
+    assert peds.poll() is None and planner.poll() is None, "the services kept running"
+    metrics = json.loads((out / "metrics.json").read_text())
+    resume = moving[0] - restarted
+    print(f"\nrouter killed while driving, restarted 1 s later: the robot drove again {resume:.2f} s after "
+          f"the restart; outcome {metrics['outcome']} after {metrics['time']:.1f} s, "
+          f"watchdog stops {metrics['stats']['watchdog_stops']}")
+    assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] >= 1
+    assert resume <= DEFAULT_LEASE_MS / 1000 + RETRY_MAX + 2.0
+
+
+SLOW = 3 * DEFAULT_DT
+"""The slow peer's extra time per planner step: three ticks."""
+
+
+def corridor(tmp_path, goal_y: float, pedestrian: bool = True) -> tuple[Path, object]:
+    """A short drive, a pedestrian crossing ahead; (file, scenario)."""
+    data = {"name": "fault-corridor", "seed": 5, "time_limit": 40.0,
+            "robot": {"start": [0.0, 0.0], "goal": [0.0, goal_y]},
+            "obstacles": [{"center": [-1.0, goal_y / 2], "radius": 0.3}],
+            "pedestrians": [{"start": [2.5, goal_y / 2 + 1.0], "goal": [-2.5, goal_y / 2 + 1.0], "speed": 0.8}]
+            if pedestrian else []}
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(data))
+    return path, scenarios.load(path)[0]
+
+
+def slow_planner(processes: Processes, endpoint: str, *extra: str):
+    return processes.start([sys.executable, str(REPO / "tests" / "slow_planner.py"), "--delay", str(SLOW),
+                            "--planner", "sfm", *extra, *client(endpoint)])
+
+
+def test_lockstep_waits_for_a_planner_three_ticks_slow_and_stays_bit_identical(processes, tmp_path):
+    path, scenario = corridor(tmp_path, goal_y=2.5)
+    router, endpoint = start_router(processes)
+    out = tmp_path / "out"
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "lockstep", "--out", str(out),
+                           *client(endpoint))
+    processes.socnav(*QUIET, "pedestrians", "--scenario", str(path), *client(endpoint))
+    slow_planner(processes, endpoint)
+    assert processes.exit_code(sim, 120) == 0, processes.text(sim)[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    local = run_episode(scenario, make("sfm"))
+    print(f"\nlockstep with a planner {SLOW:.2f} s slow per step: {metrics['stats']['ticks']} ticks at "
+          f"{metrics['ticks_per_s']:.1f} ticks/s, {metrics['stats']['resends']} re-sends, outcome {metrics['outcome']}")
+    assert metrics["outcome"] == local.outcome.value == "success"
+    assert np.array_equal(np.load(out / "trajectory.npz")["robot"], local.robot), "bit for bit the in-process run"
+    assert metrics["ticks_per_s"] < 1.0 / SLOW, "the sim waited for every answer"
+    assert metrics["stats"]["resends"] == 0
+
+
+def test_realtime_keeps_its_watchdog_promise_with_a_planner_three_ticks_slow(processes, tmp_path):
+    """Each command of a planner 0.15 s slow is younger than the watchdog's 0.5 s when applied: the
+    robot drives on every one and is never braked, and reaches the goal."""
+    path, _ = corridor(tmp_path, goal_y=4.0)
+    router, endpoint = start_router(processes)
+    out = tmp_path / "out"
+    with watcher(endpoint) as bus:
+        commands = Collector(bus, ROBOT.cmd_vel, VelocityCommand)
+        sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
+                               *client(endpoint))
+        processes.socnav(*QUIET, "pedestrians", "--scenario", str(path), *client(endpoint))
+        slow_planner(processes, endpoint)
+        assert processes.exit_code(sim, 120) == 0, processes.text(sim)[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    times = [t for t, _, _ in commands.items]
+    gaps = np.diff(times)
+    print(f"\nrealtime with a planner {SLOW:.2f} s slow per step: commands every {np.median(gaps):.3f} s "
+          f"(longest gap {gaps.max():.3f} s), watchdog stops {metrics['stats']['watchdog_stops']}, "
+          f"outcome {metrics['outcome']} after {metrics['time']:.1f} s")
+    assert metrics["outcome"] == "success"
+    assert np.median(gaps) >= SLOW, "the planner really was slow"
+    assert gaps.max() + DEFAULT_DT < WATCHDOG and metrics["stats"]["watchdog_stops"] == 0
