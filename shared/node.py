@@ -41,6 +41,7 @@ before the first one.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import threading
@@ -89,6 +90,14 @@ def load_scenario(path: str, name: str | None) -> Scenario:
         if scenario.name == name:
             return scenario
     raise ConfigError(f"--scenario-name: no scenario {name!r} in {path}")
+
+
+def settle() -> None:
+    """Move everything built at start-up (modules, models) out of the garbage collector's view
+    (``gc.freeze``), so a collection during the run scans only what the run allocates: a full
+    collection over a loaded torch costs milliseconds, the tail of the control latency."""
+    gc.collect()
+    gc.freeze()
 
 
 def stop_event() -> threading.Event:
@@ -286,6 +295,7 @@ class Participant:
             if time.monotonic() > deadline:
                 log.warning("%s: not ready after %.0f s, declaring the token anyway", self.service, READY_TIMEOUT)
                 break
+        settle()
         self.bus.liveliness_token(self.alive_key)
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()

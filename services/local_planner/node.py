@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 from services.local_planner import registry
 from shared import keys
@@ -115,6 +116,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     resolve_timing_alias(args)
     planner = registry.make(args.planner)
+    if "torch" in sys.modules:  # a learned planner: small batches, where a thread pool only adds wake-ups
+        sys.modules["torch"].set_num_threads(1)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
         node = LocalPlannerNode(bus, planner, args.robot, args.timing, args.dt, stop,

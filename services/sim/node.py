@@ -37,7 +37,7 @@ from shared.cli import add_scenario_arguments, command_parser
 from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from shared.errors import ConfigError, SocnavError
 from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
-from shared.node import RESEND_TIMEOUT, TIMINGS, SeqStore, add_timing_arguments, load_scenario, stop_event
+from shared.node import RESEND_TIMEOUT, TIMINGS, SeqStore, add_timing_arguments, load_scenario, settle, stop_event
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
 from shared.wire import obstacles_message, pedestrians_array, robot_message
@@ -136,6 +136,7 @@ class SimNode:
         """Run the episode; 0 when it ended (outcome, max ticks or signal), 1 when aborted."""
         if not self._wait_for_participants():
             return 0 if self.stop.is_set() else 1
+        settle()
         self._event("started")
         self._wall_start = time.monotonic()
         try:
