@@ -387,13 +387,14 @@ def bench_control(repeat: int) -> Figures:
         for planner, _ in CONTROL_PLANNERS:
             state_at: dict[int, float] = {}
             command_at: dict[int, float] = {}
+            pinging = threading.Event()  # no latency is taken while this process pings
             params = {"scenario": scenario_file, "planner": planner, "max_ticks": 200 * max(1, repeat)}
             deadline = time.monotonic() + 60 + 15 * repeat
             with StackLauncher(stack, params, Path(tmp) / planner, "WARNING") as run:
                 run.start(deadline, nodes=[])
                 with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
-                    bus.subscribe(robot.state, RobotState,
-                                  lambda _k, m: state_at.setdefault(m.seq, time.perf_counter()))
+                    bus.subscribe(robot.state, RobotState, lambda _k, m: pinging.is_set()
+                                  or state_at.setdefault(m.seq, time.perf_counter()))
                     bus.subscribe(robot.cmd_vel, VelocityCommand,
                                   lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
                     run.start(deadline)
@@ -402,7 +403,10 @@ def bench_control(repeat: int) -> Figures:
                         bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
                         if not alive.wait(30.0):
                             raise SocnavError("bench control: the pong process never came alive")
+                        pinging.set()
                         rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                        time.sleep(0.01)
+                        pinging.clear()
                     run.finish(deadline)
             latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
             if len(latencies[planner]) < 50:
