@@ -15,20 +15,26 @@ Two engines (``--engine``) drive the expert through the same world rules:
   ``"engine": "batch"``. Pedestrians are not modelled, so a suite with any is refused.
 - ``sim``: each scenario in the pymunk simulator with the scalar expert and the pedestrian crowd
   (all cores in one process, as in ``socnav run``), episodes in parallel worker processes
-  (``--workers``). The reference, and what ``socnav models rebuild`` uses, so the shipped
+  (``--jobs``). The reference, and what ``socnav models rebuild`` uses, so the shipped
   weights stay reproducible; the default for suites with pedestrians.
+
+Either engine spreads its episodes over ``workers`` local processes or a Ray cluster (``ray``,
+``services.stack.jobs``; the batch engine as one contiguous slice of the suite per worker); the
+dataset is the same for any split, in suite order.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 from tqdm import tqdm
 
+from services.stack.jobs import each, run_jobs
 from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
 from shared.errors import ConfigError
@@ -95,11 +101,13 @@ def _demonstrate(job: tuple[scenarios.Scenario, float, str]) -> Demonstrations:
 
 def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,
             workers: int | None = None, keep_failures: bool = False, progress: bool = True,
-            meta: dict | None = None, engine: str = "sim", expert: str = "sfm") -> Demonstrations:
+            meta: dict | None = None, engine: str = "sim", expert: str = "sfm",
+            ray: str | None = None) -> Demonstrations:
     """Demonstrations of every scenario, in suite order (deterministic for any worker count).
 
-    ``engine`` "sim" runs each episode in the simulator (``workers`` processes); "batch" runs
-    them all in numpy and refuses a suite with pedestrians (ConfigError naming ``--engine``).
+    ``engine`` "sim" runs each episode in the simulator (``workers`` processes, default CPUs);
+    "batch" runs them in numpy (``workers`` slices of the suite, default 1) and refuses a suite
+    with pedestrians (ConfigError naming ``--engine``). ``ray``: on that Ray cluster instead.
     ``expert`` (:data:`EXPERTS`) demonstrates; the batch engine has only the SFM expert.
     """
     if expert not in EXPERTS:
@@ -107,10 +115,10 @@ def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_ST
     if engine == "batch":
         if expert != "sfm":
             raise ConfigError(f"--engine batch: only the sfm expert runs in the batch engine, not {expert!r}")
-        parts = _collect_batch(suite, noise_std, progress)
+        parts = _collect_batch(suite, noise_std, progress, workers or 1, ray)
         engine_meta = {"engine": "batch"}
     elif engine == "sim":
-        parts = _collect_sim(suite, noise_std, workers, progress, expert)
+        parts = _collect_sim(suite, noise_std, workers, progress, expert, ray)
         engine_meta = {}
     else:
         raise ConfigError(f"--engine: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
@@ -121,45 +129,48 @@ def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_ST
 
 
 def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int | None,
-                 progress: bool, expert: str = "sfm") -> list[Demonstrations]:
+                 progress: bool, expert: str = "sfm", ray: str | None = None) -> list[Demonstrations]:
     """One simulator episode per scenario, in worker processes."""
     return run_episodes(_demonstrate, [(scenario, noise_std, expert) for scenario in suite], workers,
-                        "demonstrations", progress, chunksize=8)
+                        "demonstrations", progress, chunksize=8, ray=ray)
 
 
 def run_episodes(episode: Callable[[Any], Demonstrations], jobs: list, workers: int | None, desc: str,
-                 progress: bool, chunksize: int = 8) -> list[Demonstrations]:
+                 progress: bool, chunksize: int = 8, ray: str | None = None) -> list[Demonstrations]:
     """``episode(job)`` for every job, in job order, in ``workers`` processes (default: CPUs; 1:
-    in this process), with a progress bar. ``episode`` must be a module-level function."""
+    in this process) or on the Ray cluster at ``ray``, ``chunksize`` jobs per task, with a
+    progress bar. ``episode`` must be a module-level function."""
     workers = workers or min(len(jobs), os.cpu_count() or 1)
+    per_worker = max(1, math.ceil(len(jobs) / (chunksize * max(1, workers))))
     with tqdm(total=len(jobs), desc=desc, unit="ep", disable=not progress) as bar:
-        if workers <= 1:
-            parts = []
-            for job in jobs:
-                parts.append(episode(job))
-                bar.update(1)
-            return parts
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            parts = []
-            for part in pool.map(episode, jobs, chunksize=chunksize):
-                parts.append(part)
-                bar.update(1)
-            return parts
+        return run_jobs(each(episode), jobs, jobs=max(1, workers), ray=ray, done=lambda _part: bar.update(1),
+                        chunks_per_worker=per_worker)
 
 
-def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: bool) -> list[Demonstrations]:
-    """Every scenario's episode in one numpy batch rollout (no pedestrians)."""
-    from services.local_planner.expert.batch import BatchSFMExpert
-    from services.sim.batch import rollout
-
+def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: bool, workers: int = 1,
+                   ray: str | None = None) -> list[Demonstrations]:
+    """Every scenario's episode in numpy batch rollouts (no pedestrians), one slice of the suite
+    per worker."""
     crowded = next((s for s in suite if s.pedestrians), None)
     if crowded is not None:
         raise ConfigError(f"--engine batch: scenario {crowded.name!r} has pedestrians, which the batch "
                           "engine does not simulate; use --engine sim")
     with tqdm(total=len(suite), desc="demonstrations", unit="ep", disable=not progress) as bar:
-        episodes = rollout(suite, BatchSFMExpert(noise_std=noise_std), progress=bar.update)
+        return run_jobs(functools.partial(batch_chunk, noise_std=noise_std), suite, jobs=workers, ray=ray,
+                        done=lambda _part: bar.update(1), chunks_per_worker=1)
+
+
+def batch_chunk(chunk: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,
+                done: Callable[[Any], object] | None = None) -> list[Demonstrations]:
+    """One numpy batch rollout of ``chunk`` as one-episode datasets, in order (``done(None)`` as
+    each episode ends)."""
+    from services.local_planner.expert.batch import BatchSFMExpert
+    from services.sim.batch import rollout
+
+    ended = None if done is None else (lambda n: [done(None) for _ in range(n)])
+    episodes = rollout(chunk, BatchSFMExpert(noise_std=noise_std), progress=ended)
     return [from_episode(e.times, e.robot, e.commands, e.obstacles, e.pedestrians, s.robot.start,
-                         s.robot.goal, e.outcome.value, s.name, room=room_of(s)) for s, e in zip(suite, episodes)]
+                         s.robot.goal, e.outcome.value, s.name, room=room_of(s)) for s, e in zip(chunk, episodes)]
 
 
 def collect_spec(spec: DataSpec, out: str | Path, progress: bool = True, workers: int | None = None,

@@ -6,6 +6,10 @@ episodes are kept unless ``--keep-failures``. Engines and output: ``services.lea
 With ``--driver NAVIGATOR`` (DAgger, ``services.learning.dagger``) that navigator drives (its
 checkpoint ``--driver-weights``, its path from ``--global-planner``) and the noise-free SFM
 expert labels every state it visits; every episode is kept.
+
+``--jobs N`` spreads the episodes over N worker processes (default: every CPU with the
+simulator, 1 with the batch engine), ``--ray ADDRESS`` over a Ray cluster; the dataset holds the
+same arrays for any N, in suite order.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 
 from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, EXPERTS, collect
+from services.stack.jobs import check_jobs, check_ray_address
 from services.tools.scenarios_cmd import add_family_options, family_options
 from shared import scenarios
 from shared.cli import command_parser, known_names
@@ -32,7 +37,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--engine", choices=ENGINES, default=None,
                         help="batch (numpy, all episodes at once; no pedestrians) or sim (the pymunk "
                              "simulator per episode); default: batch unless the suite has pedestrians")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes of --engine sim (default: CPUs)")
+    parser.add_argument("--jobs", "--workers", dest="jobs", type=int, default=None, metavar="N",
+                        help="worker processes (default: CPUs with --engine sim, 1 with batch); same data for any N")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run the episodes on the Ray cluster at ADDRESS (HOST:PORT, ray://HOST:PORT or auto; "
+                             "needs the ray extra: pip install -e '.[ray]')")
     parser.add_argument("--expert", choices=EXPERTS, default="sfm",
                         help="demonstrator / DAgger labeller: sfm (the paper's) or vo (the crowd expert)")
     parser.add_argument("--keep-failures", action="store_true", help="keep collisions and timeouts")
@@ -45,6 +54,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.jobs is not None:
+        check_jobs(args.jobs)
+    if args.ray is not None:
+        check_ray_address(args.ray)
+        if args.jobs is not None:
+            raise ConfigError("--jobs/--ray: give one of them (on a Ray cluster its CPUs set the parallelism)")
     if args.scenarios:
         suite = scenarios.load(args.scenarios)
         meta = {"scenarios": args.scenarios}
@@ -61,8 +76,8 @@ def run(args: argparse.Namespace) -> int:
     if args.driver_weights is not None or args.global_planner is not None:
         raise ConfigError("--driver-weights/--global-planner: only with --driver")
     engine = args.engine or ("sim" if args.expert != "sfm" or any(s.pedestrians for s in suite) else "batch")
-    data = collect(suite, args.noise_std, args.workers, args.keep_failures, not args.no_progress, meta,
-                   engine=engine, expert=args.expert)
+    data = collect(suite, args.noise_std, args.jobs, args.keep_failures, not args.no_progress, meta,
+                   engine=engine, expert=args.expert, ray=args.ray)
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations ({data.samples} samples; "
           f"{data.meta['episodes_run'] - len(data)} failures dropped; engine {engine}) to {args.out}")
@@ -79,7 +94,9 @@ def run_dagger(args: argparse.Namespace, suite: list[scenarios.Scenario], meta: 
         known_names([args.global_planner], global_names(), "global planner", "--global-planner")
     if args.engine == "batch":
         raise ConfigError("--engine batch: a --driver runs in the simulator (--engine sim)")
-    data = collect_dagger(suite, args.driver, args.global_planner, args.driver_weights, args.workers,
+    if args.ray is not None:
+        raise ConfigError("--ray: a --driver collects in local processes only (use --jobs)")
+    data = collect_dagger(suite, args.driver, args.global_planner, args.driver_weights, args.jobs,
                           not args.no_progress, meta, expert=args.expert)
     data.save(args.out)
     print(f"wrote {len(data)} labelled episodes ({data.samples} samples; driver {args.driver} "

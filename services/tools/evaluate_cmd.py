@@ -6,13 +6,16 @@ time-to-collision, mean distance to people) and, for planners that say who drove
 (``{source: ticks}``); ``socnav report`` turns results files into tables and plots. ``--dt`` is
 the control period and sim step (default 0.05 s, 20 Hz; up to 0.5 s), to see how planners fare
 embedded in a slower loop; the results record it as a top-level ``dt``. Exits 0 when the run
-completed, whatever the outcomes.
+completed, whatever the outcomes. ``--jobs N`` runs the episodes in N worker processes and
+``--ray ADDRESS`` on a Ray cluster (``services.stack.jobs``); the results file is byte for byte
+the one of ``--jobs 1``, episodes in the same order.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import os
@@ -23,6 +26,7 @@ from tqdm import tqdm
 from services.global_planner import registry as global_registry
 from services.planners import build_navigator, navigator, navigator_names
 from services.stack.inprocess import run_episode
+from services.stack.jobs import check_jobs, check_ray_address, run_jobs
 from shared import scenarios
 from shared.cli import command_parser
 from shared.episode import DEFAULT_DT
@@ -46,6 +50,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--dt", type=float, default=DEFAULT_DT, metavar="SECONDS",
                         help=f"control period and sim step, s, in (0, {MAX_DT:g}] (default {DEFAULT_DT}, 20 Hz); "
                              "with --distributed every node of the stack gets it")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="worker processes (default 1: this process); results are identical for any N")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run the episodes on the Ray cluster at ADDRESS (HOST:PORT, ray://HOST:PORT or auto; "
+                             "needs the ray extra: pip install -e '.[ray]')")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -58,31 +67,47 @@ def control_period(dt: float) -> float:
 
 
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
-             progress: bool = True, global_planner: str | None = None, dt: float = DEFAULT_DT) -> dict:
+             progress: bool = True, global_planner: str | None = None, dt: float = DEFAULT_DT,
+             jobs: int = 1, ray: str | None = None) -> dict:
     """Run every scenario with every planner, ticks of ``dt`` s; the results dictionary of
     ARCHITECTURE.md plus ``dt``.
 
     With ``global_planner`` each episode's local planner gets that planner's path (planned at the
-    first tick, as the lockstep service does).
+    first tick, as the lockstep service does). ``jobs`` worker processes or the Ray cluster at
+    ``ray`` share the episodes; the results do not depend on either.
     """
-    planners = {name: build_navigator(navigator(name, global_planner)) for name in planner_names}
-    episodes = []
-    total = len(suite) * len(planner_names)
-    with tqdm(total=total, desc="episodes", unit="ep", disable=not progress) as bar:
-        for name, (planner, replanner) in planners.items():
-            for scenario in suite:
-                result = run_episode(scenario, planner, global_planner=replanner, dt=dt)
-                row = {"scenario": scenario.name, "planner": name, **result.metrics,
-                       "collided_with": result.collided_with}
-                if "drivers" in result.info:
-                    row["drivers"] = result.info["drivers"]
-                episodes.append(row)
-                bar.update(1)
-                bar.set_postfix_str(f"{name}: {result.outcome.value}")
+    for name in planner_names:
+        navigator(name, global_planner)
+    work = [(name, scenario) for name in planner_names for scenario in suite]
+    with tqdm(total=len(work), desc="episodes", unit="ep", disable=not progress) as bar:
+        def done(row: dict) -> None:
+            bar.update(1)
+            bar.set_postfix_str(f"{row['planner']}: {row['outcome']}")
+
+        episodes = run_jobs(functools.partial(evaluate_chunk, global_planner=global_planner, dt=dt), work,
+                            jobs=jobs, ray=ray, done=done)
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
     return {"episodes": episodes, "summary": summary, "dt": dt}
+
+
+def evaluate_chunk(chunk: list[tuple[str, scenarios.Scenario]], global_planner: str | None = None,
+                   dt: float = DEFAULT_DT, done=None) -> list[dict]:
+    """The results rows of (planner name, scenario) episodes, in order; every navigator of the chunk
+    is built once, before the first episode, and reset for each (``done(row)`` after each)."""
+    planners = {name: build_navigator(navigator(name, global_planner)) for name in dict.fromkeys(n for n, _ in chunk)}
+    rows = []
+    for name, scenario in chunk:
+        planner, replanner = planners[name]
+        result = run_episode(scenario, planner, global_planner=replanner, dt=dt)
+        row = {"scenario": scenario.name, "planner": name, **result.metrics, "collided_with": result.collided_with}
+        if "drivers" in result.info:
+            row["drivers"] = result.info["drivers"]
+        rows.append(row)
+        if done is not None:
+            done(row)
+    return rows
 
 
 def evaluate_distributed(suite_file: str, suite: list[scenarios.Scenario], planner_names: list[str],
@@ -155,6 +180,12 @@ def plot_summary(summary: dict, out_png: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     dt = control_period(args.dt)
+    jobs = check_jobs(args.jobs)
+    ray = None if args.ray is None else check_ray_address(args.ray)
+    if args.distributed and (jobs != 1 or ray is not None):
+        raise ConfigError("--jobs/--ray: not with --distributed (each episode is already a stack of processes)")
+    if ray is not None and jobs != 1:
+        raise ConfigError("--jobs/--ray: give one of them (on a Ray cluster its CPUs set the parallelism)")
     suite = scenarios.load(args.scenarios)
     out = Path(args.out)
     if args.distributed:
@@ -162,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
                                        not args.no_progress, args.global_planner, dt)
     else:
         results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner,
-                           dt=dt)
+                           dt=dt, jobs=jobs, ray=ray)
     write_results(results, out)
     for name, figures in results["summary"].items():
         mean_time = figures["mean_time"]
