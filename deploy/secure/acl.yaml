@@ -53,6 +53,22 @@ rules:
     flows: [egress]
     permission: allow
     key_exprs: *alive_all
+  - id: sim-alive
+    messages: [liveliness_token]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &alive_sim [socnav/alive/sim, socnav/*/alive/sim]
+  # the participants watch the sim's token: a restarted sim resets them (shared.node)
+  - id: watches-the-sim
+    messages: [declare_liveliness_subscriber]
+    flows: [ingress]
+    permission: allow
+    key_exprs: *alive_sim
+  - id: sees-the-sim
+    messages: [liveliness_token]
+    flows: [egress]
+    permission: allow
+    key_exprs: *alive_sim
 
   # pedestrians: the crowd, from the robot's state, the obstacles and the clock.
   - id: pedestrians-publishes
@@ -191,19 +207,19 @@ policies:
   - id: sim
     subjects: [sim]
     rules: [sim-publishes, sim-finds-subscribers, sim-subscribes, sim-receives, sim-watches-liveliness,
-            sim-sees-liveliness]
+            sim-sees-liveliness, sim-alive]
   - id: pedestrians
     subjects: [pedestrians]
     rules: [pedestrians-publishes, pedestrians-finds-subscribers, pedestrians-subscribes, pedestrians-receives,
-            pedestrians-alive]
+            pedestrians-alive, watches-the-sim, sees-the-sim]
   - id: local-planner
     subjects: [local-planner]
     rules: [local-planner-publishes, local-planner-finds-subscribers, local-planner-subscribes,
-            local-planner-receives, local-planner-alive]
+            local-planner-receives, local-planner-alive, watches-the-sim, sees-the-sim]
   - id: global-planner
     subjects: [global-planner]
     rules: [global-planner-publishes, global-planner-finds-subscribers, global-planner-subscribes,
-            global-planner-receives, global-planner-alive]
+            global-planner-receives, global-planner-alive, watches-the-sim, sees-the-sim]
   - id: recorder
     subjects: [recorder]
     rules: [subscribes-to-everything, receives-everything, recorder-alive]

@@ -13,12 +13,16 @@ Timing (``--timing``; ``--mode`` is the Zenoh session mode):
   as an overrun). Each tick applies the newest ``cmd_vel`` and the newest pedestrian states, steps
   and publishes (STREAM QoS). Watchdog: a command is applied over a tick only if it will still be
   younger than 0.5 s (by receive time) at the tick's end; otherwise, or with no command, the
-  robot brakes to a stop at once (wheel speeds zeroed: an emergency stop, not the acceleration
-  ramp), so no stale command ever moves the robot.
+  robot-side safe controller (services.sim.safety) drives from the sim's own view: it brakes to a
+  stop at once (wheel speeds zeroed, an emergency stop) where standing still stays clear, and
+  steps out of the predicted path of a moving obstacle or person where it does not. No stale
+  command ever moves the robot; a fresh command hands back at once. ``metrics.json`` keeps the
+  spans under the controller (``safety``) and the oldest command applied (``max_command_age``).
 - ``lockstep``: see shared.node for the protocol; reproduces services.stack.inprocess.run_episode's
   tick order exactly, so a distributed run gives the in-process trajectory bit for bit.
 
-Both modes first wait (``--start-timeout``) for the liveliness tokens of ``--participants``.
+Both modes first wait (``--start-timeout``) for the liveliness tokens of ``--participants``. The
+sim's own token ``alive/sim`` lets the participants notice a restarted sim (shared.node).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import time
 from pathlib import Path
 
 from services.sim.core import Simulator
+from services.sim.safety import Takeover
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.cli import add_scenario_arguments, command_parser
@@ -70,7 +75,9 @@ class SimNode:
         self.recorder = EpisodeRecorder(scenario, tick_limit(scenario, dt) + 1)
         self.has_crowd = bool(scenario.pedestrians) and "pedestrians" in participants
         self.planner_name = "unknown"
-        self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0}
+        self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0,
+                      "max_command_age": 0.0}
+        self.safety = Takeover()
         self.outcome_kind = "stopped"
 
         world_qos = RELIABLE if timing == "lockstep" else STREAM
@@ -84,6 +91,7 @@ class SimNode:
         bus.subscribe(self.keys.pedestrians, Pedestrians, lambda _k, m: self.store.put("peds", m))
         self._alive: set[str] = set()
         bus.watch_liveliness(self.keys.alive_all, self._on_alive)
+        bus.liveliness_token(self.keys.alive("sim"))
 
     # Bus ---------------------------------------------------------------------------------------
 
@@ -172,7 +180,7 @@ class SimNode:
         wall = getattr(self, "_wall_time", 0.0)
         extra = {"outcome": self.outcome_kind, "timing": self.timing, "dt": self.dt,
                  "wall_time": wall, "ticks_per_s": self.stats["ticks"] / wall if wall > 0 else None,
-                 "stats": dict(self.stats)}
+                 "stats": dict(self.stats), "safety": self.safety.report()}
         return write_episode(self.result(), self.scenario, out_dir, self.planner_name, extra)
 
     def _record_command(self, k: int, command, theta: float) -> None:
@@ -272,14 +280,18 @@ class SimNode:
             command = (message.vx, message.vy, message.omega) if fresh else None
             if fresh:
                 self.planner_name = message.source or self.planner_name
+                self.stats["max_command_age"] = max(self.stats["max_command_age"], now - received + dt)
+                self.safety.release(sim.time)
             elif not stale:
                 self.stats["watchdog_stops"] += 1
-                log.warning("watchdog: no cmd_vel for %.2f s, stopping the robot", now - received)
+                log.warning("watchdog: no cmd_vel for %.2f s, the safe controller drives", now - received)
             if fresh and stale:
                 log.info("cmd_vel from %s: driving", message.source or "?")
             stale = not fresh
             if command is None:
-                sim.brake()
+                command = self.safety.drive(sim.view())
+                if command is None:
+                    sim.brake()
             self._record_command(k, command, float(sim.robot_state()[2]))
             peds, _ = self.store.newest("peds")
             if peds is not None and self.has_crowd and peds.seq > applied_peds:
