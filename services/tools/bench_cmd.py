@@ -41,6 +41,7 @@ from typing import Callable
 
 import numpy as np
 
+from services.tools import bench_growth
 from shared import scenarios
 from shared.cli import command_parser, known_names
 from shared.errors import SocnavError
@@ -424,7 +425,7 @@ def bench_control(repeat: int) -> Figures:
 
 GROUPS: dict[str, Callable[[int], Figures]] = {
     "sim": bench_sim, "lockstep": bench_lockstep, "collect": bench_collect, "planners": bench_planners,
-    "recorder": bench_recorder, "control": bench_control,
+    "recorder": bench_recorder, "control": bench_control, **bench_growth.GROUPS,
 }
 
 
