@@ -448,6 +448,8 @@ def run(args: argparse.Namespace) -> int:
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(figures, indent=1) + "\n")
     os.replace(tmp, out)
+    if bench_growth.write_plot(figures, out.with_suffix(".png")):
+        print(f"growth curves: {out.with_suffix('.png')}")
     print(table(figures))
     return 0
 
