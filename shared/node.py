@@ -31,6 +31,9 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
    (idempotent: the core is stepped exactly once per tick), so a dropped sample cannot deadlock.
    After ``--answer-timeout`` without answers the sim aborts the episode.
 6. A tick 0 after later ticks is a new episode: participants reset their cores.
+7. A sim that goes away (its token ``alive/sim`` vanishes: it exited, was killed or lost its link
+   for longer than the lease) ends the episode for the participants too, in either timing: they
+   drop every buffered input and reset their cores, so a restarted sim starts afresh.
 
 Realtime: the sim steps on the wall clock; participants answer each new ``state`` with the
 newest data they hold (same messages, STREAM/CONTROL QoS). Participants started with
@@ -177,6 +180,13 @@ class SeqStore:
         with self.cond:
             return self._newest.get(name, (None, float("-inf")))
 
+    def clear(self) -> None:
+        """Forget every message (a new episode: the old seqs mean nothing)."""
+        with self.cond:
+            for table in self._by_seq.values():
+                table.clear()
+            self._newest.clear()
+
     def has(self, wanted: list[tuple[str, int]]) -> bool:
         with self.cond:
             return self._holds(wanted)
@@ -213,6 +223,8 @@ class Participant:
                  robot: str = keys.DEFAULT_ROBOT):
         self.bus = bus
         self.alive_key = keys.RobotKeys(robot).alive(self.service)
+        self.sim_key = keys.RobotKeys(robot).alive("sim")
+        self._sim_seen = False
         self.timing = timing
         self.mode: str | None = None if timing == "auto" else timing
         self.default_dt = dt
@@ -227,7 +239,7 @@ class Participant:
         self._waiting_since: tuple[int, float] | None = None
         self._last_state_msg: Message | None = None
         self._publishers: dict[tuple[str, str], TypedPublisher] = {}
-        self.stats = {"ticks": 0, "resends": 0, "realtime_answers": 0}
+        self.stats = {"ticks": 0, "resends": 0, "realtime_answers": 0, "sim_resets": 0}
         for name, spec in inputs.items():
             bus.subscribe(spec.key, spec.message_type, self._storer(name))
 
@@ -297,6 +309,7 @@ class Participant:
                 break
         settle()
         self.bus.liveliness_token(self.alive_key)
+        self.bus.watch_liveliness(self.sim_key, self._on_sim)
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()
         self._started = True
@@ -309,6 +322,24 @@ class Participant:
         worker.join(timeout=2.0)
         log.info("%s stopping: %s", self.service, self.stats)
         return 0
+
+    def _on_sim(self, _key: str, alive: bool) -> None:
+        """The sim's token: when it vanishes, forget the episode (see the protocol, 7)."""
+        if alive:
+            if self._sim_seen:
+                log.info("%s: the sim is back", self.service)
+            self._sim_seen = True
+            return
+        with self._answering:
+            log.warning("%s: the sim is gone: dropping its inputs and resetting", self.service)
+            self.store.clear()
+            self._requested, self._answered, self._cached = None, None, []
+            self._waiting_since, self._last_state_msg = None, None
+            self.stats["sim_resets"] += 1
+            try:
+                self.reset()
+            except Exception:  # noqa: BLE001 - a failed reset must not kill the service
+                log.exception("%s reset failed", self.service)
 
     def _next_job(self):
         """Under the lock: ('resend', answer) | ('tick', k, inputs) | ('state', msg) | None."""

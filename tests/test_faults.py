@@ -25,7 +25,7 @@ from services.stack.launch import REPO, kill_group
 from shared import keys, scenarios
 from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
 from shared.episode import DEFAULT_DT
-from shared.messages import RobotState, VelocityCommand
+from shared.messages import Pedestrians, RobotState, VelocityCommand
 
 RETRY_MAX = 4.0
 """Zenoh's longest wait between reconnection attempts of a client (connect/retry/period_max_ms)."""
@@ -143,3 +143,38 @@ def test_realtime_keeps_its_watchdog_promise_with_a_planner_three_ticks_slow(pro
     assert metrics["outcome"] == "success"
     assert np.median(gaps) >= SLOW, "the planner really was slow"
     assert gaps.max() + DEFAULT_DT < WATCHDOG and metrics["stats"]["watchdog_stops"] == 0
+
+
+def test_a_restarted_sim_is_noticed_through_liveliness_and_the_services_reset(processes, tmp_path):
+    """The sim SIGKILLed 2 s into a realtime run: the pedestrians and the planner see its token
+    vanish and reset; a new sim's episode starts from the scenario's start and succeeds."""
+    path, scenario = corridor(tmp_path, goal_y=3.0)
+    router, endpoint = start_router(processes)
+    with watcher(endpoint) as bus:
+        states = Collector(bus, ROBOT.state, RobotState)
+        crowd = Collector(bus, keys.PEDESTRIANS, Pedestrians)
+        peds = processes.socnav(*QUIET, "pedestrians", "--scenario", str(path), *client(endpoint))
+        planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *client(endpoint))
+        first = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", *client(endpoint))
+        assert states.wait_for(lambda s: s.stamp > 2.0, 60), processes.text(first)[-3000:]
+        killed = time.monotonic()
+        processes.kill(first)
+        for service in (peds, planner):
+            processes.wait_text(service, "the sim is gone", timeout=10)
+        noticed = time.monotonic() - killed
+        out = tmp_path / "out"
+        restarted = time.monotonic()
+        second = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
+                                  *client(endpoint))
+        assert processes.exit_code(second, 60) == 0, processes.text(second)[-3000:]
+    start = np.array(scenario.pedestrians[0].start)
+    before = [m for m in crowd.messages(until=killed)][-1].pedestrians[0]
+    after = crowd.messages(since=restarted)[0].pedestrians[0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(f"\nsim SIGKILLed: both services noticed within {noticed:.2f} s and reset; the crowd was "
+          f"{np.hypot(before.x - start[0], before.y - start[1]):.2f} m from its start, with the new sim "
+          f"{np.hypot(after.x - start[0], after.y - start[1]):.2f} m; outcome {metrics['outcome']}")
+    assert np.hypot(before.x - start[0], before.y - start[1]) > 1.0, "the first run had moved the crowd"
+    assert np.hypot(after.x - start[0], after.y - start[1]) < 0.2, "the crowd started afresh"
+    assert metrics["outcome"] == "success"
+    assert peds.poll() is None and planner.poll() is None
