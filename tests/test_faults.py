@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from helpers import QUIET, Collector, Processes, speed
+from services.local_planner.node import BLIND_SPEED, PEDESTRIANS_STALE
 from services.local_planner.registry import make
 from services.sim.node import WATCHDOG
 from services.stack.inprocess import run_episode
@@ -25,6 +26,7 @@ from services.stack.launch import REPO, kill_group
 from shared import keys, scenarios
 from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
 from shared.episode import DEFAULT_DT
+from shared.messages import Path as PathMessage
 from shared.messages import Pedestrians, RobotState, VelocityCommand
 
 RETRY_MAX = 4.0
@@ -178,3 +180,67 @@ def test_a_restarted_sim_is_noticed_through_liveliness_and_the_services_reset(pr
     assert np.hypot(after.x - start[0], after.y - start[1]) < 0.2, "the crowd started afresh"
     assert metrics["outcome"] == "success"
     assert peds.poll() is None and planner.poll() is None
+
+
+def test_pedestrians_older_than_half_a_second_slow_the_planner_to_a_safe_speed(processes, tmp_path):
+    """The pedestrians service SIGSTOPped while the robot drives: once their states are 0.5 s old the
+    planner holds the robot to BLIND_SPEED; SIGCONT, fresh states: full speed again."""
+    data = {"name": "stale-crowd", "seed": 2, "time_limit": 40.0,
+            "robot": {"start": [0.0, 0.0], "goal": [0.0, 12.0]},
+            "pedestrians": [{"start": [3.5, 12.0], "goal": [3.5, 0.0], "speed": 0.5}]}
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps(data))
+    router, endpoint = start_router(processes)
+    with watcher(endpoint) as bus:
+        states = Collector(bus, ROBOT.state, RobotState)
+        sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", *client(endpoint))
+        peds = processes.socnav(*QUIET, "pedestrians", "--scenario", str(path), *client(endpoint))
+        planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *client(endpoint))
+        assert states.wait_for(lambda s: speed(s) > 2 * BLIND_SPEED, 60), processes.text(sim)[-3000:]
+        stopped = time.monotonic()
+        kill_group(peds, signal.SIGSTOP)
+        slowed = states.wait_for(lambda s: speed(s) <= BLIND_SPEED + 1e-6, 10, since=stopped)
+        time.sleep(1.5)
+        resumed = time.monotonic()
+        kill_group(peds, signal.SIGCONT)
+        fast = states.wait_for(lambda s: speed(s) > BLIND_SPEED + 0.1, 10, since=resumed)
+        processes.wait_text(planner, "pedestrians fresh again", timeout=10)
+    assert slowed, "the planner never slowed down without pedestrian data"
+    held = [speed(s) for s in states.messages(since=slowed[0], until=resumed)]
+    latency = slowed[0] - stopped
+    print(f"\npedestrians stopped at {speed(states.messages(until=stopped)[-1]):.2f} m/s: at most "
+          f"{BLIND_SPEED} m/s {latency:.2f} s later (stale after {PEDESTRIANS_STALE} s, then the wheels' ramp), "
+          f"fastest meanwhile {max(held):.3f} m/s; full speed again "
+          f"{fast[0] - resumed if fast else float('nan'):.2f} s after they came back")
+    assert latency <= PEDESTRIANS_STALE + 0.5 + 0.5, "slowed within the staleness, the ramp and some scheduling"
+    assert max(held) <= BLIND_SPEED + 1e-6
+    assert fast, "never sped up again once the pedestrians came back"
+    assert "driving at most" in processes.text(planner)
+
+
+def test_the_global_planner_killed_the_local_planner_keeps_its_last_path_and_says_so(processes, tmp_path):
+    path, _ = corridor(tmp_path, goal_y=5.0, pedestrian=False)
+    router, endpoint = start_router(processes)
+    out = tmp_path / "out"
+    with watcher(endpoint) as bus:
+        states = Collector(bus, ROBOT.state, RobotState)
+        paths = Collector(bus, ROBOT.path, PathMessage)
+        sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
+                               "--participants", "local-planner", *client(endpoint))
+        planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", "--no-pedestrians", *client(endpoint))
+        global_planner = processes.socnav(*QUIET, "global-planner", "--planner", "straight", "--timing", "realtime",
+                                          *client(endpoint))
+        assert paths.wait_for(lambda p: True, 60), processes.text(global_planner)[-3000:]
+        assert states.wait_for(lambda s: speed(s) > 0.3, 60), processes.text(sim)[-3000:]
+        killed = time.monotonic()
+        processes.kill(global_planner)
+        processes.wait_text(planner, "global planner gone: keeping its last path", timeout=10)
+        noticed = time.monotonic() - killed
+        assert processes.exit_code(sim, 60) == 0, processes.text(sim)[-3000:]
+    driving = [speed(s) for s in states.messages(since=killed + 0.2) if s.stamp < 4.0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(f"\nglobal planner SIGKILLed: the local planner said so {noticed:.2f} s later and drove on its last path "
+          f"(slowest {min(driving):.2f} m/s until 4 s); outcome {metrics['outcome']}, "
+          f"watchdog stops {metrics['stats']['watchdog_stops']}")
+    assert not paths.messages(since=killed + 0.5), "no path after the kill"
+    assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] == 0

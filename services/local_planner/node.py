@@ -7,6 +7,11 @@ with VelocityCommand seq k computed from ``view_from_messages(state_k, goal_k, o
 pedestrians_k[, path_k])``, exactly the in-process runner's view_k (see shared.node);
 ``path_k`` only with ``--path`` (a lockstep global planner runs), else the newest path if any. Realtime: each
 new state gives a command from the newest goal, obstacles and pedestrians; no goal, no command.
+Pedestrians older than ``PEDESTRIANS_STALE`` (0.5 s, by receive time) are not trusted to be where
+they were: the command is then held to ``BLIND_SPEED`` until fresh ones arrive (counted in
+``blind_answers``, logged when it starts and ends). A global planner that goes away (its
+liveliness token vanishes) leaves its last path in use; that is logged and counted in
+``paths_kept``.
 
 Every command is finite and within ``--max-speed`` / ``--max-omega`` (a non-finite twist becomes
 zero, an over-limit one is scaled down keeping its direction); the simulator's kinematics limits
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 
 from services.local_planner import registry
 from shared import keys
@@ -28,6 +34,11 @@ from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
 log = logging.getLogger("socnav.local_planner")
+
+PEDESTRIANS_STALE = 0.5
+"""s: pedestrian states older than this (by receive time) are not trusted to be current."""
+BLIND_SPEED = 0.3
+"""m/s: the speed limit while the pedestrians are stale."""
 
 class LocalPlannerNode(Participant):
     """Runs one planner core; the world view is rebuilt from bus messages at every answer."""
@@ -49,7 +60,18 @@ class LocalPlannerNode(Participant):
         self.wait_for_path = wait_for_path
         self.max_speed, self.max_omega = max_speed, max_omega
         self._warned_no_goal = False
+        self._blind = False
+        self.stats.update(blind_answers=0, paths_kept=0)
         planner.reset()
+
+    def on_ready(self) -> None:
+        self.bus.watch_liveliness(self.keys.alive("global-planner"), self._on_global_planner)
+
+    def _on_global_planner(self, _key: str, alive: bool) -> None:
+        path, _ = self.store.newest("path")
+        if not alive and path is not None:
+            self.stats["paths_kept"] += 1
+            log.warning("global planner gone: keeping its last path (%d points, seq %d)", len(path.points), path.seq)
 
     def reset(self) -> None:
         self.planner.reset()
@@ -69,11 +91,12 @@ class LocalPlannerNode(Participant):
         return wanted
 
     def _command(self, state: RobotState, goal: Goal, obstacles, pedestrians, seq: int,
-                 path: Path | None = None) -> VelocityCommand:
+                 path: Path | None = None, max_speed: float | None = None) -> VelocityCommand:
         if path is None:
             path, _ = self.store.newest("path")
         view = view_from_messages(state, goal, obstacles, pedestrians, path)
-        twist = safe_twist(self.planner.step(view), self.max_speed, self.max_omega)
+        twist = safe_twist(self.planner.step(view), self.max_speed if max_speed is None else max_speed,
+                           self.max_omega)
         source = getattr(self.planner, "last_source", self.planner.name)  # a guarded planner says who drove
         return twist_to_command(twist, state.theta, state.stamp, seq, source)
 
@@ -93,8 +116,19 @@ class LocalPlannerNode(Participant):
                 self._warned_no_goal = True
             return []
         obstacles, _ = self.store.newest("obstacles")
-        pedestrians, _ = self.store.newest("pedestrians")
-        return [(self._publisher(), self._command(state, goal, obstacles, pedestrians, state.seq))]
+        pedestrians, received = self.store.newest("pedestrians")
+        age = time.monotonic() - received
+        blind = pedestrians is not None and bool(pedestrians.pedestrians) and age > PEDESTRIANS_STALE
+        if blind != self._blind:
+            self._blind = blind
+            if blind:
+                log.warning("pedestrians %.2f s old: driving at most %.1f m/s until fresh ones arrive", age, BLIND_SPEED)
+            else:
+                log.warning("pedestrians fresh again: full speed")
+        self.stats["blind_answers"] += blind
+        command = self._command(state, goal, obstacles, pedestrians, state.seq,
+                                max_speed=min(self.max_speed, BLIND_SPEED) if blind else self.max_speed)
+        return [(self._publisher(), command)]
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
