@@ -55,13 +55,18 @@ def figure(value: float, unit: str, floor: float | None = None) -> dict:
 
 def growth_exponent(counts, values, cost: bool = True) -> float:
     """How the cost beyond the smallest count grows over the upper half of the counts: the slope of
-    log(cost - cost at the smallest count) against log(count), by least squares (1: linear).
+    log(cost - cost at the smallest count) against log(count), by least squares (1: linear, 2:
+    quadratic; a flat curve about 0, its noise-level extra cost clamped at 1 % of the base).
 
-    ``cost=False`` takes ``values`` as rates (ticks/s), whose cost is 1 / rate. Flat curves give
-    about 0 (noise-level extra cost is clamped at 1 % of the base).
+    ``cost=False`` takes ``values`` as rates (ticks/s) of a shared machine: the cost is 1 / rate and
+    the slope is taken over every count without removing a base (1: each added robot slows every
+    robot in proportion, as when they share the same cores).
     """
     counts = np.asarray(counts, float)
-    costs = np.asarray(values, float) if cost else 1.0 / np.asarray(values, float)
+    if not cost:
+        slope, _ = np.polyfit(np.log(counts), -np.log(np.asarray(values, float)), 1)
+        return float(slope)
+    costs = np.asarray(values, float)
     extra = np.maximum(costs - costs[0], 0.01 * abs(costs[0]) + 1e-12)
     upper = counts >= np.median(counts[1:])
     slope, _ = np.polyfit(np.log(counts[upper]), np.log(extra[upper]), 1)
@@ -74,11 +79,7 @@ def _exponent_figures(figures: Figures) -> Figures:
         names = [pattern.format(n=n) for n in counts]
         if all(name in figures for name in names):
             values = [figures[name]["value"] for name in names]
-            usable = [(n, v) for n, v in zip(counts, values) if n > 0] if curve == "lockstep_robot" else None
-            if usable:  # per-robot rate: the cost per robot-tick is 1/rate; robots share the machine's cores
-                exponent = growth_exponent([n for n, _ in usable], [v for _, v in usable], cost=False)
-            else:
-                exponent = growth_exponent(counts, values)
+            exponent = growth_exponent(counts, values, cost=curve != "lockstep_robot")
             out[f"growth_{curve}_exponent"] = figure(exponent, "log-log slope", 1.0)
     return out
 
@@ -90,9 +91,9 @@ def _crowd_of(count: int, seed: int) -> scenarios.Scenario:
     rng = np.random.default_rng(seed)
     grid = [(round(x, 3), round(y, 3)) for y in np.arange(1.0, 13.6, 0.65) for x in np.arange(-3.5, 3.6, 0.65)]
     picks = rng.permutation(len(grid))[:count]
-    goals = rng.permutation(len(grid))[:count]
+    goals = (picks + rng.integers(1, len(grid), count)) % len(grid)  # never the walker's own start
     walkers = [{"start": list(grid[i]), "goal": list(grid[j]), "loop": True, "speed": 1.0}
-               for i, j in zip(picks, goals) if i != j]
+               for i, j in zip(picks, goals)]
     base = {"name": f"growth-{count}ped-{seed}", "seed": seed, "time_limit": 1000.0,
             "robot": {"start": [0.0, -0.5], "goal": [0.0, 13.0]},
             "obstacles": [{"center": [2.5, -0.3], "radius": 0.3}]}
@@ -252,11 +253,20 @@ def run_robots(count: int, out: Path, scenario_file: Path, timeout: float = 300.
             params = dict(base, robot=robot, connect=endpoint, out=out / robot)
             for node in ("pedestrians", "local-planner", "sim"):
                 group.start(f"{node}-{robot}", stack.argv(node, params))
-        rates = []
-        for robot in ROBOT_IDS[:count]:
-            group.wait_for(f"sim-{robot}", deadline)
-            rates.append(float(json.loads((out / robot / "metrics.json").read_text())["ticks_per_s"]))
-    return rates
+        sims = {robot: group.children[f"sim-{robot}"] for robot in ROBOT_IDS[:count]}
+        while any(child.poll() is None for child in sims.values()):
+            for name, child in group.children.items():
+                if child.poll() not in (None, 0) or (child.poll() == 0 and not name.startswith("sim-")):
+                    raise SocnavError(f"bench robots: {name} exited with code {child.returncode}:\n"
+                                      f"{group.tail(name)}")
+            if time.monotonic() > deadline:
+                raise SocnavError(f"bench robots: {count} robots did not finish in time")
+            time.sleep(0.05)
+        for robot, child in sims.items():
+            if child.returncode != 0:
+                raise SocnavError(f"bench robots: sim-{robot} exited with code {child.returncode}")
+        return [float(json.loads((out / robot / "metrics.json").read_text())["ticks_per_s"])
+                for robot in ROBOT_IDS[:count]]
 
 
 def bench_robots(repeat: int) -> Figures:
