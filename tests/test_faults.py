@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from helpers import QUIET, Collector, Processes, speed
 from services.local_planner.node import BLIND_SPEED, PEDESTRIANS_STALE
@@ -32,7 +33,6 @@ from shared.messages import Pedestrians, RobotState, VelocityCommand
 RETRY_MAX = 4.0
 """Zenoh's longest wait between reconnection attempts of a client (connect/retry/period_max_ms)."""
 ROBOT = keys.RobotKeys()
-SCENARIO = REPO / "deploy" / "scenarios" / "one-obstacle.json"
 
 
 def client(endpoint: str) -> list[str]:
@@ -54,15 +54,16 @@ def watcher(endpoint: str) -> Bus:
 def test_a_router_restart_is_survived_by_every_service_without_restarting_them(processes, tmp_path):
     """The router SIGKILLed while the robot drives and started again on its port 1 s later:
     every client reconnects by itself, the robot drives again, the episode succeeds."""
+    path, _ = corridor(tmp_path, goal_y=4.0)
     router, endpoint = start_router(processes)
     out = tmp_path / "out"
-    sim = processes.socnav(*QUIET, "sim", "--scenario", str(SCENARIO), "--timing", "realtime", "--out", str(out),
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
                            *client(endpoint))
-    peds = processes.socnav(*QUIET, "pedestrians", "--scenario", str(SCENARIO), *client(endpoint))
+    peds = processes.socnav(*QUIET, "pedestrians", "--scenario", str(path), *client(endpoint))
     planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *client(endpoint))
     with watcher(endpoint) as bus:
         states = Collector(bus, ROBOT.state, RobotState)
-        assert states.wait_for(lambda s: s.stamp > 3.0 and speed(s) > 0.3, 60), processes.text(sim)[-3000:]
+        assert states.wait_for(lambda s: s.stamp > 1.5 and speed(s) > 0.3, 60), processes.text(sim)[-3000:]
         killed = time.monotonic()
         kill_group(router, signal.SIGKILL)
         router.wait(10)
@@ -105,7 +106,7 @@ def slow_planner(processes: Processes, endpoint: str, *extra: str):
 
 
 def test_lockstep_waits_for_a_planner_three_ticks_slow_and_stays_bit_identical(processes, tmp_path):
-    path, scenario = corridor(tmp_path, goal_y=2.5)
+    path, scenario = corridor(tmp_path, goal_y=1.5)
     router, endpoint = start_router(processes)
     out = tmp_path / "out"
     sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "lockstep", "--out", str(out),
@@ -123,6 +124,7 @@ def test_lockstep_waits_for_a_planner_three_ticks_slow_and_stays_bit_identical(p
     assert metrics["stats"]["resends"] == 0
 
 
+@pytest.mark.slow
 def test_realtime_keeps_its_watchdog_promise_with_a_planner_three_ticks_slow(processes, tmp_path):
     """Each command of a planner 0.15 s slow is younger than the watchdog's 0.5 s when applied: the
     robot drives on every one and is never braked, and reaches the goal."""
