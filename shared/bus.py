@@ -37,7 +37,7 @@ import yaml
 import zenoh
 
 from shared.errors import ConfigError, DecodeError
-from shared.messages import Message
+from shared.messages import Message, check_size
 
 log = logging.getLogger("socnav.bus")
 
@@ -230,11 +230,14 @@ class RateLimitedLog:
 
 @dataclass
 class SubscriberStats:
+    """A subscription's counters; ``rejected`` counts the dropped payloads by ``DecodeError.kind``."""
+
     received: int = 0
     decoded: int = 0
     dropped: int = 0
     handler_errors: int = 0
     last_error: str = ""
+    rejected: dict[str, int] = field(default_factory=dict)
 
 
 class TypedPublisher(Generic[M]):
@@ -302,11 +305,14 @@ class TypedSubscriber(Generic[M]):
         if sample.kind != zenoh.SampleKind.PUT:
             return
         try:
-            message = self.message_type.from_msgpack(sample.payload.to_bytes())
+            payload = sample.payload
+            check_size(self.message_type.__name__, len(payload))  # before copying or parsing it
+            message = self.message_type.from_msgpack(payload.to_bytes())
         except DecodeError as exc:
             with self._lock:
                 self.stats.dropped += 1
                 self.stats.last_error = str(exc)
+                self.stats.rejected[exc.kind] = self.stats.rejected.get(exc.kind, 0) + 1
                 count = self.stats.dropped
             if self._limiter.should_log(count):
                 log.warning("dropped bad message on %s (%d so far): %s", key, count, exc)
@@ -406,6 +412,10 @@ class Bus:
         subscriber = TypedSubscriber(self.session, key_expr, message_type, callback)
         self._declared.append(subscriber)
         return subscriber
+
+    def subscribers(self) -> list[TypedSubscriber]:
+        """The typed subscribers declared so far (their stats feed the status key, shared.status)."""
+        return [item for item in self._declared if isinstance(item, TypedSubscriber)]
 
     def latest(self, key_expr: str, message_type: type[M]) -> Latest[M]:
         return Latest(self, key_expr, message_type)

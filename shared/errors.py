@@ -13,13 +13,15 @@ class DecodeError(SocnavError, ValueError):
     """A payload could not be decoded into a message.
 
     `field` names the offending field (dotted path, e.g. ``pedestrians.3.vx``) or ``payload`` when
-    the bytes themselves are bad. This is the only exception a decoder lets out.
+    the bytes themselves are bad. `kind` sorts the rejection for the counters on the status keys
+    (``shared.messages.REJECTION_KINDS``). This is the only exception a decoder lets out.
     """
 
-    def __init__(self, message_type: str, field: str, reason: str):
+    def __init__(self, message_type: str, field: str, reason: str, kind: str = "invalid"):
         self.message_type = message_type
         self.field = field
         self.reason = reason
+        self.kind = kind
         super().__init__(f"{message_type}.{field}: {reason}")
 
 

@@ -7,14 +7,17 @@ from shared.messages import (
     ClockTick,
     EpisodeEvent,
     Goal,
+    InputStatus,
     Message,
     Obstacles,
     ObstacleState,
     Path,
     Pedestrians,
     PedestrianState,
+    Rejections,
     RobotState,
     Room,
+    ServiceStatus,
     VelocityCommand,
 )
 from shared.scenarios import RoomSpec
@@ -40,4 +43,7 @@ def example_messages(robot: str = keys.DEFAULT_ROBOT) -> list[tuple[str, Message
             ObstacleState(id=1, x=2.0, y=4.0, radius=0.3, vx=-0.4)))),
         (keys.CLOCK, ClockTick(stamp=0.05, seq=1, tick=1, dt=0.05, mode="lockstep")),
         (robot_keys.events, EpisodeEvent(stamp=18.2, seq=1, kind="success", scenario="paper-1")),
+        (robot_keys.status("sim"), ServiceStatus(stamp=3.0, seq=2, service="sim", inputs=(
+            InputStatus(key=robot_keys.cmd_vel, received=61, decoded=60, rejected=1,
+                        rejections=(Rejections(kind="non_finite", count=1),)),))),
     ]

@@ -7,7 +7,8 @@ robot's sim runs (``world/pedestrians``, ``world/obstacles``, ``clock``) and the
 its sim waits for (``alive/<service>``) sit at ``socnav/`` for the default robot (the single-robot
 layout every stack, recording and golden uses) and under ``socnav/<robot>/`` for any other robot
 (:attr:`RobotKeys.world_prefix`), so robots with sims of their own share one Zenoh network without
-hearing each other's commands, crowds, clocks or participants.
+hearing each other's commands, crowds, clocks or participants. Each service's input counters
+(``shared.status``) go beside its liveliness token, on ``status/<service>``.
 """
 
 from __future__ import annotations
@@ -24,13 +25,14 @@ PEDESTRIANS = f"{ROOT}/world/pedestrians"
 OBSTACLES = f"{ROOT}/world/obstacles"
 CLOCK = f"{ROOT}/clock"
 ALIVE_ALL = f"{ROOT}/alive/*"
+STATUS_ALL = f"{ROOT}/status/*"
 DIAG_PING = f"{ROOT}-diag/ping"
 DIAG_PONG = f"{ROOT}-diag/pong"
 """Round-trip probes (``socnav bus ping|pong``): raw bytes, outside ``socnav/**`` so recordings
 and decoders never see them."""
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-RESERVED_SEGMENTS = {"world", "clock", "alive"}
+RESERVED_SEGMENTS = {"world", "clock", "alive", "status"}
 
 
 def check_segment(value: str, what: str) -> str:
@@ -106,3 +108,13 @@ class RobotKeys:
     def alive_all(self) -> str:
         """Every liveliness token of this robot's services."""
         return f"{self.world_prefix}/alive/*"
+
+    def status(self, service: str) -> str:
+        """Where one of this robot's services publishes its input counters (``socnav/status/sim``
+        for the default robot)."""
+        return f"{self.world_prefix}/status/{check_segment(service, 'service')}"
+
+    @property
+    def status_all(self) -> str:
+        """Every status key of this robot's services."""
+        return f"{self.world_prefix}/status/*"

@@ -12,6 +12,7 @@ is in the robot's base frame.
 
 from __future__ import annotations
 
+import typing
 from typing import Annotated, Any, ClassVar, Literal
 
 import msgpack
@@ -23,6 +24,17 @@ MAX_PAYLOAD_BYTES = 1 << 20
 MAX_AGENTS = 256
 MAX_PATH_POINTS = 2048
 MAX_TEXT = 256
+
+MAX_MAP_ENTRIES = 64
+
+RejectionKind = Literal["oversize", "malformed", "too_long", "envelope", "wrong_type", "non_finite",
+                        "out_of_range", "fields", "invalid"]
+REJECTION_KINDS: tuple[str, ...] = typing.get_args(RejectionKind)
+"""What a decoder can refuse a payload for (``DecodeError.kind``), counted per key on the status
+keys: over the size limit (checked before any parsing), not msgpack (or too deeply nested, or an
+extension type), an array, map or string longer than any message has (refused while parsing),
+no message envelope (not a map, wrong schema or version), a field of the wrong type, a NaN or
+infinity, a number out of its range, missing or unknown fields, anything else."""
 
 MAX_COORD = 1.0e4
 MAX_SPEED = 100.0
@@ -87,26 +99,26 @@ class Message(BaseModel):
         """Validate a wire map (as decoded from msgpack or JSON) into a message."""
         name = cls.__name__
         if not isinstance(data, dict):
-            raise DecodeError(name, "payload", f"expected a map, got {type(data).__name__}")
+            raise DecodeError(name, "payload", f"expected a map, got {type(data).__name__}", "envelope")
         body = dict(data)
         schema = body.pop("schema", None)
         if schema is None:
-            raise DecodeError(name, "schema", "missing field")
+            raise DecodeError(name, "schema", "missing field", "envelope")
         if schema != cls.schema_name():
-            raise DecodeError(name, "schema", f"expected {cls.schema_name()!r}, got {schema!r:.80}")
+            raise DecodeError(name, "schema", f"expected {cls.schema_name()!r}, got {schema!r:.80}", "envelope")
         version = body.pop("version", None)
         if version is None:
-            raise DecodeError(name, "version", "missing field")
+            raise DecodeError(name, "version", "missing field", "envelope")
         if type(version) is not int or version != cls.VERSION:
             raise DecodeError(
-                name, "version", f"unknown schema version {version!r:.40} (supported: {cls.VERSION})"
+                name, "version", f"unknown schema version {version!r:.40} (supported: {cls.VERSION})", "envelope"
             )
         try:
             return cls.model_validate(body)
         except ValidationError as exc:
             first = exc.errors(include_url=False)[0]
             field = ".".join(str(part) for part in first["loc"]) or "payload"
-            raise DecodeError(name, field, _reason(first)) from None
+            raise DecodeError(name, field, _reason(first), _kind(first["type"])) from None
         except Exception as exc:  # noqa: BLE001 - a decoder lets nothing else out
             raise DecodeError(name, "payload", f"invalid ({type(exc).__name__})") from None
 
@@ -126,6 +138,21 @@ class Message(BaseModel):
         schema["required"] = sorted(set(schema.get("required", [])) | {"schema", "version"})
         schema["additionalProperties"] = False
         return schema
+
+
+def _kind(error_type: str) -> str:
+    """The rejection kind of a pydantic error type."""
+    if error_type == "finite_number":
+        return "non_finite"
+    if error_type in ("too_long", "too_short"):
+        return "too_long"
+    if error_type in ("missing", "extra_forbidden"):
+        return "fields"
+    if error_type.startswith(("greater_than", "less_than")) or error_type in ("value_error", "literal_error"):
+        return "out_of_range"
+    if error_type.endswith(("_type", "_parsing")) or error_type in ("is_instance_of", "model_attributes_type"):
+        return "wrong_type"
+    return "invalid"
 
 
 def _reason(error: dict[str, Any]) -> str:
@@ -250,6 +277,35 @@ class EpisodeEvent(Message):
     detail: Text = ""
 
 
+Count = Annotated[int, Field(ge=0, le=2**63 - 1)]
+
+
+class Rejections(Record):
+    """How many payloads were refused for one reason."""
+
+    kind: RejectionKind
+    count: Count
+
+
+class InputStatus(Record):
+    """What one subscription of a service received and refused since the service started."""
+
+    key: Text = Field(description="The key expression subscribed to.")
+    received: Count
+    decoded: Count
+    rejected: Count
+    handler_errors: Count = 0
+    rejections: tuple[Rejections, ...] = Field(default=(), max_length=len(REJECTION_KINDS),
+                                               description="The rejected payloads by kind.")
+
+
+class ServiceStatus(Message):
+    """A service's input counters, published every second on ``socnav/status/<service>``."""
+
+    service: Text
+    inputs: tuple[InputStatus, ...] = Field(max_length=MAX_AGENTS)
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     RobotState,
     VelocityCommand,
@@ -259,6 +315,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Obstacles,
     ClockTick,
     EpisodeEvent,
+    ServiceStatus,
 )
 MESSAGE_TYPES_BY_SCHEMA: dict[str, type[Message]] = {t.schema_name(): t for t in MESSAGE_TYPES}
 
@@ -266,11 +323,8 @@ MESSAGE_TYPES_BY_SCHEMA: dict[str, type[Message]] = {t.schema_name(): t for t in
 def _unpack(type_name: str, payload: Any) -> Any:
     """Bytes -> plain msgpack value, with size limits and no extension types."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
-        raise DecodeError(type_name, "payload", f"expected bytes, got {type(payload).__name__}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError(
-            type_name, "payload", f"{len(payload)} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}"
-        )
+        raise DecodeError(type_name, "payload", f"expected bytes, got {type(payload).__name__}", "malformed")
+    check_size(type_name, len(payload))
     try:
         return msgpack.unpackb(
             payload,
@@ -278,10 +332,23 @@ def _unpack(type_name: str, payload: Any) -> Any:
             use_list=False,
             strict_map_key=True,
             ext_hook=_reject_ext,
+            max_array_len=MAX_PATH_POINTS,
+            max_map_len=MAX_MAP_ENTRIES,
+            max_str_len=4 * MAX_TEXT,
+            max_bin_len=4 * MAX_TEXT,
         )
     except Exception as exc:  # noqa: BLE001 - msgpack raises many types
-        reason = f"not valid msgpack ({type(exc).__name__}: {exc})"
-        raise DecodeError(type_name, "payload", reason[:200]) from None
+        detail = "nested too deeply" if isinstance(exc, msgpack.StackError) else exc
+        reason = f"not valid msgpack ({type(exc).__name__}: {detail})"
+        kind = "too_long" if type(exc) is ValueError and "exceeds max_" in str(exc) else "malformed"
+        raise DecodeError(type_name, "payload", reason[:200], kind) from None
+
+
+def check_size(type_name: str, size: int) -> None:
+    """Refuse a payload over MAX_PAYLOAD_BYTES by its length alone, before it is copied or parsed."""
+    if size > MAX_PAYLOAD_BYTES:
+        raise DecodeError(type_name, "payload", f"{size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}",
+                          "oversize")
 
 
 def decode_any(payload: Any) -> Message:
@@ -290,5 +357,5 @@ def decode_any(payload: Any) -> Message:
     schema = data.get("schema") if isinstance(data, dict) else None
     message_type = MESSAGE_TYPES_BY_SCHEMA.get(schema) if isinstance(schema, str) else None
     if message_type is None:
-        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}")
+        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}", "envelope")
     return message_type.from_dict(data)
