@@ -132,19 +132,29 @@ def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int
                  progress: bool, expert: str = "sfm", ray: str | None = None) -> list[Demonstrations]:
     """One simulator episode per scenario, in worker processes."""
     return run_episodes(_demonstrate, [(scenario, noise_std, expert) for scenario in suite], workers,
-                        "demonstrations", progress, chunksize=8, ray=ray)
+                        "demonstrations", progress, chunksize=8, ray=ray,
+                        warm=lambda: (make_expert(expert, suite[0]), _warm_sim()) if suite else None)
+
+
+def _warm_sim() -> None:
+    """The simulator's, the crowd's and the in-process runner's modules, imported before workers fork."""
+    import services.pedestrians.core  # noqa: F401
+    import services.sim.core  # noqa: F401
+    import services.stack.inprocess  # noqa: F401
 
 
 def run_episodes(episode: Callable[[Any], Demonstrations], jobs: list, workers: int | None, desc: str,
-                 progress: bool, chunksize: int = 8, ray: str | None = None) -> list[Demonstrations]:
+                 progress: bool, chunksize: int = 8, ray: str | None = None,
+                 warm: Callable[[], object] | None = None) -> list[Demonstrations]:
     """``episode(job)`` for every job, in job order, in ``workers`` processes (default: CPUs; 1:
     in this process) or on the Ray cluster at ``ray``, ``chunksize`` jobs per task, with a
-    progress bar. ``episode`` must be a module-level function."""
+    progress bar; ``warm()`` before local workers fork (:func:`services.stack.jobs.run_jobs`).
+    ``episode`` must be a module-level function."""
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     per_worker = max(1, math.ceil(len(jobs) / (chunksize * max(1, workers))))
     with tqdm(total=len(jobs), desc=desc, unit="ep", disable=not progress) as bar:
         return run_jobs(each(episode), jobs, jobs=max(1, workers), ray=ray, done=lambda _part: bar.update(1),
-                        chunks_per_worker=per_worker)
+                        chunks_per_worker=per_worker, warm=warm)
 
 
 def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: bool, workers: int = 1,
@@ -157,7 +167,13 @@ def _collect_batch(suite: list[scenarios.Scenario], noise_std: float, progress: 
                           "engine does not simulate; use --engine sim")
     with tqdm(total=len(suite), desc="demonstrations", unit="ep", disable=not progress) as bar:
         return run_jobs(functools.partial(batch_chunk, noise_std=noise_std), suite, jobs=workers, ray=ray,
-                        done=lambda _part: bar.update(1), chunks_per_worker=1)
+                        done=lambda _part: bar.update(1), chunks_per_worker=1, warm=_warm_batch)
+
+
+def _warm_batch() -> None:
+    """The batch engine's modules, imported before workers fork."""
+    import services.local_planner.expert.batch  # noqa: F401
+    import services.sim.batch  # noqa: F401
 
 
 def batch_chunk(chunk: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,

@@ -56,12 +56,14 @@ def chunks(items: Sequence, parts: int) -> list[list]:
 
 
 def run_jobs(function: ChunkFunction, items: Sequence, jobs: int = 1, ray: str | None = None,
-             done: Callable[[Any], object] | None = None, chunks_per_worker: int = 4) -> list:
+             done: Callable[[Any], object] | None = None, chunks_per_worker: int = 4,
+             warm: Callable[[], object] | None = None) -> list:
     """``function`` over every item (in chunks), the results flat and in item order.
 
     ``done(result)`` is called for every result as it arrives (per item in this process, per chunk
     elsewhere). With ``jobs > 1`` the items go out in ``jobs * chunks_per_worker`` chunks; with
-    ``ray`` in as many chunks per cluster CPU.
+    ``ray`` in as many chunks per cluster CPU. ``warm()`` runs here before local workers fork, so
+    they inherit what it imports (numba kernels, torch) instead of each importing it again.
     """
     if ray is not None:
         return _run_ray(function, items, check_ray_address(ray), done, chunks_per_worker)
@@ -69,6 +71,8 @@ def run_jobs(function: ChunkFunction, items: Sequence, jobs: int = 1, ray: str |
     if jobs == 1 or len(items) <= 1:
         return list(function(list(items), done=done))
     parts = chunks(items, jobs * chunks_per_worker)
+    if warm is not None:
+        warm()
     results: list[list | None] = [None] * len(parts)
     with ProcessPoolExecutor(max_workers=min(jobs, len(parts)), initializer=_one_torch_thread) as pool:
         futures = {pool.submit(function, part): index for index, part in enumerate(parts)}

@@ -85,11 +85,20 @@ def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
             bar.set_postfix_str(f"{row['planner']}: {row['outcome']}")
 
         episodes = run_jobs(functools.partial(evaluate_chunk, global_planner=global_planner, dt=dt), work,
-                            jobs=jobs, ray=ray, done=done)
+                            jobs=jobs, ray=ray, done=done, warm=lambda: _warm(planner_names, global_planner))
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
     return {"episodes": episodes, "summary": summary, "dt": dt}
+
+
+def _warm(planner_names: list[str], global_planner: str | None) -> None:
+    """Build each navigator once (and the simulator's modules), so worker processes fork with their
+    imports, compiled kernels and weights already loaded."""
+    import services.sim.core  # noqa: F401
+
+    for name in planner_names:
+        build_navigator(navigator(name, global_planner))
 
 
 def evaluate_chunk(chunk: list[tuple[str, scenarios.Scenario]], global_planner: str | None = None,
