@@ -58,6 +58,7 @@ from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 from shared.messages import ClockTick, Message
 from shared.scenarios import Scenario, load
+from shared.status import StatusReporter
 
 TIMINGS = ("realtime", "lockstep")
 RESEND_TIMEOUT = 2.0
@@ -222,6 +223,7 @@ class Participant:
     def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event,
                  robot: str = keys.DEFAULT_ROBOT):
         self.bus = bus
+        self.robot = robot
         self.alive_key = keys.RobotKeys(robot).alive(self.service)
         self.sim_key = keys.RobotKeys(robot).alive("sim")
         self._sim_seen = False
@@ -310,6 +312,7 @@ class Participant:
         settle()
         self.bus.liveliness_token(self.alive_key)
         self.bus.watch_liveliness(self.sim_key, self._on_sim)
+        status = StatusReporter(self.bus, self.service, self.robot)
         log.info("%s ready (timing %s)", self.service, self.timing)
         self.on_ready()
         self._started = True
@@ -318,8 +321,10 @@ class Participant:
         while not self.stop.wait(0.5):
             if not worker.is_alive():
                 log.error("%s worker died", self.service)
+                status.close()
                 return 1
         worker.join(timeout=2.0)
+        status.close()
         log.info("%s stopping: %s", self.service, self.stats)
         return 0
 

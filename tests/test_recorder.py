@@ -149,7 +149,7 @@ def test_a_corrupted_byte_in_a_chunk_is_detected_by_crc_validation():
     data = bytearray(_record(_examples(repeat=20), compression=CompressionType.NONE))
     chunk = _first_chunk(bytes(data))
     data[chunk.chunk_start_offset + chunk.chunk_length - 20] ^= 0x01  # a byte of message data in the chunk
-    assert sum(1 for _ in iter_recording(io.BytesIO(bytes(data)), validate_crcs=False)) == 160
+    assert sum(1 for _ in iter_recording(io.BytesIO(bytes(data)), validate_crcs=False)) == 20 * len(example_messages())
     for seeking in (True, False):
         with pytest.raises(CRCValidationError):
             list(iter_recording(io.BytesIO(bytes(data)), seeking=seeking, validate_crcs=True))

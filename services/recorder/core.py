@@ -21,7 +21,7 @@ import itertools
 import json
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import IO, Iterator, NamedTuple
 
 import msgpack
@@ -34,7 +34,7 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import DecodeError
-from shared.messages import MAX_PAYLOAD_BYTES, MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
+from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, check_size, decode_any
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -44,6 +44,8 @@ DEFAULT_CHUNK_SECONDS = 1.0
 DEFAULT_CHUNK_BYTES = 1 << 20
 NS = 1_000_000_000
 MAX_STAMP = 1.0e9
+MAX_REJECTED_KEYS = 64
+OTHER_KEYS = "socnav/**"
 
 _STAMP_KEY = b"\xa5stamp\xcb"
 _SCHEMA_KEY = b"\xa6schema"
@@ -98,9 +100,8 @@ def _fast_envelope(payload: bytes) -> Envelope | None:
 def read_envelope(payload: bytes, validate: bool = False) -> Envelope:
     """The envelope of a payload; raises DecodeError when it cannot be read (see module doc)."""
     if not isinstance(payload, (bytes, bytearray)):
-        raise DecodeError("Message", "payload", f"expected bytes, got {type(payload).__name__}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError("Message", "payload", f"{len(payload)} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}")
+        raise DecodeError("Message", "payload", f"expected bytes, got {type(payload).__name__}", "malformed")
+    check_size("Message", len(payload))
     if validate:
         message = decode_any(bytes(payload))
         return Envelope(type(message), message.stamp, message.seq)
@@ -108,7 +109,8 @@ def read_envelope(payload: bytes, validate: bool = False) -> Envelope:
     if envelope is None:
         envelope = _slow_envelope(payload)
     if not (0.0 <= envelope.stamp <= MAX_STAMP):
-        raise DecodeError(envelope.message_type.__name__, "stamp", f"not a sim time in [0, {MAX_STAMP:g}] s")
+        raise DecodeError(envelope.message_type.__name__, "stamp", f"not a sim time in [0, {MAX_STAMP:g}] s",
+                          "out_of_range")
     return envelope
 
 
@@ -116,21 +118,21 @@ def _slow_envelope(payload: bytes) -> Envelope:
     try:
         data = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=True)
     except Exception as exc:  # noqa: BLE001 - msgpack raises many types
-        raise DecodeError("Message", "payload", f"not valid msgpack ({type(exc).__name__})") from None
+        raise DecodeError("Message", "payload", f"not valid msgpack ({type(exc).__name__})", "malformed") from None
     if not isinstance(data, dict):
-        raise DecodeError("Message", "payload", f"expected a map, got {type(data).__name__}")
+        raise DecodeError("Message", "payload", f"expected a map, got {type(data).__name__}", "envelope")
     schema = data.get("schema")
     message_type = MESSAGE_TYPES_BY_SCHEMA.get(schema) if isinstance(schema, str) else None
     if message_type is None:
-        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}")
+        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}", "envelope")
     name = message_type.__name__
     if data.get("version") != message_type.VERSION or type(data.get("version")) is not int:
-        raise DecodeError(name, "version", f"unknown schema version {data.get('version')!r:.40}")
+        raise DecodeError(name, "version", f"unknown schema version {data.get('version')!r:.40}", "envelope")
     stamp, seq = data.get("stamp"), data.get("seq")
     if type(stamp) not in (float, int) or not math.isfinite(stamp):
-        raise DecodeError(name, "stamp", "missing or not a finite number")
+        raise DecodeError(name, "stamp", "missing or not a finite number", "wrong_type")
     if type(seq) is not int or seq < 0:
-        raise DecodeError(name, "seq", "missing or not a non-negative integer")
+        raise DecodeError(name, "seq", "missing or not a non-negative integer", "wrong_type")
     return Envelope(message_type, float(stamp), seq)
 
 
@@ -227,6 +229,8 @@ class RecorderStats:
     dropped: int = 0
     chunks: int = 0
     last_error: str = ""
+    rejected: dict[str, dict[str, int]] = field(default_factory=dict)
+    """Undecodable payloads by key and ``DecodeError.kind``; past MAX_REJECTED_KEYS keys, under OTHER_KEYS."""
 
 
 class RecorderCore:
@@ -267,8 +271,13 @@ class RecorderCore:
             envelope = (_fast_envelope(payload) if not self.validate and type(payload) is bytes else None) \
                 or read_envelope(payload, self.validate)
         except DecodeError as exc:
-            self.stats.dropped += 1
-            self.stats.last_error = f"{key}: {exc}"
+            stats = self.stats
+            stats.dropped += 1
+            stats.last_error = f"{key}: {exc}"
+            by_kind = stats.rejected.get(key)
+            if by_kind is None:
+                by_kind = stats.rejected.setdefault(key if len(stats.rejected) < MAX_REJECTED_KEYS else OTHER_KEYS, {})
+            by_kind[exc.kind] = by_kind.get(exc.kind, 0) + 1
             return False
         channel = self._channels.get(key)
         if channel is None:
@@ -297,8 +306,9 @@ class RecorderCore:
         return sum(self._counts)
 
     def counts(self) -> dict[str, int]:
-        """Messages written per key."""
-        return {key: self._counts[channel] for key, channel in self._channels.items()}
+        """Messages written per key (callable from another thread: it reads copies)."""
+        channels, counts = dict(self._channels), list(self._counts)
+        return {key: counts[channel] for key, channel in channels.items() if channel < len(counts)}
 
     def tick(self, now_ns: int) -> None:
         """Close the open chunk if it is older than the chunk period (call when idle)."""

@@ -26,12 +26,20 @@ from pathlib import Path
 
 import zenoh
 
-from services.recorder.core import DEFAULT_CHUNK_BYTES, DEFAULT_CHUNK_SECONDS, RecorderCore
+from services.recorder.core import (
+    DEFAULT_CHUNK_BYTES,
+    DEFAULT_CHUNK_SECONDS,
+    MAX_REJECTED_KEYS,
+    OTHER_KEYS,
+    RecorderCore,
+)
 from shared import keys
 from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
 from shared.cli import command_parser, name_value_pairs
 from shared.errors import ConfigError
+from shared.messages import MAX_PAYLOAD_BYTES, InputStatus
 from shared.node import stop_event
+from shared.status import StatusReporter, rejections
 
 log = logging.getLogger("socnav.recorder")
 
@@ -54,6 +62,8 @@ class RecorderNode:
         self._stopping = threading.Event()
         self._overflow_lock = threading.Lock()
         self._limiter = RateLimitedLog()
+        self.oversize: dict[str, dict[str, int]] = {}
+        self._own_status = keys.RobotKeys(robots[0]).status(SERVICE)  # its counters, not recorded
         self._stream = open(out, "wb")
         self.core = RecorderCore(self._stream, chunk_seconds=chunk_seconds, chunk_bytes=chunk_bytes,
                                  validate=validate, metadata=metadata)
@@ -61,15 +71,46 @@ class RecorderNode:
         self._writer = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer.start()
         self._subscriber = bus.session.declare_subscriber(key_expr, self._on_sample)
+        self.status = StatusReporter(bus, SERVICE, robots[0], extra=self.inputs)
         for robot in robots:  # a sim waits for the token in its robot's namespace
             bus.liveliness_token(keys.RobotKeys(robot).alive(SERVICE))
+
+    def inputs(self) -> list[InputStatus]:
+        """The status key's inputs: the key expression's totals, then every key that had a payload refused."""
+        written = self.core.counts()
+        with self._overflow_lock:
+            refused = {key: dict(kinds) for key, kinds in self.oversize.items()}
+        for key, kinds in list(self.core.stats.rejected.items()):
+            merged = refused.setdefault(key, {})
+            for kind, count in list(kinds.items()):
+                merged[kind] = merged.get(kind, 0) + count
+        totals: dict[str, int] = {}
+        for kinds in refused.values():
+            for kind, count in kinds.items():
+                totals[kind] = totals.get(kind, 0) + count
+
+        def entry(key: str, kinds: dict[str, int], decoded: int) -> InputStatus:
+            rejected = sum(kinds.values())
+            return InputStatus(key=key, received=decoded + rejected, decoded=decoded, rejected=rejected,
+                               rejections=rejections(kinds))
+        return [entry(self.key_expr, totals, sum(written.values())),
+                *(entry(key, kinds, written.get(key, 0)) for key, kinds in sorted(refused.items())
+                  if key != self.key_expr)]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: copy and enqueue, nothing else."""
         if sample.kind != zenoh.SampleKind.PUT:
             return
+        key = str(sample.key_expr)
+        if key == self._own_status:
+            return
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:  # refused by its length, before it is copied
+            with self._overflow_lock:
+                by_kind = self.oversize.setdefault(key if len(self.oversize) < MAX_REJECTED_KEYS else OTHER_KEYS, {})
+                by_kind["oversize"] = by_kind.get("oversize", 0) + 1
+            return
         if len(self.queue) < self.queue_size:
-            self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            self.queue.append((key, sample.payload.to_bytes(), time.time_ns()))
         else:
             with self._overflow_lock:
                 self.overflow += 1
@@ -98,13 +139,20 @@ class RecorderNode:
             log.warning("undecodable payload, not recorded (%d so far): %s", count, self.core.stats.last_error)
 
     @property
+    def oversized(self) -> int:
+        """Payloads refused by their length alone."""
+        with self._overflow_lock:
+            return sum(sum(kinds.values()) for kinds in self.oversize.values())
+
+    @property
     def dropped(self) -> int:
-        return self.core.stats.dropped + self.overflow
+        return self.core.stats.dropped + self.overflow + self.oversized
 
     def report(self) -> dict:
         stats = self.core.stats
         return {"out": str(self.out), "written": self.core.written, "dropped": self.dropped,
                 "undecodable": stats.dropped, "queue_overflow": self.overflow,
+                "oversize": self.oversized,
                 "chunks": stats.chunks, "keys": self.core.counts()}
 
     def close(self) -> dict:
@@ -115,6 +163,7 @@ class RecorderNode:
             pass
         self._stopping.set()
         self._writer.join()
+        self.status.close()
         self.core.finish()
         self._stream.flush()
         os.fsync(self._stream.fileno())

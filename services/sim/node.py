@@ -45,6 +45,7 @@ from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrian
 from shared.node import RESEND_TIMEOUT, TIMINGS, SeqStore, add_timing_arguments, load_scenario, settle, stop_event
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
+from shared.status import StatusReporter
 from shared.wire import obstacles_message, pedestrians_array, robot_message
 
 log = logging.getLogger("socnav.sim")
@@ -91,6 +92,7 @@ class SimNode:
         bus.subscribe(self.keys.pedestrians, Pedestrians, lambda _k, m: self.store.put("peds", m))
         self._alive: set[str] = set()
         bus.watch_liveliness(self.keys.alive_all, self._on_alive)
+        self.status = StatusReporter(bus, "sim", robot, stamp=lambda: self.sim.time)
         bus.liveliness_token(self.keys.alive("sim"))
 
     # Bus ---------------------------------------------------------------------------------------
@@ -346,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
                        resend_timeout=args.resend_timeout, answer_timeout=args.answer_timeout,
                        start_timeout=args.start_timeout)
         code = node.run()
+        node.status.close()
         if args.planner:
             node.planner_name = args.planner
         if args.out:
