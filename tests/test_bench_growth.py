@@ -105,3 +105,23 @@ def test_two_robots_in_lockstep_on_one_router_both_finish(tmp_path):
     assert len(rates) == 2 and all(rate > 0 for rate in rates)
     for robot in bench_growth.ROBOT_IDS[:2]:
         assert (tmp_path / "run" / robot / "metrics.json").is_file()
+
+
+@pytest.mark.slow
+def test_bench_growth_writes_every_curve_in_the_contract_and_the_png_beside_it(tmp_path):
+    import json
+    import math
+
+    out = tmp_path / "bench.json"
+    done = socnav("bench", "growth", "--repeat", "1", "--out", str(out), timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    for curve, (pattern, counts, _x, _y) in CURVES.items():
+        if curve == "lockstep_robot":
+            continue
+        for n in counts:
+            entry = figures[pattern.format(n=n)]
+            assert set(entry) == {"value", "unit", "floor", "ratio"} and math.isfinite(entry["value"])
+        assert figures[f"growth_{curve}_exponent"]["floor"] == 1.0
+    assert figures["growth_crowd_step_200ped_us"]["value"] > figures["growth_crowd_step_10ped_us"]["value"]
+    assert (tmp_path / "bench.png").read_bytes()[:4] == b"\x89PNG"
