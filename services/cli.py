@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stack": ("services.tools.stack_cmd", "stack files (deploy/stacks): check one, draw its dataflow, generate docker compose"),
     "launch": ("services.tools.launch_cmd", "a stack file's nodes as local processes: prefixed logs, restarts, exit status = outcome"),
     "certs": ("services.tools.certs_cmd", "make a CA and one certificate per service for the secure profile (deploy/secure)"),
+    "fuzz": ("services.tools.fuzz_cmd", "hostile payloads on every key the services read, seeded; prints what each must refuse"),
 }
 
 

@@ -12,6 +12,7 @@ is in the robot's base frame.
 
 from __future__ import annotations
 
+import reprlib
 import typing
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -54,6 +55,16 @@ AgentId = Annotated[int, Field(ge=0, le=2**31 - 1)]
 _MODEL_CONFIG = ConfigDict(
     strict=True, extra="forbid", frozen=True, allow_inf_nan=False, validate_default=True
 )
+
+
+_SHOW = reprlib.Repr()
+_SHOW.maxlevel, _SHOW.maxstring, _SHOW.maxother = 3, 80, 80
+
+
+def shown(value: Any, width: int) -> str:
+    """A short repr of a decoded value for an error message: bounded in depth (a hostile payload
+    may nest thousands of levels, past Python's recursion limit) and in length."""
+    return _SHOW.repr(value)[:width]
 
 
 def _reject_ext(code: int, data: bytes) -> Any:
@@ -105,13 +116,13 @@ class Message(BaseModel):
         if schema is None:
             raise DecodeError(name, "schema", "missing field", "envelope")
         if schema != cls.schema_name():
-            raise DecodeError(name, "schema", f"expected {cls.schema_name()!r}, got {schema!r:.80}", "envelope")
+            raise DecodeError(name, "schema", f"expected {cls.schema_name()!r}, got {shown(schema, 80)}", "envelope")
         version = body.pop("version", None)
         if version is None:
             raise DecodeError(name, "version", "missing field", "envelope")
         if type(version) is not int or version != cls.VERSION:
             raise DecodeError(
-                name, "version", f"unknown schema version {version!r:.40} (supported: {cls.VERSION})", "envelope"
+                name, "version", f"unknown schema version {shown(version, 40)} (supported: {cls.VERSION})", "envelope"
             )
         try:
             return cls.model_validate(body)
@@ -357,5 +368,5 @@ def decode_any(payload: Any) -> Message:
     schema = data.get("schema") if isinstance(data, dict) else None
     message_type = MESSAGE_TYPES_BY_SCHEMA.get(schema) if isinstance(schema, str) else None
     if message_type is None:
-        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}", "envelope")
+        raise DecodeError("Message", "schema", f"unknown message schema {shown(schema, 80)}", "envelope")
     return message_type.from_dict(data)

@@ -34,7 +34,7 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import DecodeError
-from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, check_size, decode_any
+from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, check_size, decode_any, shown
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -124,10 +124,10 @@ def _slow_envelope(payload: bytes) -> Envelope:
     schema = data.get("schema")
     message_type = MESSAGE_TYPES_BY_SCHEMA.get(schema) if isinstance(schema, str) else None
     if message_type is None:
-        raise DecodeError("Message", "schema", f"unknown message schema {str(schema)[:80]!r}", "envelope")
+        raise DecodeError("Message", "schema", f"unknown message schema {shown(schema, 80)}", "envelope")
     name = message_type.__name__
     if data.get("version") != message_type.VERSION or type(data.get("version")) is not int:
-        raise DecodeError(name, "version", f"unknown schema version {data.get('version')!r:.40}", "envelope")
+        raise DecodeError(name, "version", f"unknown schema version {shown(data.get('version'), 40)}", "envelope")
     stamp, seq = data.get("stamp"), data.get("seq")
     if type(stamp) not in (float, int) or not math.isfinite(stamp):
         raise DecodeError(name, "stamp", "missing or not a finite number", "wrong_type")
