@@ -61,14 +61,14 @@ class StatusReporter:
 
     def publish(self) -> ServiceStatus:
         status = self.snapshot()
-        self._publisher.put(status)
-        for item in status.inputs:
+        for item in status.inputs:  # logged first: a reader of the status finds its totals in the log
             counts = (item.rejected, item.handler_errors)
             if counts != self._logged.get(item.key, (0, 0)):
                 self._logged[item.key] = counts
                 kinds = ", ".join(f"{r.kind} {r.count}" for r in item.rejections) or "none"
                 log.warning("%s: %s rejected %d of %d payloads (%s), %d handler errors", self.service, item.key,
                             item.rejected, item.received, kinds, item.handler_errors)
+        self._publisher.put(status)
         return status
 
     def _loop(self) -> None:
