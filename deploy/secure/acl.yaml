@@ -14,7 +14,7 @@
 # (`declare_liveliness_subscriber` ingress, `liveliness_token` egress).
 #
 # Keys (shared/keys.py): `socnav/<robot>/{state,cmd_vel,goal,path,events}`; the default robot's
-# world, clock and liveliness at `socnav/{world/*,clock,alive/*}`, any other robot's under
+# world, clock, liveliness and status at `socnav/{world/*,clock,alive/*,status/*}`, any other robot's under
 # `socnav/<robot>/`, so each world key is listed in both forms.
 enabled: true
 default_permission: deny
@@ -172,6 +172,59 @@ rules:
     permission: allow
     key_exprs: [socnav/alive/recorder, socnav/*/alive/recorder]
 
+  # status: every identity publishes its own input counters (shared.status) and nothing else there;
+  # the recorder's are the only thing it publishes.
+  - id: sim-status
+    messages: [put]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &sim_status [socnav/status/sim, socnav/*/status/sim]
+  - id: sim-status-subscribers
+    messages: [declare_subscriber]
+    flows: [egress]
+    permission: allow
+    key_exprs: *sim_status
+  - id: pedestrians-status
+    messages: [put]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &pedestrians_status [socnav/status/pedestrians, socnav/*/status/pedestrians]
+  - id: pedestrians-status-subscribers
+    messages: [declare_subscriber]
+    flows: [egress]
+    permission: allow
+    key_exprs: *pedestrians_status
+  - id: local-planner-status
+    messages: [put]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &local_planner_status [socnav/status/local-planner, socnav/*/status/local-planner]
+  - id: local-planner-status-subscribers
+    messages: [declare_subscriber]
+    flows: [egress]
+    permission: allow
+    key_exprs: *local_planner_status
+  - id: global-planner-status
+    messages: [put]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &global_planner_status [socnav/status/global-planner, socnav/*/status/global-planner]
+  - id: global-planner-status-subscribers
+    messages: [declare_subscriber]
+    flows: [egress]
+    permission: allow
+    key_exprs: *global_planner_status
+  - id: recorder-status
+    messages: [put]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &recorder_status [socnav/status/recorder, socnav/*/status/recorder]
+  - id: recorder-status-subscribers
+    messages: [declare_subscriber]
+    flows: [egress]
+    permission: allow
+    key_exprs: *recorder_status
+
   # monitor: read-only tools (the launcher's observer of events, `socnav bus echo|alive`, the
   # compose health checks): subscribes, sees liveliness, asks the router for its guard report.
   - id: monitor-watches-liveliness
@@ -207,22 +260,24 @@ policies:
   - id: sim
     subjects: [sim]
     rules: [sim-publishes, sim-finds-subscribers, sim-subscribes, sim-receives, sim-watches-liveliness,
-            sim-sees-liveliness, sim-alive]
+            sim-sees-liveliness, sim-alive, sim-status, sim-status-subscribers]
   - id: pedestrians
     subjects: [pedestrians]
     rules: [pedestrians-publishes, pedestrians-finds-subscribers, pedestrians-subscribes, pedestrians-receives,
-            pedestrians-alive, watches-the-sim, sees-the-sim]
+            pedestrians-alive, watches-the-sim, sees-the-sim, pedestrians-status, pedestrians-status-subscribers]
   - id: local-planner
     subjects: [local-planner]
     rules: [local-planner-publishes, local-planner-finds-subscribers, local-planner-subscribes,
-            local-planner-receives, local-planner-alive, watches-the-sim, sees-the-sim]
+            local-planner-receives, local-planner-alive, watches-the-sim, sees-the-sim, local-planner-status,
+            local-planner-status-subscribers]
   - id: global-planner
     subjects: [global-planner]
     rules: [global-planner-publishes, global-planner-finds-subscribers, global-planner-subscribes,
-            global-planner-receives, global-planner-alive, watches-the-sim, sees-the-sim]
+            global-planner-receives, global-planner-alive, watches-the-sim, sees-the-sim, global-planner-status,
+            global-planner-status-subscribers]
   - id: recorder
     subjects: [recorder]
-    rules: [subscribes-to-everything, receives-everything, recorder-alive]
+    rules: [subscribes-to-everything, receives-everything, recorder-alive, recorder-status, recorder-status-subscribers]
   - id: monitor
     subjects: [monitor]
     rules: [subscribes-to-everything, receives-everything, monitor-watches-liveliness, monitor-sees-liveliness,
