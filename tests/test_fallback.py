@@ -173,7 +173,7 @@ def test_reasons_are_counted_and_serialised_as_their_strings():
     planner.step(EMPTY)
     assert planner.reasons == {"input_support": 1}
     assert json.dumps(planner.reasons) == '{"input_support": 1}'
-    assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead", "stall"]
+    assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead"]
 
 
 class Scripted(RangedProposer):
@@ -276,31 +276,3 @@ def test_the_release_factor_is_checked():
             FallbackConfig(release=bad)
     with pytest.raises(ConfigError, match="hold"):
         FallbackConfig(hold=-1.0)
-
-
-def _stall_run(planner: FallbackPlanner, positions, dt: float = 0.1) -> list[str]:
-    """Step ``planner`` with the robot at each y of ``positions`` (goal at y = 13, nothing near);
-    the source of each tick."""
-    sources = []
-    for i, y in enumerate(positions):
-        planner.step(_view(robot=(0.0, y), obstacles=(), time=i * dt))
-        sources.append(planner.last_source)
-    return sources
-
-
-def test_a_stalled_learned_planner_hands_over_until_the_robot_makes_progress_again():
-    config = FallbackConfig(stall_time=1.0, stall_progress=0.25)
-    planner = FallbackPlanner(Proposer(twist=Twist(0.0, 0.0)), SFMExpert(), config)
-    moving = [3.0 + 0.1 * i for i in range(20)]
-    stuck = [moving[-1]] * 20
-    sources = _stall_run(planner, moving + stuck + [stuck[-1] + 0.1 * (i + 1) for i in range(20)])
-    assert sources.index("sfm") == 27, "tick 27: 0.2 m in the last 1 s (from tick 17), under 0.25 m"
-    assert planner.reasons[FallbackReason.STALL] > 0 and planner.takeovers == 1
-    assert sources[-1] == "proposer", "progress again (the expert's) hands back"
-
-
-def test_the_stall_check_is_off_by_default_and_validated():
-    planner = FallbackPlanner(Proposer(twist=Twist(0.0, 0.0)), SFMExpert())
-    assert set(_stall_run(planner, [3.0] * 100)) == {"proposer"}
-    with pytest.raises(ConfigError, match="stall_time"):
-        FallbackConfig(stall_time=math.nan)

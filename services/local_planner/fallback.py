@@ -25,11 +25,6 @@ period). With margin means the thresholds of :meth:`FallbackConfig.released`: ``
 ``horizon / release`` s (same ``margin``; a longer look ahead flags everything the shorter one
 does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the last failed check.
 
-A fourth check looks at the episode rather than the proposal: with ``stall_time`` > 0, a learned
-planner that has brought the robot less than ``stall_progress`` m closer to the goal over the last
-``stall_time`` s has stalled (in a crowd, short of a goal ringed by people who stopped), and the
-expert drives until the robot makes progress again.
-
 The expert is stepped every tick, also while the learned planner drives, so its side memory and
 heading noise stay current. ``last_source`` names who drove the last tick, ``takeovers`` counts
 hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
@@ -39,7 +34,7 @@ hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
 from __future__ import annotations
 
 import math
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
@@ -56,7 +51,6 @@ class FallbackReason(StrEnum):
     SIGMA = "sigma"
     NON_FINITE = "non_finite"
     COLLISION_AHEAD = "collision_ahead"
-    STALL = "stall"
 
 
 @dataclass(frozen=True)
@@ -71,12 +65,9 @@ class FallbackConfig:
     margin: float = 0.05
     hold: float = 0.5
     release: float = 0.8
-    stall_time: float = 0.0
-    stall_progress: float = 0.2
 
     def __post_init__(self) -> None:
-        require_numbers("FallbackConfig", {"hold": self.hold, "stall_time": self.stall_time,
-                                           "stall_progress": self.stall_progress}, strict=False)
+        require_numbers("FallbackConfig", {"hold": self.hold}, strict=False)
         require_numbers("FallbackConfig", {"release": self.release})
         if self.release > 1.0:
             raise ConfigError(f"FallbackConfig release: must be a number in (0, 1], got {self.release!r}")
@@ -141,21 +132,6 @@ class FallbackPlanner:
         self.ticks = self.fallback_ticks = self.takeovers = 0
         self._engaged = False
         self._last_doubt = -math.inf
-        self._distances: deque[tuple[float, float]] = deque()
-
-    def stalled(self, view: WorldView) -> bool:
-        """Whether the robot got less than ``stall_progress`` m closer to the goal over the last
-        ``stall_time`` s (never before ``stall_time`` s of history, never with the check off)."""
-        cfg = self.config
-        if cfg.stall_time <= 0.0:
-            return False
-        distance = float(np.hypot(view.goal[0] - view.robot[0], view.goal[1] - view.robot[1]))
-        history = self._distances
-        history.append((view.time, distance))
-        while len(history) > 1 and view.time - history[1][0] >= cfg.stall_time - TIME_TOLERANCE:
-            history.popleft()
-        start, before = history[0]
-        return view.time - start >= cfg.stall_time - TIME_TOLERANCE and before - distance < cfg.stall_progress
 
     def check(self, view: WorldView, twist: Twist, config: FallbackConfig | None = None) -> FallbackReason | None:
         """Why the learned ``twist`` for ``view`` is not trusted under ``config``'s thresholds
@@ -181,8 +157,6 @@ class FallbackPlanner:
         proposal = self.learned.step(view)
         fallback = self.expert.step(view)
         reason = self.check(view, proposal)
-        if self.stalled(view) and reason is None:
-            reason = FallbackReason.STALL
         self.ticks += 1
         self.last_reason = reason
         if reason is not None:
