@@ -9,6 +9,7 @@ from shared.messages import (
     Goal,
     InputStatus,
     Message,
+    Notice,
     Obstacles,
     ObstacleState,
     Path,
@@ -43,6 +44,8 @@ def example_messages(robot: str = keys.DEFAULT_ROBOT) -> list[tuple[str, Message
             ObstacleState(id=1, x=2.0, y=4.0, radius=0.3, vx=-0.4)))),
         (keys.CLOCK, ClockTick(stamp=0.05, seq=1, tick=1, dt=0.05, mode="lockstep")),
         (robot_keys.events, EpisodeEvent(stamp=18.2, seq=1, kind="success", scenario="paper-1")),
+        (robot_keys.notice("local-planner"), Notice(stamp=6.4, seq=0, service="local-planner", kind="path_kept",
+                                                    detail="global planner gone: keeping its last path (3 points, seq 0)")),
         (robot_keys.status("sim"), ServiceStatus(stamp=3.0, seq=2, service="sim", inputs=(
             InputStatus(key=robot_keys.cmd_vel, received=61, decoded=60, rejected=1,
                         rejections=(Rejections(kind="non_finite", count=1),)),))),

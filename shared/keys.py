@@ -8,7 +8,10 @@ its sim waits for (``alive/<service>``) sit at ``socnav/`` for the default robot
 layout every stack, recording and golden uses) and under ``socnav/<robot>/`` for any other robot
 (:attr:`RobotKeys.world_prefix`), so robots with sims of their own share one Zenoh network without
 hearing each other's commands, crowds, clocks or participants. Each service's input counters
-(``shared.status``) go beside its liveliness token, on ``status/<service>``.
+(``shared.status``) go beside its liveliness token, on ``status/<service>``. A service's notices
+(:class:`shared.messages.Notice`: a degraded mode entered or left) go under the robot's events, on
+``socnav/<robot>/events/<service>``: beside the episode's outcome, never mistaken for it (a
+subscriber of ``events`` does not match them).
 """
 
 from __future__ import annotations
@@ -81,6 +84,16 @@ class RobotKeys:
     @property
     def events(self) -> str:
         return f"{self.prefix}/events"
+
+    def notice(self, service: str) -> str:
+        """Where one of this robot's services says it entered or left a degraded mode, e.g.
+        ``socnav/robotino/events/local-planner``."""
+        return f"{self.events}/{check_segment(service, 'service')}"
+
+    @property
+    def notices(self) -> str:
+        """Every notice of this robot's services."""
+        return f"{self.events}/*"
 
     @property
     def world_prefix(self) -> str:

@@ -288,6 +288,19 @@ class EpisodeEvent(Message):
     detail: Text = ""
 
 
+NoticeKind = Literal["path_kept", "path_restored"]
+
+
+class Notice(Message):
+    """A service entering or leaving a degraded mode, for the operator and the recording (on
+    ``socnav/<robot>/events/<service>``); never an episode outcome."""
+
+    service: Text = Field(min_length=1, description="The service that says it.")
+    kind: NoticeKind = Field(description="path_kept: the global planner is gone, its last path stays in use; "
+                                         "path_restored: a new path arrived.")
+    detail: Text = ""
+
+
 Count = Annotated[int, Field(ge=0, le=2**63 - 1)]
 
 
@@ -326,6 +339,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Obstacles,
     ClockTick,
     EpisodeEvent,
+    Notice,
     ServiceStatus,
 )
 MESSAGE_TYPES_BY_SCHEMA: dict[str, type[Message]] = {t.schema_name(): t for t in MESSAGE_TYPES}

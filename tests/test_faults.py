@@ -27,8 +27,8 @@ from services.stack.launch import REPO, kill_group
 from shared import keys, scenarios
 from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
 from shared.episode import DEFAULT_DT
+from shared.messages import EpisodeEvent, Notice, Pedestrians, RobotState, VelocityCommand
 from shared.messages import Path as PathMessage
-from shared.messages import Pedestrians, RobotState, VelocityCommand
 
 RETRY_MAX = 4.0
 """Zenoh's longest wait between reconnection attempts of a client (connect/retry/period_max_ms)."""
@@ -221,28 +221,49 @@ def test_pedestrians_older_than_half_a_second_slow_the_planner_to_a_safe_speed(p
 
 
 def test_the_global_planner_killed_the_local_planner_keeps_its_last_path_and_says_so(processes, tmp_path):
-    path, _ = corridor(tmp_path, goal_y=5.0, pedestrian=False)
+    """The global planner SIGKILLed while the robot drives: the local planner drives on its last path
+    and says so on its notice key (``path_kept``, not an outcome: the episode goes on); a global planner
+    started again sends a new path, and the local planner says that too (``path_restored``)."""
+    path, _ = corridor(tmp_path, goal_y=8.0, pedestrian=False)
     router, endpoint = start_router(processes)
     out = tmp_path / "out"
+    global_planner_args = ("global-planner", "--planner", "straight", "--timing", "realtime", *client(endpoint))
     with watcher(endpoint) as bus:
         states = Collector(bus, ROBOT.state, RobotState)
         paths = Collector(bus, ROBOT.path, PathMessage)
+        notices = Collector(bus, ROBOT.notices, Notice)
+        events = Collector(bus, ROBOT.events, EpisodeEvent)
         sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
                                "--participants", "local-planner", *client(endpoint))
         planner = processes.socnav(*QUIET, "local-planner", "--planner", "sfm", "--no-pedestrians", *client(endpoint))
-        global_planner = processes.socnav(*QUIET, "global-planner", "--planner", "straight", "--timing", "realtime",
-                                          *client(endpoint))
+        global_planner = processes.socnav(*QUIET, *global_planner_args)
         assert paths.wait_for(lambda p: True, 60), processes.text(global_planner)[-3000:]
         assert states.wait_for(lambda s: speed(s) > 0.3, 60), processes.text(sim)[-3000:]
         killed = time.monotonic()
         processes.kill(global_planner)
-        processes.wait_text(planner, "global planner gone: keeping its last path", timeout=10)
-        noticed = time.monotonic() - killed
+        kept = notices.wait_for(lambda n: n.kind == "path_kept", 10, since=killed)
+        assert kept, processes.text(planner)[-3000:] + processes.text(sim)[-3000:]
+        time.sleep(1.0)
+        paths_while_gone = paths.messages(since=killed + 0.5)
+        restarted = time.monotonic()
+        processes.socnav(*QUIET, *global_planner_args)
+        restored = notices.wait_for(lambda n: n.kind == "path_restored", 30, since=restarted)
+        assert restored, processes.text(planner)[-3000:]
+        new_path = paths.wait_for(lambda p: True, 5, since=restarted)
         assert processes.exit_code(sim, 60) == 0, processes.text(sim)[-3000:]
-    driving = [speed(s) for s in states.messages(since=killed + 0.2) if s.stamp < 4.0]
+    driving = [speed(s) for s in states.messages(since=killed + 0.2, until=restarted)]
     metrics = json.loads((out / "metrics.json").read_text())
-    print(f"\nglobal planner SIGKILLed: the local planner said so {noticed:.2f} s later and drove on its last path "
-          f"(slowest {min(driving):.2f} m/s until 4 s); outcome {metrics['outcome']}, "
+    notice = kept[1]
+    print(f"\nglobal planner SIGKILLed: the local planner said so on {ROBOT.notice('local-planner')} "
+          f"{kept[0] - killed:.2f} s later ({notice.detail!r}) and drove on its last path (slowest "
+          f"{min(driving):.2f} m/s until the restart); a new global planner's path said restored "
+          f"{restored[0] - restarted:.2f} s after it was started; outcome {metrics['outcome']}, "
           f"watchdog stops {metrics['stats']['watchdog_stops']}")
-    assert not paths.messages(since=killed + 0.5), "no path after the kill"
+    assert (notice.service, notice.seq) == ("local-planner", 0) and "keeping its last path" in notice.detail
+    assert restored[1].seq == 1 and restored[1].stamp >= notice.stamp
+    assert [n.kind for n in notices.messages()] == ["path_kept", "path_restored"]
+    assert not paths_while_gone, "no path while the global planner was gone"
+    assert new_path and new_path[0] <= restored[0] + 0.5, "restored once the new path came"
+    assert min(driving) > 0.3, "the robot drove on while the global planner was gone"
+    assert [e.kind for e in events.messages() if e.kind != "started"] == ["success"], "a notice is no outcome"
     assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] == 0

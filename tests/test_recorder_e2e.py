@@ -77,7 +77,7 @@ def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path)
             validator = validators.setdefault(schema.name, jsonschema.Draft202012Validator(json.loads(schema.data)))
             validator.validate(msgpack.unpackb(message.data))
             assert message.publish_time == round(decode_any(message.data).stamp * NS)
-    assert set(validators) == set(MESSAGE_TYPES_BY_SCHEMA) - {"socnav.Path"}
+    assert set(validators) == set(MESSAGE_TYPES_BY_SCHEMA) - {"socnav.Path", "socnav.Notice"}
     with open(mcap_path, "rb") as stream:
         assert sum(1 for _ in NonSeekingReader(stream, validate_crcs=True).iter_messages()) == len(records)
     assert recording_metadata(mcap_path) == {"scenario": scenario.name}

@@ -14,18 +14,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from helpers import socnav, wait_until
+from helpers import Collector, socnav, wait_until
 from services import cli
 from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identities, load_stack, secure_options
 from services.tools.router_cmd import GUARD_KEY, may_write, writable_keys
 from shared import scenarios
-from shared.bus import CONTROL, Bus, ZenohOptions, load_acl
+from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl
 from shared.errors import ConfigError
 from shared.keys import RobotKeys
-from shared.messages import VelocityCommand
+from shared.messages import EpisodeEvent, Notice, VelocityCommand
 
 EPISODE = str(STACKS / "episode.yaml")
 ROBOT = RobotKeys()
@@ -88,13 +89,40 @@ def test_the_acl_lets_each_identity_write_only_its_own_keys():
     owned = {"sim": [ROBOT.state, ROBOT.goal, ROBOT.events, ROBOT.obstacles, ROBOT.clock,
                      other.state, other.obstacles, other.clock],
              "pedestrians": [ROBOT.pedestrians, other.pedestrians],
-             "local-planner": [ROBOT.cmd_vel, other.cmd_vel],
+             "local-planner": [ROBOT.cmd_vel, other.cmd_vel, ROBOT.notice("local-planner"),
+                               other.notice("local-planner")],
              "global-planner": [ROBOT.path, other.path],
              "recorder": [], "monitor": [], "intruder": []}
-    every = sorted({key for keys in owned.values() for key in keys})
+    nobodys = [ROBOT.notice(service) for service in SERVICES if service != "local-planner"]
+    every = sorted({key for keys in owned.values() for key in keys} | set(nobodys))
     for identity, keys in owned.items():
         assert sorted(k for k in every if may_write(writable, identity, k)) == sorted(keys), identity
     assert not may_write(writable, "sim", ROBOT.alive("local-planner"))
+
+
+def _allowed(acl: dict, identity: str, message: str, flow: str, key: str) -> bool:
+    """Whether an allow rule of one of the identity's policies covers ``message`` in ``flow`` on ``key``."""
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    subjects = {subject["id"] for subject in acl["subjects"] if identity in subject["cert_common_names"]}
+    return any(zenoh.KeyExpr(expr).includes(zenoh.KeyExpr(key))
+               for policy in acl["policies"] if subjects & set(policy["subjects"])
+               for rule in (rules[rule_id] for rule_id in policy["rules"])
+               if rule["permission"] == "allow" and message in rule["messages"] and flow in rule["flows"]
+               for expr in rule["key_exprs"])
+
+
+def test_the_acl_lets_the_monitor_and_the_recorder_read_the_notices_and_the_local_planner_watch_the_global():
+    """A service's notices reach the read-only identities; the local planner may see the global planner's
+    token (it keeps the last path when that goes) but no one else's but the sim's."""
+    acl = load_acl(str(ACL))
+    notice = ROBOT.notice("local-planner")
+    readers = [name for name in (*SERVICES, "intruder")
+               if _allowed(acl, name, "declare_subscriber", "ingress", notice) and _allowed(acl, name, "put", "egress", notice)]
+    assert readers == ["recorder", "monitor"]
+    watched = [service for service in SERVICES
+               if _allowed(acl, "local-planner", "declare_liveliness_subscriber", "ingress", ROBOT.alive(service))
+               and _allowed(acl, "local-planner", "liveliness_token", "egress", ROBOT.alive(service))]
+    assert watched == ["sim", "global-planner"]
 
 
 def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_tls_only(certs, tmp_path, processes):
@@ -120,6 +148,39 @@ def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_
     code = cli.main(["router", "--listen", "tcp/127.0.0.1:0", *[arg for flag, value in secure_options(certs, "router")
                                                                  .items() for arg in (f"--{flag.replace('_', '-')}", value)]])
     assert code == 2
+
+
+def test_under_the_acl_the_monitor_hears_the_local_planners_notice_and_no_forged_one(certs, processes):
+    """Real sessions through a router with the ACL: the local planner's notice reaches the monitor, a
+    notice the sim forges on that key and an outcome the local planner forges on ``events`` do not;
+    the local planner sees the global planner's token."""
+    router = processes.socnav("router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
+                              *[arg for flag, value in secure_options(certs, "router").items()
+                                for arg in (f"--{flag.replace('_', '-')}", value)])
+    endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
+    key = ROBOT.notice("local-planner")
+    with Bus.open(_client(certs, "monitor", endpoint)) as monitor, \
+            Bus.open(_client(certs, "local-planner", endpoint)) as planner, \
+            Bus.open(_client(certs, "sim", endpoint)) as sim, \
+            Bus.open(_client(certs, "global-planner", endpoint)) as global_planner:
+        notices = Collector(monitor, ROBOT.notices, Notice)
+        events = Collector(monitor, ROBOT.events, EpisodeEvent)
+        tokens = []
+        planner.watch_liveliness(ROBOT.alive("global-planner"), lambda _key, alive: tokens.append(alive))
+        global_planner.liveliness_token(ROBOT.alive("global-planner"))
+        genuine = planner.publisher(key, Notice, RELIABLE)
+        forged = sim.publisher(key, Notice, RELIABLE)
+        outcome = planner.publisher(ROBOT.events, EpisodeEvent, RELIABLE)
+        assert genuine.wait_for_subscribers(10.0), "the router told the local planner of the monitor's subscriber"
+        for seq, publisher, service in ((0, forged, "sim"), (0, genuine, "local-planner")):
+            publisher.put(Notice(stamp=1.0, seq=seq, service=service, kind="path_kept", detail="test"))
+        outcome.put(EpisodeEvent(stamp=1.0, seq=0, kind="collision", detail="forged"))
+        assert notices.wait_for(lambda n: n.service == "local-planner", 10)
+        assert wait_until(lambda: tokens == [True], 10), tokens
+        time.sleep(0.5)
+        assert not forged.has_subscribers() and not outcome.has_subscribers()
+    assert [n.service for n in notices.messages()] == ["local-planner"]
+    assert events.messages() == []
 
 
 class Intruder:

@@ -13,7 +13,8 @@
 # ingress on its own key only (no service can pose as another); the sim watches them
 # (`declare_liveliness_subscriber` ingress, `liveliness_token` egress).
 #
-# Keys (shared/keys.py): `socnav/<robot>/{state,cmd_vel,goal,path,events}`; the default robot's
+# Keys (shared/keys.py): `socnav/<robot>/{state,cmd_vel,goal,path,events}`, a service's notices at
+# `socnav/<robot>/events/<service>` (only the local planner has any); the default robot's
 # world, clock, liveliness and status at `socnav/{world/*,clock,alive/*,status/*}`, any other robot's under
 # `socnav/<robot>/`, so each world key is listed in both forms.
 enabled: true
@@ -98,17 +99,21 @@ rules:
     permission: allow
     key_exprs: [socnav/alive/pedestrians, socnav/*/alive/pedestrians]
 
-  # local planner: the only identity that may drive the robot (cmd_vel).
+  # local planner: the only identity that may drive the robot (cmd_vel); it says on its notice key
+  # when it keeps the last path of a global planner that went away (whose token it watches). The
+  # router forwards a subscriber only to an identity whose rule includes the subscriber's whole key
+  # expression, so it is told of those to every service's notices (`events/*`, as the launcher and
+  # `socnav bus echo` subscribe): it still may put only on its own.
   - id: local-planner-publishes
     messages: [put]
     flows: [ingress]
     permission: allow
-    key_exprs: &local_planner_writes [socnav/*/cmd_vel]
+    key_exprs: [socnav/*/cmd_vel, socnav/*/events/local-planner]
   - id: local-planner-finds-subscribers
     messages: [declare_subscriber]
     flows: [egress]
     permission: allow
-    key_exprs: *local_planner_writes
+    key_exprs: [socnav/*/cmd_vel, socnav/*/events/*]
   - id: local-planner-subscribes
     messages: [declare_subscriber]
     flows: [ingress]
@@ -126,6 +131,16 @@ rules:
     flows: [ingress]
     permission: allow
     key_exprs: [socnav/alive/local-planner, socnav/*/alive/local-planner]
+  - id: local-planner-watches-the-global-planner
+    messages: [declare_liveliness_subscriber]
+    flows: [ingress]
+    permission: allow
+    key_exprs: &alive_global_planner [socnav/alive/global-planner, socnav/*/alive/global-planner]
+  - id: local-planner-sees-the-global-planner
+    messages: [liveliness_token]
+    flows: [egress]
+    permission: allow
+    key_exprs: *alive_global_planner
 
   # global planner: the path, from the state, goal, obstacles and clock.
   - id: global-planner-publishes
@@ -153,7 +168,7 @@ rules:
     messages: [liveliness_token]
     flows: [ingress]
     permission: allow
-    key_exprs: [socnav/alive/global-planner, socnav/*/alive/global-planner]
+    key_exprs: *alive_global_planner
 
   # recorder: subscribes to everything and publishes nothing (its token tells the sim it is ready).
   - id: subscribes-to-everything
@@ -268,7 +283,8 @@ policies:
   - id: local-planner
     subjects: [local-planner]
     rules: [local-planner-publishes, local-planner-finds-subscribers, local-planner-subscribes,
-            local-planner-receives, local-planner-alive, watches-the-sim, sees-the-sim, local-planner-status,
+            local-planner-receives, local-planner-alive, local-planner-watches-the-global-planner,
+            local-planner-sees-the-global-planner, watches-the-sim, sees-the-sim, local-planner-status,
             local-planner-status-subscribers]
   - id: global-planner
     subjects: [global-planner]

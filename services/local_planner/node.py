@@ -10,8 +10,9 @@ new state gives a command from the newest goal, obstacles and pedestrians; no go
 Pedestrians older than ``PEDESTRIANS_STALE`` (0.5 s, by receive time) are not trusted to be where
 they were: the command is then held to ``BLIND_SPEED`` until fresh ones arrive (counted in
 ``blind_answers``, logged when it starts and ends). A global planner that goes away (its
-liveliness token vanishes) leaves its last path in use; that is logged and counted in
-``paths_kept``.
+liveliness token vanishes) leaves its last path in use; that is logged, counted in ``paths_kept``
+and said on ``socnav/<robot>/events/local-planner`` (Notice ``path_kept``), and the first new path
+after it is said there too (``path_restored``).
 
 Every command is finite and within ``--max-speed`` / ``--max-omega`` (a non-finite twist becomes
 zero, an over-limit one is scaled down keeping its direction); the simulator's kinematics limits
@@ -23,13 +24,14 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 import time
 
 from services.local_planner import registry
 from shared import keys
-from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
 from shared.cli import command_parser
-from shared.messages import ClockTick, Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
+from shared.messages import ClockTick, Goal, Notice, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
 from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
@@ -61,17 +63,40 @@ class LocalPlannerNode(Participant):
         self.max_speed, self.max_omega = max_speed, max_omega
         self._warned_no_goal = False
         self._blind = False
+        self._kept: Path | None = None
+        self._notices = bus.publisher(robot_keys.notice(self.service), Notice, RELIABLE)
+        self._notice_lock = threading.Lock()
         self.stats.update(blind_answers=0, paths_kept=0)
         planner.reset()
 
     def on_ready(self) -> None:
         self.bus.watch_liveliness(self.keys.alive("global-planner"), self._on_global_planner)
 
+    def _notice(self, kind: str, detail: str) -> None:
+        """Say a degraded mode entered or left on this service's notice key, stamped with the
+        newest state's sim time (from the liveliness callback or an answer: hence the lock)."""
+        state, _ = self.store.newest("state")
+        with self._notice_lock:
+            self._notices.put(Notice(stamp=state.stamp if state is not None else 0.0, seq=self._notices.next_seq(),
+                                     service=self.service, kind=kind, detail=detail))
+
     def _on_global_planner(self, _key: str, alive: bool) -> None:
         path, _ = self.store.newest("path")
         if not alive and path is not None:
             self.stats["paths_kept"] += 1
-            log.warning("global planner gone: keeping its last path (%d points, seq %d)", len(path.points), path.seq)
+            self._kept = path
+            detail = f"global planner gone: keeping its last path ({len(path.points)} points, seq {path.seq})"
+            log.warning("%s", detail)
+            self._notice("path_kept", detail)
+
+    def _check_restored(self, path: Path | None) -> None:
+        """The first path other than the one kept ends the degraded mode."""
+        kept = self._kept
+        if kept is not None and path is not None and path is not kept:
+            self._kept = None
+            detail = f"new path from {path.planner or 'the global planner'} ({len(path.points)} points, seq {path.seq})"
+            log.warning("%s", detail)
+            self._notice("path_restored", detail)
 
     def reset(self) -> None:
         self.planner.reset()
@@ -94,6 +119,7 @@ class LocalPlannerNode(Participant):
                  path: Path | None = None, max_speed: float | None = None) -> VelocityCommand:
         if path is None:
             path, _ = self.store.newest("path")
+        self._check_restored(path)
         view = view_from_messages(state, goal, obstacles, pedestrians, path)
         twist = safe_twist(self.planner.step(view), self.max_speed if max_speed is None else max_speed,
                            self.max_omega)

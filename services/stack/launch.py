@@ -451,8 +451,8 @@ class Launch:
     when its code is not 0, ``unless-stopped``: always; after a delay that doubles from 0.5 s to
     8 s, at most ``max_restarts`` times in a row: one that ran :data:`STABLE` s counts afresh),
     except the clock node: its exit ends the episode. A node that exits non-zero without a restart
-    fails the run. The launcher follows the robot's ``events`` as a client of the router; the
-    clock node's clean exit (or, when it runs elsewhere, the outcome event), a failure, ``stop``
+    fails the run. The launcher follows the robot's ``events`` as a client of the router (and prints
+    the services' notices, ``events/<service>``, which never end a run); the clock node's clean exit (or, when it runs elsewhere, the outcome event), a failure, ``stop``
     (a signal) or ``timeout`` end the run, and every node is stopped in order (the clock node first,
     the reporting ones after the rest, the router last), SIGKILL after ``grace`` s. :meth:`run`
     returns the exit status (:data:`OUTCOME_STATUS`).
@@ -546,7 +546,7 @@ class Launch:
     def _observe(self) -> None:
         """Follow the robot's events as a client of the router (retrying until it is reachable)."""
         from shared.bus import Bus, ZenohOptions
-        from shared.messages import EpisodeEvent
+        from shared.messages import EpisodeEvent, Notice
 
         def on_event(_key: str, event: EpisodeEvent) -> None:
             if event.kind == "started":
@@ -556,6 +556,9 @@ class Launch:
                 self.outcome = event.kind
                 self.say(f"episode {event.scenario}: {event.kind}" + (f" ({event.detail})" if event.detail else ""))
                 self._outcome_seen.set()
+
+        def on_notice(_key: str, notice: Notice) -> None:
+            self.say(f"{notice.service}: {notice.kind}" + (f" ({notice.detail})" if notice.detail else ""))
 
         tls = secure_options(self.certs, MONITOR) if self.certs is not None else {}
         options = ZenohOptions(mode="client", connect=[str(self.params["connect"])],
@@ -567,7 +570,9 @@ class Launch:
                 self._observer_stop.wait(0.5)
                 continue
             with bus:
-                bus.subscribe(keys.RobotKeys(self.robot).events, EpisodeEvent, on_event)
+                robot_keys = keys.RobotKeys(self.robot)
+                bus.subscribe(robot_keys.events, EpisodeEvent, on_event)
+                bus.subscribe(robot_keys.notices, Notice, on_notice)
                 self._observer_stop.wait()
             return
 

@@ -74,6 +74,7 @@ def base_messages(robot: str = keys.DEFAULT_ROBOT) -> dict[str, list[Message]]:
             message = message.model_copy(update={"source": SOURCE})
         by_key.setdefault(key, []).append(message)
     by_key.pop(robot_keys.status("sim"), None)
+    by_key.pop(robot_keys.notice("local-planner"), None)
     by_key[robot_keys.state].append(RobotState(stamp=1.0, seq=10**9, x=far, y=-far, theta=9.9, vx=99.0, vy=-99.0,
                                                omega=999.0, wheel_speeds=(999.0, -999.0, 999.0)))
     by_key[robot_keys.cmd_vel].append(VelocityCommand(stamp=1.0, seq=7, vx=99.0, vy=-99.0, omega=999.0, source=SOURCE))
