@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import stat
 import threading
 import time
@@ -20,13 +22,15 @@ from cryptography.x509.oid import NameOID
 
 from helpers import Collector, socnav, wait_until
 from services import cli
+from services.recorder.core import read_recording
+from services.recorder.episodes import split_episodes
 from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identities, load_stack, secure_options
 from services.tools.router_cmd import GUARD_KEY, may_write, writable_keys
 from shared import scenarios
 from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl
 from shared.errors import ConfigError
 from shared.keys import RobotKeys
-from shared.messages import EpisodeEvent, Notice, VelocityCommand
+from shared.messages import EpisodeEvent, Notice, VelocityCommand, decode_any
 
 EPISODE = str(STACKS / "episode.yaml")
 ROBOT = RobotKeys()
@@ -181,6 +185,40 @@ def test_under_the_acl_the_monitor_hears_the_local_planners_notice_and_no_forged
         assert not forged.has_subscribers() and not outcome.has_subscribers()
     assert [n.service for n in notices.messages()] == ["local-planner"]
     assert events.messages() == []
+
+
+def test_the_secure_stack_says_the_global_planner_is_gone_and_back_and_records_it(certs, tmp_path, processes):
+    """``socnav launch --secure`` (realtime, a global planner, the recorder): the global planner SIGKILLed
+    and restarted by its policy; the launcher prints both notices of the local planner, the recording
+    holds them on the notice key, and its one episode still ends in success."""
+    scenario = tmp_path / "corridor.json"
+    scenario.write_text(json.dumps({"name": "corridor", "seed": 3, "time_limit": 40.0,
+                                    "robot": {"start": [0.0, 0.0], "goal": [0.0, 10.0]},
+                                    "obstacles": [{"center": [-1.5, 5.0], "radius": 0.3}]}))
+    recording = tmp_path / "rec.mcap"
+    launch = processes.socnav("launch", EPISODE, "--secure", str(certs), "--param", f"scenario={scenario}",
+                              "--param", "timing=realtime", "--param", "global_planner=straight",
+                              "--param", f"recording={recording}", "--param", f"out={tmp_path / 'out'}")
+    processes.wait_text(launch, "episode corridor started", stream="stdout", timeout=90)
+    time.sleep(1.5)
+    output = processes.text(launch, "stdout")
+    pid = int(re.search(r"started global-planner \(pid (\d+)\)", output).group(1))
+    os.kill(pid, signal.SIGKILL)
+    assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]
+    output = processes.text(launch, "stdout")
+    printed = re.findall(r"^launch +\| local-planner: (path_kept|path_restored) \((.*)\)$", output, re.MULTILINE)
+    assert [kind for kind, _ in printed] == ["path_kept", "path_restored"], output[-3000:]
+    assert "global-planner exited with code -9; restart 1 of 5" in output
+    records = read_recording(recording)
+    notices = [decode_any(r.payload) for r in records if r.topic == ROBOT.notice("local-planner")]
+    assert [(n.kind, n.detail) for n in notices] == printed
+    episodes = split_episodes(records)
+    assert [e.outcome for e in episodes] == ["success"], "a notice is no outcome"
+    assert sum(r.topic == ROBOT.path for r in records) >= 2, "a path from each global planner"
+    kept, restored = notices
+    print(f"\nsecure stack, global planner SIGKILLed at sim time {kept.stamp:.2f} s and restarted by the launcher: "
+          f"path_kept then path_restored at {restored.stamp:.2f} s printed and recorded; outcome success")
+    print("\n".join(line for line in output.splitlines() if "local-planner: path_" in line))
 
 
 class Intruder:
