@@ -74,20 +74,26 @@ def test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_
     recording = tmp_path / "fleet.mcap"
     launches = {}
     with netns.Hosts(["a", "b"], [("a", "b")]) as hosts:
+        # The fleet's router and recorder on host a outlive both launches: a launch stops its own router
+        # when its episode ends, which would cut the recorder off from a robot still running.
+        router = processes.start(hosts.socnav("a", "router", "--listen", f"tcp/0.0.0.0:{PORT}", "--no-multicast"))
+        processes.wait_text(router, '{"router"', stream="stdout", timeout=30)
+        recorder = processes.start(hosts.socnav(
+            "a", "recorder", "--out", str(recording), "--robot", "alpha", "--robot", "beta",
+            "--mode", "client", "--connect", f"tcp/127.0.0.1:{PORT}", "--no-multicast"))
         for robot, (host, planner, _scenario_, path) in robots.items():
-            peers = [] if host == "a" else ["--param", f"peers=tcp/{hosts.address('a', 'b')}:{PORT}"]
+            if host == "a":  # on the fleet's router
+                here = ["--param", f"connect=tcp/127.0.0.1:{PORT}", "--skip", "router,recorder"]
+            else:  # a router of its own, meshed with a's: beta's traffic crosses the mesh to the recorder
+                here = ["--param", f"listen=tcp/0.0.0.0:{PORT}", "--param", f"peers=tcp/{hosts.address('a', 'b')}:{PORT}",
+                        "--skip", "recorder"]
             launches[robot] = processes.start(hosts.socnav(
                 host, "launch", ROBOT_STACK, "--param", f"robot={robot}", "--param", f"planner={planner}",
                 "--param", f"scenario={path}", "--param", "timing=lockstep", "--param", f"out={tmp_path / robot}",
-                "--param", f"listen=tcp/0.0.0.0:{PORT}", *peers,
-                "--param", f"recording={recording}", "--skip", "recorder"))  # the sim waits for the fleet's recorder
-            processes.wait_text(launches[robot], "listening on", stream="stdout", timeout=30)
-            if robot == "alpha":  # one recorder for both robots, on host a: beta's traffic crosses the mesh
-                recorder = processes.start(hosts.socnav(
-                    "a", "recorder", "--out", str(recording), "--robot", "alpha", "--robot", "beta",
-                    "--mode", "client", "--connect", f"tcp/127.0.0.1:{PORT}", "--no-multicast"))
+                "--param", f"recording={recording}", *here))  # the recorder is skipped: the sim waits for it
         for robot, launch in launches.items():
             assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]
+            assert "participant recorder GONE" not in processes.text(launch, "stdout"), robot
         recorder.terminate()
         assert processes.exit_code(recorder, 30) == 0, processes.text(recorder)[-2000:]
     report = json.loads(processes.text(recorder, "stdout").strip().splitlines()[-1])
