@@ -3,6 +3,9 @@
 # own that meshes with the other hosts' routers (`peers`). Each host runs `socnav launch` on this
 # file with its robot's id; one `socnav recorder --robot A --robot B` anywhere on the mesh records
 # every robot. `socnav launch deploy/stacks/robot.yaml --param robot=alpha --param scenario=S.json`.
+# A launch stops its router when its episode ends, so the recorder and the routers the others peer
+# to must not be a launch's: run those with `socnav router` and launch there with `--skip router`
+# and `--param connect=...` (else one robot's end cuts the recorder off the robots still running).
 name: robot
 summary: one robot (sim + pedestrians + local planner) namespaced by id, on a router meshed with peers
 
