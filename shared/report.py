@@ -101,6 +101,9 @@ def _check_episode(path: Path, index: int, episode: Any) -> None:
     if drivers is not None and not (isinstance(drivers, dict)
                                     and all(isinstance(t, int) and t >= 0 for t in drivers.values())):
         raise ResultsError(f"{where}.drivers: expected {{source: ticks}}")
+    fallback = episode.get("fallback", EXPERT)
+    if not isinstance(fallback, str):
+        raise ResultsError(f"{where}.fallback: expected the name of the fallback expert, got {fallback!r}")
 
 
 def load_results(path: str | Path) -> list[dict]:
@@ -182,7 +185,8 @@ def planner_row(name: str, episodes_by_scene: dict[str, dict], expert: dict[str,
     drivers = _drivers(episodes)
     row["drivers"] = drivers
     total = sum(drivers.values())
-    row["expert_share"] = drivers.get(EXPERT, 0) / total if total else None
+    expert_ticks = sum(int((e.get("drivers") or {}).get(e.get("fallback", EXPERT), 0)) for e in episodes)
+    row["expert_share"] = expert_ticks / total if total else None
     row["gap"] = paired_gap(episodes_by_scene, expert) if expert is not None and name != EXPERT else None
     return row
 

@@ -190,3 +190,19 @@ def test_bad_input_names_the_file_and_field(tmp_path, results):
         done = socnav("report", str(paths["sfm"]), str(path), "--out", str(tmp_path / "out"))
         assert done.returncode != 0 and str(path) in done.stderr and field in done.stderr, done.stderr
     assert not (tmp_path / "out" / "report.md").exists()
+
+
+def test_the_expert_share_counts_each_episodes_own_fallback_expert():
+    episodes = {f"s{i}": {"scenario": f"s{i}", "planner": "cnp", "outcome": "success", "time": 10.0,
+                          "drivers": {"cnp-crowd": 90, "vo": 10}, "fallback": "vo"} for i in range(3)}
+    episodes["s3"] = {"scenario": "s3", "planner": "cnp", "outcome": "success", "time": 10.0,
+                      "drivers": {"cnp-path": 70, "sfm": 30}}  # no fallback field: the SFM expert, as before
+    row = report.planner_row("cnp", episodes, None)
+    assert row["expert_share"] == pytest.approx((3 * 10 + 30) / 400)
+
+
+def test_an_evaluated_fallback_planner_names_its_expert(tmp_path):
+    suite = scenarios.generate("paper", 2, 5)
+    results = evaluate(suite, ["cnp-crowd-fallback"], progress=False)
+    assert {e["fallback"] for e in results["episodes"]} == {"vo"}
+    assert all(set(e["drivers"]) <= {"cnp-crowd", "vo"} for e in results["episodes"])

@@ -113,6 +113,8 @@ def evaluate_chunk(chunk: list[tuple[str, scenarios.Scenario]], global_planner: 
         row = {"scenario": scenario.name, "planner": name, **result.metrics, "collided_with": result.collided_with}
         if "drivers" in result.info:
             row["drivers"] = result.info["drivers"]
+            if result.fallback_source is not None:
+                row["fallback"] = result.fallback_source
         rows.append(row)
         if done is not None:
             done(row)
