@@ -32,8 +32,10 @@ from shared.messages import (
     decode_any,
 )
 
-ROUND_TRIP_EXAMPLES = 10_000
-MUTATION_EXAMPLES = 2_000
+ROUND_TRIP_EXAMPLES = 3_000
+MUTATION_EXAMPLES = 1_000
+"""Examples per message type (ten types): enough to meet every field's edge cases, and the default
+suite stays within its time budget; the hostile-input tests add 1,000-10,000 live payloads per key."""
 SMALL_LISTS = 4
 
 

@@ -187,6 +187,7 @@ def test_under_the_acl_the_monitor_hears_the_local_planners_notice_and_no_forged
     assert events.messages() == []
 
 
+@pytest.mark.slow  # 19 s; the notice itself is in test_faults and, under the ACL, in the real-session test above
 def test_the_secure_stack_says_the_global_planner_is_gone_and_back_and_records_it(certs, tmp_path, processes):
     """``socnav launch --secure`` (realtime, a global planner, the recorder): the global planner SIGKILLed
     and restarted by its policy; the launcher prints both notices of the local planner, the recording
