@@ -207,19 +207,12 @@ def bench_recorder(repeat: int) -> Figures:
     return figures
 
 
-def bench_planners(repeat: int) -> Figures:
-    """Planner cores in process, one thread: the local planners' ``step`` on the world views of
-    expert episodes, and a global plan (CNP with mode selection) per ``paper`` scene."""
-    import torch
-
-    from services.global_planner import registry as global_registry
-    from services.learning.evaluate_global import scene_arrays
+def expert_views(suite: list[scenarios.Scenario]) -> list:
+    """Every world view the SFM expert is given while it drives ``suite``'s episodes in process:
+    the inputs the planners' step times are taken on."""
     from services.local_planner import registry
     from services.stack.inprocess import run_episode
 
-    torch.set_num_threads(1)
-    suite = scenarios.generate("paper", 10 * max(1, repeat), 4242)
-    figures: Figures = {}
     expert, views = registry.make("sfm"), []
 
     class Capturing:
@@ -234,8 +227,24 @@ def bench_planners(repeat: int) -> Figures:
             views.append(view)
             return expert.step(view)
 
-    for scenario in suite[:3]:
+    for scenario in suite:
         run_episode(scenario, Capturing())
+    return views
+
+
+def bench_planners(repeat: int) -> Figures:
+    """Planner cores in process, one thread: the local planners' ``step`` on the world views of
+    expert episodes, and a global plan (CNP with mode selection) per ``paper`` scene."""
+    import torch
+
+    from services.global_planner import registry as global_registry
+    from services.learning.evaluate_global import scene_arrays
+    from services.local_planner import registry
+
+    torch.set_num_threads(1)
+    suite = scenarios.generate("paper", 10 * max(1, repeat), 4242)
+    figures: Figures = {}
+    views = expert_views(suite[:3])
     for name, label in (("cnp-local", "local_step_median_us"), ("ffnn-local", "local_step_ffnn_median_us"),
                         ("sfm", "local_step_sfm_median_us")):
         planner = registry.make(name)
@@ -332,24 +341,9 @@ def _step_times(planners: list[str], scenario: scenarios.Scenario) -> dict[str, 
     import torch
 
     from services.local_planner import registry
-    from services.stack.inprocess import run_episode
 
     torch.set_num_threads(1)
-    expert, views = registry.make("sfm"), []
-
-    class Capturing:
-        """The expert, keeping every world view it is given."""
-
-        name = "sfm"
-
-        def reset(self) -> None:
-            expert.reset()
-
-        def step(self, view):
-            views.append(view)
-            return expert.step(view)
-
-    run_episode(scenario, Capturing())
+    views = expert_views([scenario])
     medians = {}
     for name in planners:
         planner = registry.make(name)
