@@ -12,6 +12,7 @@ import json
 import math
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -31,6 +32,8 @@ from shared.scenarios import parse, save
 ROBOT = keys.RobotKeys()
 LOG = ("--log-level", "WARNING")
 SERVICES = ("sim", "pedestrians", "local-planner", "global-planner", "recorder")
+STALL_TAIL = 100
+"""Payloads still to come when the stalling test stops the planner."""
 
 
 def _scenario(path) -> None:
@@ -71,7 +74,7 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
     """The stack live, ``socnav fuzz --count COUNT`` against it, every check; returns the figures.
     ``sources`` are the planner's command sources (the fuzzer's commands say ``fuzz``); ``max_lost``
     the share of a key's bad payloads a service may never have received (a planner slower than the
-    flood: the router closes a link it cannot deliver to and the node reconnects), reported."""
+    flood for longer than the congestion limit: the link is closed and the node reconnects), reported."""
     assert SOURCE not in sources
     _scenario(tmp_path / "s.json")
     bus, endpoint = zenoh_hub
@@ -97,9 +100,11 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
     assert wait_until(lambda: set(SERVICES) <= set(_newest(statuses)), 30.0), "a service publishes no status"
     before = {name: _counts(status) for name, status in _newest(statuses).items()}
 
-    fuzzer = processes.socnav("fuzz", "--seed", "2026", "--count", str(count), *connect)
-    assert processes.exit_code(fuzzer, timeout=60 + count * 0.1) == 0, processes.text(fuzzer)[-2000:]
-    report = json.loads(processes.text(fuzzer, "stdout").strip().splitlines()[-1])
+    # an outsider's client session through the router, connected until the counts are read: a session
+    # that closes takes along what Zenoh still had queued for a slow peer (the test below)
+    fuzzer = processes.socnav("fuzz", "--seed", "2026", "--count", str(count), "--linger", "inf",
+                              "--mode", "client", "--connect", endpoint, "--no-multicast")
+    report = json.loads(processes.lines(fuzzer, 1, timeout=60 + count * 0.1)[0])
 
     def since_fuzz() -> dict:
         """Per service and key (rejected, kinds) since the fuzzer started."""
@@ -128,9 +133,12 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
             assert rejected <= want, f"{name}: {key}: {rejected} rejected, the fuzzer sent {want} bad payloads"
             if want_kinds is not None:
                 assert all(kinds.get(kind, 0) <= n for kind, n in want_kinds.items()) and set(kinds) <= set(want_kinds)
-            assert want - rejected <= max_lost * want, f"{name}: {key}: {want - rejected} of {want} never counted"
+            assert want - rejected <= max_lost * want, (f"{name}: {key}: {want - rejected} of {want} never counted; "
+                                                        f"its log:\n{processes.text(children[name])[-3000:]}")
     for name in SERVICES:
         assert children[name].poll() is None, f"{name} crashed: {processes.text(children[name])[-2000:]}"
+    os.killpg(fuzzer.pid, signal.SIGTERM)
+    assert processes.exit_code(fuzzer) == 0, processes.text(fuzzer)[-2000:]
 
     # every key each service reads (as its stack entry says) was fuzzed and is on its status key
     stack = load_stack("episode")
@@ -228,3 +236,43 @@ def test_ten_thousand_hostile_payloads_per_key_with_the_learned_planners(process
     summary = run_hostile(processes, zenoh_hub, tmp_path, 10_000, "cnp-local-fallback", "cnp", ("cnp-local", "sfm"),
                           max_lost=0.01)
     assert all(entry["sent"] == 10_000 for entry in summary["per_key"].values())
+
+
+def test_a_service_that_stalls_at_the_end_of_the_flood_still_counts_every_payload(processes, zenoh_hub):
+    """The local planner is stopped (SIGSTOP, 1.2 s: under the 2 s lease) as the fuzzer sends its
+    last payloads: they wait in the transport while the fuzzer's session stays open (``--linger``)
+    and are all counted once the planner runs again. A fuzzer that closed at once took them along."""
+    bus, endpoint = zenoh_hub
+    count, key = 3000, ROBOT.goal
+    statuses = Collector(bus, keys.STATUS_ALL, ServiceStatus)
+    planner = processes.socnav(*LOG, "local-planner", "--planner", "sfm", "--timing", "realtime",
+                               *connect_flags(endpoint))
+    assert wait_until(lambda: "local-planner" in _newest(statuses), 60.0), processes.text(planner)[-2000:]
+    seen, near_end = [0], threading.Event()
+
+    def on_payload(_sample) -> None:
+        seen[0] += 1
+        if seen[0] >= count - STALL_TAIL:
+            near_end.set()
+
+    probe = bus.session.declare_subscriber(key, on_payload)
+    fuzzer = processes.socnav("fuzz", "--seed", "7", "--count", str(count), "--keys", key, "--linger", "inf",
+                              *connect_flags(endpoint))
+    try:
+        assert near_end.wait(60.0), processes.text(fuzzer)[-2000:]
+        os.kill(planner.pid, signal.SIGSTOP)
+        time.sleep(1.2)
+    finally:
+        os.kill(planner.pid, signal.SIGCONT)
+        probe.undeclare()
+    report = json.loads(processes.lines(fuzzer, 1, timeout=60.0)[0])
+    want = report["keys"][key]["expected_rejected"]
+
+    def rejected() -> int:
+        return _counts(_newest(statuses)["local-planner"]).get(key, (0, {}))[0]
+
+    wait_until(lambda: rejected() >= want, 30.0)
+    assert rejected() == want, f"{want - rejected()} of {want} bad payloads never counted"
+    os.killpg(fuzzer.pid, signal.SIGTERM)
+    assert processes.exit_code(fuzzer) == 0, processes.text(fuzzer)[-2000:]
+    assert planner.poll() is None, processes.text(planner)[-2000:]

@@ -15,8 +15,15 @@ can be compared with what was sent). The categories:
 - ``oversized``: a valid message padded past ``MAX_PAYLOAD_BYTES`` (refused before decoding).
 
 Every payload is also decoded here with the key's message type and the recorder's envelope check,
-so the last line on stdout (JSON) says per key what was sent by category and what each kind of
-subscriber must have refused (``expected_rejected``, ``expected_kinds``, ``recorder_rejected``).
+so the line on stdout (JSON), printed once the last payload is sent, says per key what was sent by
+category and what each kind of subscriber must have refused (``expected_rejected``,
+``expected_kinds``, ``recorder_rejected``).
+
+Then the session stays open for ``--linger`` s (or until SIGINT/SIGTERM): Zenoh discards what is
+still queued for a slow peer when a session closes, so a fuzzer that left at once would take the
+tail of its flood with it (a local planner stopped for 1.2 s as the flood ended missed 12 of its
+2,802 bad payloads). Connect it as a client (``--mode client``): a peer floods its direct links to
+the services as soon as they open, before a busy service has caught up with them.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import json
 import math
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 import msgpack
 import numpy as np
@@ -53,10 +60,13 @@ from shared.messages import (
     Room,
     VelocityCommand,
 )
+from shared.node import stop_event
 
 CATEGORIES = ("random_bytes", "mutated", "wrong_types", "non_finite", "huge_arrays", "deep_nesting", "oversized")
 WEIGHTS = (0.22, 0.27, 0.17, 0.17, 0.05, 0.10, 0.02)
 SOURCE = "fuzz"
+DEFAULT_LINGER = 2.0
+"""s: how long the session stays open after the last payload (see the module docstring)."""
 """The ``source`` of every command the fuzzer sends, so a test can tell them from the planner's."""
 
 _WRONG_VALUES: tuple[Any, ...] = ("x", "", True, None, [], [1.0, 2.0], {}, {"a": 1}, b"\x00", 2**64 - 1, -(2**63),
@@ -215,8 +225,9 @@ def recorder_refuses(payload: bytes) -> bool:
 
 
 def fuzz(session: zenoh.Session, count: int, seed: int, robot: str = keys.DEFAULT_ROBOT,
-         only: list[str] | None = None) -> dict:
-    """Send ``count`` payloads on every key (or the keys in ``only``); returns the per-key report."""
+         only: list[str] | None = None, sent: Callable[[dict], None] | None = None) -> dict:
+    """Send ``count`` payloads on every key (or the keys in ``only``); returns the per-key report.
+    ``sent`` gets the report once the last payload is out, while the publishers still exist."""
     by_key = base_messages(robot)
     wanted = list(by_key) if not only else only
     for key in wanted:
@@ -247,10 +258,13 @@ def fuzz(session: zenoh.Session, count: int, seed: int, robot: str = keys.DEFAUL
             entry["bytes"] += len(payload)
             publishers[key].put(payload)
     seconds = time.monotonic() - started
+    result = {"seed": seed, "count": count, "seconds": seconds,
+              "payloads_per_s": count * len(wanted) / seconds if seconds > 0 else None, "keys": report}
+    if sent is not None:
+        sent(result)
     for publisher in publishers.values():
         publisher.undeclare()
-    return {"seed": seed, "count": count, "seconds": seconds,
-            "payloads_per_s": count * len(wanted) / seconds if seconds > 0 else None, "keys": report}
+    return result
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -259,6 +273,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
     parser.add_argument("--keys", default=None, metavar="KEY,...", help="only these keys (default: every key)")
+    parser.add_argument("--linger", type=float, default=DEFAULT_LINGER, metavar="S",
+                        help=f"seconds to stay connected after the last payload, so slow peers get the whole "
+                             f"flood (default {DEFAULT_LINGER:g}; inf: until SIGINT/SIGTERM)")
     add_zenoh_arguments(parser)
     return parser
 
@@ -268,10 +285,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--count: must be at least 1, got {args.count}")
     if args.seed < 0:
         raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+    if not args.linger >= 0:
+        raise ConfigError(f"--linger: must be >= 0 seconds, got {args.linger}")
     keys.RobotKeys(args.robot)
     only = [k.strip() for k in args.keys.split(",") if k.strip()] if args.keys else None
     with Bus.open(options_from_args(args)) as bus:
-        report = fuzz(bus.session, args.count, args.seed, args.robot, only)
-    sys.stdout.write(json.dumps(report) + "\n")
-    sys.stdout.flush()
+        stop = stop_event()
+
+        def sent(report: dict) -> None:
+            sys.stdout.write(json.dumps(report) + "\n")
+            sys.stdout.flush()
+            stop.wait(None if math.isinf(args.linger) else args.linger)
+
+        fuzz(bus.session, args.count, args.seed, args.robot, only, sent)
     return 0
