@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any
@@ -76,44 +77,58 @@ class EpisodeRecorder:
     """Collects one episode's samples (state_k and the command sent at it) into an EpisodeResult.
 
     Shared by the in-process runner and the sim node, so both record and score episodes the same
-    way. ``capacity`` bounds the number of samples (the runner's tick limit + 1).
+    way. ``capacity`` is the number of samples expected (the runner's tick limit + 1); the buffers
+    grow past it. With ``spill`` (the sim node, which may run for hours) at most two chunks of
+    ``SPILL_CHUNK`` ticks stay in memory: older ones go to an anonymous temporary file, read back
+    only by :meth:`result`, so the service's memory does not grow with the episode's length.
     """
 
-    def __init__(self, scenario: Scenario, capacity: int):
+    SPILL_CHUNK = 1024
+
+    def __init__(self, scenario: Scenario, capacity: int, spill: bool = False):
         m, n = len(scenario.pedestrians), len(scenario.obstacles)
         self.scenario = scenario
         self.count = 0
-        self._times = np.empty(capacity)
-        self._robot = np.empty((capacity, 6))
-        self._peds = np.empty((capacity, m, 5))
-        self._obs = np.empty((capacity, n, 5))
-        self._commands = np.full((capacity, 3), np.nan)
-        self._twists = np.full((capacity, 3), np.nan)
-        self._sources: dict[int, str] = {}
+        self._base = 0  # the tick held in row 0 of the buffers (> 0 once chunks were spilled)
+        self._spill = spill
+        self._spilled: dict[str, Any] = {}
+        rows = 2 * self.SPILL_CHUNK if spill else capacity
+        self._arrays = {"times": np.empty(rows), "robot": np.empty((rows, 6)), "peds": np.empty((rows, m, 5)),
+                        "obs": np.empty((rows, n, 5)), "commands": np.full((rows, 3), np.nan),
+                        "twists": np.full((rows, 3), np.nan), "sources": np.full(rows, -1, dtype=np.int64)}
+        self._source_names: dict[str, int] = {}
         self._paths: list[tuple[int, np.ndarray, np.ndarray]] = []
 
     @property
     def capacity(self) -> int:
-        return len(self._times)
+        return self._base + len(self._arrays["times"])
+
+    def _row(self, k: int) -> int:
+        row = k - self._base
+        if row < 0:
+            raise IndexError(f"tick {k} was already spilled to disk (ticks from {self._base} are in memory)")
+        return row
 
     def add(self, view) -> int:
-        """Record state_k from a WorldView; returns k. Grows the buffers when full."""
+        """Record state_k from a WorldView; returns k. Grows (or spills) the buffers when full."""
         k = self.count
         if k >= self.capacity:
-            self._grow()
-        self._times[k], self._robot[k] = view.time, view.robot
-        self._peds[k], self._obs[k] = view.pedestrians, view.obstacles
+            self._spill_chunk() if self._spill else self._grow()
+        row, arrays = k - self._base, self._arrays
+        arrays["times"][row], arrays["robot"][row] = view.time, view.robot
+        arrays["peds"][row], arrays["obs"][row] = view.pedestrians, view.obstacles
         self.count = k + 1
         return k
 
     def command(self, k: int, command, twist) -> None:
         """The base-frame command and world-frame twist sent at state_k."""
-        self._commands[k] = command
-        self._twists[k] = twist
+        row = self._row(k)
+        self._arrays["commands"][row] = command
+        self._arrays["twists"][row] = twist
 
     def source(self, k: int, name: str) -> None:
         """Who drove at state_k (a guarded planner's ``last_source``)."""
-        self._sources[k] = name
+        self._arrays["sources"][self._row(k)] = self._source_names.setdefault(name, len(self._source_names))
 
     def path(self, k: int, points, sigmas) -> None:
         """The global path in use from state_k on; kept only when it differs from the last one."""
@@ -125,32 +140,46 @@ class EpisodeRecorder:
         self._paths.append((k, points, sigmas))
 
     def _grow(self) -> None:
-        extra = max(16, self.capacity)
-        self._times = np.concatenate((self._times, np.empty(extra)))
-        for name in ("_robot", "_peds", "_obs"):
-            array = getattr(self, name)
-            setattr(self, name, np.concatenate((array, np.empty((extra, *array.shape[1:])))))
-        for name in ("_commands", "_twists"):
-            setattr(self, name, np.concatenate((getattr(self, name), np.full((extra, 3), np.nan))))
+        extra = max(16, len(self._arrays["times"]))
+        for name, array in self._arrays.items():
+            fill = np.full((extra, *array.shape[1:]), -1 if name == "sources" else np.nan, dtype=array.dtype)
+            self._arrays[name] = np.concatenate((array, fill))
+
+    def _spill_chunk(self) -> None:
+        """Write the older of the two chunks in memory to the spill file and move the newer down."""
+        chunk = self.SPILL_CHUNK
+        for name, array in self._arrays.items():
+            if name not in self._spilled:
+                self._spilled[name] = tempfile.TemporaryFile(prefix=f"socnav-episode-{name}-")
+            self._spilled[name].write(np.ascontiguousarray(array[:chunk]).tobytes())
+            array[:chunk] = array[chunk:]
+            array[chunk:] = -1 if name == "sources" else np.nan
+        self._base += chunk
+
+    def _column(self, name: str) -> np.ndarray:
+        """One per-tick array of the whole episode so far (spilled chunks read back)."""
+        array = self._arrays[name]
+        held = array[:self.count - self._base]
+        if name not in self._spilled:
+            return held.copy()
+        handle = self._spilled[name]
+        handle.seek(0)
+        spilled = np.frombuffer(handle.read(), dtype=array.dtype).reshape(-1, *array.shape[1:])
+        handle.seek(0, 2)
+        return np.concatenate((spilled, held))
 
     def result(self, outcome: Outcome, collided_with: str | None = None, rejected_commands: int = 0,
                info: dict[str, Any] | None = None, fallback_source: str | None = None) -> EpisodeResult:
         """The record so far with its metrics (shared.metrics.episode_metrics)."""
-        steps = self.count
-        names = tuple(dict.fromkeys(self._sources[k] for k in sorted(self._sources)))
-        sources = None
-        if self._sources:
-            sources = np.full(steps, -1, dtype=np.int64)
-            for k, name in self._sources.items():
-                if k < steps:
-                    sources[k] = names.index(name)
+        columns = {name: self._column(name) for name in self._arrays}
+        names = tuple(self._source_names)
+        sources = columns["sources"] if self._source_names else None
         goal = np.asarray(self.scenario.robot.goal, dtype=float)
-        metrics = episode_metrics(self._times[:steps], self._robot[:steps, :2], self._peds[:steps],
-                                  self._obs[:steps], outcome, goal)
+        metrics = episode_metrics(columns["times"], columns["robot"][:, :2], columns["peds"], columns["obs"],
+                                  outcome, goal)
         return EpisodeResult(scenario=self.scenario.name, outcome=outcome, metrics=metrics,
-                             times=self._times[:steps].copy(), robot=self._robot[:steps].copy(),
-                             pedestrians=self._peds[:steps].copy(), obstacles=self._obs[:steps].copy(),
-                             commands=self._commands[:steps].copy(), twists=self._twists[:steps].copy(),
+                             times=columns["times"], robot=columns["robot"], pedestrians=columns["peds"],
+                             obstacles=columns["obs"], commands=columns["commands"], twists=columns["twists"],
                              collided_with=collided_with, rejected_commands=rejected_commands,
                              info=dict(info or {}), sources=sources, source_names=names,
                              fallback_source=fallback_source,

@@ -1,8 +1,7 @@
 """The soak: the realtime episode stack (router, sim, 50 pedestrians, the sfm local planner, the
 recorder) for 10 minutes of wall time. Every service's resident memory (``VmRSS``) stays within
-10 % of its level at minute 2 (the sim's beyond the episode record it keeps by design, 2 kB a
-tick with 50 pedestrians, which is reported), every control tick gets a fresh command, and the
-recording is complete and valid. Slow: run it deliberately (``python -m pytest tests/test_soak.py -m slow -s``);
+10 % of its level at minute 2 (the sim's episode record spills to disk beyond two chunks of
+ticks), every control tick gets a fresh command, and the recording is complete and valid. Slow: run it deliberately (``python -m pytest tests/test_soak.py -m slow -s``);
 ``SOCNAV_SOAK_SECONDS`` shortens it while working on it."""
 
 from __future__ import annotations
@@ -40,12 +39,6 @@ def soak_scenario(time_limit: float):
             peds.append({"start": [x, y], "goal": [-x, y + 0.6], "loop": True, "speed": 0.8 + 0.05 * (col % 5)})
     return parse({"name": "soak", "time_limit": time_limit, "robot": {"start": [0.0, 0.0], "goal": [0.0, 13.0]},
                   "pedestrians": peds})[0]
-
-
-def record_bytes_per_tick(scenario) -> int:
-    """What the sim's episode record (shared.episode.EpisodeRecorder) fills per tick: the time, the
-    robot's 6 values and 5 per pedestrian and per obstacle, float64 (commands are filled at start)."""
-    return 8 * (1 + 6 + 5 * len(scenario.pedestrians) + 5 * len(scenario.obstacles))
 
 
 def vm_rss_kb(pid: int) -> int:
@@ -97,10 +90,6 @@ def test_ten_minutes_of_the_realtime_stack_stay_flat(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     for name, figures in rss.items():
         figures["growth"] = figures["end_mb"] / figures["baseline_mb"] - 1.0
-        # the sim keeps the whole episode (trajectory.npz): its record's pages fill as ticks pass
-        ticks = (SOAK_SECONDS - 30 - BASELINE_AT) / metrics["dt"] if name == "sim" else 0.0
-        figures["episode_record_mb"] = ticks * record_bytes_per_tick(scenario) / 2**20
-        figures["growth_beyond_record"] = (figures["end_mb"] - figures["episode_record_mb"]) / figures["baseline_mb"] - 1.0
     stats = metrics["stats"]
     records = read_recording(recording, seeking=True, validate_crcs=True)
     states = {decode_any(r.payload).seq for r in records if r.topic == ROBOT.state}
@@ -116,7 +105,7 @@ def test_ten_minutes_of_the_realtime_stack_stay_flat(tmp_path):
     print("SOAK", json.dumps(figures, indent=1))
 
     for name, figure in rss.items():
-        assert abs(figure["growth_beyond_record"]) <= RSS_GROWTH, f"{name}: RSS {figure}"
+        assert abs(figure["growth"]) <= RSS_GROWTH, f"{name}: RSS {figure}"
     assert metrics["outcome"] == "stopped", "the episode ended before the soak did"
     assert metrics["wall_time"] >= SOAK_SECONDS - 60 and stats["ticks"] >= 0.98 * metrics["wall_time"] / metrics["dt"], \
         "the sim fell behind the wall clock"

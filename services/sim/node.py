@@ -73,7 +73,7 @@ class SimNode:
         self.resend_timeout, self.answer_timeout, self.start_timeout = resend_timeout, answer_timeout, start_timeout
         self.keys = keys.RobotKeys(robot)
         self.sim = Simulator(scenario, dt=dt)
-        self.recorder = EpisodeRecorder(scenario, tick_limit(scenario, dt) + 1)
+        self.recorder = EpisodeRecorder(scenario, tick_limit(scenario, dt) + 1, spill=True)
         self.has_crowd = bool(scenario.pedestrians) and "pedestrians" in participants
         self.planner_name = "unknown"
         self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0,
