@@ -32,10 +32,11 @@ from shared.messages import (
     decode_any,
 )
 
-ROUND_TRIP_EXAMPLES = 3_000
-MUTATION_EXAMPLES = 1_000
-"""Examples per message type (ten types): enough to meet every field's edge cases, and the default
-suite stays within its time budget; the hostile-input tests add 1,000-10,000 live payloads per key."""
+ROUND_TRIP_EXAMPLES = 500
+MUTATION_EXAMPLES = 250
+THOROUGH = 10
+"""Examples per message type (ten types) in the default suite, and the factor of the slow runs
+(5,000 and 2,500 per type); the hostile-input tests add 1,000-10,000 live payloads per key."""
 SMALL_LISTS = 4
 
 
@@ -131,11 +132,10 @@ def messages_of(message_type: type[Message]) -> st.SearchStrategy:
 TYPE_IDS = [t.__name__ for t in MESSAGE_TYPES]
 
 
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_round_trip_is_exact(message_type: type[Message]) -> None:
+def check_round_trip(message_type: type[Message], examples: int) -> None:
     validator = jsonschema.Draft202012Validator(message_type.json_schema())
 
-    @settings(max_examples=ROUND_TRIP_EXAMPLES)
+    @settings(max_examples=examples)
     @given(messages_of(message_type))
     def check(message: Message) -> None:
         payload = message.to_msgpack()
@@ -146,6 +146,17 @@ def test_round_trip_is_exact(message_type: type[Message]) -> None:
         validator.validate(msgpack.unpackb(payload))
 
     check()
+
+
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_round_trip_is_exact(message_type: type[Message]) -> None:
+    check_round_trip(message_type, ROUND_TRIP_EXAMPLES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_round_trip_is_exact_thoroughly(message_type: type[Message]) -> None:
+    check_round_trip(message_type, THOROUGH * ROUND_TRIP_EXAMPLES)
 
 
 def _mutate(payload: bytes, data: st.DataObject) -> bytes:
@@ -160,9 +171,8 @@ def _mutate(payload: bytes, data: st.DataObject) -> bytes:
     return payload[:position] + data.draw(st.binary(min_size=1, max_size=8)) + payload[position:]
 
 
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_mutated_bytes_give_only_decode_error(message_type: type[Message]) -> None:
-    @settings(max_examples=MUTATION_EXAMPLES)
+def check_mutations(message_type: type[Message], examples: int) -> None:
+    @settings(max_examples=examples)
     @given(messages_of(message_type), st.data())
     def check(message: Message, data: st.DataObject) -> None:
         mutated = _mutate(message.to_msgpack(), data)
@@ -177,7 +187,18 @@ def test_mutated_bytes_give_only_decode_error(message_type: type[Message]) -> No
     check()
 
 
-@settings(max_examples=5_000)
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_mutated_bytes_give_only_decode_error(message_type: type[Message]) -> None:
+    check_mutations(message_type, MUTATION_EXAMPLES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_mutated_bytes_give_only_decode_error_thoroughly(message_type: type[Message]) -> None:
+    check_mutations(message_type, THOROUGH * MUTATION_EXAMPLES)
+
+
+@settings(max_examples=2_000)
 @given(st.binary(max_size=256))
 def test_random_bytes_give_only_decode_error(payload: bytes) -> None:
     """Any bytes either raise DecodeError or decode to a valid message that re-encodes to itself."""

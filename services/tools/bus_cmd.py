@@ -41,9 +41,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
+WARMUP_TIMEOUT = 0.2
+"""s: how long a warm-up probe waits for its answer."""
+
+
 def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1.0,
                         warmup: int = 10) -> dict:
-    """Ping a ``socnav bus pong`` ``count`` times (one probe in flight); RTT stats in ms."""
+    """Ping a ``socnav bus pong`` ``count`` times (one probe in flight); RTT stats in ms. The
+    ``warmup`` probes before them wait at most ``WARMUP_TIMEOUT`` each: a peer session's first
+    probes can be lost while its direct link to the pong is still being set up."""
     import zenoh
 
     answered = threading.Event()
@@ -58,7 +64,7 @@ def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1
         answered.clear()
         sent = time.perf_counter()
         publisher.put(zenoh.ZBytes(expected["probe"]))
-        if not answered.wait(timeout):
+        if not answered.wait(timeout if i >= warmup else min(timeout, WARMUP_TIMEOUT)):
             lost += i >= warmup
             continue
         if i >= warmup:
