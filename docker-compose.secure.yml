@@ -41,7 +41,7 @@ services:
     volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings',
       '${SOCNAV_CERTS:-./certs}:/certs:ro']
     command: [recorder, --out, '/recordings/${SOCNAV_RECORDING:-session.mcap}', --tls-ca, /certs/ca.pem,
-      --tls-cert, /certs/recorder.pem, --tls-key, /certs/recorder.key]
+      --tls-cert, /certs/recorder.pem, --tls-key, /certs/recorder.key, --acl, deploy/secure/acl.yaml]
     healthcheck:
       test: [CMD, socnav, bus, alive, --check, recorder]
       interval: 10s

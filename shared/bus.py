@@ -150,6 +150,30 @@ def _insert(config: zenoh.Config, key: str, value: object, flag: str) -> None:
         raise ConfigError(f"{flag}: invalid value {value!r}: {exc}") from None
 
 
+def writable_keys(acl: dict) -> dict[str, list[zenoh.KeyExpr]]:
+    """Per certificate name, the key expressions the ACL lets it ``put`` (ingress, allow)."""
+    rules = {rule.get("id"): rule for rule in acl.get("rules", [])}
+    subjects = {subject.get("id"): subject for subject in acl.get("subjects", [])}
+    allowed: dict[str, list[zenoh.KeyExpr]] = {}
+    for policy in acl.get("policies", []):
+        exprs = [zenoh.KeyExpr(expr) for rule_id in policy.get("rules", [])
+                 for rule in [rules.get(rule_id, {})]
+                 if rule.get("permission") == "allow" and "put" in rule.get("messages", [])
+                 and "ingress" in rule.get("flows", [])
+                 for expr in rule.get("key_exprs", [])]
+        for subject_id in policy.get("subjects", []):
+            for name in subjects.get(subject_id, {}).get("cert_common_names", []):
+                allowed.setdefault(name, []).extend(exprs)
+    return allowed
+
+
+def acl_written_keys(acl: dict) -> list[str]:
+    """Every key expression some identity of the ACL may ``put`` on, in file order: what a recorder
+    under it subscribes to (a subscriber on ``socnav/**`` is forwarded to no publisher whose rules
+    do not hold all of it, so keys nobody else reads exactly would never reach it)."""
+    return list(dict.fromkeys(str(expr) for exprs in writable_keys(acl).values() for expr in exprs))
+
+
 def _env_list(name: str) -> list[str]:
     return [part.strip() for part in os.environ.get(name, "").split(",") if part.strip()]
 

@@ -28,6 +28,7 @@ from services.recorder.episodes import split_episodes
 
 ENGINE = REPO / "deploy" / "container-engine.sh"
 COMPOSE_FILE = REPO / "docker-compose.yml"
+SECURE_COMPOSE_FILE = REPO / "docker-compose.secure.yml"
 UP_TIMEOUT = 300.0
 OUTCOME = re.compile(r"socnav\.sim: episode (\S+): (\w+) after (\d+) ticks in ([0-9.]+) s")
 
@@ -80,10 +81,11 @@ def _free_port() -> int:
 class Stack:
     """One compose project: ``up`` read line by line with arrival times, then ``down``."""
 
-    def __init__(self, engine: tuple[str, list[str]], project: str, env: dict[str, str], profiles: list[str]):
+    def __init__(self, engine: tuple[str, list[str]], project: str, env: dict[str, str], profiles: list[str],
+                 compose_file: Path = COMPOSE_FILE):
         self.engine, self.compose = engine
         self.project, self.env = project, env
-        self.base = [*self.compose, "-p", project, "-f", str(COMPOSE_FILE)]
+        self.base = [*self.compose, "-p", project, "-f", str(compose_file)]
         for profile in profiles:
             self.base += ["--profile", profile]
         self.lines: list[tuple[float, str]] = []
@@ -144,15 +146,17 @@ class Stack:
         return "\n".join(line for _, line in self.lines if "systemd" not in line)[-8000:]
 
 
-def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool = False) -> dict:
+def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool = False,
+             compose_file: Path = COMPOSE_FILE, env_extra: dict[str, str] | None = None) -> dict:
     """One ``compose up`` until the sim's outcome and compose's own exit, then ``down``; the
     figures, the log, and the recordings folder."""
     recordings = tmp_path / "recordings"
     recordings.mkdir()
     recordings.chmod(0o777)  # the services run as uid 1000 in the image
     env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(_free_port()),
-               SOCNAV_SCENARIO="one-obstacle.json")
-    stack = Stack(engine, f"socnav-test-{os.getpid()}-{'-'.join(profiles) or 'default'}", env, profiles)
+               SOCNAV_SCENARIO="one-obstacle.json", **(env_extra or {}))
+    name = f"socnav-test-{os.getpid()}-{compose_file.stem.replace('.', '-')}-{'-'.join(profiles) or 'default'}"
+    stack = Stack(engine, name, env, profiles, compose_file)
     child = stack.up(*up, "--abort-on-container-exit", "--exit-code-from", "sim")
     result: dict = {"recordings": recordings, "health": {}}
     try:
@@ -205,6 +209,27 @@ def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp
     assert episode.outcome == "success" and episode.scenario == run["scenario"], (episode.outcome, episode.scenario)
     assert len(episode.seqs) >= 100 and len(episode.commands) >= 100 and episode.paths, \
         (len(episode.seqs), len(episode.commands), len(episode.paths))
+
+
+@pytest.mark.timeout(1200)
+def test_the_secure_compose_stack_reaches_the_goal_over_mutual_tls_and_the_acl(engine, image, tmp_path,
+                                                                               pytestconfig):
+    """docker-compose.secure.yml with the certificates of ``socnav certs make`` (keys readable by
+    the services' user, uid 1000, as the README says): every service connects over mutual TLS to a router that
+    enforces the ACL, the planner drives, and the recorder records the episode."""
+    certs = tmp_path / "certs"
+    done = subprocess.run([sys.executable, "-m", "services.cli", "certs", "make", "--out", str(certs)], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    for path in certs.glob("*.key"):  # readable by the services' user (uid 1000); test keys only
+        path.chmod(0o644)
+    run = _episode(engine, tmp_path, ["record"], compose_file=SECURE_COMPOSE_FILE,
+                   env_extra={"SOCNAV_CERTS": str(certs)})
+    _report(pytestconfig, f"secure: {_figures(engine, run)}")
+    assert run["code"] == 0 and run["outcome"] == "success" and run["driver"] == "sfm", run["log"]
+    assert "router listening on tls/" in run["log"], run["log"]
+    episode = split_episodes(read_recording(run["recordings"] / "session.mcap"))[-1]
+    assert episode.outcome == "success" and len(episode.commands) >= 100, (episode.outcome, len(episode.commands))
 
 
 @pytest.mark.slow

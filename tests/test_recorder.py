@@ -179,3 +179,26 @@ def test_a_cut_off_file_yields_every_closed_chunk_with_the_non_seeking_reader():
     assert count in (21, 42) and stats["truncated"]
     with pytest.raises(McapError, match="truncated MCAP file"):
         list(iter_recording(io.BytesIO(cut), seeking=False))
+
+
+def test_several_key_expressions_are_recorded_and_overlapping_ones_refused():
+    from services.recorder.node import key_expressions
+    from shared.errors import ConfigError
+
+    assert key_expressions("socnav/*/state, socnav/*/events") == ["socnav/*/state", "socnav/*/events"]
+    for bad, named in (("socnav/**,socnav/*/state", "overlap"), ("socnav/a//b", "socnav/a//b"), (" , ", "no key")):
+        with pytest.raises(ConfigError, match=named):
+            key_expressions(bad)
+
+
+def test_under_the_acl_the_recorder_subscribes_to_every_key_someone_may_write():
+    """A subscriber on socnav/** is forwarded to no publisher whose rules do not hold all of it, so
+    under the ACL the recorder subscribes to each written key expression (the sim's events reached
+    it only when another node subscribed to them exactly)."""
+    from services.recorder.node import key_expressions
+    from services.stack.launch import ACL
+    from shared.bus import acl_written_keys, load_acl
+
+    written = acl_written_keys(load_acl(str(ACL)))
+    assert {"socnav/*/events", "socnav/*/cmd_vel", "socnav/*/state", "socnav/status/sim"} <= set(written)
+    assert key_expressions(",".join(written)) == written  # none overlaps another

@@ -25,9 +25,9 @@ from services import cli
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
 from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identities, load_stack, secure_options
-from services.tools.router_cmd import GUARD_KEY, may_write, writable_keys
+from services.tools.router_cmd import GUARD_KEY, may_write
 from shared import scenarios
-from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl
+from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl, writable_keys
 from shared.errors import ConfigError
 from shared.keys import RobotKeys
 from shared.messages import EpisodeEvent, Notice, VelocityCommand, decode_any

@@ -8,7 +8,10 @@
 # client. Publishing key K takes `put` ingress on K and `declare_subscriber` egress on K: a Zenoh
 # client sends a sample only once the router has told it a subscriber exists, so an identity that may
 # not publish on K is never told of K's subscribers and its own session drops what it writes there;
-# whatever reaches the router anyway is dropped at ingress. Subscribing to K takes
+# whatever reaches the router anyway is dropped at ingress. The router forwards a subscriber only to
+# an identity whose rule holds its whole key expression, so a recorder on `socnav/**` would hear only
+# keys some other node subscribes to exactly: under this file the recorder subscribes to every key
+# expression some identity may put on (`socnav recorder --acl`). Subscribing to K takes
 # `declare_subscriber` ingress and `put` egress on K. A liveliness token takes `liveliness_token`
 # ingress on its own key only (no service can pose as another); the sim watches them
 # (`declare_liveliness_subscriber` ingress, `liveliness_token` egress).

@@ -47,7 +47,8 @@ nodes:
     when: recording
     command: [recorder, --out, "{recording}", "--metadata={metadata}"]
     options:
-      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/recorder.pem", --tls-key, "{certs}/recorder.key"]
+      certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/recorder.pem", --tls-key, "{certs}/recorder.key",
+              --acl, deploy/secure/acl.yaml]   # every key the ACL lets anyone write (see its header)
     reads: ["**"]
     lockstep: true     # the sim waits for it, so recording starts before tick 0
     report: true       # its last stdout line is a JSON report; stopped after the others

@@ -34,7 +34,7 @@ from services.recorder.core import (
     RecorderCore,
 )
 from shared import keys
-from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, options_from_args
+from shared.bus import Bus, RateLimitedLog, acl_written_keys, add_zenoh_arguments, load_acl, options_from_args
 from shared.cli import command_parser, name_value_pairs
 from shared.errors import ConfigError
 from shared.messages import MAX_PAYLOAD_BYTES, InputStatus
@@ -48,14 +48,35 @@ DEFAULT_QUEUE = 100_000
 IDLE_POLL = 0.002
 
 
+def key_expressions(text: str) -> list[str]:
+    """``--keys``: one key expression or several, comma-separated, none overlapping another (a
+    message would be recorded twice); ConfigError naming the bad one."""
+    exprs = [part.strip() for part in text.split(",") if part.strip()]
+    if not exprs:
+        raise ConfigError("--keys: no key expression given")
+    parsed = []
+    for expr in exprs:
+        try:
+            parsed.append(zenoh.KeyExpr(expr))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+            raise ConfigError(f"--keys: invalid key expression {expr!r}: {exc}") from None
+    for i, a in enumerate(parsed):
+        for b in parsed[i + 1:]:
+            if a.intersects(b):
+                raise ConfigError(f"--keys: {a} and {b} overlap: a message on both would be recorded twice")
+    return exprs
+
+
 class RecorderNode:
-    """Subscribes to a key expression and feeds a writer thread through a bounded queue."""
+    """Subscribes to one or more key expressions (comma-separated, see :func:`key_expressions`) and
+    feeds a writer thread through a bounded queue."""
 
     def __init__(self, bus: Bus, out: Path, key_expr: str = keys.ALL, *, queue_size: int = DEFAULT_QUEUE,
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  validate: bool = False, metadata: dict[str, str] | None = None,
                  robots: tuple[str, ...] = (keys.DEFAULT_ROBOT,)):
         self.bus, self.out, self.key_expr = bus, out, key_expr
+        self.key_exprs = key_expressions(key_expr)
         self.queue: collections.deque = collections.deque()
         self.queue_size = queue_size
         self.overflow = 0
@@ -70,7 +91,7 @@ class RecorderNode:
         self._logged_drops = 0
         self._writer = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer.start()
-        self._subscriber = bus.session.declare_subscriber(key_expr, self._on_sample)
+        self._subscribers = [bus.session.declare_subscriber(expr, self._on_sample) for expr in self.key_exprs]
         self.status = StatusReporter(bus, SERVICE, robots[0], extra=self.inputs)
         for robot in robots:  # a sim waits for the token in its robot's namespace
             bus.liveliness_token(keys.RobotKeys(robot).alive(SERVICE))
@@ -84,18 +105,31 @@ class RecorderNode:
             merged = refused.setdefault(key, {})
             for kind, count in list(kinds.items()):
                 merged[kind] = merged.get(kind, 0) + count
-        totals: dict[str, int] = {}
-        for kinds in refused.values():
+        exprs = [zenoh.KeyExpr(expr) for expr in self.key_exprs]
+
+        def owner(key: str) -> int:
+            """The expression a key came in on (the first for the bucket of other keys)."""
+            if key != OTHER_KEYS:
+                for i, expr in enumerate(exprs):
+                    if expr.intersects(zenoh.KeyExpr(key)):
+                        return i
+            return 0
+
+        totals: list[dict[str, int]] = [{} for _ in exprs]
+        decoded = [0] * len(exprs)
+        for key, kinds in refused.items():
             for kind, count in kinds.items():
-                totals[kind] = totals.get(kind, 0) + count
+                totals[owner(key)][kind] = totals[owner(key)].get(kind, 0) + count
+        for key, count in written.items():
+            decoded[owner(key)] += count
 
         def entry(key: str, kinds: dict[str, int], decoded: int) -> InputStatus:
             rejected = sum(kinds.values())
             return InputStatus(key=key, received=decoded + rejected, decoded=decoded, rejected=rejected,
                                rejections=rejections(kinds))
-        return [entry(self.key_expr, totals, sum(written.values())),
+        return [*(entry(expr, totals[i], decoded[i]) for i, expr in enumerate(self.key_exprs)),
                 *(entry(key, kinds, written.get(key, 0)) for key, kinds in sorted(refused.items())
-                  if key != self.key_expr)]
+                  if key not in self.key_exprs)]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: copy and enqueue, nothing else."""
@@ -157,10 +191,11 @@ class RecorderNode:
 
     def close(self) -> dict:
         """Stop receiving, drain the queue, finish the file; returns the final report."""
-        try:
-            self._subscriber.undeclare()
-        except Exception:  # noqa: BLE001 - the session may already be closing
-            pass
+        for subscriber in self._subscribers:
+            try:
+                subscriber.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be closing
+                pass
         self._stopping.set()
         self._writer.join()
         self.status.close()
@@ -174,7 +209,11 @@ class RecorderNode:
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
-    parser.add_argument("--keys", default=keys.ALL, metavar="EXPR", help=f"key expression (default {keys.ALL})")
+    parser.add_argument("--keys", default=None, metavar="EXPR[,EXPR...]",
+                        help=f"key expressions, comma-separated, not overlapping (default {keys.ALL})")
+    parser.add_argument("--acl", default=None, metavar="FILE",
+                        help="the secure profile's ACL (deploy/secure/acl.yaml): record every key expression it "
+                             "lets some identity write, instead of --keys")
     parser.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS,
                         help=f"close a chunk after this much log time, s (default {DEFAULT_CHUNK_SECONDS})")
     parser.add_argument("--chunk-bytes", type=int, default=DEFAULT_CHUNK_BYTES,
@@ -199,10 +238,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     metadata = name_value_pairs(args.metadata, "--metadata")
-    try:
-        zenoh.KeyExpr(args.keys)
-    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
-        raise ConfigError(f"--keys: invalid key expression {args.keys!r}: {exc}") from None
+    if args.acl is not None and args.keys is not None:
+        raise ConfigError("--keys and --acl: give one (--acl records every key the ACL lets anyone write)")
+    args.keys = ",".join(acl_written_keys(load_acl(args.acl))) if args.acl else (args.keys or keys.ALL)
+    key_expressions(args.keys)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
         node = RecorderNode(bus, out, args.keys, queue_size=args.queue, chunk_seconds=args.chunk_seconds,

@@ -29,7 +29,7 @@ from dataclasses import replace
 import zenoh
 
 from shared import keys
-from shared.bus import Bus, add_zenoh_arguments, load_acl, options_from_args
+from shared.bus import Bus, add_zenoh_arguments, load_acl, options_from_args, writable_keys
 from shared.cli import command_parser
 from shared.node import stop_event
 
@@ -39,23 +39,6 @@ GUARD_KEY = f"{keys.ROOT}-diag/router/guard"
 """Where the router answers with its guard report (outside ``socnav/**``: never recorded)."""
 GUARD_PERIOD = 0.2
 """Seconds between two reads of the router's publisher declarations."""
-
-
-def writable_keys(acl: dict) -> dict[str, list[zenoh.KeyExpr]]:
-    """Per certificate name, the key expressions the ACL lets it ``put`` (ingress, allow)."""
-    rules = {rule.get("id"): rule for rule in acl.get("rules", [])}
-    subjects = {subject.get("id"): subject for subject in acl.get("subjects", [])}
-    allowed: dict[str, list[zenoh.KeyExpr]] = {}
-    for policy in acl.get("policies", []):
-        exprs = [zenoh.KeyExpr(expr) for rule_id in policy.get("rules", [])
-                 for rule in [rules.get(rule_id, {})]
-                 if rule.get("permission") == "allow" and "put" in rule.get("messages", [])
-                 and "ingress" in rule.get("flows", [])
-                 for expr in rule.get("key_exprs", [])]
-        for subject_id in policy.get("subjects", []):
-            for name in subjects.get(subject_id, {}).get("cert_common_names", []):
-                allowed.setdefault(name, []).extend(exprs)
-    return allowed
 
 
 def may_write(writable: dict[str, list[zenoh.KeyExpr]], identity: str | None, key: str,
