@@ -164,7 +164,7 @@ class EpisodeRecorder:
             return held.copy()
         handle = self._spilled[name]
         handle.seek(0)
-        spilled = np.frombuffer(handle.read(), dtype=array.dtype).reshape(-1, *array.shape[1:])
+        spilled = np.frombuffer(handle.read(), dtype=array.dtype).reshape(self._base, *array.shape[1:])
         handle.seek(0, 2)
         return np.concatenate((spilled, held))
 

@@ -12,17 +12,18 @@ from shared.planning import WorldView
 from shared.scenarios import parse
 
 
-def _scenario():
+def _scenario(obstacles: int = 1):
     return parse({"name": "record", "time_limit": 600.0, "robot": {"start": [0.0, 0.0], "goal": [0.0, 10.0]},
-                  "obstacles": [{"center": [2.0, 5.0], "radius": 0.4}],
+                  "obstacles": [{"center": [2.0, 5.0], "radius": 0.4}][:obstacles],
                   "pedestrians": [{"start": [-3.0, 4.0], "goal": [3.0, 4.0]}, {"start": [3.0, 6.0], "goal": [-3.0, 6.0]}]})[0]
 
 
 def _record(recorder: EpisodeRecorder, ticks: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
+    obstacles = len(recorder.scenario.obstacles)
     for k in range(ticks):
         view = WorldView(time=0.05 * k, robot=rng.normal(size=6), goal=np.array([0.0, 10.0]),
-                         pedestrians=rng.normal(size=(2, 5)), obstacles=rng.normal(size=(1, 5)),
+                         pedestrians=rng.normal(size=(2, 5)), obstacles=rng.normal(size=(obstacles, 5)),
                          room=np.array([-5.0, 5.0, -1.0, 11.0]))
         assert recorder.add(view) == k
         recorder.command(k, rng.normal(size=3), rng.normal(size=3))
@@ -31,9 +32,10 @@ def _record(recorder: EpisodeRecorder, ticks: int, seed: int) -> None:
             recorder.path(k, rng.normal(size=(4, 2)), rng.uniform(size=(4, 2)))
 
 
+@pytest.mark.parametrize("obstacles", [1, 0])
 @pytest.mark.parametrize("ticks", [1, EpisodeRecorder.SPILL_CHUNK * 2, EpisodeRecorder.SPILL_CHUNK * 5 + 17])
-def test_a_spilled_record_gives_the_result_of_one_in_memory(ticks):
-    scenario = _scenario()
+def test_a_spilled_record_gives_the_result_of_one_in_memory(ticks, obstacles):
+    scenario = _scenario(obstacles)
     held, spilled = EpisodeRecorder(scenario, 100), EpisodeRecorder(scenario, 100, spill=True)
     _record(held, ticks, seed=3)
     _record(spilled, ticks, seed=3)
