@@ -50,8 +50,9 @@ def wait_until(predicate: Callable[[], Any], timeout: float, interval: float = 0
 
 
 def connect_flags(endpoint: str) -> list[str]:
-    """The CLI flags for a child that connects to ``endpoint`` (peer, multicast off)."""
-    return ["--mode", "peer", "--connect", endpoint, "--no-multicast"]
+    """The CLI flags for a child that connects to ``endpoint`` (peer, multicast off, listening on
+    loopback only, so the direct links between children stay on 127.0.0.1)."""
+    return ["--mode", "peer", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-multicast"]
 
 
 @contextlib.contextmanager
