@@ -132,10 +132,16 @@ def messages_of(message_type: type[Message]) -> st.SearchStrategy:
 TYPE_IDS = [t.__name__ for t in MESSAGE_TYPES]
 
 
-def check_round_trip(message_type: type[Message], examples: int) -> None:
+SCALES = [pytest.param(1, id="default"), pytest.param(THOROUGH, id="thorough", marks=pytest.mark.slow)]
+"""The example counts' factor: the default suite's, and the slow runs' ten times more."""
+
+
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_round_trip_is_exact(message_type: type[Message], scale: int) -> None:
     validator = jsonschema.Draft202012Validator(message_type.json_schema())
 
-    @settings(max_examples=examples)
+    @settings(max_examples=scale * ROUND_TRIP_EXAMPLES)
     @given(messages_of(message_type))
     def check(message: Message) -> None:
         payload = message.to_msgpack()
@@ -146,17 +152,6 @@ def check_round_trip(message_type: type[Message], examples: int) -> None:
         validator.validate(msgpack.unpackb(payload))
 
     check()
-
-
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_round_trip_is_exact(message_type: type[Message]) -> None:
-    check_round_trip(message_type, ROUND_TRIP_EXAMPLES)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_round_trip_is_exact_thoroughly(message_type: type[Message]) -> None:
-    check_round_trip(message_type, THOROUGH * ROUND_TRIP_EXAMPLES)
 
 
 def _mutate(payload: bytes, data: st.DataObject) -> bytes:
@@ -171,8 +166,10 @@ def _mutate(payload: bytes, data: st.DataObject) -> bytes:
     return payload[:position] + data.draw(st.binary(min_size=1, max_size=8)) + payload[position:]
 
 
-def check_mutations(message_type: type[Message], examples: int) -> None:
-    @settings(max_examples=examples)
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
+def test_mutated_bytes_give_only_decode_error(message_type: type[Message], scale: int) -> None:
+    @settings(max_examples=scale * MUTATION_EXAMPLES)
     @given(messages_of(message_type), st.data())
     def check(message: Message, data: st.DataObject) -> None:
         mutated = _mutate(message.to_msgpack(), data)
@@ -185,17 +182,6 @@ def check_mutations(message_type: type[Message], examples: int) -> None:
             assert all(math.isfinite(v) for v in _floats(decoded.model_dump()))
 
     check()
-
-
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_mutated_bytes_give_only_decode_error(message_type: type[Message]) -> None:
-    check_mutations(message_type, MUTATION_EXAMPLES)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("message_type", MESSAGE_TYPES, ids=TYPE_IDS)
-def test_mutated_bytes_give_only_decode_error_thoroughly(message_type: type[Message]) -> None:
-    check_mutations(message_type, THOROUGH * MUTATION_EXAMPLES)
 
 
 @settings(max_examples=2_000)

@@ -118,8 +118,9 @@ class RecorderNode:
         totals: list[dict[str, int]] = [{} for _ in exprs]
         decoded = [0] * len(exprs)
         for key, kinds in refused.items():
+            into = totals[owner(key)]
             for kind, count in kinds.items():
-                totals[owner(key)][kind] = totals[owner(key)].get(kind, 0) + count
+                into[kind] = into.get(kind, 0) + count
         for key, count in written.items():
             decoded[owner(key)] += count
 

@@ -21,8 +21,8 @@ category and what each kind of subscriber must have refused (``expected_rejected
 
 Then the session stays open for ``--linger`` s (or until SIGINT/SIGTERM): Zenoh discards what is
 still queued for a slow peer when a session closes, so a fuzzer that left at once would take the
-tail of its flood with it (a local planner stopped for 1.2 s as the flood ended missed 12 of its
-2,802 bad payloads). Connect it as a client (``--mode client``): a peer floods its direct links to
+tail of its flood with it (a local planner stopped for 1.2 s as the flood ended missed 12-13 of
+its 2,802 bad payloads). Connect it as a client (``--mode client``): a peer floods its direct links to
 the services as soon as they open, before a busy service has caught up with them.
 """
 
@@ -65,9 +65,9 @@ from shared.node import stop_event
 CATEGORIES = ("random_bytes", "mutated", "wrong_types", "non_finite", "huge_arrays", "deep_nesting", "oversized")
 WEIGHTS = (0.22, 0.27, 0.17, 0.17, 0.05, 0.10, 0.02)
 SOURCE = "fuzz"
+"""The ``source`` of every command the fuzzer sends, so a test can tell them from the planner's."""
 DEFAULT_LINGER = 2.0
 """s: how long the session stays open after the last payload (see the module docstring)."""
-"""The ``source`` of every command the fuzzer sends, so a test can tell them from the planner's."""
 
 _WRONG_VALUES: tuple[Any, ...] = ("x", "", True, None, [], [1.0, 2.0], {}, {"a": 1}, b"\x00", 2**64 - 1, -(2**63),
                                   1.5, 7)
