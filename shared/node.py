@@ -65,6 +65,8 @@ RESEND_TIMEOUT = 2.0
 KEEP_SEQS = 16
 READY_TIMEOUT = 10.0
 ANNOUNCE_PERIOD = 0.1
+IDLE_PERIOD = 0.1
+"""s: how often a participant's worker looks for work left over and calls ``idle``."""
 
 log = logging.getLogger("socnav.node")
 
@@ -216,9 +218,15 @@ class Participant:
     that finds another answering leaves it a note to look again, so none waits. A worker thread
     calls :meth:`idle` every 0.1 s and picks up anything left. Inputs must include ``state`` and
     ``clock``.
+
+    A service whose answer can take long sets ``answers_in_callback = False``: its callbacks only
+    store and wake the worker, which answers. A callback that computes holds the Zenoh link it
+    came on, and with congestion control BLOCK the router holds the sender behind it.
     """
 
     service = "participant"
+    answers_in_callback = True
+    """False: the worker answers (woken by every stored input), the callbacks only store."""
 
     def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event,
                  robot: str = keys.DEFAULT_ROBOT):
@@ -233,6 +241,7 @@ class Participant:
         self.stop = stop
         self.store = SeqStore(list(inputs), notify=False)
         self._answering = threading.Lock()
+        self._wake = threading.Event()
         self._pending = False
         self._started = False
         self._requested: int | None = None
@@ -255,7 +264,10 @@ class Participant:
                     if message.mode == "lockstep":
                         self._requested = message.tick
             if self._started:
-                self._answer()
+                if self.answers_in_callback:
+                    self._answer()
+                else:
+                    self._wake.set()
         return store
 
     # Hooks --------------------------------------------------------------------------------------
@@ -401,15 +413,21 @@ class Participant:
             log.exception("%s failed to answer %s", self.service, job[0])
 
     def _work(self) -> None:
-        """Every 0.1 s: what is left to answer (a tick still waiting is logged), then :meth:`idle`."""
+        """What is left to answer (a tick still waiting is logged) whenever woken and at least
+        every 0.1 s, and :meth:`idle` every 0.1 s."""
         self._answer()
-        while not self.stop.wait(0.1):
+        next_idle = time.monotonic() + IDLE_PERIOD
+        while not self.stop.is_set():
+            self._wake.wait(max(0.0, next_idle - time.monotonic()))
+            self._wake.clear()
             self._answer()
-            with self._answering:
-                try:
-                    self.idle()
-                except Exception:  # noqa: BLE001
-                    log.exception("%s idle failed", self.service)
+            if time.monotonic() >= next_idle:
+                next_idle = time.monotonic() + IDLE_PERIOD
+                with self._answering:
+                    try:
+                        self.idle()
+                    except Exception:  # noqa: BLE001
+                        log.exception("%s idle failed", self.service)
 
     def _do(self, job) -> None:
         kind = job[0]

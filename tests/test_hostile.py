@@ -34,6 +34,8 @@ LOG = ("--log-level", "WARNING")
 SERVICES = ("sim", "pedestrians", "local-planner", "global-planner", "recorder")
 STALL_TAIL = 100
 """Payloads still to come when the stalling test stops the planner."""
+SETTLED = 8
+"""Statuses (one a second) of every service with unchanged counts before the counting is over."""
 
 
 def _scenario(path) -> None:
@@ -70,11 +72,9 @@ def _expected(service: str, key: str, report: dict) -> tuple[int, dict]:
 
 
 def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_: str,
-                sources: tuple[str, ...], max_lost: float = 0.0) -> dict:
+                sources: tuple[str, ...]) -> dict:
     """The stack live, ``socnav fuzz --count COUNT`` against it, every check; returns the figures.
-    ``sources`` are the planner's command sources (the fuzzer's commands say ``fuzz``); ``max_lost``
-    the share of a key's bad payloads a service may never have received (a planner slower than the
-    flood for longer than the congestion limit: the link is closed and the node reconnects), reported."""
+    ``sources`` are the planner's command sources (the fuzzer's commands say ``fuzz``)."""
     assert SOURCE not in sources
     _scenario(tmp_path / "s.json")
     bus, endpoint = zenoh_hub
@@ -117,24 +117,27 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
                                                                             or kinds)
                    for name in SERVICES for key, (rejected, kinds) in got[name].items())
 
-    deadline, got, stable_since = time.monotonic() + 60.0 + count * 0.02, since_fuzz(), time.monotonic()
-    while not exact(got) and time.monotonic() < deadline and time.monotonic() - stable_since < 10.0:
+    def status_seqs() -> dict[str, int]:
+        return {name: status.seq for name, status in _newest(statuses).items()}
+
+    # settled: the counts did not change over SETTLED fresh statuses of every service (a service
+    # whose statuses stop coming is still catching up behind a held link, not done)
+    deadline, got, unchanged_since = time.monotonic() + 60.0 + count * 0.02, since_fuzz(), status_seqs()
+    while not exact(got) and time.monotonic() < deadline:
         time.sleep(0.5)
-        now = since_fuzz()
+        now, seqs = since_fuzz(), status_seqs()
         if now != got:
-            got, stable_since = now, time.monotonic()
+            got, unchanged_since = now, seqs
+        elif all(seqs[name] - unchanged_since[name] >= SETTLED for name in SERVICES):
+            break
     newest = _newest(statuses)
-    # a payload that never reached a service is not a rejection it missed: count those apart
-    lost = {name: {key: _expected(name, key, report)[0] - rejected for key, (rejected, _kinds) in got[name].items()
-                   if _expected(name, key, report)[0] != rejected} for name in SERVICES}
     for name in SERVICES:
         for key, (rejected, kinds) in got[name].items():
             want, want_kinds = _expected(name, key, report)
-            assert rejected <= want, f"{name}: {key}: {rejected} rejected, the fuzzer sent {want} bad payloads"
+            assert rejected == want, (f"{name}: {key}: {rejected} of {want} bad payloads counted; "
+                                      f"its log:\n{processes.text(children[name])[-3000:]}")
             if want_kinds is not None:
-                assert all(kinds.get(kind, 0) <= n for kind, n in want_kinds.items()) and set(kinds) <= set(want_kinds)
-            assert want - rejected <= max_lost * want, (f"{name}: {key}: {want - rejected} of {want} never counted; "
-                                                        f"its log:\n{processes.text(children[name])[-3000:]}")
+                assert kinds == want_kinds, f"{name}: {key}: rejected by kind {kinds}, the fuzzer made {want_kinds}"
     for name in SERVICES:
         assert children[name].poll() is None, f"{name} crashed: {processes.text(children[name])[-2000:]}"
     os.killpg(fuzzer.pid, signal.SIGTERM)
@@ -183,7 +186,6 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
                            for key, entry in report["keys"].items()},
                "fuzzer_seconds": round(report["seconds"], 1), "payloads_per_s": round(report["payloads_per_s"]),
                "services": {name: {key: rejected for key, (rejected, _) in got[name].items()} for name in SERVICES},
-               "lost": {name: entry for name, entry in lost.items() if entry},
                "max_wheel_speed": float(np.abs(wheels).max()), "sim_ticks": metrics["ticks"]}
     print("HOSTILE", json.dumps(summary))
     return summary
@@ -233,8 +235,7 @@ def test_hostile_input_on_every_key_is_refused_and_counted(processes, zenoh_hub,
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_ten_thousand_hostile_payloads_per_key_with_the_learned_planners(processes, zenoh_hub, tmp_path):
-    summary = run_hostile(processes, zenoh_hub, tmp_path, 10_000, "cnp-local-fallback", "cnp", ("cnp-local", "sfm"),
-                          max_lost=0.01)
+    summary = run_hostile(processes, zenoh_hub, tmp_path, 10_000, "cnp-local-fallback", "cnp", ("cnp-local", "sfm"))
     assert all(entry["sent"] == 10_000 for entry in summary["per_key"].values())
 
 

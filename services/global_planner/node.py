@@ -14,7 +14,9 @@ robot and the goal and keeps ``CLEARANCE_MARGIN`` beyond the robot radius from s
 and walls; otherwise the straight line is used instead (``Path.planner`` says which), and
 ``rejected`` counts it.
 
-Timing (shared.node): in realtime each new state may trigger a plan; a new plan is
+Timing (shared.node): plans run on the node's worker thread, never in a Zenoh callback (a
+callback that plans for a second holds the link it came on, and the router holds the senders
+behind it). In realtime each newest state may trigger a plan; a new plan is
 published at once (RELIABLE) and the current one again every ``REPUBLISH`` s of sim time with the
 same seq, so a local planner that joins late (a hot swap) or missed it gets it. In lockstep the service is a
 participant: it answers tick k with ``Path`` seq k (a new plan or the current one again) from
@@ -55,6 +57,9 @@ class GlobalPlannerNode(Participant):
     """Runs a :class:`Replanner` against the simulator's ticks (lockstep) or states (realtime)."""
 
     service = SERVICE
+    answers_in_callback = False
+    """A plan takes up to seconds (mode selection over many obstacles, far from the training data),
+    so the worker plans; the callbacks only store the newest inputs and keep the link flowing."""
 
     def __init__(self, bus: Bus, replanner: core.Replanner, robot: str, timing: str, dt: float, stop):
         robot_keys = self.keys = keys.RobotKeys(robot)
