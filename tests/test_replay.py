@@ -195,3 +195,37 @@ def test_demonstrations_from_a_recording_equal_the_in_process_episode(tmp_path):
     np.testing.assert_array_equal(loaded.obstacles, result.obstacles.astype(np.float32))
     assert loaded.outcome[0] == expected["outcome"] and loaded.scenario[0] == name
     np.testing.assert_array_equal(loaded.goal[0], np.float32(expected["scenario"]["robot"]["goal"]))
+
+
+def _records(messages: list[tuple[str, object]]) -> list:
+    """Recorded rows in the given arrival order (log times 1, 2, ...)."""
+    from services.recorder.core import Recorded
+    return [Recorded(topic, i + 1, int(message.stamp * NS), message.to_msgpack())
+            for i, (topic, message) in enumerate(messages)]
+
+
+def _tick(k: int, dt: float = 0.05) -> list[tuple[str, object]]:
+    from shared.messages import Goal
+    stamp = k * dt
+    return [(ROBOT.goal, Goal(stamp=stamp, seq=k, x=0.0, y=10.0)),
+            (ROBOT.state, RobotState(stamp=stamp, seq=k, x=0.0, y=0.1 * k, theta=0.0, vx=0.0, vy=0.5, omega=0.0))]
+
+
+def test_the_final_state_logged_after_the_outcome_stays_in_its_episode():
+    """Keys of different QoS are not ordered with each other: the sim publishes its final state and
+    then the outcome, and the recorder may log them the other way round (seen in a secure realtime
+    run). The late state belongs to the ended episode; the next episode's first ticks do not."""
+    from shared.messages import EpisodeEvent
+    started = EpisodeEvent(stamp=0.0, seq=0, kind="started", scenario="a")
+    success = EpisodeEvent(stamp=3 * 0.05, seq=1, kind="success", scenario="a")
+    again = EpisodeEvent(stamp=0.0, seq=2, kind="started", scenario="b")
+    timeout = EpisodeEvent(stamp=0.05, seq=3, kind="timeout", scenario="b")
+    early = [m for k in range(3) for m in _tick(k)]
+    final = _tick(3)
+    arrival = ([(ROBOT.events, started), *early, (ROBOT.events, success), *final[1:], *_tick(0)[:1], *final[:1],
+                (ROBOT.events, again), *_tick(0)[1:], *_tick(1), (ROBOT.events, timeout)])
+    episodes = split_episodes(_records(arrival))
+    assert [(e.scenario, e.outcome) for e in episodes] == [("a", "success"), ("b", "timeout")]
+    assert episodes[0].seqs == [0, 1, 2, 3] and sorted(episodes[0].goals) == [0, 1, 2, 3]
+    assert episodes[1].seqs == [0, 1] and sorted(episodes[1].goals) == [0, 1]
+    assert episodes[0].states[3].y == pytest.approx(0.3)

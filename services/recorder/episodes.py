@@ -1,7 +1,9 @@
 """Recordings -> episodes: the per-tick inputs and outputs of each episode in a recording.
 
 A recording may hold several episodes; one ends at the sim's outcome event (anything but
-``started``), and everything after it belongs to the next. Within an episode every message of
+``started``), and what is logged after it belongs to the next, except the ended episode's last
+ticks arriving late (no later than the outcome and past its seqs: keys of different QoS are not
+ordered with each other). Within an episode every message of
 tick k carries seq k (shared.node), so the view of tick k is rebuilt from
 ``state_k``, ``goal_k``, ``obstacles_k`` and ``pedestrians_k`` and the planner's answer is
 ``cmd_vel`` seq k. Sample k of an episode is the sim's state_k; the last one is the final state
@@ -104,6 +106,13 @@ _TABLES = {RobotState: "states", Goal: "goals", Obstacles: "obstacles", Pedestri
            VelocityCommand: "commands", ClockTick: "clock", Path: "paths"}
 
 
+def _late(table: dict[int, Message], message: Message, outcome_stamp: float) -> bool:
+    """Whether ``message``, logged after an episode's outcome, is that episode's: no later than the
+    outcome and past the episode's seqs of its kind. Keys of different QoS are not ordered with
+    each other (the sim publishes its final state before the outcome; it can arrive after it)."""
+    return message.stamp <= outcome_stamp and (not table or message.seq > max(table))
+
+
 def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> list[RecordedEpisode]:
     """The episodes of one robot in a recording (log-time order), each with at least one state."""
     robot_keys = keys.RobotKeys(robot)
@@ -111,18 +120,25 @@ def split_episodes(records: list[Recorded], robot: str = keys.DEFAULT_ROBOT) -> 
               robot_keys.obstacles, robot_keys.pedestrians, robot_keys.clock}
     episodes: list[RecordedEpisode] = []
     current = RecordedEpisode()
+    closed: tuple[RecordedEpisode, float] | None = None  # the episode just ended and its outcome's stamp
     for record in sorted(records, key=lambda r: r.log_time):
         if record.topic not in wanted:
             continue
         message = record.decode()
         if isinstance(message, EpisodeEvent):
             current.scenario = message.scenario or current.scenario
-            if message.kind != "started":
+            if message.kind == "started":
+                closed = None
+            else:
                 current.outcome, current.detail = message.kind, message.detail
                 episodes.append(current)
+                closed = (current, message.stamp)
                 current = RecordedEpisode()
             continue
-        table = getattr(current, _TABLES[type(message)])
+        name = _TABLES[type(message)]
+        table = getattr(current, name)
+        if closed is not None and _late(getattr(closed[0], name), message, closed[1]):
+            table = getattr(closed[0], name)
         table.setdefault(message.seq, message)
         if isinstance(message, ClockTick):
             current.dt = message.dt
