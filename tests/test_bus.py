@@ -270,6 +270,17 @@ def test_ping_measures_round_trips_to_a_pong_process(processes, zenoh_hub):
     assert 0.0 < result["min_ms"] <= result["median_ms"] <= result["p99_ms"] <= result["max_ms"]
 
 
+def test_paced_probes_go_out_one_interval_apart(processes, zenoh_hub):
+    """``interval`` paces the probes as a control loop sends (the bench's 20 Hz round trip)."""
+    bus, endpoint = zenoh_hub
+    pong = processes.socnav("bus", "pong", *connect_flags(endpoint))
+    processes.wait_text(pong, "# listening")
+    began = time.perf_counter()
+    result = measure_round_trips(bus, 20, timeout=5.0, warmup=5, interval=0.03)
+    assert time.perf_counter() - began >= 24 * 0.03
+    assert result["probes"] == 20 and result["lost"] == 0 and result["median_ms"] > 0
+
+
 def test_ping_without_a_pong_reports_every_probe_lost(zenoh_hub):
     bus, _endpoint = zenoh_hub
     assert measure_round_trips(bus, 3, timeout=0.05, warmup=0) == {"probes": 3, "lost": 3}

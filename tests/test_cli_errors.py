@@ -21,6 +21,8 @@ OFFLINE = ("--no-multicast",)
     (["sim", "--scenario", SCENARIO, "--participants", "a b", *OFFLINE], "--participants: 'a b' is not a valid key segment"),
     (["replay", str(GOLDEN), "--rate", "0", *OFFLINE], "--rate: must be positive, got 0.0"),
     (["replay", str(GOLDEN), "--rate", "-1", *OFFLINE], "--rate: must be positive, got -1.0"),
+    (["bus", "ping", "--interval", "-1", *OFFLINE], "--interval: the probes' spacing must be in [0, 10] s, got -1.0"),
+    (["bus", "ping", "--interval", "inf", *OFFLINE], "--interval: the probes' spacing must be in [0, 10] s, got inf"),
     (["collect", "--count", "3", "--seed", "1", "--out", "{tmp}/d.npz"], "--family"),
     (["collect", "--family", "paper", "--seed", "1", "--out", "{tmp}/d.npz"], "--count"),
     (["demo", "--scenario", "{tmp}/missing.json", "--out", "{tmp}/demo"], "{tmp}/missing.json: cannot read"),

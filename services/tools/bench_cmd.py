@@ -23,9 +23,10 @@ run (default: all).
   CNP (with and without mode selection), in process on one thread.
 - ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, then
   ``sfm``) as processes: the state -> command latency (median, p99) seen by an observer, and the
-  Zenoh round trip to a ``socnav bus pong`` process. The median's floor is the transport and the
-  model measured here: min(3 x (round trip + the planner's step in process), 0.5 ms); the p99's
-  is 2 ms.
+  Zenoh round trip to a ``socnav bus pong`` process, back to back and paced at the control rate
+  (``zenoh_rtt_20hz_*``: one probe per 50 ms, as a control loop sends; each then wakes every
+  thread on its way). The median's floor is the transport and the model measured here:
+  min(3 x (back-to-back round trip + the planner's step in process), 0.5 ms); the p99's is 2 ms.
 """
 
 from __future__ import annotations
@@ -332,6 +333,8 @@ CONTROL_MEDIAN_CAP = 0.5
 """ms: the state -> command median's floor is at most this."""
 CONTROL_P99 = 2.0
 """ms: the state -> command p99's floor."""
+CONTROL_PERIOD = 0.05
+"""s: the spacing of the paced probes, the sim's control period (20 Hz)."""
 CONTROL_PLANNERS = (("cnp-local", "control_latency"), ("sfm", "control_latency_sfm"))
 
 
@@ -383,7 +386,7 @@ def bench_control(repeat: int) -> Figures:
             state_at: dict[int, float] = {}
             command_at: dict[int, float] = {}
             pinging = threading.Event()  # no latency is taken while this process pings
-            params = {"scenario": scenario_file, "planner": planner, "max_ticks": 200 * max(1, repeat)}
+            params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat)}
             deadline = time.monotonic() + 60 + 15 * repeat
             with StackLauncher(stack, params, Path(tmp) / planner, "WARNING") as run:
                 run.start(deadline, nodes=[])
@@ -400,6 +403,7 @@ def bench_control(repeat: int) -> Figures:
                             raise SocnavError("bench control: the pong process never came alive")
                         pinging.set()
                         rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                        paced = measure_round_trips(bus, 100 * max(1, repeat), interval=CONTROL_PERIOD)
                         time.sleep(0.01)
                         pinging.clear()
                     run.finish(deadline)
@@ -409,6 +413,8 @@ def bench_control(repeat: int) -> Figures:
     steps = _step_times([planner for planner, _ in CONTROL_PLANNERS], scenario)
     figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
     figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
+    figures["zenoh_rtt_20hz_median_ms"] = figure(paced["median_ms"], "ms")
+    figures["zenoh_rtt_20hz_p99_ms"] = figure(paced["p99_ms"], "ms")
     for planner, name in CONTROL_PLANNERS:
         figures[f"{name}_step_ms"] = figure(steps[planner], "ms")
         floor = min(3.0 * (rtt["median_ms"] + steps[planner]), CONTROL_MEDIAN_CAP)

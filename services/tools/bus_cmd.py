@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import statistics
 import sys
@@ -13,7 +14,7 @@ import time
 
 from shared import keys
 from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
-from shared.errors import DecodeError
+from shared.errors import ConfigError, DecodeError
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 
 
@@ -37,6 +38,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ping.add_argument("--count", type=int, default=200, help="probes to send (default 200)")
     ping.add_argument("--size", type=int, default=64, help="probe payload, bytes (default 64)")
     ping.add_argument("--timeout", type=float, default=1.0, help="give up on one probe after this many s")
+    ping.add_argument("--interval", type=float, default=0.0, metavar="SECONDS",
+                      help="pace the probes this far apart, s (default 0: back to back; 0.05 for a 20 Hz loop)")
     add_zenoh_arguments(ping)
     return parser
 
@@ -46,10 +49,13 @@ WARMUP_TIMEOUT = 0.2
 
 
 def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1.0,
-                        warmup: int = 10) -> dict:
+                        warmup: int = 10, interval: float = 0.0) -> dict:
     """Ping a ``socnav bus pong`` ``count`` times (one probe in flight); RTT stats in ms. The
     ``warmup`` probes before them wait at most ``WARMUP_TIMEOUT`` each: a peer session's first
-    probes can be lost while its direct link to the pong is still being set up."""
+    probes can be lost while its direct link to the pong is still being set up. ``interval`` s
+    between the sends paces the probes (0: back to back). A control loop sends one message per
+    period, and each one then finds every thread on its way asleep: paced at 20 Hz, a round trip
+    takes several times as long as back to back."""
     import zenoh
 
     answered = threading.Event()
@@ -59,9 +65,12 @@ def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1
     publisher = bus.session.declare_publisher(keys.DIAG_PING, congestion_control=CONTROL.congestion,
                                               priority=CONTROL.priority, express=CONTROL.express)
     rtts, lost = [], 0
+    sent = -math.inf
     for i in range(warmup + count):
         expected["probe"] = i.to_bytes(8, "little") + bytes(max(0, size - 8))
         answered.clear()
+        if interval > 0:
+            time.sleep(max(0.0, sent + interval - time.perf_counter()))
         sent = time.perf_counter()
         publisher.put(zenoh.ZBytes(expected["probe"]))
         if not answered.wait(timeout if i >= warmup else min(timeout, WARMUP_TIMEOUT)):
@@ -109,8 +118,10 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "alive" and args.check is not None:
         return check_alive(args)
     if args.action == "ping":
+        if not (math.isfinite(args.interval) and 0.0 <= args.interval <= 10.0):
+            raise ConfigError(f"--interval: the probes' spacing must be in [0, 10] s, got {args.interval!r}")
         with Bus.open(options_from_args(args)) as bus:
-            _print_line(measure_round_trips(bus, args.count, args.size, args.timeout))
+            _print_line(measure_round_trips(bus, args.count, args.size, args.timeout, interval=args.interval))
         return 0
     with Bus.open(options_from_args(args)) as bus:
         if args.action == "pong":
