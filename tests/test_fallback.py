@@ -173,7 +173,8 @@ def test_reasons_are_counted_and_serialised_as_their_strings():
     planner.step(EMPTY)
     assert planner.reasons == {"input_support": 1}
     assert json.dumps(planner.reasons) == '{"input_support": 1}'
-    assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead"]
+    assert [r.value for r in FallbackReason] == ["input_support", "sigma", "non_finite", "collision_ahead",
+                                                "stall"]
 
 
 class Scripted(RangedProposer):
@@ -276,3 +277,49 @@ def test_the_release_factor_is_checked():
             FallbackConfig(release=bad)
     with pytest.raises(ConfigError, match="hold"):
         FallbackConfig(hold=-1.0)
+
+
+def _drive_along(planner: FallbackPlanner, ys: list[float], goal=(0.0, 13.0), dt: float = 0.05) -> list[str]:
+    """Step ``planner`` with the robot at (0, y) for each y in turn, every ``dt`` s; the sources."""
+    sources = []
+    for i, y in enumerate(ys):
+        planner.step(_view(robot=(0.0, y), goal=goal, obstacles=(), time=i * dt))
+        sources.append(planner.last_source)
+    return sources
+
+
+def _moving(y0: float, seconds: float, speed: float, dt: float = 0.05) -> list[float]:
+    return [y0 + speed * dt * i for i in range(round(seconds / dt))]
+
+
+def test_a_stall_away_from_the_goal_hands_over_and_progress_hands_back():
+    """0.5 m/s for 2 s, stopped for 3 s, then 0.5 m/s again (20 Hz). Over the 2 s window the progress
+    falls below 0.21 m 1.6 s after the stop (tick 72: the expert drives) and is back above it 0.45 s
+    after the robot moves again (tick 109); the hand-back needs 0.2625 m (0.21 / release), reached at
+    tick 111, and the 0.5 s hold after the last doubt (tick 110) gives control back at tick 120."""
+    moving = _moving(1.0, 2.0, 0.5)
+    stopped = [moving[-1] + 0.025] * 60
+    again = _moving(stopped[-1], 3.0, 0.5)
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(stall_window=2.0, stall_progress=0.21))
+    sources = _drive_along(planner, moving + stopped + again)
+    assert sources.index("sfm") == 72 and planner.reasons == {FallbackReason.STALL: 109 - 72}
+    assert sources == ["proposer"] * 72 + ["sfm"] * (120 - 72) + ["proposer"] * (len(sources) - 120)
+    assert planner.takeovers == 1
+
+
+def test_no_stall_near_the_goal_or_without_a_window():
+    """Stopped 0.4 m from the goal (braking onto it) is no stall; nor is anything with stall_window 0."""
+    near = [12.6] * 100
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(stall_window=2.0))
+    assert set(_drive_along(planner, near)) == {"proposer"}
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig())
+    assert set(_drive_along(planner, [3.0] * 100)) == {"proposer"}
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(stall_window=2.0))
+    assert _drive_along(planner, [3.0] * 100).count("sfm") == 100 - 40
+
+
+def test_the_stall_settings_are_checked():
+    for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0),
+                       ("stall_progress", math.nan)):
+        with pytest.raises(ConfigError, match=field):
+            FallbackConfig(**{field: bad})

@@ -25,6 +25,12 @@ period). With margin means the thresholds of :meth:`FallbackConfig.released`: ``
 ``horizon / release`` s (same ``margin``; a longer look ahead flags everything the shorter one
 does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the last failed check.
 
+A fourth check is about progress, not the proposal (off unless ``stall_window`` > 0): the robot,
+more than 0.5 m from the goal, came less than ``stall_progress`` m closer to it over the last
+``stall_window`` s, as a learned planner does when it stops in front of a person who stopped.
+The expert then drives, like Nav2's progress checker calling a recovery, and hands back under
+the same hysteresis, once the progress over the window is ``stall_progress / release`` again.
+
 The expert is stepped every tick, also while the learned planner drives, so its side memory and
 heading noise stay current. ``last_source`` names who drove the last tick, ``takeovers`` counts
 hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
@@ -34,7 +40,7 @@ hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
@@ -51,6 +57,7 @@ class FallbackReason(StrEnum):
     SIGMA = "sigma"
     NON_FINITE = "non_finite"
     COLLISION_AHEAD = "collision_ahead"
+    STALL = "stall"
 
 
 @dataclass(frozen=True)
@@ -65,9 +72,12 @@ class FallbackConfig:
     margin: float = 0.05
     hold: float = 0.5
     release: float = 0.8
+    stall_window: float = 0.0
+    stall_progress: float = 0.2
 
     def __post_init__(self) -> None:
-        require_numbers("FallbackConfig", {"hold": self.hold}, strict=False)
+        require_numbers("FallbackConfig", {"hold": self.hold, "stall_window": self.stall_window}, strict=False)
+        require_numbers("FallbackConfig", {"stall_progress": self.stall_progress})
         require_numbers("FallbackConfig", {"release": self.release})
         if self.release > 1.0:
             raise ConfigError(f"FallbackConfig release: must be a number in (0, 1], got {self.release!r}")
@@ -76,7 +86,8 @@ class FallbackConfig:
         """The stricter thresholds a learned proposal must pass before the expert hands control back."""
         return replace(self, max_input_z=self.max_input_z * self.release,
                        max_support_gap=self.max_support_gap * self.release,
-                       max_sigma=self.max_sigma * self.release, horizon=self.horizon / self.release)
+                       max_sigma=self.max_sigma * self.release, horizon=self.horizon / self.release,
+                       stall_progress=self.stall_progress / self.release)
 
 
 def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margin: float) -> str | None:
@@ -111,6 +122,8 @@ def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margi
 
 TIME_TOLERANCE = 1e-9
 """s: times equal to the nanosecond count as equal (``k dt`` sums are not exact in floats)."""
+STALL_GOAL_DISTANCE = 0.5
+"""m: nearer the goal than this the robot brakes onto it, and slow progress is no stall."""
 
 
 class FallbackPlanner:
@@ -132,6 +145,34 @@ class FallbackPlanner:
         self.ticks = self.fallback_ticks = self.takeovers = 0
         self._engaged = False
         self._last_doubt = -math.inf
+        self._distances: deque[tuple[float, float]] = deque()
+        self._progress: float | None = None
+        self._goal_distance = math.inf
+
+    def _track_progress(self, view: WorldView) -> None:
+        """How much closer to the goal the robot came over the last ``stall_window`` s (None
+        until that long has passed)."""
+        window = self.config.stall_window
+        if window <= 0:
+            return
+        now = float(view.time)
+        self._goal_distance = float(np.hypot(*(np.asarray(view.goal, dtype=float)[:2] - np.asarray(view.robot)[:2])))
+        samples = self._distances
+        if samples and now < samples[-1][0]:
+            samples.clear()
+        samples.append((now, self._goal_distance))
+        while len(samples) > 1 and samples[1][0] <= now - window + TIME_TOLERANCE:
+            samples.popleft()
+        oldest_time, oldest_distance = samples[0]
+        reached = oldest_time <= now - window + TIME_TOLERANCE
+        self._progress = oldest_distance - self._goal_distance if reached else None
+
+    def stalled(self, config: FallbackConfig | None = None) -> bool:
+        """Whether the robot, away from the goal, came less than ``stall_progress`` m closer to it
+        over the last ``stall_window`` s (never with ``stall_window`` 0)."""
+        cfg = config or self.config
+        return (cfg.stall_window > 0 and self._progress is not None and self._goal_distance > STALL_GOAL_DISTANCE
+                and self._progress < cfg.stall_progress)
 
     def check(self, view: WorldView, twist: Twist, config: FallbackConfig | None = None) -> FallbackReason | None:
         """Why the learned ``twist`` for ``view`` is not trusted under ``config``'s thresholds
@@ -151,9 +192,12 @@ class FallbackPlanner:
             return FallbackReason.NON_FINITE
         if collision_ahead(view, twist.vx, twist.vy, cfg.horizon, cfg.margin) is not None:
             return FallbackReason.COLLISION_AHEAD
+        if self.stalled(cfg):
+            return FallbackReason.STALL
         return None
 
     def step(self, view: WorldView) -> Twist:
+        self._track_progress(view)
         proposal = self.learned.step(view)
         fallback = self.expert.step(view)
         reason = self.check(view, proposal)
