@@ -319,7 +319,21 @@ def test_no_stall_near_the_goal_or_without_a_window():
 
 
 def test_the_stall_settings_are_checked():
-    for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0),
+    for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0), ("periods_in_horizon", -1.0),
                        ("stall_progress", math.nan)):
         with pytest.raises(ConfigError, match=field):
             FallbackConfig(**{field: bad})
+
+
+def test_the_collision_horizon_grows_by_the_control_period_read_from_the_views():
+    """Straight at an obstacle at 0.8 m/s with contact 0.6 s ahead: outside a 0.5 s horizon; at 4 Hz
+    with one period added (0.75 s) it is a collision ahead from the second view on (the first has
+    no period yet); at 20 Hz (0.55 s) it is not."""
+    centre = 3.0 + 0.8 * 0.6 + 0.4 + ROBOT_RADIUS
+    view = _view(robot=(0.0, 3.0), obstacles=((0.0, centre, 0.4, 0.0, 0.0),))
+    config = FallbackConfig(horizon=0.5, margin=0.0, periods_in_horizon=1.0)
+    for dt, expected in ((0.25, ["proposer", "sfm", "sfm"]), (0.05, ["proposer"] * 3)):
+        planner = FallbackPlanner(Scripted(twist=Twist(0.0, 0.8)), SFMExpert(), config)
+        assert _drive(planner, [_set("support_gap", 0.0)] * 3, dt=dt, view=view) == expected
+    plain = FallbackPlanner(Scripted(twist=Twist(0.0, 0.8)), SFMExpert(), replace(config, periods_in_horizon=0.0))
+    assert _drive(plain, [_set("support_gap", 0.0)] * 3, dt=0.25, view=view) == ["proposer"] * 3

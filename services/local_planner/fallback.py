@@ -24,6 +24,9 @@ period). With margin means the thresholds of :meth:`FallbackConfig.released`: ``
 ``max_input_z`` and ``max_sigma`` times ``release`` (0.8), and the collision check over
 ``horizon / release`` s (same ``margin``; a longer look ahead flags everything the shorter one
 does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the last failed check.
+``periods_in_horizon`` adds that many control periods (from the views' time stamps) to the
+collision check's horizon: a command is held for one period before the next decision, which at
+4 Hz is half of a 0.5 s horizon.
 
 A fourth check is about progress, not the proposal (off unless ``stall_window`` > 0): the robot,
 more than 0.5 m from the goal, came less than ``stall_progress`` m closer to it over the last
@@ -74,9 +77,11 @@ class FallbackConfig:
     release: float = 0.8
     stall_window: float = 0.0
     stall_progress: float = 0.2
+    periods_in_horizon: float = 0.0
 
     def __post_init__(self) -> None:
-        require_numbers("FallbackConfig", {"hold": self.hold, "stall_window": self.stall_window}, strict=False)
+        require_numbers("FallbackConfig", {"hold": self.hold, "stall_window": self.stall_window,
+                                           "periods_in_horizon": self.periods_in_horizon}, strict=False)
         require_numbers("FallbackConfig", {"stall_progress": self.stall_progress})
         require_numbers("FallbackConfig", {"release": self.release})
         if self.release > 1.0:
@@ -122,6 +127,8 @@ def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margi
 
 TIME_TOLERANCE = 1e-9
 """s: times equal to the nanosecond count as equal (``k dt`` sums are not exact in floats)."""
+MAX_PERIOD = 0.5
+"""s: a longer gap between two views is a pause or a new episode, not the control period."""
 STALL_GOAL_DISTANCE = 0.5
 """m: nearer the goal than this the robot brakes onto it, and slow progress is no stall."""
 
@@ -146,8 +153,17 @@ class FallbackPlanner:
         self._engaged = False
         self._last_doubt = -math.inf
         self._distances: deque[tuple[float, float]] = deque()
+        self._last_time: float | None = None
+        self._period = 0.0
         self._progress: float | None = None
         self._goal_distance = math.inf
+
+    def _track_period(self, view: WorldView) -> None:
+        """The control period, from the views' time stamps (0 until two have been seen)."""
+        now = float(view.time)
+        if self._last_time is not None and 0.0 < now - self._last_time <= MAX_PERIOD:
+            self._period = now - self._last_time
+        self._last_time = now
 
     def _track_progress(self, view: WorldView) -> None:
         """How much closer to the goal the robot came over the last ``stall_window`` s (None
@@ -190,13 +206,15 @@ class FallbackPlanner:
             return FallbackReason.SIGMA
         if not twist.is_finite():
             return FallbackReason.NON_FINITE
-        if collision_ahead(view, twist.vx, twist.vy, cfg.horizon, cfg.margin) is not None:
+        horizon = cfg.horizon + cfg.periods_in_horizon * self._period
+        if collision_ahead(view, twist.vx, twist.vy, horizon, cfg.margin) is not None:
             return FallbackReason.COLLISION_AHEAD
         if self.stalled(cfg):
             return FallbackReason.STALL
         return None
 
     def step(self, view: WorldView) -> Twist:
+        self._track_period(view)
         self._track_progress(view)
         proposal = self.learned.step(view)
         fallback = self.expert.step(view)

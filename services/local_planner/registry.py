@@ -84,12 +84,14 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 ``multi-static`` scenes, with no collision either way."""
 
 
-CROWD_FALLBACK = {**PATH_FALLBACK, "stall_window": 2.0}
+CROWD_FALLBACK = {**PATH_FALLBACK, "stall_window": 2.0, "periods_in_horizon": 1.0}
 """``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, plus the stall
 check (less than 0.2 m closer to the goal in 2 s: ``cnp-crowd`` stopped in front of people who had
-stopped, where ``vo`` goes round). On the validation suites (seed 3030) the stall check took
-``circle-crossing`` from 0.960 to 0.985 success with the robot invisible and from 0.975 to 1.000
-with it visible (every timeout gone), and changed nothing on 20 humans, ``crowd`` and ``multi``."""
+stopped, where ``vo`` goes round) and one control period added to the collision check's horizon.
+On the validation suites (seed 3030) the stall check took ``circle-crossing`` from 0.960 to 0.985
+success with the robot invisible and from 0.975 to 1.000 with it visible (every timeout gone),
+and changed nothing on 20 humans, ``crowd`` and ``multi``; the period took the invisible suite at
+4 Hz from 0.950 to 0.960 and left it at 20 Hz unchanged (0.985)."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
