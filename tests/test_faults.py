@@ -167,13 +167,15 @@ def test_a_restarted_sim_is_noticed_through_liveliness_and_the_services_reset(pr
             processes.wait_text(service, "the sim is gone", timeout=10)
         noticed = time.monotonic() - killed
         out = tmp_path / "out"
-        restarted = time.monotonic()
         second = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),
                                   *client(endpoint))
         assert processes.exit_code(second, 60) == 0, processes.text(second)[-3000:]
     start = np.array(scenario.pedestrians[0].start)
-    before = [m for m in crowd.messages(until=killed)][-1].pedestrians[0]
-    after = crowd.messages(since=restarted)[0].pedestrians[0]
+    last = [m for m in crowd.messages(until=killed)][-1]
+    before = last.pedestrians[0]
+    # The first message of a new timeline: the crowd's answers to the dead sim's last states can
+    # still arrive after the services logged the reset (seen once, in the full suite).
+    after = next(m for m in crowd.messages(since=killed) if m.stamp < last.stamp).pedestrians[0]
     metrics = json.loads((out / "metrics.json").read_text())
     print(f"\nsim SIGKILLed: both services noticed within {noticed:.2f} s and reset; the crowd was "
           f"{np.hypot(before.x - start[0], before.y - start[1]):.2f} m from its start, with the new sim "
