@@ -319,8 +319,8 @@ def test_no_stall_near_the_goal_or_without_a_window():
 
 
 def test_the_stall_settings_are_checked():
-    for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0), ("periods_in_horizon", -1.0),
-                       ("stall_progress", math.nan)):
+    for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0),
+                       ("stall_progress", math.nan), ("periods_in_horizon", -1.0)):
         with pytest.raises(ConfigError, match=field):
             FallbackConfig(**{field: bad})
 

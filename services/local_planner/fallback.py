@@ -50,7 +50,7 @@ from enum import StrEnum
 import numpy as np
 
 from shared.errors import ConfigError, require_numbers
-from shared.planning import ROBOT_RADIUS, LocalPlanner, Twist, WorldView
+from shared.planning import ROBOT_RADIUS, ControlPeriod, LocalPlanner, Twist, WorldView
 
 
 class FallbackReason(StrEnum):
@@ -128,7 +128,7 @@ def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margi
 TIME_TOLERANCE = 1e-9
 """s: times equal to the nanosecond count as equal (``k dt`` sums are not exact in floats)."""
 MAX_PERIOD = 0.5
-"""s: a longer gap between two views is a pause or a new episode, not the control period."""
+"""s: the longest control period added to the horizon (a longer gap between views is a pause)."""
 STALL_GOAL_DISTANCE = 0.5
 """m: nearer the goal than this the robot brakes onto it, and slow progress is no stall."""
 
@@ -153,17 +153,10 @@ class FallbackPlanner:
         self._engaged = False
         self._last_doubt = -math.inf
         self._distances: deque[tuple[float, float]] = deque()
-        self._last_time: float | None = None
+        self._periods = ControlPeriod(0.0)
         self._period = 0.0
         self._progress: float | None = None
         self._goal_distance = math.inf
-
-    def _track_period(self, view: WorldView) -> None:
-        """The control period, from the views' time stamps (0 until two have been seen)."""
-        now = float(view.time)
-        if self._last_time is not None and 0.0 < now - self._last_time <= MAX_PERIOD:
-            self._period = now - self._last_time
-        self._last_time = now
 
     def _track_progress(self, view: WorldView) -> None:
         """How much closer to the goal the robot came over the last ``stall_window`` s (None
@@ -214,7 +207,7 @@ class FallbackPlanner:
         return None
 
     def step(self, view: WorldView) -> Twist:
-        self._track_period(view)
+        self._period = min(self._periods(float(view.time)), MAX_PERIOD)
         self._track_progress(view)
         proposal = self.learned.step(view)
         fallback = self.expert.step(view)

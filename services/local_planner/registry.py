@@ -87,7 +87,7 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 CROWD_FALLBACK = {**PATH_FALLBACK, "horizon": 1.0 / 1.5, "stall_window": 2.0, "periods_in_horizon": 1.0}
 """``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, with the horizon
 the time to brake from ``cnp-crowd``'s and ``vo``'s 1.0 m/s at 1.5 m/s^2 (with 0.5 s, the time
-from 0.8 m/s, ``vo`` took over 0.49 s before a contact it could no longer avoid), plus the stall
+from 0.8 m/s, ``vo`` took over 0.55 s before a contact it could no longer avoid), plus the stall
 check (less than 0.2 m closer to the goal in 2 s: ``cnp-crowd`` stopped in front of people who had
 stopped, where ``vo`` goes round) and one control period added to the collision check's horizon.
 On the validation suites (seed 3030) the stall check took ``circle-crossing`` from 0.960 to 0.985
