@@ -89,8 +89,8 @@ class Navigator:
 
 
 NAVIGATORS: dict[str, Navigator] = {navigator.name: navigator for navigator in (
-    Navigator("cnp", "cnp-crowd-fallback", "cnp"),
-    Navigator("cnp-nofallback", "cnp-crowd", "cnp"),
+    Navigator("cnp", "cnp-switch-fallback", "cnp"),
+    Navigator("cnp-nofallback", "cnp-switch", "cnp"),
     Navigator("ffnn", "ffnn-local", "ffnn"),
     Navigator("astar+dwa", "dwa", "astar"),
 )}

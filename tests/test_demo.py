@@ -29,7 +29,7 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
     assert summary["planner"] == metrics["planner"] == "cnp"
-    assert summary["local_planner"] == "cnp-crowd-fallback" and summary["global_planner"] == "cnp"
+    assert summary["local_planner"] == "cnp-switch-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
     assert metrics["time"] == pytest.approx(14.175, abs=1e-9) and metrics["collided_with"] is None
     assert summary["drivers"] == {"cnp-crowd": 284}  # trained on crowds, the people here are in its support

@@ -33,8 +33,8 @@ def _evaluate(suite, name, out, *extra):
 
 def test_the_composites_are_named_with_their_parts():
     assert {"cnp", "cnp-nofallback", "ffnn", "sfm"} <= set(NAMES)
-    assert navigator("cnp").global_planner == "cnp" and navigator("cnp").local_planner == "cnp-crowd-fallback"
-    assert navigator("cnp-nofallback").local_planner == "cnp-crowd"
+    assert navigator("cnp").global_planner == "cnp" and navigator("cnp").local_planner == "cnp-switch-fallback"
+    assert navigator("cnp-nofallback").local_planner == "cnp-switch"
     assert navigator("ffnn") == NAVIGATORS["ffnn"] and navigator("ffnn").local_planner == "ffnn-local"
     assert navigator("sfm").global_planner is None
     assert navigator("sfm", "straight").global_planner == "straight"

@@ -5,7 +5,8 @@ weights unless ``checkpoint=`` names another file), and ``cnp-local-fallback`` /
 ``ffnn-local-fallback`` (the same guarded by the SFM expert, services.local_planner.fallback;
 ``fallback=FallbackConfig(...)`` sets its thresholds), ``cnp-path`` / ``cnp-path-fallback`` (the
 local CNP conditioned on the global path it is given), ``cnp-crowd`` / ``cnp-crowd-fallback`` (the
-same that also sees every agent near it with its velocity, learned from and guarded by ``vo``),
+same that also sees every agent near it with its velocity, learned from and guarded by ``vo``), ``cnp-switch`` / ``cnp-switch-fallback`` (``cnp-path`` where only obstacles
+are in view, ``cnp-crowd`` where people are, services.local_planner.switch; guarded by ``vo``),
 ``dwa`` (the Dynamic Window Approach, services.local_planner.dwa), ``vo`` (sampling velocity obstacles with predicted motion, the
 crowd expert, services.local_planner.vo) and ``orca`` (the robot as an ORCA agent, CrowdNav's
 baseline, services.local_planner.orca). A new planner is one module with its core
@@ -64,6 +65,12 @@ def _cnp_crowd(**options: Any) -> LocalPlanner:
     return CrowdCNPLocalPlanner(**options)
 
 
+def _cnp_switch(path_checkpoint: str | None = None, crowd_checkpoint: str | None = None,
+                **options: Any) -> LocalPlanner:
+    from services.local_planner.switch import SceneSwitch
+    return SceneSwitch(_cnp_path(checkpoint=path_checkpoint, **options), _cnp_crowd(checkpoint=crowd_checkpoint, **options))
+
+
 def _guarded(learned_factory: PlannerFactory, expert_factory: PlannerFactory = _sfm,
              **thresholds: float) -> PlannerFactory:
     """``learned_factory``'s planner behind the fallback ``expert_factory`` (the SFM expert unless
@@ -116,3 +123,5 @@ register("cnp-path", _cnp_path)
 register("cnp-path-fallback", _guarded(_cnp_path, **PATH_FALLBACK))
 register("cnp-crowd", _cnp_crowd)
 register("cnp-crowd-fallback", _guarded(_cnp_crowd, _vo, **CROWD_FALLBACK))
+register("cnp-switch", _cnp_switch)
+register("cnp-switch-fallback", _guarded(_cnp_switch, _vo, **CROWD_FALLBACK))

@@ -7,7 +7,7 @@
   namespaced by robot id as in ``deploy/stacks/robot.yaml``) on one router, per robot and in all.
 - ``memory``: steady-state RSS (MB) of every process of the episode stack (router, sim,
   pedestrians, ``cnp`` global planner, local planner, recorder) in a realtime run, with ``sfm``
-  and with ``cnp-crowd-fallback`` as the local planner, and whether each process loaded torch
+  and with ``cnp-switch-fallback`` as the local planner, and whether each process loaded torch
   (only model-running ones should). Target: at most 300 MB each.
 
 Each curve gets a growth exponent (:func:`growth_exponent`: about 1 for linear, 2 for quadratic,
@@ -344,13 +344,13 @@ def measure_stack_memory(planner: str, out: Path, settle: float = 4.0, samples: 
 
 
 def bench_memory(repeat: int) -> Figures:
-    """Steady-state RSS of every service process, with ``sfm`` and ``cnp-crowd-fallback`` as the
+    """Steady-state RSS of every service process, with ``sfm`` and ``cnp-switch-fallback`` as the
     local planner (the other nodes from the ``sfm`` run), and whether each loaded torch."""
     import tempfile
 
     figures: Figures = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for planner, tag in (("sfm", "sfm"), ("cnp-crowd-fallback", "cnp")):
+        for planner, tag in (("sfm", "sfm"), ("cnp-switch-fallback", "cnp")):
             measured = measure_stack_memory(planner, Path(tmp) / tag)
             for node, (rss, torch_loaded) in measured.items():
                 if tag == "cnp" and node != "local-planner":

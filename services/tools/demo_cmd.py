@@ -1,7 +1,7 @@
 """``socnav demo``: the whole stack on one machine, recorded, in one command.
 
 Starts the simulator, the pedestrians, the planners of a navigator (``--planner``, default ``cnp``:
-the global CNP with mode selection, and the local CNP guarded by the SFM expert) and the recorder
+the global CNP with mode selection, and the local CNPs guarded by the ``vo`` expert) and the recorder
 as separate processes over Zenoh on loopback, in lockstep, for one scenario (default ``deploy/scenarios/one-obstacle.json``): the ``episode`` stack
 of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 
@@ -9,9 +9,9 @@ of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 - ``session.foxglove.mcap``: the same plus Foxglove channels, to watch the run in Foxglove;
 - ``metrics.json``, ``trajectory.npz``: the episode (the sim writes them);
 - ``trajectory.png``, ``trajectory.gif``: the episode drawn and animated from the recording, with
-  the global path and its 2-sigma band and the ticks the SFM fallback drove marked;
+  the global path and its 2-sigma band and the ticks the fallback expert drove marked;
 - ``summary.json``: outcome, metrics, message counts, who drove how many ticks (the ``source``
-  of each recorded velocity command: the learned planner or its SFM fallback) and the GIF's name;
+  of each recorded velocity command: the learned planner or its fallback expert) and the GIF's name;
 - one ``<service>.log`` per process.
 """
 
@@ -24,8 +24,7 @@ from collections import Counter
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.local_planner.expert.scalar import SFMExpert
-from services.planners import navigator, navigator_names
+from services.planners import make_local_planner, navigator, navigator_names
 from services.recorder.core import read_recording
 from services.recorder.episodes import RecordingError, episode_result, split_episodes
 from services.stack.launch import REPO
@@ -47,7 +46,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="scenario or suite file (default: deploy/scenarios/one-obstacle.json of the checkout)")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
     parser.add_argument("--planner", default="cnp", choices=navigator_names(),
-                        help="a navigator (default %(default)s: the global CNP, the local CNP and the SFM "
+                        help="a navigator (default %(default)s: the global CNP, the local CNPs and their "
                              "fallback) or a local planner")
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="give a local planner this global planner's path (default: none)")
@@ -69,17 +68,21 @@ def drivers(records, robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
     return dict(counts)
 
 
+def fallback_source(local_planner: str) -> str | None:
+    """The name of the expert that takes over in a guarded local planner (None: not guarded)."""
+    expert = getattr(make_local_planner(local_planner), "expert", None)
+    return None if expert is None else str(expert.name)
+
+
 def draw_recording(records, scenario: scenarios.Scenario, metrics: dict, local_planner: str, out: Path,
                    robot: str = keys.DEFAULT_ROBOT) -> None:
-    """trajectory.png and trajectory.gif of the recorded episode of ``scenario``. Commands whose
-    source is not the local planner itself come from a guard, whose fallback is the SFM expert."""
+    """trajectory.png and trajectory.gif of the recorded episode of ``scenario``, the ticks the
+    guard's expert drove marked (commands carry their source)."""
     episodes = [e for e in split_episodes(records, robot) if e.scenario == scenario.name]
     if not episodes:
         raise RecordingError(f"{out / 'session.mcap'}: no episode of scenario {scenario.name!r}")
-    sources = {c.source for c in episodes[-1].commands.values()}
-    guarded = bool(sources - {local_planner})
     result = episode_result(episodes[-1], scenario, Outcome(metrics["outcome"]), metrics.get("collided_with"),
-                            fallback_source=SFMExpert.name if guarded else None)
+                            fallback_source=fallback_source(local_planner))
     plot_episode(result, scenario, out / "trajectory.png")
     animate_episode(result, scenario, out / "trajectory.gif")
 

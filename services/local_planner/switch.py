@@ -1,0 +1,64 @@
+"""A local planner that picks one of two by what is in view: people or only obstacles. No I/O.
+
+``cnp-switch`` drives with the crowd-aware local CNP (``cnp-crowd``, taught by ``vo``) while any
+pedestrian is in the view, and with the path-conditioned local CNP (``cnp-path``, taught by the
+SFM expert) when there are only obstacles. Each learned its own setting from its own teacher:
+``cnp-crowd`` drives at ``vo``'s 1.0 m/s and passes obstacles closely, which costs it collisions
+with obstacles where ``cnp-path`` keeps the SFM expert's pace and clearance; ``cnp-path`` never
+saw a crowd. Like a Nav2 controller selector, the switch only chooses; the planner it chose does
+the work, and the attributes the fallback reads (``last_sigma``, ``last_support_gap``, ...) are
+the chosen planner's. The newly chosen planner is reset when the choice changes, so no stale
+state of minutes ago (a period tracker, a side memory) carries over.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shared.planning import LocalPlanner, Twist, WorldView
+
+FORWARDED = ("last_sigma", "last_input_z", "last_support_gap", "last_context", "last_agents")
+"""The chosen planner's per-step readings the switch passes on (NaN or 0 when it has none)."""
+
+
+def people_in_view(view: WorldView) -> bool:
+    """Whether the view holds any pedestrian (padding rows of radius 0 do not count)."""
+    pedestrians = np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)
+    return bool(np.any(pedestrians[:, 2] > 0.0))
+
+
+class SceneSwitch:
+    """``crowd`` while a person is in view, else ``obstacles`` (:class:`shared.planning.LocalPlanner`)."""
+
+    def __init__(self, obstacles: LocalPlanner, crowd: LocalPlanner):
+        self.obstacles, self.crowd = obstacles, crowd
+        self.reset()
+
+    @property
+    def name(self) -> str:
+        """The chosen planner's name, so commands and driver counts say which network drove."""
+        return self.active.name
+
+    def reset(self) -> None:
+        self.obstacles.reset()
+        self.crowd.reset()
+        self.active: LocalPlanner = self.obstacles
+        self.switches = 0
+        self._started = False
+
+    def __getattr__(self, attribute: str):
+        if attribute in FORWARDED:
+            return getattr(self.active, attribute, 0 if attribute in ("last_context", "last_agents") else math.nan)
+        raise AttributeError(attribute)
+
+    def step(self, view: WorldView) -> Twist:
+        chosen = self.crowd if people_in_view(view) else self.obstacles
+        if chosen is not self.active:
+            if self._started:
+                chosen.reset()
+                self.switches += 1
+            self.active = chosen
+        self._started = True
+        return chosen.step(view)
