@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "models": ("services.tools.models_cmd", "rebuild the shipped model weights from scratch (collect + train)"),
     "router": ("services.tools.router_cmd", "a Zenoh router (the hub every node of a stack connects to)"),
     "stack": ("services.tools.stack_cmd", "stack files (deploy/stacks): check one, draw its dataflow, generate docker compose"),
+    "compose": ("services.stack.compose", "several services in one process on one Zenoh session (a component container)"),
     "launch": ("services.tools.launch_cmd", "a stack file's nodes as local processes: prefixed logs, restarts, exit status = outcome"),
     "certs": ("services.tools.certs_cmd", "make a CA and one certificate per service for the secure profile (deploy/secure)"),
     "fuzz": ("services.tools.fuzz_cmd", "hostile payloads on every key the services read, seeded; prints what each must refuse"),

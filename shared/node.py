@@ -44,6 +44,7 @@ before the first one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import logging
 import signal
@@ -53,7 +54,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from shared import keys
-from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher
+from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher, options_from_args
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 from shared.messages import ClockTick, Message
@@ -106,8 +107,19 @@ def settle() -> None:
     gc.freeze()
 
 
+@contextlib.contextmanager
+def node_bus(args: argparse.Namespace, bus: Bus | None = None):
+    """The bus a service runs on: ``bus`` when it shares a process with others (``socnav compose``,
+    which opened it and closes it), else its own session opened from its Zenoh flags."""
+    if bus is not None:
+        yield bus
+        return
+    with Bus.open(options_from_args(args)) as own:
+        yield own
+
+
 def stop_event() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, for a clean shutdown."""
+    """An event set by SIGINT or SIGTERM, for a clean shutdown (main thread only)."""
     event = threading.Event()
 
     def handler(signum, _frame) -> None:

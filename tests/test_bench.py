@@ -77,7 +77,7 @@ def test_bench_lockstep(tmp_path):
     for name in ("lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s"):
         assert figures[name]["unit"] == "ticks/s" and figures[name]["floor"] == 2000.0, name
     _positive(figures, "lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s", "lockstep_inprocess_ticks_per_s",
-              "lockstep_cnp_inprocess_ticks_per_s")
+              "lockstep_cnp_inprocess_ticks_per_s", "lockstep_composed_ticks_per_s")
 
 
 @pytest.mark.slow
@@ -87,10 +87,10 @@ def test_bench_control(tmp_path):
               "control_latency_p99_ms", "control_latency_sfm_median_ms")
     assert figures["zenoh_rtt_median_ms"]["value"] <= figures["zenoh_rtt_p99_ms"]["value"]
     rtt = figures["zenoh_rtt_median_ms"]["value"]
-    for name in ("control_latency", "control_latency_sfm"):
+    for name in ("control_latency", "control_latency_sfm", "control_latency_composed", "control_latency_sfm_composed"):
         assert figures[f"{name}_median_ms"]["value"] <= figures[f"{name}_p99_ms"]["value"], name
         # the median's floor is the transport plus the model measured in the same run, capped
-        step = figures[f"{name}_step_ms"]["value"]
+        step = figures[f"{name.removesuffix('_composed')}_step_ms"]["value"]
         assert figures[f"{name}_median_ms"]["floor"] == pytest.approx(min(3 * (rtt + step), 0.5)), name
         assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
 

@@ -29,16 +29,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 from dataclasses import replace
 
 import numpy as np
 
 from services.global_planner import core, registry
 from shared import keys
-from shared.bus import RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.bus import RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
 from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import WorldView, view_from_messages
 
 log = logging.getLogger("socnav.global_planner")
@@ -121,9 +122,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event | None = None) -> int:
+    """The service; ``bus`` and ``stop`` are given when it shares a process (``socnav compose``)."""
     resolve_timing_alias(args)
     replanner = registry.make_replanner(args.planner, args.weights, args.points, args.replan)
-    stop = stop_event()
-    with Bus.open(options_from_args(args)) as bus:
-        return GlobalPlannerNode(bus, replanner, args.robot, args.timing, args.dt, stop).run()
+    stop = stop or stop_event()
+    with node_bus(args, bus) as session:
+        return GlobalPlannerNode(session, replanner, args.robot, args.timing, args.dt, stop).run()

@@ -29,10 +29,10 @@ import time
 
 from services.local_planner import registry
 from shared import keys
-from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
 from shared.messages import ClockTick, Goal, Notice, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, stop_event
+from shared.node import TIMINGS, Input, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
 log = logging.getLogger("socnav.local_planner")
@@ -173,14 +173,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event | None = None) -> int:
+    """The service; ``bus`` and ``stop`` are given when it shares a process (``socnav compose``)."""
     resolve_timing_alias(args)
     planner = registry.make(args.planner)
     if "torch" in sys.modules:  # a learned planner: small batches, where a thread pool only adds wake-ups
         sys.modules["torch"].set_num_threads(1)
-    stop = stop_event()
-    with Bus.open(options_from_args(args)) as bus:
-        node = LocalPlannerNode(bus, planner, args.robot, args.timing, args.dt, stop,
+    stop = stop or stop_event()
+    with node_bus(args, bus) as session:
+        node = LocalPlannerNode(session, planner, args.robot, args.timing, args.dt, stop,
                                 wait_for_pedestrians=not args.no_pedestrians,
                                 max_speed=args.max_speed, max_omega=args.max_omega, wait_for_path=args.path)
         return node.run()

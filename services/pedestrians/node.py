@@ -12,16 +12,26 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
 
 import numpy as np
 
 from shared import keys
-from shared.bus import Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.bus import Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import add_scenario_arguments, command_parser
 from shared.episode import stamp_of
 from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState
-from shared.node import ANNOUNCE_PERIOD, TIMINGS, Input, Participant, add_timing_arguments, load_scenario, stop_event
+from shared.node import (
+    ANNOUNCE_PERIOD,
+    TIMINGS,
+    Input,
+    Participant,
+    add_timing_arguments,
+    load_scenario,
+    node_bus,
+    stop_event,
+)
 from shared.wire import obstacles_array, pedestrians_message, robot_array
 
 log = logging.getLogger("socnav.pedestrians")
@@ -96,9 +106,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event | None = None) -> int:
+    """The service; ``bus`` and ``stop`` are given when it shares a process (``socnav compose``)."""
     resolve_timing_alias(args)
     scenario = load_scenario(args.scenario, args.scenario_name)
-    stop = stop_event()
-    with Bus.open(options_from_args(args)) as bus:
-        return PedestriansNode(bus, scenario, args.robot, args.timing, args.dt, stop).run()
+    stop = stop or stop_event()
+    with node_bus(args, bus) as session:
+        return PedestriansNode(session, scenario, args.robot, args.timing, args.dt, stop).run()

@@ -37,12 +37,21 @@ from pathlib import Path
 from services.sim.core import Simulator
 from services.sim.safety import Takeover
 from shared import keys
-from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, options_from_args, resolve_timing_alias
+from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import add_scenario_arguments, command_parser
 from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from shared.errors import ConfigError, SocnavError
 from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
-from shared.node import RESEND_TIMEOUT, TIMINGS, SeqStore, add_timing_arguments, load_scenario, settle, stop_event
+from shared.node import (
+    RESEND_TIMEOUT,
+    TIMINGS,
+    SeqStore,
+    add_timing_arguments,
+    load_scenario,
+    node_bus,
+    settle,
+    stop_event,
+)
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
 from shared.status import StatusReporter
@@ -331,7 +340,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event | None = None) -> int:
+    """The service; ``bus`` and ``stop`` are given when it shares a process (``socnav compose``)."""
     resolve_timing_alias(args)
     scenario = load_scenario(args.scenario, args.scenario_name)
     if not (math.isfinite(args.dt) and args.dt > 0.0):
@@ -341,9 +351,9 @@ def run(args: argparse.Namespace) -> int:
     participants = [p.strip() for p in args.participants.split(",") if p.strip()]
     for name in participants:
         keys.check_segment(name, "--participants")
-    stop = stop_event()
-    with Bus.open(options_from_args(args)) as bus:
-        node = SimNode(bus, scenario, dt=args.dt, timing=args.timing, participants=participants,
+    stop = stop or stop_event()
+    with node_bus(args, bus) as session:
+        node = SimNode(session, scenario, dt=args.dt, timing=args.timing, participants=participants,
                        robot=args.robot, stop=stop, max_ticks=args.max_ticks,
                        resend_timeout=args.resend_timeout, answer_timeout=args.answer_timeout,
                        start_timeout=args.start_timeout)

@@ -16,7 +16,8 @@ run (default: all).
 - ``lockstep``: ticks per second of a distributed lockstep episode (sim, pedestrians and the
   SFM local planner as processes, 5 pedestrians), from the first tick to the outcome; the same
   with ``cnp`` (the global planner a fourth process in the loop); both against the target of
-  2,000 ticks/s, beside the same episode in process.
+  2,000 ticks/s, beside the same episode in process and with the three services composed into
+  one process (``socnav compose``: one Zenoh session, ``lockstep_composed_ticks_per_s``).
 - ``collect``: seconds for 1000 ``paper`` demonstrations with the batch engine (file writing
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
@@ -27,6 +28,8 @@ run (default: all).
   (``zenoh_rtt_20hz_*``: one probe per 50 ms, as a control loop sends; each then wakes every
   thread on its way). The median's floor is the transport and the model measured here:
   min(3 x (back-to-back round trip + the planner's step in process), 0.5 ms); the p99's is 2 ms.
+  Then the ``control-composed`` stack, the same with the sim and the planner in one process
+  (``*_composed_*``: a state reaches the planner inside the process), against the same floors.
 """
 
 from __future__ import annotations
@@ -272,6 +275,30 @@ LOCKSTEP_TARGET = 2000.0
 """ticks/s: a distributed lockstep tick at the transport's pace (about three round trips)."""
 
 
+def composed_lockstep(scenario_file: Path, out: Path) -> dict:
+    """One lockstep episode with the sim, pedestrians and ``sfm`` local planner composed into one
+    process (``socnav compose``, one Zenoh session, a peer listening on a free loopback port):
+    the sim's metrics."""
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+    sim = f"sim --scenario {scenario_file} --timing lockstep --participants local-planner,pedestrians --out {out}"
+    services = [sim, f"pedestrians --scenario {scenario_file} --timing lockstep",
+                "local-planner --planner sfm --timing lockstep"]
+    argv = [sys.executable, "-m", "services.cli", "--log-level", "WARNING", "compose"]
+    for service in services:
+        argv += ["--service", service]
+    done = subprocess.run([*argv, "--mode", "peer", "--listen", endpoint, "--no-multicast"], capture_output=True,
+                          text=True, timeout=120, stdin=subprocess.DEVNULL, check=False)
+    if done.returncode != 0:
+        raise SocnavError(f"bench lockstep (composed): exit {done.returncode}: {done.stderr[-2000:]}")
+    return json.loads((out / "metrics.json").read_text())
+
+
 def bench_lockstep(repeat: int) -> Figures:
     """A distributed lockstep episode (sim, pedestrians and SFM local planner as processes; then
     ``cnp``, whose global planner joins the loop): ticks per second of wall time from the first
@@ -296,6 +323,10 @@ def bench_lockstep(repeat: int) -> Figures:
                                           log_level="WARNING")
                 best = max(best, metrics["ticks_per_s"])
             figures[name] = figure(best, "ticks/s", LOCKSTEP_TARGET)
+        best = 0.0
+        for i in range(max(1, repeat)):
+            best = max(best, composed_lockstep(scenario_file, Path(tmp) / f"composed{i}")["ticks_per_s"])
+        figures["lockstep_composed_ticks_per_s"] = figure(best, "ticks/s")
     for planner, name in (("sfm", "lockstep_inprocess_ticks_per_s"), ("cnp", "lockstep_cnp_inprocess_ticks_per_s")):
         spec = navigator(planner)
         best = 0.0
@@ -360,56 +391,77 @@ def _step_times(planners: list[str], scenario: scenarios.Scenario) -> dict[str, 
     return medians
 
 
-def bench_control(repeat: int) -> Figures:
-    """The ``control`` stack (deploy/stacks/control.yaml) as OS processes over Zenoh (loopback):
-    a realtime sim, a local planner and a ``socnav bus pong``, clients of the stack's router, as
-    is this observer process. Control latency = time from a robot state to the planner's command
-    for it (matched by seq), both seen here; Zenoh RTT = ping to the pong (through the router).
-    The floors come from the same run: the round trip and each planner's step in this process."""
-    import tempfile
+CONTROL_STACKS = (("control", ""), ("control-composed", "_composed"))
+"""The control loop as separate processes, then with the sim and the planner composed into one
+(``socnav compose``); the composed figures' names carry ``_composed``."""
 
+
+def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: Path, repeat: int,
+                       ping: bool) -> tuple[list[float], dict | None, dict | None]:
+    """State -> command latencies (ms) of one run of a control stack seen from this observer, and
+    with ``ping`` the back-to-back and paced round trips to its pong (no latency taken meanwhile)."""
     from services.stack.launch import StackLauncher, load_stack
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
     from shared.bus import Bus, ZenohOptions
     from shared.messages import RobotState, VelocityCommand
 
-    figures: Figures = {}
     robot = keys.RobotKeys()
-    stack = load_stack("control")
+    state_at: dict[int, float] = {}
+    command_at: dict[int, float] = {}
+    pinging = threading.Event()
+    rtt = paced = None
+    params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat)}
+    deadline = time.monotonic() + 60 + 15 * repeat
+    with StackLauncher(load_stack(stack_name), params, out, "WARNING") as run:
+        run.start(deadline, nodes=[])
+        with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
+            bus.subscribe(robot.state, RobotState, lambda _k, m: pinging.is_set()
+                          or state_at.setdefault(m.seq, time.perf_counter()))
+            bus.subscribe(robot.cmd_vel, VelocityCommand,
+                          lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
+            run.start(deadline)
+            if ping:
+                alive = threading.Event()
+                bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
+                if not alive.wait(30.0):
+                    raise SocnavError("bench control: the pong process never came alive")
+                pinging.set()
+                rtt = measure_round_trips(bus, 500 * max(1, repeat))
+                paced = measure_round_trips(bus, 100 * max(1, repeat), interval=CONTROL_PERIOD)
+                time.sleep(0.01)
+                pinging.clear()
+            run.finish(deadline)
+    latencies = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
+    if len(latencies) < 50:
+        raise SocnavError(f"bench control ({stack_name}, {planner}): only {len(latencies)} commands matched a state")
+    return latencies, rtt, paced
+
+
+def bench_control(repeat: int) -> Figures:
+    """The ``control`` stack (deploy/stacks/control.yaml) as OS processes over Zenoh (loopback):
+    a realtime sim, a local planner and a ``socnav bus pong``, clients of the stack's router, as
+    is this observer process; then ``control-composed``, the same with the sim and the planner in
+    one process on one session. Control latency = time from a robot state to the planner's
+    command for it (matched by seq), both seen here; Zenoh RTT = ping to the pong (through the
+    router). The floors come from the same run: the round trip and each planner's step in this
+    process."""
+    import tempfile
+
+    figures: Figures = {}
     scenario = scenarios.generate("paper", 1, 7)[0]
+    latencies: dict[tuple[str, str], list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         scenario_file = Path(tmp) / "scenario.json"
         scenarios.save([scenario], scenario_file)
-        latencies: dict[str, list[float]] = {}
-        for planner, _ in CONTROL_PLANNERS:
-            state_at: dict[int, float] = {}
-            command_at: dict[int, float] = {}
-            pinging = threading.Event()  # no latency is taken while this process pings
-            params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat)}
-            deadline = time.monotonic() + 60 + 15 * repeat
-            with StackLauncher(stack, params, Path(tmp) / planner, "WARNING") as run:
-                run.start(deadline, nodes=[])
-                with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
-                    bus.subscribe(robot.state, RobotState, lambda _k, m: pinging.is_set()
-                                  or state_at.setdefault(m.seq, time.perf_counter()))
-                    bus.subscribe(robot.cmd_vel, VelocityCommand,
-                                  lambda _k, m: command_at.setdefault(m.seq, time.perf_counter()))
-                    run.start(deadline)
-                    if planner == "sfm":
-                        alive = threading.Event()
-                        bus.watch_liveliness(keys.alive("pong"), lambda _k, up: up and alive.set())
-                        if not alive.wait(30.0):
-                            raise SocnavError("bench control: the pong process never came alive")
-                        pinging.set()
-                        rtt = measure_round_trips(bus, 500 * max(1, repeat))
-                        paced = measure_round_trips(bus, 100 * max(1, repeat), interval=CONTROL_PERIOD)
-                        time.sleep(0.01)
-                        pinging.clear()
-                    run.finish(deadline)
-            latencies[planner] = [(command_at[k] - state_at[k]) * 1e3 for k in state_at if k in command_at]
-            if len(latencies[planner]) < 50:
-                raise SocnavError(f"bench control: only {len(latencies[planner])} commands matched a state")
+        for stack_name, _ in CONTROL_STACKS:
+            for planner, _ in CONTROL_PLANNERS:
+                ping = stack_name == "control" and planner == "sfm"
+                measured, round_trip, paced_trip = _control_latencies(
+                    stack_name, planner, scenario_file, Path(tmp) / stack_name / planner, repeat, ping)
+                latencies[stack_name, planner] = measured
+                if ping:
+                    rtt, paced = round_trip, paced_trip
     steps = _step_times([planner for planner, _ in CONTROL_PLANNERS], scenario)
     figures["zenoh_rtt_median_ms"] = figure(rtt["median_ms"], "ms")
     figures["zenoh_rtt_p99_ms"] = figure(rtt["p99_ms"], "ms")
@@ -418,8 +470,10 @@ def bench_control(repeat: int) -> Figures:
     for planner, name in CONTROL_PLANNERS:
         figures[f"{name}_step_ms"] = figure(steps[planner], "ms")
         floor = min(3.0 * (rtt["median_ms"] + steps[planner]), CONTROL_MEDIAN_CAP)
-        figures[f"{name}_median_ms"] = figure(_percentile(latencies[planner], 50), "ms", floor)
-        figures[f"{name}_p99_ms"] = figure(_percentile(latencies[planner], 99), "ms", CONTROL_P99)
+        for stack_name, suffix in CONTROL_STACKS:
+            values = latencies[stack_name, planner]
+            figures[f"{name}{suffix}_median_ms"] = figure(_percentile(values, 50), "ms", floor)
+            figures[f"{name}{suffix}_p99_ms"] = figure(_percentile(values, 99), "ms", CONTROL_P99)
     return figures
 
 

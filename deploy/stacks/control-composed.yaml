@@ -1,0 +1,37 @@
+# The `control` stack with the simulator and the local planner composed into one process
+# (`socnav compose`, one Zenoh session, like a ROS 2 component container): a state reaches the
+# planner and its command the sim inside the process. `socnav bench control` measures both.
+name: control-composed
+summary: realtime sim + local planner in one process + round-trip echo
+
+zenoh:
+  router: router
+  multicast: false
+
+clock: robot
+
+params:
+  listen: ~
+  connect: ~
+  scenario: ~
+  planner: sfm
+  max_ticks: ~       # ticks before the sim stops
+
+nodes:
+  router:
+    command: [router, --listen, "{listen}"]
+    restart: unless-stopped
+
+  robot:
+    command: [compose,
+              --service, "sim --scenario {scenario} --timing realtime --participants local-planner --max-ticks {max_ticks}",
+              --service, "local-planner --planner {planner}"]
+    reads: [cmd_vel, state, goal, world/obstacles, world/pedestrians, clock]
+    writes: [state, goal, world/obstacles, clock, events, cmd_vel]
+    restart: unless-stopped
+
+  pong:
+    command: [bus, pong]
+    reads: [diag/ping]
+    writes: [diag/pong]
+    restart: unless-stopped
