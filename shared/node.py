@@ -47,7 +47,9 @@ import argparse
 import contextlib
 import gc
 import logging
+import os
 import signal
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -105,6 +107,37 @@ def settle() -> None:
     collection over a loaded torch costs milliseconds, the tail of the control latency."""
     gc.collect()
     gc.freeze()
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+"""Linux's PM QoS interface: while a process holds it open with a value written, no CPU enters an
+idle state whose wake-up takes longer (microseconds)."""
+
+
+@contextlib.contextmanager
+def cpu_latency_request(max_us: int | None, device: str = CPU_LATENCY_DEVICE):
+    """Hold a PM QoS request of at most ``max_us`` of CPU wake-up latency while the block runs
+    (None: none), as real-time tuning does (tuned's latency-performance profile, cyclictest): a
+    loop that sleeps between ticks otherwise wakes on a cold, halted CPU each tick. The request
+    applies to the whole machine and ends when the file is closed. Without the right to it (not
+    root, no such device) the block runs without, and says so."""
+    if max_us is None:
+        yield False
+        return
+    if max_us < 0:
+        raise ConfigError(f"--cpu-latency: must be >= 0 microseconds, got {max_us}")
+    try:
+        handle = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        log.warning("--cpu-latency: cannot open %s (%s): running without the request", device, exc.strerror)
+        yield False
+        return
+    try:
+        os.write(handle, struct.pack("i", int(max_us)))
+        log.info("holding a CPU wake-up latency request of %d us", max_us)
+        yield True
+    finally:
+        os.close(handle)
 
 
 @contextlib.contextmanager

@@ -87,12 +87,13 @@ def test_bench_control(tmp_path):
               "control_latency_p99_ms", "control_latency_sfm_median_ms")
     assert figures["zenoh_rtt_median_ms"]["value"] <= figures["zenoh_rtt_p99_ms"]["value"]
     rtt = figures["zenoh_rtt_median_ms"]["value"]
-    for name in ("control_latency", "control_latency_sfm", "control_latency_composed", "control_latency_sfm_composed"):
-        assert figures[f"{name}_median_ms"]["value"] <= figures[f"{name}_p99_ms"]["value"], name
-        # the median's floor is the transport plus the model measured in the same run, capped
-        step = figures[f"{name.removesuffix('_composed')}_step_ms"]["value"]
-        assert figures[f"{name}_median_ms"]["floor"] == pytest.approx(min(3 * (rtt + step), 0.5)), name
-        assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
+    for base in ("control_latency", "control_latency_sfm"):
+        for name in (base, f"{base}_composed", f"{base}_composed_rt"):
+            assert figures[f"{name}_median_ms"]["value"] <= figures[f"{name}_p99_ms"]["value"], name
+            # the median's floor is the transport plus the model measured in the same run, capped
+            step = figures[f"{base}_step_ms"]["value"]
+            assert figures[f"{name}_median_ms"]["floor"] == pytest.approx(min(3 * (rtt + step), 0.5)), name
+            assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
 
 
 def test_bench_table_says_which_figures_meet_their_floor():

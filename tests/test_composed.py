@@ -68,3 +68,22 @@ def test_a_bad_service_line_is_an_error_naming_it(service, message):
 def test_a_service_twice_is_an_error():
     done = _compose("local-planner --planner sfm", "local-planner --planner sfm", timeout=60.0)
     assert done.returncode != 0 and "each service at most once per process" in done.stderr
+
+
+def test_the_cpu_latency_request_is_held_while_the_block_runs(tmp_path, caplog):
+    import struct
+
+    from shared.errors import ConfigError
+    from shared.node import cpu_latency_request
+
+    device = tmp_path / "cpu_dma_latency"  # a file stands in for the device: the same writes
+    device.write_bytes(b"")
+    with cpu_latency_request(0, str(device)) as held:
+        assert held and struct.unpack("i", device.read_bytes()) == (0,)
+    with cpu_latency_request(None, str(device)) as held:
+        assert not held
+    with cpu_latency_request(5, str(tmp_path / "missing")) as held:
+        assert not held
+    assert "running without the request" in caplog.text
+    with pytest.raises(ConfigError, match="--cpu-latency: must be >= 0"), cpu_latency_request(-1, str(device)):
+        pass

@@ -337,3 +337,33 @@ def test_the_collision_horizon_grows_by_the_control_period_read_from_the_views()
         assert _drive(planner, [_set("support_gap", 0.0)] * 3, dt=dt, view=view) == expected
     plain = FallbackPlanner(Scripted(twist=Twist(0.0, 0.8)), SFMExpert(), replace(config, periods_in_horizon=0.0))
     assert _drive(plain, [_set("support_gap", 0.0)] * 3, dt=0.25, view=view) == ["proposer"] * 3
+
+
+class EagerVO:
+    """``vo`` without ``observe``: the guard then steps it on every tick, as it does the SFM expert."""
+
+    name = "vo"
+
+    def __init__(self):
+        from services.local_planner.vo import VOPlanner
+        self.inner = VOPlanner()
+
+    def reset(self):
+        self.inner.reset()
+
+    def step(self, view):
+        return self.inner.step(view)
+
+
+def test_an_expert_that_only_observes_while_the_model_drives_gives_the_same_episode():
+    """``vo`` carries only the control period between views, so the guard plans with it only on
+    the ticks it drives: bit for bit the episode of stepping it on every tick."""
+    from services.local_planner.registry import CROWD_FALLBACK
+    scenario = scenarios.generate("circle-crossing", 1, 6)[0]  # vo drives 4 of 42 ticks at 4 Hz
+    lazy = registry.make("cnp-crowd-fallback")
+    eager = FallbackPlanner(registry.make("cnp-crowd"), EagerVO(), FallbackConfig(**CROWD_FALLBACK))
+    assert lazy._lazy_expert and not eager._lazy_expert
+    a, b = run_episode(scenario, lazy, dt=0.25), run_episode(scenario, eager, dt=0.25)
+    assert 0 < lazy.fallback_ticks < lazy.ticks  # both drove
+    assert np.array_equal(a.robot, b.robot) and np.array_equal(a.commands, b.commands)
+    assert lazy.fallback_ticks == eager.fallback_ticks

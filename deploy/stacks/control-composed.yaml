@@ -16,6 +16,7 @@ params:
   scenario: ~
   planner: sfm
   max_ticks: ~       # ticks before the sim stops
+  cpu_latency: ~     # microseconds: hold a PM QoS request (socnav compose --cpu-latency); unset: none
 
 nodes:
   router:
@@ -26,6 +27,8 @@ nodes:
     command: [compose,
               --service, "sim --scenario {scenario} --timing realtime --participants local-planner --max-ticks {max_ticks}",
               --service, "local-planner --planner {planner}"]
+    options:
+      cpu_latency: [--cpu-latency, "{cpu_latency}"]
     reads: [cmd_vel, state, goal, world/obstacles, world/pedestrians, clock]
     writes: [state, goal, world/obstacles, clock, events, cmd_vel]
     restart: unless-stopped

@@ -35,7 +35,9 @@ The expert then drives, like Nav2's progress checker calling a recovery, and han
 the same hysteresis, once the progress over the window is ``stall_progress / release`` again.
 
 The expert is stepped every tick, also while the learned planner drives, so its side memory and
-heading noise stay current. ``last_source`` names who drove the last tick, ``takeovers`` counts
+heading noise stay current. An expert that carries nothing but the control period from view to
+view says so with an ``observe(view)`` method (``vo``): it then observes every view and plans only
+on the ticks it drives, with the same commands. ``last_source`` names who drove the last tick, ``takeovers`` counts
 hand-overs to the expert and ``reasons`` counts the ticks each check failed (by
 :class:`FallbackReason`, whose values are the strings that appear in counters and JSON).
 """
@@ -141,6 +143,7 @@ class FallbackPlanner:
         self.config = config or FallbackConfig()
         self._release = self.config.released()
         self.name = f"{learned.name}+{expert.name}"
+        self._lazy_expert = callable(getattr(expert, "observe", None))
         self.reset()
 
     def reset(self) -> None:
@@ -210,7 +213,10 @@ class FallbackPlanner:
         self._period = min(self._periods(float(view.time)), MAX_PERIOD)
         self._track_progress(view)
         proposal = self.learned.step(view)
-        fallback = self.expert.step(view)
+        if self._lazy_expert:
+            self.expert.observe(view)
+        else:
+            fallback = self.expert.step(view)
         reason = self.check(view, proposal)
         self.ticks += 1
         self.last_reason = reason
@@ -226,6 +232,6 @@ class FallbackPlanner:
         if self._engaged:
             self.last_source = self.expert.name
             self.fallback_ticks += 1
-            return fallback
+            return self.expert.step(view) if self._lazy_expert else fallback
         self.last_source = self.learned.name
         return proposal

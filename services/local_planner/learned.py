@@ -180,31 +180,45 @@ def agent_tokens(robot: np.ndarray, obstacles: np.ndarray, pedestrians: np.ndarr
     return tokens, mask
 
 
+def _clip_wall(gap: float) -> float:
+    return WALL_RANGE if gap != gap else min(max(gap, 0.0), WALL_RANGE)  # NaN (inf - inf): out of range
+
+
 def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """Model inputs (in_dim,) for one world view (same maths as :func:`features`, one sample)."""
-    robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
-    x, y = robot[0], robot[1]
-    gx, gy = float(view.goal[0]) - x, float(view.goal[1]) - y
-    discs = view.discs()
+    """Model inputs (in_dim,) for one world view (same maths as :func:`features`, one sample).
+
+    Plain Python floats: for one sample, numpy's per-call overhead (and the code it runs, which
+    a control loop that sleeps between ticks finds cold in the caches each tick) would dominate.
+    """
+    x, y, _, vx, vy, _ = np.asarray(view.robot, dtype=np.float64).reshape(6).tolist()
+    goal_x, goal_y = np.asarray(view.goal, dtype=np.float64).reshape(2).tolist()
+    gx, gy = goal_x - x, goal_y - y
+    discs = [row for rows in (view.obstacles, view.pedestrians) for row in np.asarray(rows, dtype=np.float64)
+             .reshape(-1, 5).tolist() if row[2] > 0.0]  # as WorldView.discs(): padding rows left out
     norm = max(math.hypot(gx, gy), 1e-9)
     ux, uy = gx / norm, gy / norm
     if norm > GOAL_RANGE:
         gx, gy = ux * GOAL_RANGE, uy * GOAL_RANGE
-    if len(discs):
-        dx, dy = discs[:, 0] - x, discs[:, 1] - y
-        k = int(np.argmin(np.hypot(dx, dy) - discs[:, 2]))
-        ox, oy, radius, ovx, ovy = dx[k], dy[k], discs[k, 2], discs[k, 3], discs[k, 4]
+    ranked = sorted(((math.hypot(d[0] - x, d[1] - y) - d[2], i) for i, d in enumerate(discs)))
+    if ranked:
+        k = ranked[0][1]
+        ox, oy, radius, ovx, ovy = discs[k][0] - x, discs[k][1] - y, discs[k][2], discs[k][3], discs[k][4]
     else:
         ox, oy, radius = -NO_OBSTACLE_DISTANCE * ux, -NO_OBSTACLE_DISTANCE * uy, NO_OBSTACLE_RADIUS
         ovx = ovy = 0.0
     parts = {"goal": (gx, gy), "goal_direction": (ux, uy), "obstacle": (ox, oy),
-             "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (robot[3], robot[4])}
+             "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (vx, vy)}
     if "walls" in names:
-        parts["walls"] = wall_distances(x, y, view.room).tolist()
+        x_min, x_max, y_min, y_max = np.asarray(view.room, dtype=np.float64).reshape(4).tolist()
+        parts["walls"] = (_clip_wall(x - x_min), _clip_wall(x_max - x), _clip_wall(y - y_min), _clip_wall(y_max - y))
     if "discs" in names:
-        gap = np.hypot(discs[:, 0] - x, discs[:, 1] - y) - discs[:, 2]
-        parts["discs"] = _nearest_discs((discs[:, :2] - robot[:2])[None], discs[None], gap[None],
-                                        np.array([[ux, uy]]))[0].tolist()
+        nearest = []
+        for _, i in ranked[:NEAREST_DISCS]:
+            d = discs[i]
+            nearest += (d[0] - x, d[1] - y, d[2], d[3], d[4])
+        for _ in range(NEAREST_DISCS - min(len(ranked), NEAREST_DISCS)):
+            nearest += (-NO_OBSTACLE_DISTANCE * ux, -NO_OBSTACLE_DISTANCE * uy, NO_OBSTACLE_RADIUS, 0.0, 0.0)
+        parts["discs"] = nearest
     return np.array([v for n in names for v in parts[n]], dtype=np.float64)
 
 

@@ -134,10 +134,20 @@ class VOPlanner:
     def reset(self) -> None:
         """Start a new episode: forget the previous view's time."""
         self._period = ControlPeriod(self.config.dt_control)
+        self._observed: tuple[float, float] | None = None
+
+    def observe(self, view: WorldView) -> None:
+        """Take in a view without planning for it: the control period is the only thing ``vo``
+        carries from view to view, so a guard may call this every tick and ``step`` only on the
+        ticks it drives, with the same commands as stepping every tick."""
+        now = float(view.time)
+        self._observed = (now, self._period(now))
 
     def step(self, view: WorldView) -> Twist:
         cfg = self.config
-        dt = self._period(float(view.time))
+        now = float(view.time)
+        observed, self._observed = self._observed, None
+        dt = observed[1] if observed is not None and observed[0] == now else self._period(now)
         robot = np.asarray(view.robot, dtype=float).reshape(6)
         position, velocity = robot[:2], robot[3:5]
         goal = np.asarray(view.goal, dtype=float).reshape(2)

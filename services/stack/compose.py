@@ -9,7 +9,9 @@ local planner costs the callback, not the network (``socnav bench control``). Ev
 still sees them as separate services on the bus, and any of them can be moved back out. The
 Zenoh flags are the process's (one session) and must not appear in a service's arguments. The
 process ends when its first service ends (the sim after its episode, or one that failed); the
-others are stopped, and the exit status is that first service's.
+others are stopped, and the exit status is that first service's. ``--cpu-latency 0`` keeps the
+CPUs from halting while it runs (:func:`shared.node.cpu_latency_request`), as a real-time
+deployment tunes its host.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import threading
 from shared.bus import Bus, add_zenoh_arguments, options_from_args
 from shared.cli import command_parser
 from shared.errors import ConfigError, SocnavError
-from shared.node import stop_event
+from shared.node import cpu_latency_request, stop_event
 
 log = logging.getLogger("socnav.compose")
 
@@ -46,6 +48,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--service", action="append", required=True, metavar="'NAME ARGS...'",
                         help=f"one service's command line, quoted (repeat; NAME one of {', '.join(SERVICES)})")
+    parser.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                        help="hold a PM QoS request (/dev/cpu_dma_latency) that no CPU take longer than US "
+                             "microseconds to wake while the process runs (0: never halt; needs root)")
     add_zenoh_arguments(parser)
     return parser
 
@@ -91,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
                 finished.append((name, code))
             stop.set()
 
-    with Bus.open(options_from_args(args)) as bus:
+    with cpu_latency_request(args.cpu_latency), Bus.open(options_from_args(args)) as bus:
         threads = [threading.Thread(target=serve, args=(name, module, service_args, bus), name=name, daemon=True)
                    for name, module, service_args in services]
         for thread in threads:

@@ -29,7 +29,9 @@ run (default: all).
   thread on its way). The median's floor is the transport and the model measured here:
   min(3 x (back-to-back round trip + the planner's step in process), 0.5 ms); the p99's is 2 ms.
   Then the ``control-composed`` stack, the same with the sim and the planner in one process
-  (``*_composed_*``: a state reaches the planner inside the process), against the same floors.
+  (``*_composed_*``: a state reaches the planner inside the process), and that process holding
+  a PM QoS request that keeps the CPUs from halting (``*_composed_rt_*``, ``socnav compose
+  --cpu-latency 0``; root only), against the same floors.
 """
 
 from __future__ import annotations
@@ -391,13 +393,15 @@ def _step_times(planners: list[str], scenario: scenarios.Scenario) -> dict[str, 
     return medians
 
 
-CONTROL_STACKS = (("control", ""), ("control-composed", "_composed"))
+CONTROL_STACKS = (("control", "", {}), ("control-composed", "_composed", {}),
+                  ("control-composed", "_composed_rt", {"cpu_latency": 0}))
 """The control loop as separate processes, then with the sim and the planner composed into one
-(``socnav compose``); the composed figures' names carry ``_composed``."""
+(``socnav compose``; figures ``*_composed_*``), then composed and holding a PM QoS request that
+keeps the CPUs from halting (``--cpu-latency 0``, root only; ``*_composed_rt_*``)."""
 
 
 def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: Path, repeat: int,
-                       ping: bool) -> tuple[list[float], dict | None, dict | None]:
+                       ping: bool, extra: dict) -> tuple[list[float], dict | None, dict | None]:
     """State -> command latencies (ms) of one run of a control stack seen from this observer, and
     with ``ping`` the back-to-back and paced round trips to its pong (no latency taken meanwhile)."""
     from services.stack.launch import StackLauncher, load_stack
@@ -411,7 +415,7 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
     command_at: dict[int, float] = {}
     pinging = threading.Event()
     rtt = paced = None
-    params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat)}
+    params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat), **extra}
     deadline = time.monotonic() + 60 + 15 * repeat
     with StackLauncher(load_stack(stack_name), params, out, "WARNING") as run:
         run.start(deadline, nodes=[])
@@ -454,12 +458,13 @@ def bench_control(repeat: int) -> Figures:
     with tempfile.TemporaryDirectory() as tmp:
         scenario_file = Path(tmp) / "scenario.json"
         scenarios.save([scenario], scenario_file)
-        for stack_name, _ in CONTROL_STACKS:
+        for stack_name, suffix, extra in CONTROL_STACKS:
             for planner, _ in CONTROL_PLANNERS:
                 ping = stack_name == "control" and planner == "sfm"
                 measured, round_trip, paced_trip = _control_latencies(
-                    stack_name, planner, scenario_file, Path(tmp) / stack_name / planner, repeat, ping)
-                latencies[stack_name, planner] = measured
+                    stack_name, planner, scenario_file, Path(tmp) / f"{stack_name}{suffix}" / planner, repeat,
+                    ping, extra)
+                latencies[suffix, planner] = measured
                 if ping:
                     rtt, paced = round_trip, paced_trip
     steps = _step_times([planner for planner, _ in CONTROL_PLANNERS], scenario)
@@ -470,8 +475,8 @@ def bench_control(repeat: int) -> Figures:
     for planner, name in CONTROL_PLANNERS:
         figures[f"{name}_step_ms"] = figure(steps[planner], "ms")
         floor = min(3.0 * (rtt["median_ms"] + steps[planner]), CONTROL_MEDIAN_CAP)
-        for stack_name, suffix in CONTROL_STACKS:
-            values = latencies[stack_name, planner]
+        for _, suffix, _ in CONTROL_STACKS:
+            values = latencies[suffix, planner]
             figures[f"{name}{suffix}_median_ms"] = figure(_percentile(values, 50), "ms", floor)
             figures[f"{name}{suffix}_p99_ms"] = figure(_percentile(values, 99), "ms", CONTROL_P99)
     return figures
