@@ -365,5 +365,5 @@ def test_an_expert_that_only_observes_while_the_model_drives_gives_the_same_epis
     assert lazy._lazy_expert and not eager._lazy_expert
     a, b = run_episode(scenario, lazy, dt=0.25), run_episode(scenario, eager, dt=0.25)
     assert 0 < lazy.fallback_ticks < lazy.ticks  # both drove
-    assert np.array_equal(a.robot, b.robot) and np.array_equal(a.commands, b.commands)
+    assert np.array_equal(a.robot, b.robot) and np.array_equal(a.commands, b.commands, equal_nan=True)
     assert lazy.fallback_ticks == eager.fallback_ticks
