@@ -87,7 +87,7 @@ def test_bench_control(tmp_path):
               "control_latency_p99_ms", "control_latency_sfm_median_ms")
     assert figures["zenoh_rtt_median_ms"]["value"] <= figures["zenoh_rtt_p99_ms"]["value"]
     rtt = figures["zenoh_rtt_median_ms"]["value"]
-    for base in ("control_latency", "control_latency_sfm"):
+    for base in ("control_latency", "control_latency_sfm", "control_latency_cnp"):
         for name in (base, f"{base}_composed", f"{base}_composed_rt"):
             assert figures[f"{name}_median_ms"]["value"] <= figures[f"{name}_p99_ms"]["value"], name
             # the median's floor is the transport plus the model measured in the same run, capped

@@ -15,6 +15,7 @@ params:
   connect: ~
   scenario: ~
   planner: sfm
+  global_planner: ~  # a global planner whose path the local planner follows (`cnp` in the bench); unset: none
   max_ticks: ~       # ticks before the sim stops
   cpu_latency: ~     # microseconds: hold a PM QoS request (socnav compose --cpu-latency); unset: none
 
@@ -25,11 +26,11 @@ nodes:
 
   robot:
     command: [compose,
-              --service, "sim --scenario {scenario} --timing realtime --participants local-planner --max-ticks {max_ticks}",
+              --service, "sim --scenario {scenario} --timing realtime --participants local-planner,{participants} --max-ticks {max_ticks}",
               --service, "local-planner --planner {planner}"]
     options:
       cpu_latency: [--cpu-latency, "{cpu_latency}"]
-    reads: [cmd_vel, state, goal, world/obstacles, world/pedestrians, clock]
+    reads: [cmd_vel, state, goal, world/obstacles, world/pedestrians, path, clock]
     writes: [state, goal, world/obstacles, clock, events, cmd_vel]
     restart: unless-stopped
 
@@ -37,4 +38,12 @@ nodes:
     command: [bus, pong]
     reads: [diag/ping]
     writes: [diag/pong]
+    restart: unless-stopped
+
+  global-planner:
+    when: global_planner
+    command: [global-planner, --planner, "{global_planner}"]
+    reads: [state, goal, world/obstacles, clock]
+    writes: [path]
+    lockstep: true     # the sim waits for it before the first tick
     restart: unless-stopped

@@ -15,6 +15,7 @@ params:
   connect: ~
   scenario: ~
   planner: sfm
+  global_planner: ~  # a global planner whose path the local planner follows (`cnp` in the bench); unset: none
   max_ticks: ~       # ticks before the sim stops
 
 nodes:
@@ -31,7 +32,7 @@ nodes:
 
   local-planner:
     command: [local-planner, --planner, "{planner}"]
-    reads: [state, goal, world/obstacles, world/pedestrians, clock]
+    reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
     writes: [cmd_vel]
     lockstep: true     # the sim waits for it before the first tick
     restart: unless-stopped
@@ -40,4 +41,12 @@ nodes:
     command: [bus, pong]
     reads: [diag/ping]
     writes: [diag/pong]
+    restart: unless-stopped
+
+  global-planner:
+    when: global_planner
+    command: [global-planner, --planner, "{global_planner}"]
+    reads: [state, goal, world/obstacles, clock]
+    writes: [path]
+    lockstep: true     # the sim waits for it before the first tick
     restart: unless-stopped

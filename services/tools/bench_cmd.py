@@ -22,8 +22,8 @@ run (default: all).
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
-- ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, then
-  ``sfm``) as processes: the state -> command latency (median, p99) seen by an observer, and the
+- ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, ``sfm``,
+  then the ``cnp`` navigator, whose global planner is one more process) as processes: the state -> command latency (median, p99) seen by an observer, and the
   Zenoh round trip to a ``socnav bus pong`` process, back to back and paced at the control rate
   (``zenoh_rtt_20hz_*``: one probe per 50 ms, as a control loop sends; each then wakes every
   thread on its way). The median's floor is the transport and the model measured here:
@@ -368,24 +368,31 @@ CONTROL_P99 = 2.0
 """ms: the state -> command p99's floor."""
 CONTROL_PERIOD = 0.05
 """s: the spacing of the paced probes, the sim's control period (20 Hz)."""
-CONTROL_PLANNERS = (("cnp-local", "control_latency"), ("sfm", "control_latency_sfm"))
+CONTROL_PLANNERS = (("cnp-local", "control_latency"), ("sfm", "control_latency_sfm"), ("cnp", "control_latency_cnp"))
+"""The local planners (or navigators: ``cnp`` adds its global planner as a process) of the bench."""
 
 
 def _step_times(planners: list[str], scenario: scenarios.Scenario) -> dict[str, float]:
     """Median ``step`` time (ms) of each local planner in this process on one thread, on the world
-    views of an expert episode of the bench's scenario: the model's part of the control floor."""
+    views of an expert episode of the bench's scenario: the model's part of the control floor. A
+    navigator's local planner steps on the views with its global planner's path in them."""
     import torch
 
-    from services.local_planner import registry
+    from services.planners import build_navigator, navigator
 
     torch.set_num_threads(1)
     views = expert_views([scenario])
     medians = {}
     for name in planners:
-        planner = registry.make(name)
+        planner, replanner = build_navigator(navigator(name))
         planner.reset()
+        if replanner is not None:
+            replanner.reset()
         timings = []
         for view in views:
+            if replanner is not None:
+                replanner.update(view)
+                view = replanner.with_path(view)
             began = time.perf_counter()
             planner.step(view)
             timings.append((time.perf_counter() - began) * 1e3)
@@ -415,7 +422,11 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
     command_at: dict[int, float] = {}
     pinging = threading.Event()
     rtt = paced = None
-    params = {"scenario": scenario_file, "planner": planner, "max_ticks": 300 * max(1, repeat), **extra}
+    from services.planners import navigator
+
+    spec = navigator(planner)
+    params = {"scenario": scenario_file, "planner": spec.local_planner, "global_planner": spec.global_planner,
+              "max_ticks": 300 * max(1, repeat), **extra}
     deadline = time.monotonic() + 60 + 15 * repeat
     with StackLauncher(load_stack(stack_name), params, out, "WARNING") as run:
         run.start(deadline, nodes=[])
