@@ -38,12 +38,8 @@ ZENOH_FLAGS = ("--mode", "--connect", "--listen", "--config", "-c", "--no-multic
                "--tls-key")
 
 
-class _ParseError(Exception):
-    pass
-
-
 def _raise(message: str):
-    raise _ParseError(message)
+    raise ConfigError(message)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -72,7 +68,7 @@ def parse_service(text: str) -> tuple[str, object, argparse.Namespace]:
     parser.error = _raise  # raise instead of exiting, so the error can name the --service
     try:
         return name, module, parser.parse_args(words[1:])
-    except _ParseError as exc:
+    except ConfigError as exc:
         raise ConfigError(f"--service {text!r}: {exc}") from None
 
 
