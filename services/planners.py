@@ -43,7 +43,7 @@ from shared.errors import ConfigError
 from shared.planning import GlobalPlanner, LocalPlanner
 
 __all__ = ["NAVIGATORS", "Navigator", "PlannerContractError", "check_global_planner", "check_local_planner",
-           "global_planner_names", "local_planner_names", "make_global_planner", "make_local_planner",
+           "global_planner_names", "guard_expert", "local_planner_names", "make_global_planner", "make_local_planner",
            "make_planner", "navigator", "navigator_names", "planner_names"]
 
 
@@ -68,6 +68,11 @@ def make_local_planner(name: str, **options: Any) -> LocalPlanner:
 def make_global_planner(name: str, **options: Any) -> GlobalPlanner:
     """A fresh global planner core by name (ConfigError for an unknown one); ``points=``, ``weights=``."""
     return global_registry.make(name, **options)
+
+
+def guard_expert(name: str) -> str | None:
+    """The expert a guarded local planner hands over to, by name (None: not guarded)."""
+    return local_registry.guard_expert(name)
 
 
 def make_planner(kind: str, name: str, **options: Any) -> LocalPlanner | GlobalPlanner:

@@ -33,9 +33,14 @@ class Registry(Generic[T]):
     def __contains__(self, name: object) -> bool:
         return name in self.factories
 
-    def make(self, name: str, **options: Any) -> T:
-        """A fresh core by name; an unknown name is a ConfigError naming the option and the known names."""
+    def factory(self, name: str) -> Callable[..., T]:
+        """The factory registered as ``name``; an unknown name is a ConfigError naming the option and
+        the known names."""
         factory = self.factories.get(name)
         if factory is None:
             raise ConfigError(f"{self.option}: unknown {self.kind} {name!r} (known: {', '.join(self.names())})")
-        return factory(**options)
+        return factory
+
+    def make(self, name: str, **options: Any) -> T:
+        """A fresh core by name (see :meth:`factory` for an unknown one)."""
+        return self.factory(name)(**options)

@@ -4,8 +4,6 @@ bad service lines by name."""
 
 from __future__ import annotations
 
-import socket
-
 import numpy as np
 import pytest
 
@@ -15,17 +13,11 @@ from services.stack.inprocess import run_episode
 from shared.scenarios import generate, save
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
-
-
 def _compose(*services: str, timeout: float = 120.0):
     args = ["--log-level", "WARNING", "compose"]
     for service in services:
         args += ["--service", service]
-    return socnav(*args, "--mode", "peer", "--listen", _free_endpoint(), "--no-multicast", timeout=timeout)
+    return socnav(*args, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--no-multicast", timeout=timeout)
 
 
 def test_a_composed_lockstep_episode_equals_the_in_process_one(tmp_path):

@@ -82,3 +82,8 @@ def test_the_guarded_switch_reports_the_network_or_vo_as_the_driver():
     rushing = view(robot=(0.0, 0.5), obstacles=[(0.0, 3.0, 0.4, 0.0, -5.0)], path=PATH, time=0.1)
     guarded.step(rushing)  # an obstacle at 5 m/s: far outside what cnp-path saw
     assert guarded.last_source == "vo" and guarded.last_reason is not None
+
+
+def test_the_guards_expert_is_named_without_building_the_planner():
+    from services.planners import guard_expert
+    assert (guard_expert("cnp-switch-fallback"), guard_expert("cnp-path-fallback"), guard_expert("sfm")) == ("vo", "sfm", None)

@@ -79,7 +79,15 @@ def _guarded(learned_factory: PlannerFactory, expert_factory: PlannerFactory = _
         from services.local_planner.fallback import FallbackConfig, FallbackPlanner
         config = options.pop("fallback", None) or FallbackConfig(**thresholds)
         return FallbackPlanner(learned_factory(**options), expert_factory(), config)
+    factory.expert_factory = expert_factory
     return factory
+
+
+def guard_expert(name: str) -> str | None:
+    """The name of the expert a guarded planner hands over to (None: not guarded), without
+    building (or loading the model of) the planner itself."""
+    expert_factory = getattr(REGISTRY.factory(name), "expert_factory", None)
+    return None if expert_factory is None else str(expert_factory().name)
 
 
 PATH_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45, "margin": 0.0}

@@ -38,27 +38,26 @@ class SceneSwitch:
 
     @property
     def name(self) -> str:
-        """The chosen planner's name, so commands and driver counts say which network drove."""
-        return self.active.name
+        """The chosen planner's name, so commands and driver counts say which network drove
+        (``obstacles``' before the first step)."""
+        return (self.active or self.obstacles).name
 
     def reset(self) -> None:
         self.obstacles.reset()
         self.crowd.reset()
-        self.active: LocalPlanner = self.obstacles
+        self.active: LocalPlanner | None = None
         self.switches = 0
-        self._started = False
 
     def __getattr__(self, attribute: str):
         if attribute in FORWARDED:
-            return getattr(self.active, attribute, 0 if attribute in ("last_context", "last_agents") else math.nan)
+            chosen = self.active or self.obstacles
+            return getattr(chosen, attribute, 0 if attribute in ("last_context", "last_agents") else math.nan)
         raise AttributeError(attribute)
 
     def step(self, view: WorldView) -> Twist:
         chosen = self.crowd if people_in_view(view) else self.obstacles
-        if chosen is not self.active:
-            if self._started:
-                chosen.reset()
-                self.switches += 1
-            self.active = chosen
-        self._started = True
+        if self.active is not None and chosen is not self.active:
+            chosen.reset()  # both were reset with the switch; only a later change needs one
+            self.switches += 1
+        self.active = chosen
         return chosen.step(view)

@@ -279,22 +279,18 @@ LOCKSTEP_TARGET = 2000.0
 
 def composed_lockstep(scenario_file: Path, out: Path) -> dict:
     """One lockstep episode with the sim, pedestrians and ``sfm`` local planner composed into one
-    process (``socnav compose``, one Zenoh session, a peer listening on a free loopback port):
+    process (``socnav compose``, one Zenoh session, a peer on a loopback port the OS picks):
     the sim's metrics."""
-    import socket
     import subprocess
     import sys
 
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{probe.getsockname()[1]}"
     sim = f"sim --scenario {scenario_file} --timing lockstep --participants local-planner,pedestrians --out {out}"
     services = [sim, f"pedestrians --scenario {scenario_file} --timing lockstep",
                 "local-planner --planner sfm --timing lockstep"]
     argv = [sys.executable, "-m", "services.cli", "--log-level", "WARNING", "compose"]
     for service in services:
         argv += ["--service", service]
-    done = subprocess.run([*argv, "--mode", "peer", "--listen", endpoint, "--no-multicast"], capture_output=True,
+    done = subprocess.run([*argv, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--no-multicast"], capture_output=True,
                           text=True, timeout=120, stdin=subprocess.DEVNULL, check=False)
     if done.returncode != 0:
         raise SocnavError(f"bench lockstep (composed): exit {done.returncode}: {done.stderr[-2000:]}")
@@ -411,6 +407,7 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
                        ping: bool, extra: dict) -> tuple[list[float], dict | None, dict | None]:
     """State -> command latencies (ms) of one run of a control stack seen from this observer, and
     with ``ping`` the back-to-back and paced round trips to its pong (no latency taken meanwhile)."""
+    from services.planners import navigator
     from services.stack.launch import StackLauncher, load_stack
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
@@ -422,8 +419,6 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
     command_at: dict[int, float] = {}
     pinging = threading.Event()
     rtt = paced = None
-    from services.planners import navigator
-
     spec = navigator(planner)
     params = {"scenario": scenario_file, "planner": spec.local_planner, "global_planner": spec.global_planner,
               "max_ticks": 300 * max(1, repeat), **extra}

@@ -24,7 +24,7 @@ from collections import Counter
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.planners import make_local_planner, navigator, navigator_names
+from services.planners import guard_expert, navigator, navigator_names
 from services.recorder.core import read_recording
 from services.recorder.episodes import RecordingError, episode_result, split_episodes
 from services.stack.launch import REPO
@@ -68,12 +68,6 @@ def drivers(records, robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
     return dict(counts)
 
 
-def fallback_source(local_planner: str) -> str | None:
-    """The name of the expert that takes over in a guarded local planner (None: not guarded)."""
-    expert = getattr(make_local_planner(local_planner), "expert", None)
-    return None if expert is None else str(expert.name)
-
-
 def draw_recording(records, scenario: scenarios.Scenario, metrics: dict, local_planner: str, out: Path,
                    robot: str = keys.DEFAULT_ROBOT) -> None:
     """trajectory.png and trajectory.gif of the recorded episode of ``scenario``, the ticks the
@@ -82,7 +76,7 @@ def draw_recording(records, scenario: scenarios.Scenario, metrics: dict, local_p
     if not episodes:
         raise RecordingError(f"{out / 'session.mcap'}: no episode of scenario {scenario.name!r}")
     result = episode_result(episodes[-1], scenario, Outcome(metrics["outcome"]), metrics.get("collided_with"),
-                            fallback_source=fallback_source(local_planner))
+                            fallback_source=guard_expert(local_planner))
     plot_episode(result, scenario, out / "trajectory.png")
     animate_episode(result, scenario, out / "trajectory.gif")
 
