@@ -142,8 +142,10 @@ class Stack:
         subprocess.run([*self.base, "down", "-t", "10"], cwd=REPO, env=self.env, capture_output=True, timeout=300)
         return time.monotonic() - start
 
-    def log(self) -> str:
-        return "\n".join(line for _, line in self.lines if "systemd" not in line)[-8000:]
+    def log(self, tail: int | None = 8000) -> str:
+        """The services' output so far (its last ``tail`` characters; None: all of it)."""
+        text = "\n".join(line for _, line in self.lines if "systemd" not in line)
+        return text if tail is None else text[-tail:]
 
 
 def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool = False,
@@ -176,7 +178,7 @@ def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool
     (at_outcome, match), log = outcome, stack.log()
     result.update(first=first[0], driver=first[1].group(1), scenario=match.group(1), outcome=match.group(2),
                   ticks=int(match.group(3)), episode=float(match.group(4)), after=ended - at_outcome,
-                  total=ended, log=log)
+                  total=ended, log=log, full_log=stack.log(tail=None))
     return result
 
 
@@ -227,7 +229,7 @@ def test_the_secure_compose_stack_reaches_the_goal_over_mutual_tls_and_the_acl(e
                    env_extra={"SOCNAV_CERTS": str(certs)})
     _report(pytestconfig, f"secure: {_figures(engine, run)}")
     assert run["code"] == 0 and run["outcome"] == "success" and run["driver"] == "sfm", run["log"]
-    assert "router listening on tls/" in run["log"], run["log"]
+    assert "router listening on tls/" in run["full_log"], run["log"]
     episode = split_episodes(read_recording(run["recordings"] / "session.mcap"))[-1]
     assert episode.outcome == "success" and len(episode.commands) >= 100, (episode.outcome, len(episode.commands))
 
@@ -238,7 +240,7 @@ def test_the_alt_planner_profile_drives_instead_of_the_local_planner(engine, ima
     run = _episode(engine, tmp_path, ["alt-planner"], "--scale", "local-planner=0")
     _report(pytestconfig, _figures(engine, run))
     assert run["code"] == 0 and run["outcome"] == "success", run["log"]
-    assert run["driver"] == "dwa" and "cmd_vel from sfm" not in run["log"], run["log"]
+    assert run["driver"] == "dwa" and "cmd_vel from sfm" not in run["full_log"], run["log"]
     assert not (run["recordings"] / "session.mcap").exists()  # no recorder without its profile
 
 

@@ -1,6 +1,7 @@
-"""The Replanner keeps the plan useful: each trigger (stalled, off corridor, blocked) fires exactly
-when its condition holds, never sooner than the minimum interval, plans that pass too close are
-rejected, sigma reaches the local planner, and closed-loop runs replan reproducibly."""
+"""The Replanner keeps the plan useful: each trigger (stalled, off corridor, blocked, crossing) fires
+exactly when its condition holds, never sooner than the minimum interval, moving obstacles are
+planned round where they will be, plans that pass too close are rejected, sigma reaches the local
+planner, and closed-loop runs replan reproducibly."""
 
 from __future__ import annotations
 
@@ -127,10 +128,10 @@ ON_PATH = (0.0, 6.0, 0.3, 0.0, 0.0)
     ((0.3 + ROBOT_RADIUS + 0.04, 6.0, 0.3, 0.0, 0.0), True),           # within the margin
     ((0.3 + ROBOT_RADIUS + 0.06, 6.0, 0.3, 0.0, 0.0), False),          # beyond it
     ((0.0, 1.0, 0.3, 0.0, 0.0), False),                                # behind the robot
-    ((0.0, 6.0, 0.3, 0.0, 0.5), False),                                # moving: the local planner's
+    ((0.0, 6.0, 0.3, 0.0, 0.5), False),                                # moving: the crossing trigger's
 ])
 def test_blocked_fires_for_a_new_static_obstacle_on_the_path_ahead(obstacle, fires):
-    replanner = Replanner(StraightPlanner())
+    replanner = Replanner(StraightPlanner(), config=ReplanConfig(moving_horizon=0.0))
     assert replanner.update(_view())
     planned = replanner.update(_view(robot=(0.0, 3.0), time=1.5, obstacles=(obstacle,)))
     assert planned is fires and replanner.reasons[ReplanReason.BLOCKED] == int(fires)
@@ -144,6 +145,56 @@ def test_blocked_compares_with_the_obstacles_planned_with():
     assert not known.update(_view(robot=(0.5, 3.0), time=1.5, obstacles=(ON_PATH,)))
     assert known.update(_view(robot=(0.5, 3.0), time=1.6, obstacles=(moved,)))
     assert known.last_reason is ReplanReason.BLOCKED
+
+
+def test_a_moving_obstacle_is_planned_where_it_will_be_as_a_disc_over_its_next_seconds():
+    config = ReplanConfig()
+    replanner = Replanner(StraightPlanner())
+    static, crossing = (2.0, 4.0, 0.3, 0.0, 0.0), (-1.0, 2.0, 0.4, 0.5, 0.0)
+    planned = replanner.predicted(_view(obstacles=(static, crossing)))
+    assert planned[0].tolist() == list(static)
+    gap = np.hypot(-1.0, 2.0) - 0.4 - ROBOT_RADIUS
+    closing = 0.5 * 1.0 / np.hypot(-1.0, 2.0)                          # it comes 0.22 m/s nearer
+    tau = gap / (config.moving_speed + closing)
+    assert 0.0 < tau < config.moving_horizon
+    x = -1.0 + 0.5 * (tau + 0.5 * config.moving_sweep)
+    assert planned[1].tolist() == pytest.approx([x, 2.0, 0.4 + 0.25 * config.moving_sweep, 0.5, 0.0])
+    distant = replanner.predicted(_view(obstacles=((-3.0, 9.0, 0.4, 0.5, 0.0),)))
+    assert distant[0, 0] == pytest.approx(-3.0 + 0.5 * (config.moving_horizon + 0.5 * config.moving_sweep))
+    far = replanner.predicted(_view(obstacles=((3.0, 12.0, 0.4, 0.5, 0.0),)))
+    assert far[0, 0] == pytest.approx(core.DEFAULT_ROOM[1] - 0.4)        # kept in the room
+    off = Replanner(StraightPlanner(), config=ReplanConfig(moving_horizon=0.0))
+    assert off.predicted(_view(obstacles=(crossing,))).tolist() == [list(crossing)]
+
+
+@pytest.mark.parametrize("obstacle, fires", [
+    ((-2.5, 6.0, 0.3, 0.5, 0.0), True),                                # crossing the path ahead
+    ((2.5, 6.0, 0.3, 0.5, 0.0), False),                                # moving away from it
+    ((-2.5, 1.0, 0.3, 0.5, 0.0), False),                               # crossing behind the robot
+    ((-2.5, 6.0, 0.3, 0.03, 0.0), False),                              # too slow: the blocked trigger's
+])
+def test_crossing_fires_when_a_moving_obstacle_will_be_on_the_path_ahead(obstacle, fires):
+    replanner = Replanner(StraightPlanner())
+    assert replanner.update(_view())
+    planned = replanner.update(_view(robot=(0.0, 3.0), time=1.5, obstacles=(obstacle,)))
+    assert planned is fires and replanner.reasons[ReplanReason.CROSSING] == int(fires)
+    early = Replanner(StraightPlanner())
+    assert early.update(_view()) and not early.update(_view(robot=(0.0, 3.0), time=0.5, obstacles=(obstacle,)))
+    off = Replanner(StraightPlanner(), config=ReplanConfig(moving_horizon=0.0))
+    assert off.update(_view()) and not off.update(_view(robot=(0.0, 3.0), time=1.5, obstacles=(obstacle,)))
+
+
+def test_the_shipped_cnp_passes_behind_an_obstacle_crossing_its_line():
+    """An obstacle left of the line at y = 4 moves right at 0.4 m/s: planned round where it is now,
+    the path passes it on the right, into where it is going; planned round where it will be, on
+    the left, behind it."""
+    crossing = (-0.8, 4.0, 0.4, 0.4, 0.0)
+    now = Replanner(make_replanner("cnp").planner, config=ReplanConfig(moving_horizon=0.0))
+    ahead = make_replanner("cnp")
+    for replanner in (now, ahead):
+        assert replanner.update(_view(obstacles=(crossing,))) and replanner.source == "cnp"
+    beside = [np.interp(4.0, r.points[:, 1], r.points[:, 0]) for r in (now, ahead)]
+    assert beside[0] > 0.4 and beside[1] < -0.8, beside
 
 
 def test_a_plan_too_close_to_a_static_obstacle_is_rejected_for_the_fallback():

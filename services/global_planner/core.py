@@ -15,8 +15,8 @@ y_max. Planners:
 - ``straight``: the straight line, sigma 0.
 
 :class:`Replanner` decides when to plan (a new goal, a period, stalled progress, leaving the
-path's corridor, an unknown static obstacle on the path; :class:`ReplanConfig`) and which plan
-to keep (usable and clear of known static obstacles and walls by ``CLEARANCE_MARGIN``).
+path's corridor, an unknown static obstacle on the path, a moving one about to cross it;
+:class:`ReplanConfig`), plans round moving obstacles where they will be, and which plan to keep (usable and clear of known static obstacles and walls by ``CLEARANCE_MARGIN``).
 
 Task parameters gamma: start, goal and the ``k`` obstacles nearest the start-goal segment
 (centre x, y and radius, nearest first, padded with zero rows), so one model serves one or many
@@ -487,6 +487,7 @@ class ReplanReason(StrEnum):
     STALLED = "stalled"
     OFF_CORRIDOR = "off_corridor"
     BLOCKED = "blocked"
+    CROSSING = "crossing"
 
 
 @dataclass(frozen=True)
@@ -502,7 +503,11 @@ class ReplanConfig:
     robot radius + block_margin to the path ahead of the robot. min_interval: no replan for these
     triggers sooner than this after the last plan (a new goal or the period are not held back).
     clearance_margin: a plan closer than the robot radius + this to a static obstacle or wall is
-    rejected. Zero disables a trigger.
+    rejected. moving_horizon, moving_speed, moving_sweep: a moving obstacle is planned round where
+    it will be when the robot, at moving_speed, could reach it (at most moving_horizon ahead), as
+    one disc covering its next moving_sweep seconds, so the path passes behind it
+    (:meth:`Replanner.predicted`); moving_margin: replan when that disc comes within the robot
+    radius + this of the path ahead. Zero disables a trigger.
     """
 
     stall_time: float = 3.0
@@ -514,11 +519,15 @@ class ReplanConfig:
     known_tolerance: float = 0.1
     min_interval: float = 1.0
     clearance_margin: float = CLEARANCE_MARGIN
+    moving_horizon: float = 3.0
+    moving_speed: float = 0.8
+    moving_sweep: float = 1.5
+    moving_margin: float = 0.05
 
     def __post_init__(self):
         require_numbers("ReplanConfig", {name: getattr(self, name) for name in (
             "stall_time", "stall_distance", "goal_radius", "corridor", "corridor_sigma", "block_margin",
-            "known_tolerance", "min_interval", "clearance_margin")}, strict=False)
+            "known_tolerance", "min_interval", "clearance_margin", "moving_horizon", "moving_speed", "moving_sweep", "moving_margin")}, strict=False)
 
 
 class Replanner:
@@ -590,9 +599,55 @@ class Replanner:
         gap = segment_distance(a, b, found[:, :2]) - found[None, :, 2] - ROBOT_RADIUS
         return bool(gap.min() < self.config.block_margin)
 
+    def predicted(self, view: WorldView) -> np.ndarray:
+        """The obstacles (N, 5) to plan with: static ones as they are; each moving one as a disc
+        over where it will be from when the robot could reach it (its gap over moving_speed plus
+        the closing speed, at most moving_horizon) for moving_sweep seconds, its centre kept in
+        the room (obstacles bounce off walls). Without it a path planned round where a crossing
+        obstacle is now runs into where it is going."""
+        real = _real(view.obstacles)
+        horizon = self.config.moving_horizon
+        if horizon <= 0.0 or not len(real):
+            return real
+        speed = np.hypot(real[:, 3], real[:, 4])
+        moving = speed >= STATIC_SPEED
+        if not moving.any():
+            return real
+        robot = np.asarray(view.robot[:2], dtype=float)
+        offset = real[:, :2] - robot
+        distance = np.hypot(offset[:, 0], offset[:, 1])
+        gap = np.maximum(distance - real[:, 2] - ROBOT_RADIUS, 0.0)
+        closing = np.maximum(-(offset * real[:, 3:5]).sum(1) / np.maximum(distance, 1e-9), 0.0)
+        tau = np.minimum(gap / (self.config.moving_speed + closing), horizon)
+        out = real.copy()
+        x_min, x_max, y_min, y_max = view.room
+        sweep = self.config.moving_sweep
+        centre = real[:, :2] + real[:, 3:5] * (tau + 0.5 * sweep)[:, None]
+        radius = real[:, 2] + 0.5 * sweep * speed
+        low = np.stack([x_min + real[:, 2], y_min + real[:, 2]], 1)
+        high = np.stack([x_max - real[:, 2], y_max - real[:, 2]], 1)
+        out[moving, :2] = np.clip(centre, low, high)[moving]
+        out[moving, 2] = radius[moving]
+        return out
+
+    def crossing(self, view: WorldView) -> bool:
+        """A moving obstacle, where it will be (:meth:`predicted`), comes within robot radius +
+        moving_margin of the path ahead."""
+        if self.points is None or self.config.moving_horizon <= 0.0:
+            return False
+        predicted = self.predicted(view)
+        moving = predicted[np.hypot(predicted[:, 3], predicted[:, 4]) >= STATIC_SPEED]
+        if not len(moving):
+            return False
+        _, _, i, nearest = project(self.points, np.asarray(view.robot[:2], dtype=float))
+        ahead = np.vstack([nearest, self.points[i + 1:]])
+        a, b = (ahead[:-1], ahead[1:]) if len(ahead) > 1 else (ahead, ahead)
+        gap = segment_distance(a, b, moving[:, :2]) - moving[None, :, 2] - ROBOT_RADIUS
+        return bool(gap.min() < self.config.moving_margin)
+
     def due(self, view: WorldView) -> ReplanReason | None:
         """Why to plan for ``view`` now, or None: a new goal, the period, then (after min_interval)
-        a blocked path, leaving the corridor, stalled progress."""
+        a blocked path, a moving obstacle crossing it, leaving the corridor, stalled progress."""
         goal = np.asarray(view.goal, dtype=float)
         if self.planned_goal is None or np.hypot(*(goal - self.planned_goal)) > GOAL_MOVED:
             return ReplanReason.NEW_GOAL
@@ -603,6 +658,8 @@ class Replanner:
             return None
         if self.blocked(view):
             return ReplanReason.BLOCKED
+        if self.crossing(view):
+            return ReplanReason.CROSSING
         if self.off_corridor(view):
             return ReplanReason.OFF_CORRIDOR
         return ReplanReason.STALLED if stalled else None
@@ -627,9 +684,10 @@ class Replanner:
         self.reasons[reason] += 1
         self.last_reason = reason
         start = np.asarray(view.robot[:2], dtype=float)
+        obstacles = self.predicted(view)
         best = None
         for planner in (self.planner, self.fallback):
-            points, sigmas = planner.plan(start, goal, view.obstacles, view.room)
+            points, sigmas = planner.plan(start, goal, obstacles, view.room)
             points, sigmas = np.asarray(points, dtype=float), np.abs(np.asarray(sigmas, dtype=float))
             if not usable(points, sigmas, start, goal, view.room):
                 self.rejected += 1
