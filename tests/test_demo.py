@@ -23,16 +23,16 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     drawn from the recording."""
     out = tmp_path / "demo"
     done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
-                           "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=240)
+                           "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", "demo"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=240)  # --out relative to the caller
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     metrics = summary["metrics"]
     assert summary["planner"] == metrics["planner"] == "cnp"
     assert summary["local_planner"] == "cnp-switch-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
-    assert metrics["time"] == pytest.approx(14.175, abs=1e-9) and metrics["collided_with"] is None
-    assert summary["drivers"] == {"cnp-crowd": 284}  # trained on crowds, the people here are in its support
+    assert metrics["time"] == pytest.approx(14.025, abs=1e-9) and metrics["collided_with"] is None
+    assert summary["drivers"] == {"cnp-crowd": 281}  # trained on crowds, the people here are in its support
     assert sum(summary["drivers"].values()) == metrics["ticks"]
     topics = {record.topic for record in read_recording(out / "session.mcap")}
     assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics

@@ -55,11 +55,13 @@ def _all_gone(pids: dict[str, list[int]]) -> bool:
 
 
 def test_launch_runs_the_episode_stack_with_prefixed_logs_and_exits_with_the_outcome(tmp_path):
+    """Run from the scenario's directory with relative paths: they name the caller's files,
+    although the nodes run in the checkout."""
     scenario = scenarios.generate("crowd", 1, 3)[0]
     scenarios.save([scenario], tmp_path / "s.json")
     started = time.monotonic()
-    done = socnav("launch", EPISODE, "--param", f"scenario={tmp_path / 's.json'}", "--param", f"out={tmp_path / 'out'}",
-                  "--logs", str(tmp_path / "logs"), timeout=120)
+    done = socnav("launch", EPISODE, "--param", "scenario=s.json", "--param", "out=out",
+                  "--logs", str(tmp_path / "logs"), timeout=120, cwd=tmp_path)
     assert done.returncode == OUTCOME_STATUS["success"] == 0, done.stdout[-3000:] + done.stderr[-2000:]
     lines = done.stdout.splitlines()
     assert lines and all(PREFIXED.match(line) for line in lines), [line for line in lines if not PREFIXED.match(line)]

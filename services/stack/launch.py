@@ -59,6 +59,18 @@ def secure_options(certs, identity: str) -> dict[str, str]:
             "tls_key": str(certs / f"{identity}.key")}
 
 
+PATH_PARAMS = ("scenario", "out", "recording", "certs")
+"""Stack parameters that name a file or directory of the caller's. Nodes run in the checkout (the
+stack files' own paths, such as deploy/secure/acl.yaml, are relative to it), so these are made
+absolute from the caller's working directory before any node starts."""
+
+
+def absolute_paths(params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` with every set :data:`PATH_PARAMS` entry absolute (relative to the working directory)."""
+    return {name: str(Path(value).resolve()) if name in PATH_PARAMS and value not in (None, "") else value
+            for name, value in params.items()}
+
+
 def default_listen(params: dict[str, Any]) -> str:
     """A loopback port the OS picks: ``tls/`` in the secure profile (``certs`` set), else ``tcp/``."""
     if params.get(CERTS) is not None:
@@ -199,7 +211,7 @@ class StackLauncher:
     def __init__(self, stack: stacks.Stack, params: dict[str, Any], out: Path, log_level: str = "INFO",
                  extra: dict[str, list[str]] | None = None):
         self.stack, self.out, self.extra = stack, Path(out), extra or {}
-        self.params = dict(params)
+        self.params = absolute_paths(params)
         if self.params.get("listen") is None:
             self.params["listen"] = default_listen(self.params)
         self.nodes = stack.active(self.params)
@@ -462,7 +474,7 @@ class Launch:
                  skip: list[str] = (), output=None, log_level: str = "INFO", log_dir: Path | None = None,
                  max_restarts: int = MAX_RESTARTS, grace: float = GRACE):
         self.stack, self.max_restarts, self.grace = stack, max_restarts, grace
-        self.params = dict(params)
+        self.params = absolute_paths(params)
         for flag, names in (("--only", only or []), ("--skip", skip)):
             for name in names:
                 if name not in stack.nodes:
