@@ -213,12 +213,14 @@ def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp
         (len(episode.seqs), len(episode.commands), len(episode.paths))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_the_secure_compose_stack_reaches_the_goal_over_mutual_tls_and_the_acl(engine, image, tmp_path,
                                                                                pytestconfig):
     """docker-compose.secure.yml with the certificates of ``socnav certs make`` (keys readable by
     the services' user, uid 1000, as the README says): every service connects over mutual TLS to a router that
-    enforces the ACL, the planner drives, and the recorder records the episode."""
+    enforces the ACL, the planner drives, and the recorder records the episode. Slow (30 s): the
+    same stack over mutual TLS and the ACL runs as processes in tests/test_secure.py."""
     certs = tmp_path / "certs"
     done = subprocess.run([sys.executable, "-m", "services.cli", "certs", "make", "--out", str(certs)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
