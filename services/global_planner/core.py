@@ -16,7 +16,8 @@ y_max. Planners:
 
 :class:`Replanner` decides when to plan (a new goal, a period, stalled progress, leaving the
 path's corridor, an unknown static obstacle on the path, a moving one about to cross it;
-:class:`ReplanConfig`), plans round moving obstacles where they will be, and which plan to keep (usable and clear of known static obstacles and walls by ``CLEARANCE_MARGIN``).
+:class:`ReplanConfig`), plans round moving obstacles where they will be, and which plan to keep
+(usable and clear of known static obstacles and walls by ``CLEARANCE_MARGIN``).
 
 Task parameters gamma: start, goal and the ``k`` obstacles nearest the start-goal segment
 (centre x, y and radius, nearest first, padded with zero rows), so one model serves one or many
@@ -527,7 +528,8 @@ class ReplanConfig:
     def __post_init__(self):
         require_numbers("ReplanConfig", {name: getattr(self, name) for name in (
             "stall_time", "stall_distance", "goal_radius", "corridor", "corridor_sigma", "block_margin",
-            "known_tolerance", "min_interval", "clearance_margin", "moving_horizon", "moving_speed", "moving_sweep", "moving_margin")}, strict=False)
+            "known_tolerance", "min_interval", "clearance_margin", "moving_horizon", "moving_speed", "moving_sweep",
+            "moving_margin")}, strict=False)
 
 
 class Replanner:
@@ -591,13 +593,14 @@ class Replanner:
             near = (np.linalg.norm(found[:, None, :2] - known[None, :, :2], axis=-1) <= self.config.known_tolerance) \
                 & (np.abs(found[:, None, 2] - known[None, :, 2]) <= self.config.known_tolerance)
             found = found[~near.any(axis=1)]
-        if not len(found):
-            return False
+        return bool(len(found) and self._gap_ahead(view, found) < self.config.block_margin)
+
+    def _gap_ahead(self, view: WorldView, discs: np.ndarray) -> float:
+        """The smallest gap (m, beyond the robot radius) between the path ahead of the robot and ``discs``."""
         _, _, i, nearest = project(self.points, np.asarray(view.robot[:2], dtype=float))
         ahead = np.vstack([nearest, self.points[i + 1:]])
         a, b = (ahead[:-1], ahead[1:]) if len(ahead) > 1 else (ahead, ahead)
-        gap = segment_distance(a, b, found[:, :2]) - found[None, :, 2] - ROBOT_RADIUS
-        return bool(gap.min() < self.config.block_margin)
+        return float((segment_distance(a, b, discs[:, :2]) - discs[None, :, 2] - ROBOT_RADIUS).min())
 
     def predicted(self, view: WorldView) -> np.ndarray:
         """The obstacles (N, 5) to plan with: static ones as they are; each moving one as a disc
@@ -637,13 +640,7 @@ class Replanner:
             return False
         predicted = self.predicted(view)
         moving = predicted[np.hypot(predicted[:, 3], predicted[:, 4]) >= STATIC_SPEED]
-        if not len(moving):
-            return False
-        _, _, i, nearest = project(self.points, np.asarray(view.robot[:2], dtype=float))
-        ahead = np.vstack([nearest, self.points[i + 1:]])
-        a, b = (ahead[:-1], ahead[1:]) if len(ahead) > 1 else (ahead, ahead)
-        gap = segment_distance(a, b, moving[:, :2]) - moving[None, :, 2] - ROBOT_RADIUS
-        return bool(gap.min() < self.config.moving_margin)
+        return bool(len(moving) and self._gap_ahead(view, moving) < self.config.moving_margin)
 
     def due(self, view: WorldView) -> ReplanReason | None:
         """Why to plan for ``view`` now, or None: a new goal, the period, then (after min_interval)
