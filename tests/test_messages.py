@@ -32,11 +32,11 @@ from shared.messages import (
     decode_any,
 )
 
-ROUND_TRIP_EXAMPLES = 500
-MUTATION_EXAMPLES = 250
-THOROUGH = 10
+ROUND_TRIP_EXAMPLES = 250
+MUTATION_EXAMPLES = 150
+THOROUGH = 20
 """Examples per message type (ten types) in the default suite, and the factor of the slow runs
-(5,000 and 2,500 per type); the hostile-input tests add 1,000-10,000 live payloads per key."""
+(5,000 and 3,000 per type); the hostile-input tests add 1,000-10,000 live payloads per key."""
 SMALL_LISTS = 4
 
 

@@ -14,7 +14,6 @@ from shared import scenarios
 from shared.errors import ConfigError
 
 NAMES = navigator_names()
-FAST_DISTRIBUTED = {"sfm"}
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +43,11 @@ def test_the_composites_are_named_with_their_parts():
         navigator("nope")
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in FAST_DISTRIBUTED else pytest.mark.slow)
-                                  for n in NAMES])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NAMES)
 def test_evaluate_runs_the_name_in_process_and_distributed_alike(suite, tmp_path, name):
+    """Slow (10-25 s a name); the default suite holds lockstep runs of the stack bit for bit to the
+    in-process ones in tests/test_distributed.py and tests/test_global_planner_node.py."""
     local = _evaluate(suite, name, tmp_path / "local.json")
     distributed = _evaluate(suite, name, tmp_path / "distributed.json", "--distributed")
     assert list(local["summary"]) == list(distributed["summary"]) == [name]
