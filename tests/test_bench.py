@@ -72,7 +72,9 @@ def test_bench_recorder(tmp_path):
     assert 0.0 <= figures["recorder_zenoh_flood_lost_fraction"]["value"] <= 1.0
 
 
+@pytest.mark.slow
 def test_bench_lockstep(tmp_path):
+    """Slow (20 s: five stacks of processes, one episode each)."""
     figures = _bench(tmp_path, "lockstep")
     for name in ("lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s"):
         assert figures[name]["unit"] == "ticks/s" and figures[name]["floor"] == 2000.0, name
