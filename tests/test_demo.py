@@ -17,10 +17,9 @@ from shared.episode import frame_ticks
 
 
 def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
-    """The default demo (one-obstacle, global CNP, path-conditioned local CNP guarded by the SFM
-    fallback): the learned planner drives most ticks, the fallback the ones where people walk
-    faster than anything in the training data, and the robot reaches the goal; the pictures are
-    drawn from the recording."""
+    """The default demo (one-obstacle, the ``cnp`` navigator: global CNP, the switch of local CNPs
+    guarded by ``vo``): the crowd CNP drives every tick (a person is in view all episode) and the
+    robot reaches the goal; the pictures are drawn from the recording."""
     out = tmp_path / "demo"
     done = subprocess.run([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "demo",
                            "--scenario", str(REPO / "deploy" / "scenarios" / "one-obstacle.json"), "--out", "demo"],

@@ -636,7 +636,7 @@ class Replanner:
     def crossing(self, view: WorldView) -> bool:
         """A moving obstacle, where it will be (:meth:`predicted`), comes within robot radius +
         moving_margin of the path ahead."""
-        if self.points is None or self.config.moving_horizon <= 0.0:
+        if self.points is None or self.config.moving_horizon <= 0.0 or self.config.moving_margin <= 0.0:
             return False
         predicted = self.predicted(view)
         moving = predicted[np.hypot(predicted[:, 3], predicted[:, 4]) >= STATIC_SPEED]

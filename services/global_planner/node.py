@@ -5,7 +5,8 @@ sigma). :class:`Replanner` is the pure part, shared with the in-process runner: 
 the robot's position when a goal arrives that differs from the one planned for (by more than
 ``GOAL_MOVED`` m), every ``--replan`` s of sim time if that is set, and when the plan stops
 being useful (progress stalls, the robot leaves the path's corridor, an unknown static obstacle
-blocks it; ``core.ReplanConfig``), each reason logged and counted in ``reasons``.
+blocks it, a moving one is about to cross it; ``core.ReplanConfig``), each reason logged and
+counted in ``reasons``. Moving obstacles are planned round where they will be (``Replanner.predicted``).
 
 A learned planner asked about a start or goal far from its training data can return a path
 that leaves the room or misses its ends (the shipped CNP does for a start mid-room). A plan is
