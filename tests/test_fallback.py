@@ -43,6 +43,25 @@ def test_collision_ahead_sees_approaching_discs_and_walls_only():
     assert collision_ahead(near_wall, -0.5, 0.0, 1.0, 0.05) is None     # away from it
 
 
+def test_people_get_their_own_look_ahead():
+    """A person 0.8 s of closing away is a collision ahead only with the longer pedestrian horizon;
+    an obstacle as far away is judged by the obstacle horizon either way."""
+    person = _view(obstacles=(), pedestrians=((0.0, 3.0 + 0.8 * 1.6 + 0.525, 0.3, 0.0, -0.8),))
+    assert collision_ahead(person, 0.0, 0.8, 0.6, 0.0) is None
+    assert collision_ahead(person, 0.0, 0.8, 0.6, 0.0, pedestrian_horizon=1.0) == "pedestrian:0"
+    obstacle = _view(obstacles=((0.0, 3.0 + 0.8 * 1.6 + 0.625, 0.4, 0.0, -0.8),))
+    assert collision_ahead(obstacle, 0.0, 0.8, 0.6, 0.0, pedestrian_horizon=1.0) is None
+    assert collision_ahead(obstacle, 0.0, 0.8, 1.0, 0.0, pedestrian_horizon=0.6) == "obstacle:0"
+    guard = FallbackConfig(horizon=0.6, pedestrian_horizon=1.0)
+    assert guard.released().pedestrian_horizon == pytest.approx(1.0 / guard.release)
+    planner = FallbackPlanner(registry.make("cnp-local"), SFMExpert(), guard)
+    assert planner.check(person, Twist(0.0, 0.8, 0.0)) is FallbackReason.COLLISION_AHEAD
+    assert FallbackPlanner(registry.make("cnp-local"), SFMExpert(), replace(guard, pedestrian_horizon=0.0)).check(
+        person, Twist(0.0, 0.8, 0.0)) is None
+    with pytest.raises(ConfigError, match="pedestrian_horizon"):
+        FallbackConfig(pedestrian_horizon=-1.0)
+
+
 @pytest.fixture(scope="module")
 def guarded() -> FallbackPlanner:
     return registry.make("cnp-local-fallback")

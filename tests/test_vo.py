@@ -94,6 +94,34 @@ def test_people_standing_round_the_goal_do_not_keep_the_robot_off_it():
     assert closest > 0.0 and math.hypot(robot[0], robot[1] - 4.0) < 0.2
 
 
+def _cup():
+    """People standing in a U round the robot's start, closed towards its goal: the way out is back."""
+    bottom = [(x, -2.0, 0.3, 0.0, 0.0) for x in np.arange(-1.95, 1.96, 0.65)]
+    sides = [(side, y, 0.3, 0.0, 0.0) for side in (-2.3, 2.3) for y in np.arange(-2.0, -4.0, -0.65)]
+    return bottom + sides
+
+
+def test_people_standing_in_a_cup_are_left_by_its_opening():
+    """Turning round the nearest standing blocker keeps the robot in the cup; the route round all of
+    them leads out by the opening behind it and round to the goal."""
+    robot, closest = _roll(VOPlanner(), _cup(), ticks=600)
+    assert math.hypot(robot[0], robot[1] - 4.0) < 0.2 and closest > 0.0
+    robot, _ = _roll(VOPlanner(route_sides=0), _cup(), ticks=600)
+    assert math.hypot(robot[0], robot[1] - 4.0) > 5.0
+
+
+def test_the_route_is_asked_only_among_standing_people_blocking_the_line():
+    planner = VOPlanner()
+    inside = [0.0, -4.0, math.pi / 2, 0.0, 0.0, 0.0]
+    assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), _view(0.0, inside, _cup())) is not None
+    walking = [(x, y, r, 0.0, -0.5) for x, y, r, _, _ in _cup()]
+    assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), _view(0.0, inside, walking)) is None
+    aside = [(3.0, 0.0, 0.3, 0.0, 0.0)]
+    assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), _view(0.0, inside, aside)) is None
+    obstacles_only = _view(0.0, inside, (), obstacles=[(0.0, 0.0, 0.4, 0.0, 0.0)])
+    assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), obstacles_only) is None
+
+
 def test_the_acceleration_limit_is_per_second_at_any_control_period():
     for dt in (0.05, 0.25):
         planner = VOPlanner(max_accel=2.0)
@@ -104,6 +132,9 @@ def test_the_acceleration_limit_is_per_second_at_any_control_period():
 
 
 def test_bad_settings_name_the_field():
+    for sides in (1, 2, -1, 2.5):
+        with pytest.raises(ConfigError, match="route_sides"):
+            VOConfig(route_sides=sides)
     with pytest.raises(ConfigError, match="horizon"):
         VOPlanner(horizon=-1.0)
     with pytest.raises(ConfigError, match="headings"):

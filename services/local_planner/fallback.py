@@ -12,7 +12,9 @@ Every tick the learned planner proposes a twist and three checks judge it:
   FFNN has no sigma and this check is skipped);
 - a short-horizon collision check: moving at the proposed velocity for ``horizon`` s while
   obstacles and pedestrians keep their current velocities, the robot's disc comes closer than
-  ``margin`` m to one of them or to a wall it is approaching.
+  ``margin`` m to one of them or to a wall it is approaching. People get their own look ahead,
+  ``pedestrian_horizon`` s (0: the same ``horizon``): one who does not see the robot keeps
+  walking into it, and in a dense crowd the expert needs the extra time to get out of the way.
 
 Sigma alone is a weak signal (it collapses for inputs far outside the data), which is why the
 input-support and geometric checks sit beside it. When any check fails the expert's command is
@@ -74,6 +76,7 @@ class FallbackConfig:
     max_support_gap: float = 1.0
     max_sigma: float = 0.3
     horizon: float = 1.0
+    pedestrian_horizon: float = 0.0
     margin: float = 0.05
     hold: float = 0.5
     release: float = 0.8
@@ -83,7 +86,8 @@ class FallbackConfig:
 
     def __post_init__(self) -> None:
         require_numbers("FallbackConfig", {"hold": self.hold, "stall_window": self.stall_window,
-                                           "periods_in_horizon": self.periods_in_horizon}, strict=False)
+                                           "periods_in_horizon": self.periods_in_horizon,
+                                           "pedestrian_horizon": self.pedestrian_horizon}, strict=False)
         require_numbers("FallbackConfig", {"stall_progress": self.stall_progress})
         require_numbers("FallbackConfig", {"release": self.release})
         if self.release > 1.0:
@@ -94,18 +98,23 @@ class FallbackConfig:
         return replace(self, max_input_z=self.max_input_z * self.release,
                        max_support_gap=self.max_support_gap * self.release,
                        max_sigma=self.max_sigma * self.release, horizon=self.horizon / self.release,
+                       pedestrian_horizon=self.pedestrian_horizon / self.release,
                        stall_progress=self.stall_progress / self.release)
 
 
-def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margin: float) -> str | None:
-    """What the robot would come within ``margin`` of, moving at (vx, vy) for ``horizon`` s, or None.
+def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margin: float,
+                    pedestrian_horizon: float | None = None) -> str | None:
+    """What the robot would come within ``margin`` of, moving at (vx, vy) for ``horizon`` s
+    (``pedestrian_horizon`` s for pedestrians, default the same), or None.
 
     Discs (obstacles, pedestrians) move at their own velocities; the closest approach of two
     linear motions is exact. Only approaches count: a disc or wall already close that the motion
     does not bring closer is not a collision ahead.
     """
     x, y = float(view.robot[0]), float(view.robot[1])
+    look_ahead = {"obstacle": horizon, "pedestrian": horizon if pedestrian_horizon is None else pedestrian_horizon}
     for kind, discs in (("obstacle", view.obstacles), ("pedestrian", view.pedestrians)):
+        horizon_of_kind = look_ahead[kind]
         discs = np.asarray(discs, dtype=float).reshape(-1, 5)
         if not len(discs):
             continue
@@ -113,7 +122,7 @@ def collision_ahead(view: WorldView, vx: float, vy: float, horizon: float, margi
         ux, uy = vx - discs[:, 3], vy - discs[:, 4]
         speed_sq = ux * ux + uy * uy
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.clip(np.where(speed_sq > 1e-12, -(dx * ux + dy * uy) / speed_sq, 0.0), 0.0, horizon)
+            t = np.clip(np.where(speed_sq > 1e-12, -(dx * ux + dy * uy) / speed_sq, 0.0), 0.0, horizon_of_kind)
         gap = np.hypot(dx + ux * t, dy + uy * t) - discs[:, 2] - ROBOT_RADIUS
         hit = (gap < margin) & (t > 0.0)
         if hit.any():
@@ -202,8 +211,10 @@ class FallbackPlanner:
             return FallbackReason.SIGMA
         if not twist.is_finite():
             return FallbackReason.NON_FINITE
-        horizon = cfg.horizon + cfg.periods_in_horizon * self._period
-        if collision_ahead(view, twist.vx, twist.vy, horizon, cfg.margin) is not None:
+        period = cfg.periods_in_horizon * self._period
+        horizon = cfg.horizon + period
+        pedestrian_horizon = (cfg.pedestrian_horizon or cfg.horizon) + period
+        if collision_ahead(view, twist.vx, twist.vy, horizon, cfg.margin, pedestrian_horizon) is not None:
             return FallbackReason.COLLISION_AHEAD
         if self.stalled(cfg):
             return FallbackReason.STALL

@@ -99,7 +99,8 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 ``multi-static`` scenes, with no collision either way."""
 
 
-CROWD_FALLBACK = {**PATH_FALLBACK, "horizon": 1.0 / 1.5, "stall_window": 2.0, "periods_in_horizon": 1.0}
+CROWD_FALLBACK = {**PATH_FALLBACK, "horizon": 1.0 / 1.5, "pedestrian_horizon": 1.0, "stall_window": 2.0,
+                  "periods_in_horizon": 1.0}
 """``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, with the horizon
 the time to brake from ``cnp-crowd``'s and ``vo``'s 1.0 m/s at 1.5 m/s^2 (with 0.5 s, the time
 from 0.8 m/s, ``vo`` took over 0.55 s before a contact it could no longer avoid), plus the stall
@@ -109,7 +110,11 @@ On the validation suites (seed 3030) the stall check took ``circle-crossing`` fr
 success with the robot invisible and from 0.975 to 1.000 with it visible (every timeout gone),
 and changed nothing on 20 humans, ``crowd`` and ``multi``; the period took the invisible suite at
 4 Hz from 0.950 to 0.960 and left it at 20 Hz unchanged (0.985); the longer horizon changed no
-outcome there (``multi``, ``multi-static``, 5 humans invisible and visible, 20 humans)."""
+outcome there (``multi``, ``multi-static``, 5 humans invisible and visible, 20 humans). People get
+a 1.0 s look ahead (``pedestrian_horizon``): among 20 humans who do not see the robot, ``vo`` needs
+the extra time to get out of a person's way (chosen on 600 validation scenes of seeds 3030, 4040
+and 5050; figures in the README's crowd section). Obstacles keep the shorter horizon, so rooms
+without people drive as before."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")

@@ -37,6 +37,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.local_planner.dwa import lookahead_point
+from services.local_planner.route import first_waypoint
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
@@ -71,6 +72,10 @@ class VOConfig:
         instead of ``margin`` (people who stopped at their goals may ring the robot's, closer than
         the moving margin allows) and the wished direction goes round those within
         ``detour_range`` m, ``detour_clearance`` m wider than their margin.
+    route_sides: with people standing, the wished direction heads for the first waypoint of the
+        shortest route to the goal round every standing disc (``services.local_planner.route``, a
+        visibility graph of that many points round each disc, kept ``standing_margin +
+        detour_clearance`` from it) when the straight line to the goal is blocked; 0 turns it off.
     stop_decel: m/s^2, arrival profile.
     lookahead: m, distance along the global path of the followed point.
     temperature: > 0 (the default 0.1) commands the average of the candidates within
@@ -96,6 +101,7 @@ class VOConfig:
     standing_margin: float = 0.02
     detour_range: float = 3.0
     detour_clearance: float = 0.05
+    route_sides: int = 12
     stop_decel: float = 0.5
     lookahead: float = 1.0
     temperature: float = 0.1
@@ -107,10 +113,12 @@ class VOConfig:
         require_numbers("vo", {name: getattr(self, name) for name in (
             "max_accel", "margin", "safety", "smooth", "personal_space", "personal", "lateral", "standing_speed", "standing_margin",
             "detour_range", "detour_clearance", "temperature", "soft_radius")}, strict=False)
-        for name in ("headings", "speeds"):
+        for name, least in (("headings", 1), ("speeds", 1), ("route_sides", 0)):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"vo {name}: must be an integer >= 1, got {value!r}")
+            if not (isinstance(value, int) and value >= least):
+                raise ConfigError(f"vo {name}: must be an integer >= {least}, got {value!r}")
+        if 0 < self.route_sides < 3:
+            raise ConfigError(f"vo route_sides: must be 0 (off) or at least 3, got {self.route_sides!r}")
 
 
 class VOPlanner:
@@ -216,9 +224,34 @@ class VOPlanner:
             return np.zeros(2)
         direction = to_target / norm
         if view is not None:
-            direction = self.around_standing(position, direction, float(np.hypot(*(goal - position))), view)
+            waypoint = self.route_round_standing(position, goal, view)
+            if waypoint is not None and float(np.hypot(*(waypoint - position))) > 1e-9:
+                direction = (waypoint - position) / float(np.hypot(*(waypoint - position)))
+            else:
+                direction = self.around_standing(position, direction, float(np.hypot(*(goal - position))), view)
         goal_dist = float(np.hypot(*(goal - position)))
         return direction * min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
+
+    def route_round_standing(self, position: np.ndarray, goal: np.ndarray, view: WorldView) -> np.ndarray | None:
+        """The first waypoint of the shortest route to the goal round the standing discs, when a
+        pedestrian stands still and the straight line is blocked (None otherwise, or when no route
+        exists: the goal walled in).
+
+        Among people who stopped (a ring of them at their goals), turning round the nearest blocker
+        alone leads from one gap to the next and back; the route leads through one that goes
+        somewhere. Only with standing people: rooms of obstacles alone keep the local detour."""
+        cfg = self.config
+        if cfg.route_sides == 0:
+            return None
+        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
+        pedestrians = pedestrians[pedestrians[:, 2] > 0.0]
+        if not np.any(np.hypot(pedestrians[:, 3], pedestrians[:, 4]) < cfg.standing_speed):
+            return None
+        discs = view.discs()
+        standing = discs[np.hypot(discs[:, 3], discs[:, 4]) < cfg.standing_speed]
+        reach = standing[:, 2] + ROBOT_RADIUS + cfg.standing_margin + cfg.detour_clearance
+        return first_waypoint(position, goal, standing[:, :2], reach, np.asarray(view.room, dtype=float),
+                              ROBOT_RADIUS + cfg.margin, cfg.route_sides)
 
     def around_standing(self, position: np.ndarray, direction: np.ndarray, distance: float,
                         view: WorldView) -> np.ndarray:
