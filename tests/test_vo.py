@@ -122,6 +122,23 @@ def test_the_route_is_asked_only_among_standing_people_blocking_the_line():
     assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), obstacles_only) is None
 
 
+def test_a_goal_someone_stands_next_to_is_aimed_at_beside_them():
+    """A person 0.45 m from the goal leaves no room for the robot on it; the planner aims at the
+    nearest clear point inside the goal tolerance instead and arrives there."""
+    person = [(0.0, 4.45, 0.3, 0.0, 0.0)]
+    planner = VOPlanner()
+    aim = planner.reachable_goal(np.array([0.0, 4.0]), _view(0.0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], person))
+    assert 0.0 < 4.0 - aim[1] <= 0.15 and abs(aim[0]) < 1e-9
+    assert math.hypot(aim[0], aim[1] - 4.45) >= 0.3 + ROBOT_RADIUS + planner.config.standing_margin
+    free = planner.reachable_goal(np.array([0.0, 4.0]), _view(0.0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [(2.0, 4.0, 0.3, 0.0, 0.0)]))
+    assert np.array_equal(free, [0.0, 4.0])
+    walled = [(0.0, 4.0 + dy, 0.3, 0.0, 0.0) for dy in (-0.3, 0.3)]
+    assert np.array_equal(planner.reachable_goal(np.array([0.0, 4.0]), _view(0.0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], walled)),
+                          [0.0, 4.0])
+    robot, closest = _roll(planner, person, ticks=300)
+    assert math.hypot(robot[0], robot[1] - 4.0) < 0.2 and closest > 0.0
+
+
 def test_the_acceleration_limit_is_per_second_at_any_control_period():
     for dt in (0.05, 0.25):
         planner = VOPlanner(max_accel=2.0)

@@ -41,10 +41,19 @@ from services.local_planner.route import first_waypoint
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
+from shared.scenarios import GOAL_TOLERANCE
 
 PREFERRED_FRACTIONS = np.array([0.25, 0.5, 0.75, 1.0])
 """The preferred velocity enters the candidates at these fractions of its speed, so a narrow gap on
 the wished line can be threaded slowly even where no grid heading fits it."""
+
+
+GOAL_AIM = GOAL_TOLERANCE - 0.05
+"""m: how far from the goal the planner may aim when people standing by it leave no room there
+(inside the episode's goal tolerance, with room for the last centimetres of braking)."""
+GOAL_AIM_CLEARANCE = 0.01
+"""m: the aim keeps this much beyond the standing margin from a standing person."""
+GOAL_AIM_ITERATIONS = 8
 
 
 ARRIVAL_MISS = 0.1
@@ -158,7 +167,7 @@ class VOPlanner:
         dt = observed[1] if observed is not None and observed[0] == now else self._period(now)
         robot = np.asarray(view.robot, dtype=float).reshape(6)
         position, velocity = robot[:2], robot[3:5]
-        goal = np.asarray(view.goal, dtype=float).reshape(2)
+        goal = self.reachable_goal(np.asarray(view.goal, dtype=float).reshape(2), view)
         preferred = self.preferred(position, goal, view.path, view)
         candidates = np.vstack([self._grid, preferred[None] * PREFERRED_FRACTIONS[:, None], velocity[None]])
         speed = np.hypot(candidates[:, 0], candidates[:, 1])
@@ -231,6 +240,33 @@ class VOPlanner:
                 direction = self.around_standing(position, direction, float(np.hypot(*(goal - position))), view)
         goal_dist = float(np.hypot(*(goal - position)))
         return direction * min(cfg.max_speed, math.sqrt(2.0 * cfg.stop_decel * goal_dist))
+
+    def reachable_goal(self, goal: np.ndarray, view: WorldView) -> np.ndarray:
+        """The goal, or, when a person standing next to it leaves the robot no room there, the
+        nearest point clear of the standing people within ``GOAL_AIM`` of it.
+
+        The episode ends with the robot anywhere within ``GOAL_TOLERANCE`` of the goal; aiming at
+        the goal itself when someone stands 0.45 m from it makes every way there a collision, and
+        the robot waits 0.3 m short until the time runs out."""
+        cfg = self.config
+        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
+        standing = pedestrians[(pedestrians[:, 2] > 0.0) & (np.hypot(pedestrians[:, 3], pedestrians[:, 4]) < cfg.standing_speed)]
+        if not len(standing):
+            return goal
+        clearance = standing[:, 2] + ROBOT_RADIUS + cfg.standing_margin + GOAL_AIM_CLEARANCE
+        aim = goal.copy()
+        for _ in range(GOAL_AIM_ITERATIONS):
+            offset = aim - standing[:, :2]
+            distance = np.hypot(offset[:, 0], offset[:, 1])
+            inside = distance < clearance
+            if not inside.any():
+                break
+            k = int(np.argmax(np.where(inside, clearance - distance, -np.inf)))
+            away = offset[k] / distance[k] if distance[k] > 1e-9 else (goal - np.asarray(view.robot[:2], dtype=float))
+            aim = standing[k, :2] + away / max(float(np.hypot(*away)), 1e-9) * clearance[k]
+        else:
+            return goal
+        return aim if float(np.hypot(*(aim - goal))) <= GOAL_AIM else goal
 
     def route_round_standing(self, position: np.ndarray, goal: np.ndarray, view: WorldView) -> np.ndarray | None:
         """The first waypoint of the shortest route to the goal round the standing discs, when a
