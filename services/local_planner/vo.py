@@ -24,7 +24,11 @@ Per control tick (period dt from ``view.time``, :class:`shared.planning.ControlP
    pedestrian's personal space (``personal_space`` from the disc), so it passes people wider than
    obstacles; v_pref points at the target (a look-ahead point on ``view.path`` if one
    is given, else the goal) with the arrival profile ``min(max_speed, sqrt(2 stop_decel d))``.
-4. The cheapest candidate is the command (limited to ``max_accel`` per period when one is set).
+   Among people standing still it points at the first waypoint of the shortest route round all
+   of them when the straight line is blocked (``services.local_planner.route``), and at a point
+   beside the goal, inside its tolerance, when someone stands too close to it for the robot.
+4. The cheapest candidate is the command (limited to ``max_accel`` per period when one is set;
+   the soft-argmin of ``temperature`` by default).
 
 All candidates are scored at once in numpy (a few hundred candidates x agents). Omega is 0.
 """
