@@ -122,6 +122,23 @@ def test_the_route_is_asked_only_among_standing_people_blocking_the_line():
     assert planner.route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), obstacles_only) is None
 
 
+def test_the_route_goes_round_the_nearest_standing_discs_only(monkeypatch):
+    """A view at the schema's limit (256 people standing) routes round the nearest ROUTE_MAX_DISCS,
+    so the search stays bounded, and the step still answers."""
+    from services.local_planner import vo
+    rng = np.random.default_rng(3)
+    crowd = np.column_stack([rng.uniform(-5.5, 5.5, (256, 2)), np.full(256, 0.3), np.zeros((256, 2))])
+    crowd[0, :2] = (0.0, -2.0)
+    robot = [0.0, -4.0, 0.0, 0.0, 0.0, 0.0]
+    nearest = np.argsort(np.hypot(crowd[:, 0], crowd[:, 1] + 4.0), kind="stable")[:vo.ROUTE_MAX_DISCS]
+    seen = []
+    monkeypatch.setattr(vo, "first_waypoint", lambda start, goal, centres, *rest: seen.append(centres) or None)
+    vo.VOPlanner().route_round_standing(np.array([0.0, -4.0]), np.array([0.0, 4.0]), _view(0.0, robot, crowd))
+    assert len(seen) == 1 and np.array_equal(seen[0], crowd[nearest, :2])
+    monkeypatch.undo()
+    assert vo.VOPlanner().step(_view(0.0, robot, crowd)).is_finite()
+
+
 def test_a_goal_someone_stands_next_to_is_aimed_at_beside_them():
     """A person 0.45 m from the goal leaves no room for the robot on it; the planner aims at the
     nearest clear point inside the goal tolerance instead and arrives there."""

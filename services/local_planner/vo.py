@@ -52,6 +52,9 @@ PREFERRED_FRACTIONS = np.array([0.25, 0.5, 0.75, 1.0])
 the wished line can be threaded slowly even where no grid heading fits it."""
 
 
+ROUTE_MAX_DISCS = 24
+"""The route goes round the nearest this many standing discs: its search grows with the square of
+the points round them, and a view of 256 people standing (the schema's limit) must not stall a tick."""
 GOAL_AIM = GOAL_TOLERANCE - 0.05
 """m: how far from the goal the planner may aim when people standing by it leave no room there
 (inside the episode's goal tolerance, with room for the last centimetres of braking)."""
@@ -289,6 +292,9 @@ class VOPlanner:
             return None
         discs = view.discs()
         standing = discs[np.hypot(discs[:, 3], discs[:, 4]) < cfg.standing_speed]
+        if len(standing) > ROUTE_MAX_DISCS:
+            nearest = np.argsort(np.hypot(standing[:, 0] - position[0], standing[:, 1] - position[1]), kind="stable")
+            standing = standing[nearest[:ROUTE_MAX_DISCS]]
         reach = standing[:, 2] + ROBOT_RADIUS + cfg.standing_margin + cfg.detour_clearance
         return first_waypoint(position, goal, standing[:, :2], reach, np.asarray(view.room, dtype=float),
                               ROBOT_RADIUS + cfg.margin, cfg.route_sides)
