@@ -15,21 +15,32 @@ ROOM = np.array([-6.0, 6.0, -6.0, 6.0])
 WALL = 0.345
 
 
+def _clear_matrix(starts, ends, centres, radii) -> np.ndarray:
+    """(M, K): whether each segment starts[i]-ends[j] keeps each disc's radius from its centre, by
+    the closed-form distance of a point to a segment in numpy (independent of the compiled loop)."""
+    a, b = starts[:, None, None, :], ends[None, :, None, :]
+    c = centres[None, None, :, :]
+    d = b - a
+    length_sq = (d ** 2).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(np.where(length_sq > 0.0, ((c - a) * d).sum(-1) / length_sq, 0.0), 0.0, 1.0)
+    gap = np.hypot(*np.moveaxis(a + t[..., None] * d - c, -1, 0))
+    return np.all(gap >= radii - 1e-9, axis=-1)
+
+
 def _clear(a, b, centres, radii) -> bool:
-    """The segment a-b keeps each disc's radius from its centre (sampled densely: an independent test)."""
-    points = a + np.linspace(0.0, 1.0, 2001)[:, None] * (b - a)
-    distance = np.hypot(points[:, None, 0] - centres[None, :, 0], points[:, None, 1] - centres[None, :, 1])
-    return bool(np.all(distance >= radii[None, :] - 1e-3))
+    return bool(_clear_matrix(np.asarray(a, float)[None], np.asarray(b, float)[None], centres, radii)[0, 0])
 
 
 def _reference(start, goal, centres, radii, sides=12):
     """Shortest route lengths to the goal from every node, by networkx over the graph built in Python."""
     radii = leave_out_ends(start, goal, centres, radii)
     nodes = graph_nodes(start, goal, centres, radii, ROOM, WALL, sides)
+    clear = _clear_matrix(nodes, nodes, centres, radii)
     graph = nx.Graph()
     graph.add_nodes_from(range(len(nodes)))
     for i, j in itertools.combinations(range(len(nodes)), 2):
-        if _clear(nodes[i], nodes[j], centres, radii):
+        if clear[i, j]:
             graph.add_edge(i, j, weight=float(np.hypot(*(nodes[i] - nodes[j]))))
     return nodes, nx.single_source_dijkstra_path_length(graph, 1), radii
 
