@@ -31,6 +31,17 @@ def test_run_in_process_writes_metrics_trajectory_and_plot(tmp_path):
     assert (tmp_path / "trajectory.png").stat().st_size > 10_000
 
 
+def test_run_takes_the_control_period(tmp_path):
+    """``socnav run --dt 0.25`` steps the episode at 4 Hz, as ``socnav evaluate --dt`` does; a bad
+    period is an error naming the flag."""
+    result = socnav("run", "--scenario", EXAMPLE, "--planner", "sfm", "--dt", "0.25", "--no-gif", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    times = np.load(tmp_path / "trajectory.npz")["times"]
+    assert np.allclose(np.diff(times)[:-1], 0.25) and 0.0 < times[-1] - times[-2] <= 0.25  # the last ends on arrival
+    bad = socnav("run", "--scenario", EXAMPLE, "--dt", "0", "--out", str(tmp_path / "bad"))
+    assert bad.returncode != 0 and "--dt" in bad.stderr
+
+
 def test_evaluate_writes_the_results_of_each_episode_and_their_summary(tmp_path):
     """Each episode row is what ``run_episode`` gives for that scenario alone, and the summary
     counts those rows."""

@@ -19,9 +19,10 @@ from pathlib import Path
 from services.global_planner import registry as global_registry
 from services.planners import build_navigator, navigator, navigator_names
 from services.stack.inprocess import run_episode
+from services.tools.evaluate_cmd import MAX_DT, control_period
 from shared import scenarios
 from shared.cli import command_parser
-from shared.episode import write_episode
+from shared.episode import DEFAULT_DT, write_episode
 from shared.errors import ScenarioError
 
 
@@ -36,6 +37,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--distributed", action="store_true",
                         help="run each service as its own process over Zenoh (lockstep)")
     parser.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    parser.add_argument("--dt", type=float, default=DEFAULT_DT, metavar="SECONDS",
+                        help=f"control period and sim step, s, in (0, {MAX_DT:g}] (default {DEFAULT_DT}, 20 Hz), "
+                             "as socnav evaluate --dt; with --distributed every node gets it")
     parser.add_argument("--no-gif", dest="gif", action="store_false",
                         help="do not write trajectory.gif (in process)")
     parser.add_argument("--timeout", type=float, default=300.0,
@@ -56,15 +60,16 @@ def pick_scenario(path: str, name: str | None) -> scenarios.Scenario:
 def run(args: argparse.Namespace) -> int:
     scenario = pick_scenario(args.scenario, args.name)
     spec = navigator(args.planner, args.global_planner)
+    dt = control_period(args.dt)
     out = Path(args.out)
     if args.distributed:
         from services.stack.launch import run_distributed
 
         metrics = run_distributed(args.scenario, scenario.name, spec.name, out, args.timeout,
-                                  global_planner=args.global_planner)
+                                  dt=dt, global_planner=args.global_planner)
     else:
         planner, replanner = build_navigator(spec)
-        result = run_episode(scenario, planner, global_planner=replanner)
+        result = run_episode(scenario, planner, dt=dt, global_planner=replanner)
         metrics = write_episode(result, scenario, out, spec.name, {"local_planner": spec.local_planner,
                                                                    "global_planner": spec.global_planner},
                                 gif=args.gif)
