@@ -61,6 +61,7 @@ GOAL_AIM = GOAL_TOLERANCE - 0.05
 GOAL_AIM_CLEARANCE = 0.01
 """m: the aim keeps this much beyond the standing margin from a standing person."""
 GOAL_AIM_ITERATIONS = 8
+"""Pushes of the aim out of the nearest crowding person's clearance before giving up on it."""
 
 
 ARRIVAL_MISS = 0.1
@@ -89,9 +90,10 @@ class VOConfig:
         the moving margin allows) and the wished direction goes round those within
         ``detour_range`` m, ``detour_clearance`` m wider than their margin.
     route_sides: with people standing, the wished direction heads for the first waypoint of the
-        shortest route to the goal round every standing disc (``services.local_planner.route``, a
-        visibility graph of that many points round each disc, kept ``standing_margin +
-        detour_clearance`` from it) when the straight line to the goal is blocked; 0 turns it off.
+        shortest route to the goal round the standing discs (the nearest ``ROUTE_MAX_DISCS``;
+        ``services.local_planner.route``, a visibility graph of that many points round each disc,
+        kept ``standing_margin + detour_clearance`` from it) when the straight line to the goal is
+        blocked; 0 turns it off.
     stop_decel: m/s^2, arrival profile.
     lookahead: m, distance along the global path of the followed point.
     temperature: > 0 (the default 0.1) commands the average of the candidates within
