@@ -64,6 +64,12 @@ class WorldView:
         return discs[discs[:, 2] > 0.0]
 
 
+def people_in_view(view: WorldView) -> bool:
+    """Whether the view holds any pedestrian (padding rows of radius 0 do not count)."""
+    pedestrians = np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)
+    return bool(np.any(pedestrians[:, 2] > 0.0))
+
+
 class ControlPeriod:
     """The control period from consecutive view times, for planners that integrate over it.
 

@@ -339,8 +339,8 @@ def test_no_stall_near_the_goal_or_without_a_window():
 
 def test_the_stall_settings_are_checked():
     for field, bad in (("stall_window", -1.0), ("stall_window", math.inf), ("stall_progress", 0.0),
-                       ("stall_progress", math.nan), ("periods_in_horizon", -1.0), ("max_period", -0.1),
-                       ("max_period", math.nan)):
+                       ("stall_progress", math.nan), ("periods_in_horizon", -1.0), ("max_crowd_period", -0.1),
+                       ("max_crowd_period", math.nan)):
         with pytest.raises(ConfigError, match=field):
             FallbackConfig(**{field: bad})
 
@@ -359,29 +359,37 @@ def test_the_collision_horizon_grows_by_the_control_period_read_from_the_views()
     assert _drive(plain, [_set("support_gap", 0.0)] * 3, dt=0.25, view=view) == ["proposer"] * 3
 
 
+CROWDED = _view(obstacles=(), pedestrians=((3.0, 9.0, 0.3, 0.0, 0.0),))
+"""A person standing well clear of the robot's way: no other check fails."""
+
+
 @pytest.mark.parametrize("dt, expert_ticks", [(0.25, 5), (0.15, 0), (0.1, 0), (0.05, 0)])
-def test_beyond_the_longest_control_period_the_expert_drives(dt, expert_ticks):
-    """With ``max_period`` 0.15 s the expert drives from the second view on at 4 Hz (the first has
-    no period yet) and the reason is ``period``; at 0.15 s and faster the model keeps driving."""
-    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(max_period=0.15))
-    sources = _drive(planner, [_set("support_gap", 0.0)] * 6, dt=dt)
+def test_beyond_the_longest_control_period_in_a_crowd_the_expert_drives(dt, expert_ticks):
+    """With ``max_crowd_period`` 0.15 s and a person in view the expert drives from the second view
+    on at 4 Hz (the first has no period yet) and the reason is ``period``; at 0.15 s and faster the
+    model keeps driving."""
+    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(max_crowd_period=0.15))
+    sources = _drive(planner, [_set("support_gap", 0.0)] * 6, dt=dt, view=CROWDED)
     assert sources.count("sfm") == expert_ticks and sources[0] == "proposer"
     assert planner.reasons[FallbackReason.PERIOD] == expert_ticks
     assert str(FallbackReason.PERIOD) == "period"
 
 
-def test_a_pause_is_not_a_control_period_and_the_model_gets_control_back_after_the_hold():
-    """A gap beyond MAX_PERIOD (a paused loop) does not hand over; a spell at 4 Hz does, and back at
-    20 Hz the model drives again once its proposals have passed for ``hold`` s."""
-    planner = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig(max_period=0.15, hold=0.5))
+def test_the_period_check_needs_people_in_view_and_a_period_not_a_pause():
+    """Without people (a room of obstacles, where the learner was as good at 4 Hz) the model keeps
+    driving at 4 Hz; a gap beyond MAX_PERIOD (a paused loop) does not hand over; after a spell at
+    4 Hz among people the model drives again at 20 Hz once its proposals passed for ``hold`` s."""
     ok = _set("support_gap", 0.0)
-    assert _drive(planner, [ok] * 2, dt=1.0) == ["proposer"] * 2
-    slow = _drive(planner, [ok] * 3, dt=0.25, t0=2.0)
-    fast = _drive(planner, [ok] * 14, dt=0.05, t0=2.55)
+    config = FallbackConfig(max_crowd_period=0.15, hold=0.5)
+    assert _drive(FallbackPlanner(Scripted(), SFMExpert(), config), [ok] * 4, dt=0.25) == ["proposer"] * 4
+    planner = FallbackPlanner(Scripted(), SFMExpert(), config)
+    assert _drive(planner, [ok] * 2, dt=1.0, view=CROWDED) == ["proposer"] * 2
+    slow = _drive(planner, [ok] * 3, dt=0.25, t0=2.0, view=CROWDED)
+    fast = _drive(planner, [ok] * 14, dt=0.05, t0=2.55, view=CROWDED)
     assert slow == ["proposer", "sfm", "sfm"]
     assert fast == ["sfm"] * 9 + ["proposer"] * 5  # the last doubt at 2.5 s, handed back at 3.0 s
     unlimited = FallbackPlanner(Scripted(), SFMExpert(), FallbackConfig())
-    assert _drive(unlimited, [ok] * 4, dt=0.25) == ["proposer"] * 4
+    assert _drive(unlimited, [ok] * 4, dt=0.25, view=CROWDED) == ["proposer"] * 4
 
 
 class EagerVO:
@@ -405,7 +413,7 @@ def test_an_expert_that_only_observes_while_the_model_drives_gives_the_same_epis
     the ticks it drives: bit for bit the episode of stepping it on every tick."""
     from services.local_planner.registry import CROWD_FALLBACK
     scenario = scenarios.generate("circle-crossing", 1, 6)[0]  # vo drives 4 of 42 ticks at 4 Hz
-    config = FallbackConfig(**{**CROWD_FALLBACK, "max_period": 0.0})  # else vo drives every tick at 4 Hz
+    config = FallbackConfig(**{**CROWD_FALLBACK, "max_crowd_period": 0.0})  # else vo drives every tick at 4 Hz
     lazy = FallbackPlanner(registry.make("cnp-crowd"), registry.make("vo"), config)
     eager = FallbackPlanner(registry.make("cnp-crowd"), EagerVO(), config)
     assert lazy._lazy_expert and not eager._lazy_expert

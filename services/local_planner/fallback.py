@@ -30,11 +30,12 @@ does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the las
 collision check's horizon: a command is held for one period before the next decision, which at
 4 Hz is half of a 0.5 s horizon.
 
-A fifth check is about the loop, not the view (off unless ``max_period`` > 0): the control period,
-read from the views' time stamps, is longer than ``max_period``. A model trained on demonstrations
-at 20 Hz has never seen what its command does when held for 0.25 s, and measured it does worse
-than its expert there (README, crowd section), so the expert drives at such periods; a gap longer
-than ``MAX_PERIOD`` is a pause, not a period, and does not count.
+A fifth check is about the loop (off unless ``max_crowd_period`` > 0): with a person in view, the
+control period, read from the views' time stamps, is longer than ``max_crowd_period``. A model
+trained on demonstrations at 20 Hz has never seen what its command does when held for 0.25 s, and
+among people it measured worse than its expert there (README, crowd section), so the expert
+drives; in rooms of obstacles alone it was not, and keeps driving. A gap longer than
+``MAX_PERIOD`` is a pause, not a period, and does not count.
 
 A fourth check is about progress, not the proposal (off unless ``stall_window`` > 0): the robot,
 more than 0.5 m from the goal, came less than ``stall_progress`` m closer to it over the last
@@ -60,7 +61,7 @@ from enum import StrEnum
 import numpy as np
 
 from shared.errors import ConfigError, require_numbers
-from shared.planning import ROBOT_RADIUS, ControlPeriod, LocalPlanner, Twist, WorldView
+from shared.planning import ROBOT_RADIUS, ControlPeriod, LocalPlanner, Twist, WorldView, people_in_view
 
 
 class FallbackReason(StrEnum):
@@ -90,13 +91,13 @@ class FallbackConfig:
     stall_window: float = 0.0
     stall_progress: float = 0.2
     periods_in_horizon: float = 0.0
-    max_period: float = 0.0
+    max_crowd_period: float = 0.0
 
     def __post_init__(self) -> None:
         require_numbers("FallbackConfig", {"hold": self.hold, "stall_window": self.stall_window,
                                            "periods_in_horizon": self.periods_in_horizon,
                                            "pedestrian_horizon": self.pedestrian_horizon,
-                                           "max_period": self.max_period}, strict=False)
+                                           "max_crowd_period": self.max_crowd_period}, strict=False)
         require_numbers("FallbackConfig", {"stall_progress": self.stall_progress})
         require_numbers("FallbackConfig", {"release": self.release})
         if self.release > 1.0:
@@ -208,7 +209,8 @@ class FallbackPlanner:
         """Why the learned ``twist`` for ``view`` is not trusted under ``config``'s thresholds
         (default: the planner's own, the hand-over ones), or None."""
         cfg = config or self.config
-        if cfg.max_period > 0.0 and cfg.max_period + TIME_TOLERANCE < self._loop_period <= MAX_PERIOD:
+        if (cfg.max_crowd_period > 0.0 and cfg.max_crowd_period + TIME_TOLERANCE < self._loop_period <= MAX_PERIOD
+                and people_in_view(view)):
             return FallbackReason.PERIOD
         support_gap = getattr(self.learned, "last_support_gap", math.nan)
         input_z = getattr(self.learned, "last_input_z", math.nan)

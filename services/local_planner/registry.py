@@ -100,7 +100,7 @@ those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 s
 
 
 CROWD_FALLBACK = {**PATH_FALLBACK, "horizon": 1.0 / 1.5, "pedestrian_horizon": 1.0, "stall_window": 2.0,
-                  "periods_in_horizon": 1.0, "max_period": 0.15}
+                  "periods_in_horizon": 1.0, "max_crowd_period": 0.15}
 """``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, with the horizon
 the time to brake from ``cnp-crowd``'s and ``vo``'s 1.0 m/s at 1.5 m/s^2 (with 0.5 s, the time
 from 0.8 m/s, ``vo`` took over 0.55 s before a contact it could no longer avoid), plus the stall
@@ -114,9 +114,10 @@ outcome there (``multi``, ``multi-static``, 5 humans invisible and visible, 20 h
 a 1.0 s look ahead (``pedestrian_horizon``): among 20 humans who do not see the robot, ``vo`` needs
 the extra time to get out of a person's way (chosen on 600 validation scenes of seeds 3030, 4040
 and 5050; figures in the README's crowd section). Obstacles keep the shorter horizon, so rooms
-without people drive as before. At control periods beyond 0.15 s ``vo`` drives (``max_period``):
-the learned planners saw 20 Hz demonstrations only; at 10 Hz the guarded learner matched 20 Hz,
-at 4 Hz it fell behind ``vo`` alone on every crowd suite (README)."""
+without people drive as before. At control periods beyond 0.15 s ``vo`` drives while people are in view
+(``max_crowd_period``): the learned planners saw 20 Hz demonstrations only; at 10 Hz the guarded
+learner matched 20 Hz, at 4 Hz it fell behind ``vo`` alone on every crowd suite (README) but not
+in rooms of obstacles (``multi`` 1.000 either way)."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")

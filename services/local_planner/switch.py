@@ -15,18 +15,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from shared.planning import LocalPlanner, Twist, WorldView
+from shared.planning import LocalPlanner, Twist, WorldView, people_in_view
 
 FORWARDED = ("last_sigma", "last_input_z", "last_support_gap", "last_context", "last_agents")
 """The chosen planner's per-step readings the switch passes on (NaN or 0 when it has none)."""
-
-
-def people_in_view(view: WorldView) -> bool:
-    """Whether the view holds any pedestrian (padding rows of radius 0 do not count)."""
-    pedestrians = np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)
-    return bool(np.any(pedestrians[:, 2] > 0.0))
 
 
 class SceneSwitch:
