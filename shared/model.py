@@ -10,7 +10,8 @@ FFNN: the paper's 5-layer baseline (4 hidden layers + output), same inputs, no c
 
 Checkpoints carry the model kind, its config, the input/output normalisation and training
 metadata, and are written atomically (temp file + ``os.replace``). Loading checks all of it and
-raises :class:`CheckpointError` with a clear message.
+raises :class:`CheckpointError` with a clear message. ``shared.checkpoint_file`` reads the same
+files without torch, for the planners whose networks run in numpy.
 """
 
 from __future__ import annotations
@@ -26,13 +27,23 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shared.errors import SocnavError
+from shared.checkpoint_file import CHECKPOINT_VERSION, KINDS, CheckpointError
 
-CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(SocnavError, ValueError):
-    """A checkpoint is missing, corrupt, of the wrong kind or does not match its config."""
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "CNP",
+    "FFNN",
+    "MODEL_TYPES",
+    "CNPConfig",
+    "Checkpoint",
+    "CheckpointError",
+    "FFNNConfig",
+    "Normaliser",
+    "gaussian_nll",
+    "load_checkpoint",
+    "save_checkpoint",
+    "weights_digest",
+]
 
 
 @dataclass(frozen=True)
@@ -172,6 +183,7 @@ class Normaliser:
 
 
 MODEL_TYPES: dict[str, tuple[type[nn.Module], type]] = {"cnp": (CNP, CNPConfig), "ffnn": (FFNN, FFNNConfig)}
+assert tuple(MODEL_TYPES) == KINDS, "shared.checkpoint_file.KINDS lists the model kinds"
 
 
 @dataclass

@@ -67,15 +67,16 @@ def test_agent_views_and_obstacle_scenes_hold_what_the_curve_says():
 
 
 def test_services_that_run_no_model_do_not_import_torch():
-    """The sim, pedestrians, recorder and an ``sfm`` local planner (and the CLI that starts them)
-    never load torch; the global planner, which runs the CNP, does."""
+    """The sim, pedestrians, recorder, an ``sfm`` local planner and ``cnp``'s (its models run in
+    numpy; and the CLI that starts them) never load torch; the global planner, which runs the CNP
+    in torch, does."""
     code = ("import sys\n"
             "import services.cli, services.sim.node, services.pedestrians.node, services.recorder.node\n"
             "import services.local_planner.node\n"
             "from services.local_planner import registry\n"
             "from services.pedestrians import make_crowd\n"
             "from shared import scenarios\n"
-            "registry.make('sfm'); registry.make('vo')\n"
+            "registry.make('sfm'); registry.make('vo'); registry.make('cnp-switch-fallback')\n"
             "make_crowd(scenarios.generate('crowd', 1, 0)[0])\n"
             "assert 'torch' not in sys.modules, 'torch imported'\n"
             "import services.global_planner.node\n"
@@ -85,12 +86,12 @@ def test_services_that_run_no_model_do_not_import_torch():
 
 
 @pytest.mark.slow
-def test_every_service_process_stays_under_300_mb_and_only_model_runners_load_torch(tmp_path):
+def test_every_service_process_stays_under_300_mb_and_only_the_global_planner_loads_torch(tmp_path):
     figures = bench_growth.bench_memory(1)
     for name in ("router", "sim", "pedestrians", "global_planner", "local_planner_sfm", "local_planner_cnp",
                  "recorder"):
         assert 0 < figures[f"rss_{name}_mb"]["value"] <= bench_growth.RSS_LIMIT_MB, name
-        expected = name in ("global_planner", "local_planner_cnp")
+        expected = name == "global_planner"
         assert figures[f"torch_loaded_{name}"]["value"] == float(expected), name
 
 

@@ -23,7 +23,7 @@ from shared import scenarios
 from shared.checks import check_local_planner, view
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
-from shared.model import CNP, CNPConfig
+from shared.model import CNP, CNPConfig, load_checkpoint
 
 FEW = {"steps": 12, "batch": 64, "hidden": (16, 16), "latent": 16, "eval_every": 5, "path_blend": 0.5}
 ROBOT = np.array([[0.0, 0.0, 0.0, 0.3, 0.1, 0.0]])
@@ -89,7 +89,8 @@ def test_a_tiny_crowd_model_trains_and_the_planner_matches_torch(crowd_data, tmp
     meta = train("crowd-local", crowd_data, out, seed=2, progress=False, features=("goal", "walls"), **FEW)
     assert np.isfinite(meta["metrics"]["val_rmse"])
     planner = PathCNPLocalPlanner(out)
-    assert planner.checkpoint.meta["agents"] is True and planner.checkpoint.model.config.agent_dim == AGENT_DIM
+    trained = load_checkpoint(out)
+    assert planner.checkpoint.meta["agents"] is True and trained.model.config.agent_dim == AGENT_DIM
     check_local_planner(lambda: PathCNPLocalPlanner(out))
     pedestrians = np.array([[0.5, 2.0, 0.3, 0.0, -1.0], [-1.0, 3.0, 0.3, 1.0, 0.0]])
     scene = view(pedestrians=pedestrians)
@@ -98,8 +99,8 @@ def test_a_tiny_crowd_model_trains_and_the_planner_matches_torch(crowd_data, tmp
     tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians)
     u = view_features(scene, planner.features)
     cu, cy = path_context(None, scene.robot, scene.goal, pedestrians, planner.features, scene.room)
-    norm = planner.checkpoint.normaliser
-    model = planner.checkpoint.model.double()
+    norm = trained.normaliser
+    model = trained.model.double()
     with torch.no_grad():
         mean, _ = model(
             torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),

@@ -33,7 +33,9 @@ The CNP is conditioned on a fixed context set (random (input, velocity) pairs fr
 training set, stored in the checkpoint): context drawn from the same demonstration makes the
 decoder lean on it and fail in closed loop. With a fixed context the representation r is a
 constant, so at load time r, the input normalisation and the decoder's first layer are folded
-into one affine map and ``step()`` is a small numpy MLP.
+into one affine map and ``step()`` is a small numpy MLP. The planners read their checkpoints with
+``shared.checkpoint_file`` (no torch: the process that drives the robot stays small); only
+``cnp-local`` loads torch, once, to encode its stored context as it was trained.
 
 ``step()`` always returns a finite twist with speed <= ``max_speed`` and keeps no state between
 steps (so it assumes no control period); the model's sigma (m/s) and the largest normalised input
@@ -49,10 +51,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from shared.checkpoint_file import CheckpointData, CheckpointError, linears, read_checkpoint
 from shared.errors import ConfigError
-from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import Twist, WorldView
 
 ROLE = "local"
@@ -222,11 +223,6 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
     return np.array([v for n in names for v in parts[n]], dtype=np.float64)
 
 
-def _linears(sequential: torch.nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-    return [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy())
-            for m in sequential if isinstance(m, torch.nn.Linear)]
-
-
 def limited_twist(mean: np.ndarray, max_speed: float) -> Twist:
     """A model's (vx, vy) as a twist: zero if not finite, scaled down to ``max_speed`` if faster."""
     vx, vy = float(mean[0]), float(mean[1])
@@ -251,24 +247,24 @@ def context_digest(context_u: list, context_y: list) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def check_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...]:
+def check_local(checkpoint: CheckpointData, path: str | Path) -> tuple[str, ...]:
     """Validate a local checkpoint's features and shapes; returns its feature names."""
     names = checkpoint.meta.get("features")
     if not isinstance(names, (list, tuple)) or not names or any(n not in FEATURES for n in names):
         raise CheckpointError(f"{path}: meta.features {names!r} is not a list of {list(FEATURES)}")
-    config = checkpoint.model.config
-    if config.in_dim != in_dim(names):
-        raise CheckpointError(f"{path}: in_dim {config.in_dim} does not match features {list(names)} "
+    width, out_dim = checkpoint.config["in_dim"], checkpoint.config["out_dim"]
+    if width != in_dim(names):
+        raise CheckpointError(f"{path}: in_dim {width} does not match features {list(names)} "
                               f"({in_dim(names)} inputs)")
-    if config.out_dim != len(OUTPUTS):
-        raise CheckpointError(f"{path}: out_dim {config.out_dim}, a local planner outputs {len(OUTPUTS)} (vx, vy)")
-    if isinstance(checkpoint.model, CNP):
+    if out_dim != len(OUTPUTS):
+        raise CheckpointError(f"{path}: out_dim {out_dim}, a local planner outputs {len(OUTPUTS)} (vx, vy)")
+    if checkpoint.kind == "cnp":
         u, y = checkpoint.meta.get("context_u"), checkpoint.meta.get("context_y")
         try:
             u, y = np.asarray(u, dtype=np.float64), np.asarray(y, dtype=np.float64)
         except (TypeError, ValueError):
             raise CheckpointError(f"{path}: meta.context_u/context_y are not numeric arrays") from None
-        if u.ndim != 2 or u.shape[1] != config.in_dim or y.shape != (len(u), config.out_dim) or not len(u):
+        if u.ndim != 2 or u.shape[1] != width or y.shape != (len(u), out_dim) or not len(u):
             raise CheckpointError(f"{path}: context set shapes {u.shape}, {y.shape} do not match the model")
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
             raise CheckpointError(f"{path}: context set holds non-finite values")
@@ -285,7 +281,8 @@ class LearnedLocalPlanner:
 
     def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS[self.kind]
-        self.checkpoint = load_checkpoint(path, role=ROLE, kind=self.kind)
+        self.path = path
+        self.checkpoint = read_checkpoint(path, role=ROLE, kind=self.kind)
         self.features = check_local(self.checkpoint, path)
         self.max_speed = float(max_speed if max_speed is not None else self.checkpoint.meta.get("max_speed", MAX_SPEED))
         norm = self.checkpoint.normaliser
@@ -335,16 +332,20 @@ class CNPLocalPlanner(LearnedLocalPlanner):
     name = "cnp-local"
 
     def _layers(self):
-        model: CNP = self.checkpoint.model
-        norm = self.checkpoint.normaliser
+        import torch
+
+        from shared.model import load_checkpoint
+        trained = load_checkpoint(self.path, role=ROLE, kind=self.kind)
+        norm = trained.normaliser
         u = torch.tensor(self.checkpoint.meta["context_u"], dtype=torch.float32)
         y = torch.tensor(self.checkpoint.meta["context_y"], dtype=torch.float32)
         with torch.no_grad():
-            self.r = model.encode(norm.u(u)[None], norm.y(y)[None])[0].double().numpy()
-        layers = _linears(model.decoder)
+            self.r = trained.model.encode(norm.u(u)[None], norm.y(y)[None])[0].double().numpy()
+        config = self.checkpoint.config
+        latent = int(config["latent"])
+        layers = linears(self.checkpoint, "decoder", self.path, latent + int(config["in_dim"]), 2 * len(OUTPUTS))
         weight, bias = layers[0]
-        latent = model.config.latent
-        self._sigma_floor = model.config.sigma_floor
+        self._sigma_floor = float(config["sigma_floor"])
         return [(weight[:, latent:], bias + weight[:, :latent] @ self.r), *layers[1:]]
 
     def _output(self, h):
@@ -360,8 +361,7 @@ class FFNNLocalPlanner(LearnedLocalPlanner):
     name = "ffnn-local"
 
     def _layers(self):
-        model: FFNN = self.checkpoint.model
-        return _linears(model.net)
+        return linears(self.checkpoint, "net", self.path, int(self.checkpoint.config["in_dim"]), len(OUTPUTS))
 
     def _output(self, h):
         return h * self._y_std + self._y_mean, np.full(2, math.nan)
@@ -452,16 +452,16 @@ def path_context(path: np.ndarray | None, robot: np.ndarray, goal: np.ndarray, d
     return u, path_velocities(points, tangents, goal, max_speed, stop_decel)
 
 
-def check_path_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...]:
+def check_path_local(checkpoint: CheckpointData, path: str | Path) -> tuple[str, ...]:
     """Validate a ``cnp-path`` checkpoint (features, shapes, its path-context settings); returns its features."""
     names = checkpoint.meta.get("features")
     if not isinstance(names, (list, tuple)) or not names or any(n not in FEATURES for n in names):
         raise CheckpointError(f"{path}: meta.features {names!r} is not a list of {list(FEATURES)}")
-    if not isinstance(checkpoint.model, CNP) or checkpoint.meta.get("planner") != "cnp-path":
+    if checkpoint.kind != "cnp" or checkpoint.meta.get("planner") != "cnp-path":
         raise CheckpointError(f"{path}: meta.planner {checkpoint.meta.get('planner')!r} is not a 'cnp-path' CNP")
-    config = checkpoint.model.config
-    if config.in_dim != in_dim(names) or config.out_dim != len(OUTPUTS):
-        raise CheckpointError(f"{path}: in_dim/out_dim {config.in_dim}/{config.out_dim} do not match features "
+    width, out_dim = checkpoint.config["in_dim"], checkpoint.config["out_dim"]
+    if width != in_dim(names) or out_dim != len(OUTPUTS):
+        raise CheckpointError(f"{path}: in_dim/out_dim {width}/{out_dim} do not match features "
                               f"{list(names)} and outputs {list(OUTPUTS)}")
     low, high = checkpoint.meta.get("input_low"), checkpoint.meta.get("input_high")
     if low is not None or high is not None:
@@ -469,8 +469,8 @@ def check_path_local(checkpoint: Checkpoint, path: str | Path) -> tuple[str, ...
             low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
         except (TypeError, ValueError):
             raise CheckpointError(f"{path}: meta.input_low/input_high are not numeric arrays") from None
-        if low.shape != (config.in_dim,) or high.shape != (config.in_dim,) or not np.all(low <= high):
-            raise CheckpointError(f"{path}: meta.input_low/input_high must be {config.in_dim} bounds with low <= high")
+        if low.shape != (width,) or high.shape != (width,) or not np.all(low <= high):
+            raise CheckpointError(f"{path}: meta.input_low/input_high must be {width} bounds with low <= high")
     for key in ("context_spacing", "context_points", "stop_decel"):
         value = checkpoint.meta.get(key)
         if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
@@ -495,7 +495,7 @@ class PathCNPLocalPlanner:
 
     def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
         path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_path.pt"
-        self.checkpoint = load_checkpoint(path, role=ROLE, kind=self.kind)
+        self.checkpoint = read_checkpoint(path, role=ROLE, kind=self.kind)
         self.features = check_path_local(self.checkpoint, path)
         meta = self.checkpoint.meta
         self.max_speed = float(max_speed if max_speed is not None else meta.get("max_speed", MAX_SPEED))
@@ -504,13 +504,17 @@ class PathCNPLocalPlanner:
         norm = self.checkpoint.normaliser
         self._u_mean, self._u_std = np.array(norm.u_mean), np.array(norm.u_std)
         self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
-        model: CNP = self.checkpoint.model
-        self._latent, self._sigma_floor = model.config.latent, model.config.sigma_floor
+        config = self.checkpoint.config
+        self._latent, self._sigma_floor = int(config.get("latent", 128)), float(config.get("sigma_floor", 0.01))
         ranged = "input_low" in meta and "input_high" in meta
         self._low = np.array(meta["input_low"], dtype=np.float64) if ranged else None
         self._high = np.array(meta["input_high"], dtype=np.float64) if ranged else None
-        self._encoder, self._decoder = _linears(model.encoder), _linears(model.decoder)
-        self._agents = _linears(model.agents) if model.config.agent_dim else None
+        width, out_dim, agent_dim = int(config["in_dim"]), int(config["out_dim"]), int(config.get("agent_dim", 0))
+        agent_width = 2 * int(config.get("agent_latent", 64)) if agent_dim else 0
+        self._encoder = linears(self.checkpoint, "encoder", path, width + out_dim, self._latent)
+        self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width, 2 * out_dim)
+        self._agents = (linears(self.checkpoint, "agents", path, agent_dim, int(config.get("agent_latent", 64)))
+                        if agent_dim else None)
         self.reset()
 
     def reset(self) -> None:
