@@ -31,6 +31,10 @@ ALIVE_ALL = f"{ROOT}/alive/*"
 STATUS_ALL = f"{ROOT}/status/*"
 DIAG_PING = f"{ROOT}-diag/ping"
 DIAG_PONG = f"{ROOT}-diag/pong"
+DIAG_TICK = f"{ROOT}-diag/tick"
+"""``socnav bus answer``: input i of a transport-only lockstep tick on ``DIAG_TICK/<i>``."""
+DIAG_ANSWER = f"{ROOT}-diag/answer"
+"""``socnav bus answer --name N`` answers each tick on ``DIAG_ANSWER/<N>``."""
 """Round-trip probes (``socnav bus ping|pong``): raw bytes, outside ``socnav/**`` so recordings
 and decoders never see them."""
 

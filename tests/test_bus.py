@@ -14,7 +14,7 @@ import time
 import pytest
 
 from helpers import REPO, connect_flags, wait_until
-from services.tools.bus_cmd import measure_round_trips
+from services.tools.bus_cmd import measure_lockstep_pace, measure_round_trips
 from shared import keys
 from shared.bus import (
     DEFAULT_LEASE_MS,
@@ -24,7 +24,7 @@ from shared.bus import (
     add_zenoh_arguments,
     options_from_args,
 )
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SocnavError
 from shared.examples import example_messages as sample_messages
 from shared.messages import Goal, Message, VelocityCommand, decode_any
 
@@ -279,6 +279,31 @@ def test_paced_probes_go_out_one_interval_apart(processes, zenoh_hub):
     result = measure_round_trips(bus, 20, timeout=5.0, warmup=5, interval=0.03)
     assert time.perf_counter() - began >= 24 * 0.03
     assert result["probes"] == 20 and result["lost"] == 0 and result["median_ms"] > 0
+
+
+def test_the_transport_lockstep_pace_waits_for_every_answer(processes, zenoh_hub):
+    """Two ``socnav bus answer`` processes each answer a tick only once its four inputs are in;
+    every tick of the loop is answered by both, and a name nobody answers under is named."""
+    bus, endpoint = zenoh_hub
+    names = ["first", "second"]
+    for name in names:
+        processes.wait_text(processes.socnav("bus", "answer", "--inputs", "4", "--name", name,
+                                             *connect_flags(endpoint)), "# listening")
+    assert wait_until(lambda: all(any(reply.ok is not None for reply in bus.session.liveliness().get(
+        keys.alive(f"answer-{n}"), timeout=1)) for n in names), 30), "the answer processes never came alive"
+    result = measure_lockstep_pace(bus, 4, names, 300, warmup=20)
+    assert result["ticks"] == 300 and result["participants"] == 2 and result["ticks_per_s"] > 0
+    with pytest.raises(SocnavError, match="not answered by third"):
+        measure_lockstep_pace(bus, 4, [*names, "third"], 1, warmup=0, timeout=0.3)
+    with pytest.raises(SocnavError, match="not answered by first, second"):
+        measure_lockstep_pace(bus, 3, names, 1, warmup=0, timeout=0.3)  # they wait for a fourth
+
+
+def test_an_answer_process_rejects_a_bad_input_count(processes, zenoh_hub):
+    _bus, endpoint = zenoh_hub
+    answer = processes.socnav("bus", "answer", "--inputs", "0", *connect_flags(endpoint))
+    assert processes.exit_code(answer, 60) != 0
+    assert "--inputs" in answer.stderr.read()
 
 
 def test_ping_without_a_pong_reports_every_probe_lost(zenoh_hub):

@@ -17,7 +17,10 @@ run (default: all).
   SFM local planner as processes, 5 pedestrians), from the first tick to the outcome; the same
   with ``cnp`` (the global planner a fourth process in the loop); both against the target of
   2,000 ticks/s, beside the same episode in process and with the three services composed into
-  one process (``socnav compose``: one Zenoh session, ``lockstep_composed_ticks_per_s``).
+  one process (``socnav compose``: one Zenoh session, ``lockstep_composed_ticks_per_s``), and the
+  transport's own pace for the same loop with nothing to do: a tick of four inputs to two
+  ``socnav bus answer`` processes through a router (``lockstep_zenoh_ticks_per_s``, the stack's
+  topology) and over direct peer links (``lockstep_zenoh_peer_ticks_per_s``).
 - ``collect``: seconds for 1000 ``paper`` demonstrations with the batch engine (file writing
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
@@ -297,6 +300,67 @@ def composed_lockstep(scenario_file: Path, out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+TRANSPORT_INPUTS, TRANSPORT_PARTICIPANTS = 4, ("pedestrians", "planner")
+"""The lockstep loop's shape: the sim's four inputs per tick (state, obstacles, goal, clock), two participants."""
+
+
+def transport_lockstep_pace(peer: bool, ticks: int) -> float:
+    """Ticks/s of the lockstep loop over bare Zenoh: this process (the sim) and a ``socnav bus
+    answer`` process per participant, all clients of one router on loopback, or (``peer``) peers
+    that each listen on loopback and connect to the others directly (no router on the path)."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from services.stack.launch import REPO
+    from services.tools.bus_cmd import measure_lockstep_pace
+    from shared import keys
+    from shared.bus import Bus, ZenohOptions
+
+    def free_port() -> int:
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            return probe.getsockname()[1]
+
+    router = None if peer else Bus.open_router(ZenohOptions(listen=["tcp/127.0.0.1:0"], multicast=False))
+    ports = [free_port() for _ in range(len(TRANSPORT_PARTICIPANTS) + 1)] if peer else []
+    children = []
+    try:
+        for i, name in enumerate(TRANSPORT_PARTICIPANTS):
+            if peer:
+                flags = ["--mode", "peer", "--listen", f"tcp/127.0.0.1:{ports[i + 1]}",
+                         *[f"--connect=tcp/127.0.0.1:{p}" for p in ports[:i + 1]]]
+            else:
+                flags = ["--mode", "client", "--connect", next(e for e in router.endpoints() if e.startswith("tcp/"))]
+            children.append(subprocess.Popen(
+                [sys.executable, "-m", "services.cli", "--log-level", "WARNING", "bus", "answer",
+                 "--inputs", str(TRANSPORT_INPUTS), "--name", name, *flags, "--no-multicast"],
+                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True))
+        options = (ZenohOptions(mode="peer", listen=[f"tcp/127.0.0.1:{ports[0]}"], multicast=False) if peer else
+                   ZenohOptions(mode="client", connect=[next(e for e in router.endpoints() if e.startswith("tcp/"))],
+                                multicast=False))
+        with Bus.open(options) as bus:
+            alive = {name: threading.Event() for name in TRANSPORT_PARTICIPANTS}
+            for name, event in alive.items():
+                bus.watch_liveliness(keys.alive(f"answer-{name}"), lambda _k, up, e=event: up and e.set())
+            for name, event in alive.items():
+                if not event.wait(30.0):
+                    raise SocnavError(f"bench lockstep (transport): 'socnav bus answer --name {name}' never came alive")
+            return measure_lockstep_pace(bus, TRANSPORT_INPUTS, list(TRANSPORT_PARTICIPANTS), ticks)["ticks_per_s"]
+    finally:
+        for child in children:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGTERM)
+            try:
+                child.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+        if router is not None:
+            router.close()
+
+
 def bench_lockstep(repeat: int) -> Figures:
     """A distributed lockstep episode (sim, pedestrians and SFM local planner as processes; then
     ``cnp``, whose global planner joins the loop): ticks per second of wall time from the first
@@ -325,6 +389,8 @@ def bench_lockstep(repeat: int) -> Figures:
         for i in range(max(1, repeat)):
             best = max(best, composed_lockstep(scenario_file, Path(tmp) / f"composed{i}")["ticks_per_s"])
         figures["lockstep_composed_ticks_per_s"] = figure(best, "ticks/s")
+    for peer, name in ((False, "lockstep_zenoh_ticks_per_s"), (True, "lockstep_zenoh_peer_ticks_per_s")):
+        figures[name] = figure(max(transport_lockstep_pace(peer, 2000) for _ in range(max(1, repeat))), "ticks/s")
     for planner, name in (("sfm", "lockstep_inprocess_ticks_per_s"), ("cnp", "lockstep_cnp_inprocess_ticks_per_s")):
         spec = navigator(planner)
         best = 0.0

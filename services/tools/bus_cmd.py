@@ -1,5 +1,7 @@
-"""``socnav bus echo|alive|ping|pong``: look at what is on the bus, decoded and validated, and
-measure round trips (``pong`` echoes ``ping``'s probes, as Zenoh's z_ping / z_pong do)."""
+"""``socnav bus echo|alive|ping|pong|answer``: look at what is on the bus, decoded and validated,
+and measure round trips (``pong`` echoes ``ping``'s probes, as Zenoh's z_ping / z_pong do) and the
+transport's own lockstep pace (``answer``: a participant that does nothing but answer each tick
+once all its inputs are in; :func:`measure_lockstep_pace` drives it)."""
 
 from __future__ import annotations
 
@@ -13,8 +15,8 @@ import threading
 import time
 
 from shared import keys
-from shared.bus import CONTROL, Bus, add_zenoh_arguments, options_from_args
-from shared.errors import ConfigError, DecodeError
+from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, options_from_args
+from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 
 
@@ -41,6 +43,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ping.add_argument("--interval", type=float, default=0.0, metavar="SECONDS",
                       help="pace the probes this far apart, s (default 0: back to back; 0.05 for a 20 Hz loop)")
     add_zenoh_arguments(ping)
+    answer = sub.add_parser("answer", help=f"answer each tick on {keys.DIAG_ANSWER}/NAME once all its inputs "
+                                           f"on {keys.DIAG_TICK}/* are in (no decoding, no work)")
+    answer.add_argument("--inputs", type=int, default=4, help="inputs per tick (default 4, as the sim sends)")
+    answer.add_argument("--name", default="answer", help="this participant's name (default answer)")
+    add_zenoh_arguments(answer)
     return parser
 
 
@@ -85,6 +92,68 @@ def measure_round_trips(bus: Bus, count: int, size: int = 64, timeout: float = 1
             "p99_ms": rtts[min(len(rtts) - 1, int(0.99 * len(rtts)))], "min_ms": rtts[0], "max_ms": rtts[-1]}
 
 
+def measure_lockstep_pace(bus: Bus, inputs: int, names: list[str], ticks: int, warmup: int = 100,
+                          timeout: float = 5.0) -> dict:
+    """Ticks per second of a lockstep loop over bare Zenoh: each tick puts ``inputs`` payloads
+    (RELIABLE, as the sim's), and the next starts once every ``socnav bus answer`` in ``names``
+    has answered it. The pace the transport allows a lockstep stack whose participants cost
+    nothing; the stack's own figure is measured against it (``socnav bench lockstep``)."""
+    import zenoh
+
+    lock = threading.Condition()
+    answered: dict[int, set[str]] = {}
+
+    def on_answer(sample) -> None:
+        tick = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+        with lock:
+            answered.setdefault(tick, set()).add(str(sample.key_expr).rsplit("/", 1)[-1])
+            lock.notify()
+
+    bus.session.declare_subscriber(f"{keys.DIAG_ANSWER}/*", on_answer)
+    publishers = [bus.session.declare_publisher(f"{keys.DIAG_TICK}/{i}", congestion_control=RELIABLE.congestion,
+                                                priority=RELIABLE.priority) for i in range(inputs)]
+    everyone = set(names)
+    began = math.nan
+    for tick in range(warmup + ticks):
+        if tick == warmup:
+            began = time.perf_counter()
+        payload = zenoh.ZBytes(tick.to_bytes(8, "little") + bytes(120))
+        for publisher in publishers:
+            publisher.put(payload)
+        with lock:
+            if not lock.wait_for(lambda t=tick: answered.get(t, set()) >= everyone, timeout):
+                missing = sorted(everyone - answered.get(tick, set()))
+                raise SocnavError(f"bus lockstep pace: tick {tick} not answered by {', '.join(missing)} "
+                                  f"within {timeout} s")
+            answered.pop(tick)
+    return {"inputs": inputs, "participants": len(names), "ticks": ticks,
+            "ticks_per_s": ticks / (time.perf_counter() - began)}
+
+
+def _answer(bus: Bus, inputs: int, name: str) -> None:
+    """``socnav bus answer``: count each tick's inputs; answer once all ``inputs`` are in."""
+    if not 1 <= inputs <= 64:
+        raise ConfigError(f"--inputs: inputs per tick must be in [1, 64], got {inputs}")
+    publisher = bus.session.declare_publisher(f"{keys.DIAG_ANSWER}/{keys.check_segment(name, 'name')}",
+                                              congestion_control=RELIABLE.congestion, priority=RELIABLE.priority)
+    held: dict[int, int] = {}
+    lock = threading.Lock()
+
+    def on_input(sample) -> None:
+        head = sample.payload.to_bytes()[:8]
+        tick = int.from_bytes(head, "little")
+        with lock:
+            held[tick] = held.get(tick, 0) + 1
+            complete = held[tick] == inputs
+            if complete:
+                del held[tick]
+        if complete:
+            publisher.put(head)
+
+    bus.session.declare_subscriber(f"{keys.DIAG_TICK}/*", on_input)
+    bus.liveliness_token(keys.alive(f"answer-{name}"))
+
+
 def _print_line(record: dict) -> None:
     sys.stdout.write(json.dumps(record) + "\n")
     sys.stdout.flush()
@@ -124,7 +193,9 @@ def run(args: argparse.Namespace) -> int:
             _print_line(measure_round_trips(bus, args.count, args.size, args.timeout, interval=args.interval))
         return 0
     with Bus.open(options_from_args(args)) as bus:
-        if args.action == "pong":
+        if args.action == "answer":
+            _answer(bus, args.inputs, args.name)
+        elif args.action == "pong":
             publisher = bus.session.declare_publisher(keys.DIAG_PONG, congestion_control=CONTROL.congestion,
                                                       priority=CONTROL.priority, express=CONTROL.express)
             bus.session.declare_subscriber(keys.DIAG_PING, lambda sample: publisher.put(sample.payload))
