@@ -79,7 +79,8 @@ def test_bench_lockstep(tmp_path):
     for name in ("lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s"):
         assert figures[name]["unit"] == "ticks/s" and figures[name]["floor"] == 2000.0, name
     _positive(figures, "lockstep_ticks_per_s", "lockstep_cnp_ticks_per_s", "lockstep_inprocess_ticks_per_s",
-              "lockstep_cnp_inprocess_ticks_per_s", "lockstep_composed_ticks_per_s")
+              "lockstep_cnp_inprocess_ticks_per_s", "lockstep_composed_ticks_per_s",
+              "lockstep_zenoh_ticks_per_s", "lockstep_zenoh_peer_ticks_per_s")
 
 
 @pytest.mark.slow
