@@ -130,6 +130,10 @@ def measure_lockstep_pace(bus: Bus, inputs: int, names: list[str], ticks: int, w
             "ticks_per_s": ticks / (time.perf_counter() - began)}
 
 
+ANSWER_WINDOW = 64
+"""``socnav bus answer`` holds the counts of at most this many incomplete ticks (the oldest go)."""
+
+
 def _answer(bus: Bus, inputs: int, name: str) -> None:
     """``socnav bus answer``: count each tick's inputs; answer once all ``inputs`` are in."""
     if not 1 <= inputs <= 64:
@@ -147,6 +151,8 @@ def _answer(bus: Bus, inputs: int, name: str) -> None:
             complete = held[tick] == inputs
             if complete:
                 del held[tick]
+            elif len(held) > ANSWER_WINDOW:  # ticks that will never complete (fewer inputs sent)
+                del held[min(held)]
         if complete:
             publisher.put(head)
 
