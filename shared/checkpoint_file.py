@@ -7,9 +7,10 @@ memory) only to read their weights would put every process that drives the robot
 budget. :func:`read_checkpoint` reads the same file with the standard library and numpy: a
 restricted unpickler that knows only the four names such a payload uses (an ordered dict, float
 and integer storages, the tensor rebuild) and refuses any other, so a crafted file cannot run code.
-It checks everything ``shared.model.load_checkpoint`` checks that does not need a torch module:
-the keys, version, role and kind, the weights checksum (the same SHA-256 over names, shapes and
-bytes) and the normaliser; :func:`linears` checks the layer shapes against the config.
+It checks everything about a checkpoint that does not need a torch module: the keys, version, role
+and kind, the weights checksum (the same SHA-256 over names, shapes and bytes) and the normaliser;
+``shared.model.load_checkpoint`` reads through it and then builds the network, and
+:func:`linears` checks the layer shapes against the config for the numpy planners.
 ``tests/test_checkpoint_file.py`` holds it to ``torch.load`` on every shipped checkpoint.
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import io
 import math
 import pickle
 import re
@@ -79,7 +81,6 @@ class _Unpickler(pickle.Unpickler):
     """The payload's pickle with storages read from the archive; any other global is refused."""
 
     def __init__(self, data: bytes, archive: zipfile.ZipFile, prefix: str):
-        import io
         super().__init__(io.BytesIO(data))
         self._archive, self._prefix = archive, prefix
 
@@ -152,10 +153,10 @@ def read_checkpoint(path: str | Path, role: str | None = None, kind: str | None 
         in_dim, out_dim = int(config["in_dim"]), int(config["out_dim"])
     except (TypeError, ValueError, KeyError) as exc:
         raise CheckpointError(f"{path}: config or normaliser unreadable: {str(exc)[:200]}") from None
-    for name, width in (("u_mean", in_dim), ("u_std", in_dim), ("y_mean", out_dim), ("y_std", out_dim)):
+    for name, dim in (("u_mean", "in_dim"), ("u_std", "in_dim"), ("y_mean", "out_dim"), ("y_std", "out_dim")):
+        width = in_dim if dim == "in_dim" else out_dim
         if len(getattr(normaliser, name)) != width:
-            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for "
-                                  f"{'in_dim' if width == in_dim else 'out_dim'} {width}")
+            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for {dim} {width}")
     if not all(math.isfinite(v) for values in vars(normaliser).values() for v in values):
         raise CheckpointError(f"{path}: normaliser holds non-finite values")
     return CheckpointData(role=str(payload["role"]), kind=str(payload["kind"]), config=config,

@@ -31,12 +31,12 @@ ALIVE_ALL = f"{ROOT}/alive/*"
 STATUS_ALL = f"{ROOT}/status/*"
 DIAG_PING = f"{ROOT}-diag/ping"
 DIAG_PONG = f"{ROOT}-diag/pong"
+"""Round-trip probes (``socnav bus ping|pong``): raw bytes, outside ``socnav/**`` so recordings
+and decoders never see them."""
 DIAG_TICK = f"{ROOT}-diag/tick"
 """``socnav bus answer``: input i of a transport-only lockstep tick on ``DIAG_TICK/<i>``."""
 DIAG_ANSWER = f"{ROOT}-diag/answer"
 """``socnav bus answer --name N`` answers each tick on ``DIAG_ANSWER/<N>``."""
-"""Round-trip probes (``socnav bus ping|pong``): raw bytes, outside ``socnav/**`` so recordings
-and decoders never see them."""
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 RESERVED_SEGMENTS = {"world", "clock", "alive", "status"}

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shared.checkpoint_file import CHECKPOINT_VERSION, KINDS, CheckpointError
+from shared.checkpoint_file import CHECKPOINT_VERSION, KINDS, CheckpointError, read_checkpoint
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -230,55 +230,22 @@ def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> None:
 
 
 def load_checkpoint(path: str | Path, role: str | None = None, kind: str | None = None) -> Checkpoint:
-    """Load and check a checkpoint; ``role``/``kind`` (e.g. "global", "cnp") must match if given."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+    """Load and check a checkpoint; ``role``/``kind`` (e.g. "global", "cnp") must match if given.
+    The file is read and checked by :func:`shared.checkpoint_file.read_checkpoint`; here the
+    network is built from its config and must take the weights exactly."""
+    data = read_checkpoint(path, role, kind)
+    model_type, config_type = MODEL_TYPES[data.kind]
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch raises many types for corrupt files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
-    if not isinstance(payload, dict):
-        raise CheckpointError(f"{path}: not a socnav checkpoint")
-    missing = [k for k in ("checkpoint_version", "role", "kind", "config", "normaliser", "meta", "state_dict",
-                           "weights_sha256") if k not in payload]
-    if missing:
-        raise CheckpointError(f"{path}: missing {missing[0]!r}: not a socnav checkpoint")
-    if payload["checkpoint_version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {payload['checkpoint_version']!r} unsupported "
-                              f"(supported: {CHECKPOINT_VERSION})")
-    if role is not None and payload["role"] != role:
-        raise CheckpointError(f"{path}: is a {payload['role']!r} model, expected {role!r}")
-    if payload["kind"] not in MODEL_TYPES or (kind is not None and payload["kind"] != kind):
-        raise CheckpointError(f"{path}: model kind {payload['kind']!r}, expected {kind or list(MODEL_TYPES)}")
-    model_type, config_type = MODEL_TYPES[payload["kind"]]
-    try:
-        digest = weights_digest(payload["state_dict"])
-    except Exception as exc:  # noqa: BLE001
-        raise CheckpointError(f"{path}: unreadable weights ({type(exc).__name__})") from None
-    if digest != payload["weights_sha256"]:
-        raise CheckpointError(f"{path}: weights checksum mismatch: the file is corrupted")
-    try:
-        raw = dict(payload["config"])
+        raw = dict(data.config)
         names = {f.name for f in fields(config_type)}
         if set(raw) - names:
             raise TypeError(f"unknown config field {sorted(set(raw) - names)[0]!r}")
         for key in ("hidden", "agent_hidden"):
             if key in raw:
                 raw[key] = tuple(raw[key])
-        config = config_type(**raw)
-        model = model_type(config)
-        model.load_state_dict(payload["state_dict"], strict=True)
-        normaliser = Normaliser(**payload["normaliser"])
+        model = model_type(config_type(**raw))
+        model.load_state_dict({name: torch.from_numpy(array) for name, array in data.arrays.items()}, strict=True)
     except (TypeError, RuntimeError, ValueError) as exc:
         raise CheckpointError(f"{path}: weights do not match the config: {str(exc)[:300]}") from None
-    for name in ("u_mean", "u_std"):
-        if len(getattr(normaliser, name)) != config.in_dim:
-            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for in_dim {config.in_dim}")
-    for name in ("y_mean", "y_std"):
-        if len(getattr(normaliser, name)) != config.out_dim:
-            raise CheckpointError(f"{path}: normaliser.{name} has the wrong length for out_dim {config.out_dim}")
-    if not all(math.isfinite(v) for values in asdict(normaliser).values() for v in values):
-        raise CheckpointError(f"{path}: normaliser holds non-finite values")
     model.eval()
-    return Checkpoint(role=payload["role"], model=model, normaliser=normaliser, meta=dict(payload["meta"]))
+    return Checkpoint(role=data.role, model=model, normaliser=Normaliser(**asdict(data.normaliser)), meta=data.meta)

@@ -30,18 +30,18 @@ does). ``release=1`` gives the rule without hysteresis: ``hold`` s after the las
 collision check's horizon: a command is held for one period before the next decision, which at
 4 Hz is half of a 0.5 s horizon.
 
+A fourth check is about progress, not the proposal (off unless ``stall_window`` > 0): the robot,
+more than 0.5 m from the goal, came less than ``stall_progress`` m closer to it over the last
+``stall_window`` s, as a learned planner does when it stops in front of a person who stopped.
+The expert then drives, like Nav2's progress checker calling a recovery, and hands back under
+the same hysteresis, once the progress over the window is ``stall_progress / release`` again.
+
 A fifth check is about the loop (off unless ``max_crowd_period`` > 0): with a person in view, the
 control period, read from the views' time stamps, is longer than ``max_crowd_period``. A model
 trained on demonstrations at 20 Hz has never seen what its command does when held for 0.25 s, and
 among people it measured worse than its expert there (README, crowd section), so the expert
 drives; in rooms of obstacles alone it was not, and keeps driving. A gap longer than
 ``MAX_PERIOD`` is a pause, not a period, and does not count.
-
-A fourth check is about progress, not the proposal (off unless ``stall_window`` > 0): the robot,
-more than 0.5 m from the goal, came less than ``stall_progress`` m closer to it over the last
-``stall_window`` s, as a learned planner does when it stops in front of a person who stopped.
-The expert then drives, like Nav2's progress checker calling a recovery, and hands back under
-the same hysteresis, once the progress over the window is ``stall_progress / release`` again.
 
 The expert is stepped every tick, also while the learned planner drives, so its side memory and
 heading noise stay current. An expert that carries nothing but the control period from view to
