@@ -21,17 +21,20 @@ SHIPPED = sorted(ROOT.glob("services/*/weights/*.pt"))
 
 
 def _same_as_torch(path: Path) -> None:
-    data, trained = read_checkpoint(path), load_checkpoint(path)
-    assert (data.role, data.kind) == (trained.role, trained.model.kind)
-    config = asdict(trained.model.config)  # older checkpoints lack fields added since (their defaults)
-    assert set(data.config) <= set(config) and all(config[k] == v for k, v in data.config.items())
-    assert asdict(data.normaliser) == asdict(trained.normaliser)
-    assert data.meta == trained.meta
-    state = trained.model.state_dict()
+    """The reader against ``torch.load`` itself (``load_checkpoint`` reads through the reader), and
+    the network ``load_checkpoint`` builds from it holds the same weights."""
+    data, payload = read_checkpoint(path), torch.load(path, map_location="cpu", weights_only=True)
+    assert (data.role, data.kind) == (payload["role"], payload["kind"])
+    assert data.config == payload["config"]
+    assert asdict(data.normaliser) == payload["normaliser"]
+    assert data.meta == payload["meta"]
+    state = payload["state_dict"]
     assert sorted(data.arrays) == sorted(state)
     for name, tensor in state.items():
         assert data.arrays[name].dtype == np.float32 and data.arrays[name].shape == tuple(tensor.shape), name
         assert np.array_equal(data.arrays[name], tensor.numpy()), name
+    built = load_checkpoint(path).model.state_dict()
+    assert all(torch.equal(built[name], tensor) for name, tensor in state.items())
 
 
 def test_there_are_shipped_checkpoints_to_hold_the_reader_to():
