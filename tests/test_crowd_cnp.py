@@ -117,3 +117,26 @@ def test_the_crowd_expert_is_named_where_data_is_collected():
         collect(scenarios.generate("crowd", 1, 1), progress=False, expert="oracle")
     with pytest.raises(ConfigError, match="--engine batch"):
         collect(scenarios.generate("paper", 1, 1), progress=False, expert="vo", engine="batch")
+
+
+def test_fine_tuning_starts_from_the_init_checkpoint_and_keeps_its_normalisation(crowd_data, tmp_path):
+    """``init`` (each DAgger round's warm start): the network starts at the given weights, with
+    the normaliser they were trained with, whatever the new data's statistics."""
+    base, tuned, frozen = tmp_path / "base.pt", tmp_path / "tuned.pt", tmp_path / "frozen.pt"
+    train("crowd-local", crowd_data, base, seed=2, progress=False, features=("goal", "walls"), **FEW)
+    other = tmp_path / "other.npz"
+    data = Demonstrations.load(crowd_data)
+    data.select(np.arange(2)).save(other)
+    options = {**FEW, "features": ("goal", "walls"), "init": str(base)}
+    meta = train("crowd-local", str(other), frozen, seed=5, progress=False, **{**options, "lr": 0.0, "lr_min": 0.0})
+    assert meta["init"]["path"] == str(base) and meta["init"]["steps"] == FEW["steps"]
+    start, still = load_checkpoint(base), load_checkpoint(frozen)
+    assert still.normaliser == start.normaliser
+    for name, tensor in start.model.state_dict().items():
+        torch.testing.assert_close(still.model.state_dict()[name], tensor, rtol=0, atol=0)
+    train("crowd-local", str(other), tuned, seed=5, progress=False, **options)
+    moved = load_checkpoint(tuned).model.state_dict()
+    assert any(not torch.equal(moved[name], tensor) for name, tensor in start.model.state_dict().items())
+    with pytest.raises(ConfigError, match="init"):
+        train("crowd-local", str(other), tmp_path / "bad.pt", seed=5, progress=False,
+              **{**options, "hidden": (8, 8)})

@@ -44,7 +44,10 @@ class TrainConfig:
     down to ``lr_min`` at the last step; ``weight_decay`` of AdamW; ``val_fraction`` of the
     episodes held out; validation every ``eval_every`` steps; ``keep_best`` saves the weights of
     the lowest validation RMSE instead of the last ones; ``threads`` torch threads (0: torch's
-    default); ``hidden``/``latent`` the network's layer widths (``latent``: CNP kinds only).
+    default); ``hidden``/``latent`` the network's layer widths (``latent``: CNP kinds only);
+    ``init``: a checkpoint of the same kind and network to start from (fine-tuning, as each DAgger
+    round does): its weights and its normalisation are kept, so the network's inputs mean what
+    they meant to it.
     """
 
     steps: int = 6000
@@ -60,6 +63,7 @@ class TrainConfig:
     threads: int = 1
     hidden: tuple[int, ...] = (128, 128, 128)
     latent: int = 128
+    init: str = ""
 
 
 class Task(Protocol):
@@ -118,6 +122,30 @@ def learning_rate(step: int, config: TrainConfig) -> float:
     return config.lr_min + 0.5 * (config.lr - config.lr_min) * (1 + math.cos(math.pi * progress))
 
 
+def fit_normaliser(config: TrainConfig, u: torch.Tensor, y: torch.Tensor) -> Normaliser:
+    """The normalisation a task trains with: fitted on ``u``, ``y``, or the ``init`` checkpoint's."""
+    if not config.init:
+        return Normaliser.fit(u, y)
+    from shared.checkpoint_file import read_checkpoint
+    return Normaliser(**asdict(read_checkpoint(config.init).normaliser))
+
+
+def start_from(model: torch.nn.Module, role: str, config: TrainConfig) -> dict:
+    """Load the ``init`` checkpoint's weights into ``model`` (same role, kind and network, else a
+    ConfigError naming ``init``); returns its provenance for the new checkpoint's meta."""
+    from shared.model import CheckpointError, load_checkpoint
+    try:
+        start = load_checkpoint(config.init, role=role, kind=model.kind)
+    except CheckpointError as exc:
+        raise ConfigError(f"init: {exc}") from None
+    if asdict(start.model.config) != asdict(model.config):
+        raise ConfigError(f"init: {config.init} holds a network of another shape "
+                          f"({asdict(start.model.config)} vs {asdict(model.config)})")
+    model.load_state_dict(start.model.state_dict())
+    return {"path": str(config.init), "sha256": hashlib.sha256(Path(config.init).read_bytes()).hexdigest(),
+            "kind": start.meta.get("kind"), "steps": start.meta.get("metrics", {}).get("steps")}
+
+
 def split(episodes: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Training and held-out episode indices, in a seeded random order.
 
@@ -171,6 +199,7 @@ def _train(kind: str, task_class: type, config: TrainConfig, data, out: Path, pr
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = task.build()
+    init = start_from(model, task.role, config) if config.init else None
     generator = torch.Generator().manual_seed(config.seed)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history: list[dict[str, float]] = []
@@ -204,7 +233,7 @@ def _train(kind: str, task_class: type, config: TrainConfig, data, out: Path, pr
         "kind": kind, "seed": config.seed, "train": {**asdict(config), "kind": kind},
         "data": {**provenance, "episodes": len(demos), "samples": demos.samples,
                  "train_episodes": len(fit), "val_episodes": len(val)},
-        "metrics": {}, "history": history,
+        "metrics": {}, "history": history, **({"init": init} if init else {}),
     }
     checkpoint = Checkpoint(role=task.role, model=model, normaliser=task.normaliser, meta=meta)
     final = task.finish(checkpoint)

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from services.global_planner import core
-from services.learning.train import TrainConfig
+from services.learning.train import TrainConfig, fit_normaliser
 from shared.dataset import Demonstrations
-from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, Normaliser, gaussian_nll
+from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, gaussian_nll
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ class GlobalTask:
         self.kind, self.config, self.cnp = kind, config, kind == "global"
         gamma, paths = tensors(demos, config.k_obstacles, config.phase_points)
         grid = torch.linspace(0.0, 1.0, config.phase_points).expand(len(fit), -1)
-        self.normaliser = Normaliser.fit(_inputs(grid, gamma[fit]), paths[fit])
+        self.normaliser = fit_normaliser(config, _inputs(grid, gamma[fit]), paths[fit])
         self.batches = _Batches(gamma[fit], paths[fit], config)
         self.val_gamma, self.val_paths = gamma[val], paths[val]
         every = scenes(demos)

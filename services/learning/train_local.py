@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.learning.train import TrainConfig
+from services.learning.train import TrainConfig, fit_normaliser
 from services.local_planner.learned import MAX_SPEED, ROLE, check_features, context_digest, features, in_dim
 from shared.dataset import Demonstrations
-from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, Normaliser, gaussian_nll
+from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, gaussian_nll
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ class LocalTask:
         self.cnp = kind == "local"
         u_train, y_train = pairs(demos.select(np.sort(fit)), self.names)
         u_val, y_val = pairs(demos.select(np.sort(val)), self.names) if len(val) else (u_train[:0], y_train[:0])
-        self.normaliser = Normaliser.fit(torch.from_numpy(u_train), torch.from_numpy(y_train))
+        self.normaliser = fit_normaliser(config, torch.from_numpy(u_train), torch.from_numpy(y_train))
         self.u, self.y = self._tensors(u_train, y_train)
         self.val_u, self.val_y = self._tensors(u_val, y_val)
         if self.cnp:

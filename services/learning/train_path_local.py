@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.learning.train import TrainConfig
+from services.learning.train import TrainConfig, fit_normaliser
 from services.learning.train_local import pairs
 from services.local_planner.learned import (
     AGENT_DIM,
@@ -45,7 +45,7 @@ from services.local_planner.learned import (
 )
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
-from shared.model import CNP, Checkpoint, CNPConfig, Normaliser, gaussian_nll
+from shared.model import CNP, Checkpoint, CNPConfig, gaussian_nll
 
 
 @dataclass(frozen=True)
@@ -155,7 +155,7 @@ class PathLocalTask:
         self.kind, self.config, self.names = kind, config, tuple(config.features)
         train, held = demos.select(np.sort(fit)), demos.select(np.sort(val)) if len(val) else None
         u, y = pairs(train, self.names)
-        self.normaliser = Normaliser.fit(torch.from_numpy(u), torch.from_numpy(y))
+        self.normaliser = fit_normaliser(config, torch.from_numpy(u), torch.from_numpy(y))
         low, high = np.quantile(u, [INPUT_QUANTILE, 1.0 - INPUT_QUANTILE], axis=0)
         self.input_range = (low.tolist(), high.tolist())
         self.rng = rng
