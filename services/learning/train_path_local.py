@@ -176,12 +176,16 @@ class PathLocalTask:
 
     @staticmethod
     def agents(discs: tuple[np.ndarray, ...] | None, index) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """The agent tokens and mask of the samples ``index`` (None, None for a model without agents)."""
+        """The agent tokens and mask of the samples ``index`` (None, None for a model without agents).
+
+        Cut to the most agents any of the samples has (padding comes last and pools to nothing), so
+        a batch of five people costs five tokens a sample, not ``MAX_AGENTS``."""
         if discs is None:
             return None, None
         index = np.asarray(index)
         tokens, mask = agent_tokens(*(a[index] for a in discs), count=MAX_AGENTS)
-        return torch.from_numpy(tokens).float(), torch.from_numpy(mask)
+        width = max(1, int(mask.sum(axis=1).max(initial=0)))
+        return torch.from_numpy(tokens[:, :width]).float(), torch.from_numpy(mask[:, :width])
 
     def _tensors(self, data: Demonstrations, blend: float = 0.0) -> tuple[torch.Tensor, ...]:
         """Normalised query u, target y, context u, context y and mask of every sample."""
