@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from helpers import socnav
 from services.learning.collect import collect
 from services.learning.dagger import ExpertLabels, collect_dagger
 from services.local_planner.expert.scalar import SFMExpert
-from services.local_planner.learned import PathCNPLocalPlanner
+from services.local_planner.learned import WEIGHTS, PathCNPLocalPlanner
 from services.stack.inprocess import run_episode
 from shared import scenarios
+from shared.checkpoint_file import CheckpointError
 from shared.dataset import Demonstrations
 from shared.planning import WorldView
 
@@ -75,3 +77,37 @@ def test_collect_driver_cli(tmp_path):
                        (("--driver", "sfm", "--engine", "batch"), "--engine batch")):
         done = socnav("collect", "--family", "paper", "--count", "1", "--seed", "1", "--out", str(out), *args)
         assert done.returncode != 0 and flag in done.stderr, done.stderr
+
+
+def test_a_scene_switch_driver_drives_with_the_given_crowd_model(tmp_path):
+    """``--driver-weights`` of ``cnp-nofallback`` is its crowd model (the one DAgger retrains):
+    a copy of the shipped file gives the shipped episodes, a different model other ones."""
+    suite = scenarios.generate("circle-crossing", 2, 51)
+    shipped = collect_dagger(suite, "cnp-nofallback", workers=1, progress=False, expert="vo")
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes((WEIGHTS / "cnp_crowd.pt").read_bytes())
+    same = collect_dagger(suite, "cnp-nofallback", driver_weights=copy, workers=1, progress=False, expert="vo")
+    np.testing.assert_array_equal(same.robot, shipped.robot)
+    other = tmp_path / "other.pt"
+    other.write_bytes((WEIGHTS / "cnp_path.pt").read_bytes())
+    with pytest.raises(CheckpointError, match="agent set"):
+        collect_dagger(suite[:1], "cnp-nofallback", driver_weights=other, workers=1, progress=False, expert="vo")
+
+
+def test_demonstrations_and_labels_at_another_control_period(tmp_path):
+    """``--dt``: the expert (or the driver) commands every dt s, and the dataset says so."""
+    suite = scenarios.generate("crowd", 1, 53)
+    demos = collect(suite, workers=1, progress=False, expert="vo", dt=0.25, keep_failures=True)
+    np.testing.assert_allclose(np.diff(demos.times), 0.25)
+    assert demos.meta["dt"] == 0.25
+    labelled = collect_dagger(suite, "cnp-nofallback", workers=1, progress=False, expert="vo", dt=0.1)
+    np.testing.assert_allclose(np.diff(labelled.times), 0.1)
+    assert labelled.meta["dt"] == 0.1
+    out = tmp_path / "slow.npz"
+    done = socnav("collect", "--family", "crowd", "--count", "1", "--seed", "53", "--expert", "vo",
+                  "--keep-failures", "--dt", "0.25", "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    np.testing.assert_allclose(Demonstrations.load(out).robot, demos.robot, atol=1e-5)  # stored as float32
+    for args, flag in ((("--dt", "0"), "--dt"), (("--dt", "0.1", "--engine", "batch"), "--dt")):
+        done = socnav("collect", "--family", "paper", "--count", "1", "--seed", "1", "--out", str(out), *args)
+        assert done.returncode == 2 and flag in done.stderr, done.stderr

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from services.stack.jobs import each, run_jobs
 from shared import scenarios
+from shared.episode import DEFAULT_DT
 from shared.dataset import Demonstrations, from_episode
 from shared.errors import ConfigError
 
@@ -85,41 +86,45 @@ def make_expert(name: str, scenario: scenarios.Scenario, noise_std: float = 0.0)
 
 
 def demonstrate(scenario: scenarios.Scenario, noise_std: float = DEFAULT_NOISE_STD,
-                expert: str = "sfm") -> Demonstrations:
-    """One expert episode of a scenario as a one-episode dataset (seeded by the scenario)."""
+                expert: str = "sfm", dt: float = DEFAULT_DT) -> Demonstrations:
+    """One expert episode of a scenario as a one-episode dataset (seeded by the scenario), the
+    expert commanding every ``dt`` s (the control period and sim step)."""
     from services.stack.inprocess import run_episode
 
-    result = run_episode(scenario, make_expert(expert, scenario, noise_std))
+    result = run_episode(scenario, make_expert(expert, scenario, noise_std), dt=dt)
     return from_episode(result.times, result.robot, result.twists, result.obstacles,
                         result.pedestrians, scenario.robot.start, scenario.robot.goal,
                         result.outcome.value, scenario.name, room=room_of(scenario))
 
 
-def _demonstrate(job: tuple[scenarios.Scenario, float, str]) -> Demonstrations:
+def _demonstrate(job: tuple[scenarios.Scenario, float, str, float]) -> Demonstrations:
     return demonstrate(*job)
 
 
 def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_STD,
             workers: int | None = None, keep_failures: bool = False, progress: bool = True,
             meta: dict | None = None, engine: str = "sim", expert: str = "sfm",
-            ray: str | None = None) -> Demonstrations:
+            ray: str | None = None, dt: float = DEFAULT_DT) -> Demonstrations:
     """Demonstrations of every scenario, in suite order (deterministic for any worker count).
 
     ``engine`` "sim" runs each episode in the simulator (``workers`` processes, default CPUs);
     "batch" runs them in numpy (``workers`` slices of the suite, default 1) and refuses a suite
     with pedestrians (ConfigError naming ``--engine``). ``ray``: on that Ray cluster instead.
-    ``expert`` (:data:`EXPERTS`) demonstrates; the batch engine has only the SFM expert.
+    ``expert`` (:data:`EXPERTS`) demonstrates; the batch engine has only the SFM expert. ``dt``:
+    the control period and sim step (the batch engine steps at the default only).
     """
     if expert not in EXPERTS:
         raise ConfigError(f"--expert: unknown expert {expert!r} (known: {', '.join(EXPERTS)})")
     if engine == "batch":
         if expert != "sfm":
             raise ConfigError(f"--engine batch: only the sfm expert runs in the batch engine, not {expert!r}")
+        if dt != DEFAULT_DT:
+            raise ConfigError(f"--dt: the batch engine steps at {DEFAULT_DT:g} s only; use --engine sim")
         parts = _collect_batch(suite, noise_std, progress, workers or 1, ray)
         engine_meta = {"engine": "batch"}
     elif engine == "sim":
-        parts = _collect_sim(suite, noise_std, workers, progress, expert, ray)
-        engine_meta = {}
+        parts = _collect_sim(suite, noise_std, workers, progress, expert, ray, dt)
+        engine_meta = {} if dt == DEFAULT_DT else {"dt": dt}
     else:
         raise ConfigError(f"--engine: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
     kept = [p for p in parts if keep_failures or p.outcome[0] == "success"]
@@ -129,9 +134,10 @@ def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_ST
 
 
 def _collect_sim(suite: list[scenarios.Scenario], noise_std: float, workers: int | None,
-                 progress: bool, expert: str = "sfm", ray: str | None = None) -> list[Demonstrations]:
+                 progress: bool, expert: str = "sfm", ray: str | None = None,
+                 dt: float = DEFAULT_DT) -> list[Demonstrations]:
     """One simulator episode per scenario, in worker processes."""
-    return run_episodes(_demonstrate, [(scenario, noise_std, expert) for scenario in suite], workers,
+    return run_episodes(_demonstrate, [(scenario, noise_std, expert, dt) for scenario in suite], workers,
                         "demonstrations", progress, chunksize=8, ray=ray,
                         warm=lambda: (make_expert(expert, suite[0]), _warm_sim()) if suite else None)
 

@@ -23,6 +23,7 @@ import numpy as np
 from services.learning.collect import EXPERTS, make_expert, room_of, run_episodes
 from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
+from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 from shared.planning import LocalPlanner, Twist, WorldView
 
@@ -51,22 +52,26 @@ class ExpertLabels:
 
 
 def build_driver(driver: str, global_planner: str | None = None, driver_weights: str | None = None):
-    """The driver navigator's local planner (``driver_weights`` its checkpoint if given) and the
-    Replanner of its global planner (a composite's own, else ``global_planner``; or None)."""
+    """The driver navigator's local planner (``driver_weights`` the checkpoint of its learned
+    model if given: the crowd model of a scene switch) and the Replanner of its global planner (a
+    composite's own, else ``global_planner``; or None)."""
+    from services.local_planner.registry import weights_option
     from services.planners import build_navigator, navigator
 
-    options = {} if driver_weights is None else {"checkpoint": driver_weights}
-    return build_navigator(navigator(driver, global_planner), **options)
+    spec = navigator(driver, global_planner)
+    options = {} if driver_weights is None else {weights_option(spec.local_planner): driver_weights}
+    return build_navigator(spec, **options)
 
 
 def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str | None = None,
-                  driver_weights: str | None = None, expert: str = "sfm") -> Demonstrations:
-    """One episode of ``scenario`` driven by navigator ``driver``, labelled by ``expert`` (noise-free)."""
+                  driver_weights: str | None = None, expert: str = "sfm", dt: float = DEFAULT_DT) -> Demonstrations:
+    """One episode of ``scenario`` driven by navigator ``driver`` every ``dt`` s, labelled by
+    ``expert`` (noise-free)."""
     from services.stack.inprocess import run_episode
 
     planner, replanner = build_driver(driver, global_planner, driver_weights)
     labelled = ExpertLabels(planner, make_expert(expert, scenario))
-    result = run_episode(scenario, labelled, global_planner=replanner)
+    result = run_episode(scenario, labelled, global_planner=replanner, dt=dt)
     labels = np.full((len(result.times), 3), np.nan)
     labels[:len(labelled.labels)] = labelled.labels
     return from_episode(result.times, result.robot, labels, result.obstacles, result.pedestrians,
@@ -74,22 +79,23 @@ def label_episode(scenario: scenarios.Scenario, driver: str, global_planner: str
                         room=room_of(scenario))
 
 
-def _label(job: tuple[scenarios.Scenario, str, str | None, str | None, str]) -> Demonstrations:
+def _label(job: tuple[scenarios.Scenario, str, str | None, str | None, str, float]) -> Demonstrations:
     return label_episode(*job)
 
 
 def collect_dagger(suite: list[scenarios.Scenario], driver: str, global_planner: str | None = None,
                    driver_weights: str | Path | None = None, workers: int | None = None, progress: bool = True,
-                   meta: dict | None = None, expert: str = "sfm") -> Demonstrations:
+                   meta: dict | None = None, expert: str = "sfm", dt: float = DEFAULT_DT) -> Demonstrations:
     """Expert-labelled episodes of ``driver`` on every scenario, in suite order (any worker count)."""
     if expert not in EXPERTS:
         raise ConfigError(f"--expert: unknown expert {expert!r} (known: {', '.join(EXPERTS)})")
     weights = None if driver_weights is None else str(driver_weights)
-    jobs = [(scenario, driver, global_planner, weights, expert) for scenario in suite]
+    jobs = [(scenario, driver, global_planner, weights, expert, dt) for scenario in suite]
     parts = run_episodes(_label, jobs, workers, "labelled episodes", progress, chunksize=4)
     outcomes = [str(p.outcome[0]) for p in parts]
     info = {"source": "dagger", "expert": expert, "driver": driver, "global_planner": global_planner,
             "driver_weights": weights,
             "episodes_run": len(parts), "episodes_kept": len(parts),
-            "driver_success_rate": outcomes.count("success") / max(len(parts), 1), **(meta or {})}
+            "driver_success_rate": outcomes.count("success") / max(len(parts), 1),
+            **({} if dt == DEFAULT_DT else {"dt": dt}), **(meta or {})}
     return Demonstrations.concatenate(parts, meta=info)

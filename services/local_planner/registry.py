@@ -71,6 +71,9 @@ def _cnp_switch(path_checkpoint: str | None = None, crowd_checkpoint: str | None
     return SceneSwitch(_cnp_path(checkpoint=path_checkpoint, **options), _cnp_crowd(checkpoint=crowd_checkpoint, **options))
 
 
+_cnp_switch.weights_option = "crowd_checkpoint"
+
+
 def _guarded(learned_factory: PlannerFactory, expert_factory: PlannerFactory = _sfm,
              **thresholds: float) -> PlannerFactory:
     """``learned_factory``'s planner behind the fallback ``expert_factory`` (the SFM expert unless
@@ -80,7 +83,19 @@ def _guarded(learned_factory: PlannerFactory, expert_factory: PlannerFactory = _
         config = options.pop("fallback", None) or FallbackConfig(**thresholds)
         return FallbackPlanner(learned_factory(**options), expert_factory(), config)
     factory.expert_factory = expert_factory
+    factory.weights_option = weights_option_of(learned_factory)
     return factory
+
+
+def weights_option_of(factory: PlannerFactory) -> str:
+    """The option that names a factory's learned checkpoint (``checkpoint`` unless it says otherwise)."""
+    return getattr(factory, "weights_option", "checkpoint")
+
+
+def weights_option(name: str) -> str:
+    """The option of local planner ``name`` that names its learned model's checkpoint: ``checkpoint``,
+    or ``crowd_checkpoint`` for the scene switches (the crowd model is the one DAgger retrains)."""
+    return weights_option_of(REGISTRY.factory(name))
 
 
 def guard_expert(name: str) -> str | None:

@@ -4,8 +4,9 @@ The expert's desired direction gets small seeded noise (``--noise-std``, rad); o
 episodes are kept unless ``--keep-failures``. Engines and output: ``services.learning.collect``.
 
 With ``--driver NAVIGATOR`` (DAgger, ``services.learning.dagger``) that navigator drives (its
-checkpoint ``--driver-weights``, its path from ``--global-planner``) and the noise-free SFM
-expert labels every state it visits; every episode is kept.
+checkpoint ``--driver-weights``, its path from ``--global-planner``) and the noise-free expert
+(``--expert``) labels every state it visits; every episode is kept. ``--dt`` sets the control
+period (demonstrations at several rates, for a model that takes the period as an input).
 
 ``--jobs N`` spreads the episodes over N worker processes (default: every CPU with the
 simulator, 1 with the batch engine), ``--ray ADDRESS`` over a Ray cluster; the dataset holds the
@@ -18,9 +19,11 @@ import argparse
 
 from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, EXPERTS, collect
 from services.stack.jobs import check_jobs, check_ray_address
+from services.tools.evaluate_cmd import MAX_DT, control_period
 from services.tools.scenarios_cmd import add_family_options, family_options
 from shared import scenarios
 from shared.cli import command_parser, known_names
+from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 
 
@@ -49,11 +52,15 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="DAgger: this navigator drives, the SFM expert labels its states")
     parser.add_argument("--driver-weights", default=None, help="checkpoint of the driver's local planner")
     parser.add_argument("--global-planner", default=None, help="global planner giving the driver a path")
+    parser.add_argument("--dt", type=float, default=DEFAULT_DT, metavar="SECONDS",
+                        help=f"control period and sim step, s, in (0, {MAX_DT:g}] (default {DEFAULT_DT:g}); "
+                             "the simulator engine only")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
+    control_period(args.dt)
     if args.jobs is not None:
         check_jobs(args.jobs)
     if args.ray is not None:
@@ -77,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--driver-weights/--global-planner: only with --driver")
     engine = args.engine or ("sim" if args.expert != "sfm" or any(s.pedestrians for s in suite) else "batch")
     data = collect(suite, args.noise_std, args.jobs, args.keep_failures, not args.no_progress, meta,
-                   engine=engine, expert=args.expert, ray=args.ray)
+                   engine=engine, expert=args.expert, ray=args.ray, dt=args.dt)
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations ({data.samples} samples; "
           f"{data.meta['episodes_run'] - len(data)} failures dropped; engine {engine}) to {args.out}")
@@ -97,7 +104,7 @@ def run_dagger(args: argparse.Namespace, suite: list[scenarios.Scenario], meta: 
     if args.ray is not None:
         raise ConfigError("--ray: a --driver collects in local processes only (use --jobs)")
     data = collect_dagger(suite, args.driver, args.global_planner, args.driver_weights, args.jobs,
-                          not args.no_progress, meta, expert=args.expert)
+                          not args.no_progress, meta, expert=args.expert, dt=args.dt)
     data.save(args.out)
     print(f"wrote {len(data)} labelled episodes ({data.samples} samples; driver {args.driver} "
           f"succeeded in {data.meta['driver_success_rate']:.3f}) to {args.out}")
