@@ -36,8 +36,8 @@ from tqdm import tqdm
 
 from services.stack.jobs import each, run_jobs
 from shared import scenarios
-from shared.episode import DEFAULT_DT
 from shared.dataset import Demonstrations, from_episode
+from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 
 DEFAULT_NOISE_STD = 0.15
