@@ -14,6 +14,8 @@ from services.local_planner.learned import (
     AGENT_DIM,
     AGENT_RANGE,
     AGENT_SCALE,
+    APPROACH_HORIZON,
+    APPROACH_TOKEN,
     PathCNPLocalPlanner,
     agent_tokens,
     path_context,
@@ -140,3 +142,50 @@ def test_fine_tuning_starts_from_the_init_checkpoint_and_keeps_its_normalisation
     with pytest.raises(ConfigError, match="init"):
         train("crowd-local", str(other), tmp_path / "bad.pt", seed=5, progress=False,
               **{**options, "hidden": (8, 8)})
+
+
+def test_approach_tokens_say_who_walks_into_the_robots_way():
+    """The robot heads for a goal 10 m up at 1 m/s. A person 4 m up walking down at 1 m/s meets
+    it in 2 s head on; one 2 m to the right walking right never comes closer; one far to the
+    left crossing at 1 m/s reaches the robot's line in 3 s, 3 m up, as the robot does."""
+    robot = np.zeros((1, 6))
+    goal = np.array([[0.0, 10.0]])
+    people = np.array([[[0.0, 4.0, 0.3, 0.0, -1.0], [2.0, 0.0, 0.3, 1.0, 0.0], [-3.0, 3.0, 0.3, 1.0, 0.0]]])
+    tokens, mask = agent_tokens(robot, np.zeros((1, 0, 5)), people, count=3, goal=goal, names=APPROACH_TOKEN)
+    assert mask.all() and tokens.shape == (1, 3, len(APPROACH_TOKEN))
+    scale = np.array([4.0, 3.0])
+    approach = {round(float(t[1] * 3.0), 3): t[-2:] * scale for t in tokens[0]}
+    np.testing.assert_allclose(approach[4.0], [2.0, -0.3], atol=1e-9)
+    np.testing.assert_allclose(approach[0.0], [0.0, 1.7], atol=1e-9)
+    np.testing.assert_allclose(approach[3.0], [3.0, -0.3], atol=1e-9)
+    still = np.array([[[0.0, -30.0, 0.3, 0.0, 0.0]]])
+    far, _ = agent_tokens(robot, still, np.zeros((1, 0, 5)), count=1, goal=goal, names=APPROACH_TOKEN)
+    assert far[0, 0, -2] * 4.0 == 0.0
+    with pytest.raises(ValueError, match="goal"):
+        agent_tokens(robot, still, people, names=APPROACH_TOKEN)
+    assert APPROACH_HORIZON == 4.0
+
+
+def test_a_model_with_approach_tokens_trains_and_the_planner_matches_torch(crowd_data, tmp_path):
+    out = tmp_path / "approach.pt"
+    train("crowd-local", crowd_data, out, seed=2, progress=False, features=("goal", "walls"),
+          agent_token="approach", **FEW)
+    planner = PathCNPLocalPlanner(out)
+    trained = load_checkpoint(out)
+    assert planner.agent_token == APPROACH_TOKEN and trained.model.config.agent_dim == len(APPROACH_TOKEN)
+    check_local_planner(lambda: PathCNPLocalPlanner(out))
+    scene = view(pedestrians=np.array([[0.5, 2.0, 0.3, 0.0, -1.0], [-1.0, 3.0, 0.3, 1.0, 0.0]]))
+    twist = planner.step(scene)
+    tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians, goal=scene.goal[None],
+                                names=APPROACH_TOKEN, max_speed=planner.max_speed)
+    u = view_features(scene, planner.features)
+    norm, model = trained.normaliser, trained.model.double()
+    with torch.no_grad():
+        mean, _ = model(torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
+                        norm.u(torch.from_numpy(u)[None, None]), torch.zeros(1, 1, dtype=torch.bool),
+                        torch.from_numpy(tokens), torch.from_numpy(mask))
+        expected = norm.y_back(mean)[0, 0].numpy()
+    speed = np.hypot(*expected)
+    np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
+    with pytest.raises(ConfigError, match="agent_token"):
+        train("crowd-local", crowd_data, tmp_path / "bad.pt", progress=False, agent_token="gossip", **FEW)

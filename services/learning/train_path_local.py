@@ -30,7 +30,7 @@ import torch
 from services.learning.train import TrainConfig, fit_normaliser
 from services.learning.train_local import pairs
 from services.local_planner.learned import (
-    AGENT_DIM,
+    AGENT_TOKENS,
     MAX_AGENTS,
     MAX_SPEED,
     ROLE,
@@ -58,7 +58,9 @@ class PathLocalConfig(TrainConfig):
     ``agents``: the CNP also reads the agent set (every disc near the robot with its velocity,
     :func:`services.local_planner.learned.agent_tokens`), built per batch from the stored discs;
     ``max_speed``: m/s, the planner's speed limit and the cruise speed of the path velocities in
-    the context (the demonstrator's: 0.8 for the SFM expert, 1.0 for ``vo``)."""
+    the context (the demonstrator's: 0.8 for the SFM expert, 1.0 for ``vo``); ``agent_token``: the
+    agent token layout (:data:`services.local_planner.learned.AGENT_TOKENS`: ``agent`` or
+    ``approach``, the same with each agent's closest approach to the robot's way)."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
@@ -68,6 +70,7 @@ class PathLocalConfig(TrainConfig):
     skip_start: float = 1.0
     agents: bool = False
     max_speed: float = MAX_SPEED
+    agent_token: str = "agent"
 
 
 INPUT_QUANTILE = 0.001
@@ -144,6 +147,9 @@ class PathLocalTask:
     def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
                  config: PathLocalConfig, rng: np.random.Generator):
         check_features(config.features)
+        if config.agent_token not in AGENT_TOKENS:
+            raise ConfigError(f"agent_token: {config.agent_token!r} is not a token layout (known: {', '.join(AGENT_TOKENS)})")
+        self.token = AGENT_TOKENS[config.agent_token]
         if config.context_points < 1 or not config.context_spacing > 0:
             raise ConfigError("context_points/context_spacing: need at least one point a positive distance apart")
         if not 0.0 <= config.context_drop < 1.0:
@@ -169,13 +175,13 @@ class PathLocalTask:
         self.val_discs = self._discs(held) if held is not None else None
 
     def _discs(self, data: Demonstrations) -> tuple[np.ndarray, ...] | None:
-        """Robot, obstacle and pedestrian rows of every sample, for agent sets built per batch."""
+        """Robot, obstacle and pedestrian rows and the goal of every sample, for agent sets built per batch."""
         if not self.config.agents:
             return None
-        return data.robot, data.obstacles, data.pedestrians
+        goal = np.repeat(data.goal, np.diff(data.offsets), axis=0)
+        return data.robot, data.obstacles, data.pedestrians, goal
 
-    @staticmethod
-    def agents(discs: tuple[np.ndarray, ...] | None, index) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    def agents(self, discs: tuple[np.ndarray, ...] | None, index) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """The agent tokens and mask of the samples ``index`` (None, None for a model without agents).
 
         Cut to the most agents any of the samples has (padding comes last and pools to nothing), so
@@ -183,7 +189,8 @@ class PathLocalTask:
         if discs is None:
             return None, None
         index = np.asarray(index)
-        tokens, mask = agent_tokens(*(a[index] for a in discs), count=MAX_AGENTS)
+        robot, obstacles, pedestrians, goal = (a[index] for a in discs)
+        tokens, mask = agent_tokens(robot, obstacles, pedestrians, MAX_AGENTS, goal, self.token, self.config.max_speed)
         width = max(1, int(mask.sum(axis=1).max(initial=0)))
         return torch.from_numpy(tokens[:, :width]).float(), torch.from_numpy(mask[:, :width])
 
@@ -200,7 +207,7 @@ class PathLocalTask:
     def build(self) -> torch.nn.Module:
         c = self.config
         return CNP(CNPConfig(in_dim=in_dim(self.names), out_dim=2, hidden=c.hidden, latent=c.latent,
-                             agent_dim=AGENT_DIM if c.agents else 0))
+                             agent_dim=len(self.token) if c.agents else 0))
 
     def loss(self, model: torch.nn.Module, generator: torch.Generator) -> torch.Tensor:
         u, y, cu, cy, mask = self.train
@@ -241,7 +248,8 @@ class PathLocalTask:
                                 "max_speed": c.max_speed, "context": "path", "context_spacing": c.context_spacing,
                                 "context_points": c.context_points, "context_drop": c.context_drop,
                                 "path_blend": c.path_blend, "skip_start": c.skip_start,
-                                "stop_decel": STOP_DECEL, "agents": c.agents})
+                                "stop_decel": STOP_DECEL, "agents": c.agents,
+                                **({"agent_token": list(self.token)} if c.agents else {})})
         return metrics
 
 

@@ -144,19 +144,32 @@ MAX_AGENTS = 24
 """The agent set holds at most this many discs, the nearest."""
 AGENT_TOKEN = ("x", "y", "vx", "vy", "radius", "gap", "pedestrian")
 """One agent token: offset from the robot (m), world-frame velocity (m/s), radius (m), surface gap
-(m), 1 for a pedestrian and 0 for an obstacle; divided by :data:`AGENT_SCALE`."""
-AGENT_SCALE = np.array([3.0, 3.0, 1.0, 1.0, 0.5, 3.0, 1.0])
+(m), 1 for a pedestrian and 0 for an obstacle; each divided by its :data:`AGENT_SCALES` entry."""
+APPROACH_TOKEN = (*AGENT_TOKEN, "approach_time", "approach_gap")
+"""The token with the agent's relevance to the robot's way (as SARL's attention weighs people):
+the time (s, up to :data:`APPROACH_HORIZON`) until the agent is closest to a robot driving
+straight at the goal at ``max_speed``, and the surface gap then (m). An agent walking into the
+robot's way reads near; one walking away, or behind, reads far."""
+AGENT_TOKENS = {"agent": AGENT_TOKEN, "approach": APPROACH_TOKEN}
+"""The token layouts a crowd model may be trained with (its checkpoint's ``agent_token``)."""
+AGENT_SCALES = {"x": 3.0, "y": 3.0, "vx": 1.0, "vy": 1.0, "radius": 0.5, "gap": 3.0, "pedestrian": 1.0,
+                "approach_time": 4.0, "approach_gap": 3.0}
+AGENT_SCALE = np.array([AGENT_SCALES[n] for n in AGENT_TOKEN])
 AGENT_DIM = len(AGENT_TOKEN)
+APPROACH_HORIZON = 4.0
+"""s: closest approaches later than this read as at this time (``vo``'s horizon)."""
 
 
 def agent_tokens(robot: np.ndarray, obstacles: np.ndarray, pedestrians: np.ndarray,
-                 count: int = MAX_AGENTS) -> tuple[np.ndarray, np.ndarray]:
+                 count: int = MAX_AGENTS, goal: np.ndarray | None = None,
+                 names: tuple[str, ...] = AGENT_TOKEN, max_speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """The agent sets of S samples: robot (S, 6), obstacles (S, K, 5), pedestrians (S, M, 5) (rows
-    x, y, radius, vx, vy; radius <= 0 is padding) -> tokens (S, count, AGENT_DIM), mask (S, count).
+    x, y, radius, vx, vy; radius <= 0 is padding) -> tokens (S, count, len(names)), mask (S, count).
 
     Every disc within :data:`AGENT_RANGE` is a token, nearest first, up to ``count``. The CNP
     pools them by max and mean, so their order does not matter to it; it matters only for which
-    are kept when more than ``count`` are near.
+    are kept when more than ``count`` are near. ``goal`` (S, 2) is needed by the approach entries
+    (:data:`APPROACH_TOKEN`), the robot's straight course to it at ``max_speed``.
     """
     robot = np.asarray(robot, dtype=np.float64).reshape(-1, 6)
     samples = len(robot)
@@ -170,15 +183,36 @@ def agent_tokens(robot: np.ndarray, obstacles: np.ndarray, pedestrians: np.ndarr
     present = (radius > 0.0) & (gap <= AGENT_RANGE)
     order = np.argsort(np.where(present, gap, np.inf), axis=1, kind="stable")[:, :count]
     rows = np.arange(samples)[:, None]
-    raw = np.concatenate([offset, discs[:, :, 3:5], radius[..., None], gap[..., None],
-                          np.broadcast_to(kind, radius.shape)[..., None]], axis=2)[rows, order]
+    columns = {"x": offset[..., 0], "y": offset[..., 1], "vx": discs[..., 3], "vy": discs[..., 4],
+               "radius": radius, "gap": gap, "pedestrian": np.broadcast_to(kind, radius.shape)}
+    if "approach_time" in names or "approach_gap" in names:
+        if goal is None:
+            raise ValueError("approach tokens need the goal")
+        columns["approach_time"], columns["approach_gap"] = closest_approach(robot, np.asarray(goal, dtype=np.float64)
+                                                                             .reshape(samples, 2), offset, discs,
+                                                                             max_speed)
+    scale = np.array([AGENT_SCALES[n] for n in names])
+    raw = np.stack([columns[n] for n in names], axis=2)[rows, order]
     mask = present[rows, order]
-    tokens = np.where(mask[..., None], raw / AGENT_SCALE, 0.0)
+    tokens = np.where(mask[..., None], raw / scale, 0.0)
     if tokens.shape[1] < count:
         pad = count - tokens.shape[1]
-        tokens = np.concatenate([tokens, np.zeros((samples, pad, AGENT_DIM))], axis=1)
+        tokens = np.concatenate([tokens, np.zeros((samples, pad, len(names)))], axis=1)
         mask = np.concatenate([mask, np.zeros((samples, pad), dtype=bool)], axis=1)
     return tokens, mask
+
+
+def closest_approach(robot: np.ndarray, goal: np.ndarray, offset: np.ndarray, discs: np.ndarray,
+                     max_speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Time (s, in [0, APPROACH_HORIZON]) and surface gap (m) of each disc's closest approach to
+    the robot driving straight at ``goal`` at ``max_speed``, each keeping its velocity: (S, N) each."""
+    heading = goal - robot[:, :2]
+    heading = heading / np.maximum(np.hypot(heading[:, 0], heading[:, 1]), 1e-9)[:, None]
+    relative = discs[..., 3:5] - max_speed * heading[:, None, :]
+    speed2 = np.einsum("snk,snk->sn", relative, relative)
+    time = np.clip(-np.einsum("snk,snk->sn", offset, relative) / np.maximum(speed2, 1e-9), 0.0, APPROACH_HORIZON)
+    closest = offset + relative * time[..., None]
+    return time, np.hypot(closest[..., 0], closest[..., 1]) - discs[..., 2]
 
 
 def _clip_wall(gap: float) -> float:
@@ -515,6 +549,10 @@ class PathCNPLocalPlanner:
         self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width, 2 * out_dim)
         self._agents = (linears(self.checkpoint, "agents", path, agent_dim, int(config.get("agent_latent", 64)))
                         if agent_dim else None)
+        self.agent_token = tuple(meta.get("agent_token", AGENT_TOKEN))
+        if agent_dim and (len(self.agent_token) != agent_dim or any(n not in AGENT_SCALES for n in self.agent_token)):
+            raise CheckpointError(f"{path}: meta.agent_token {list(self.agent_token)} is not {agent_dim} of "
+                                  f"{list(AGENT_SCALES)}")
         self.reset()
 
     def reset(self) -> None:
@@ -551,7 +589,8 @@ class PathCNPLocalPlanner:
         """The pooled agent set of ``view`` (max and mean of the tokens' features); empty without agents."""
         if self._agents is None:
             return np.zeros(0)
-        tokens, mask = agent_tokens(view.robot, view.obstacles, view.pedestrians)
+        tokens, mask = agent_tokens(view.robot, view.obstacles, view.pedestrians, goal=view.goal,
+                                    names=self.agent_token, max_speed=self.max_speed)
         self.last_agents = int(mask.sum())
         h = np.maximum(self._mlp(self._agents, tokens[0][mask[0]]), 0.0)
         if not len(h):
