@@ -104,8 +104,11 @@ class CNP(nn.Module):
 
     def encode_agents(self, agents: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
         """(B, A, agent_dim), (B, A) bool -> (B, 2 agent_latent): max and mean of the present
-        agents' features (ReLU, so an empty set pools to zeros), whatever their order."""
-        h = F.relu(self.agents(agents)) * agent_mask.to(agents.dtype).unsqueeze(-1)
+        agents' features (ReLU, so an empty set pools to zeros), whatever their order. Only the
+        present agents go through the network (a batch of mixed crowds is mostly padding)."""
+        present = F.relu(self.agents(agents[agent_mask]))
+        h = present.new_zeros((*agent_mask.shape, present.shape[-1])).index_put((*agent_mask.nonzero(as_tuple=True),),
+                                                                               present)
         count = agent_mask.to(agents.dtype).sum(dim=1, keepdim=True).clamp_min(1.0)
         return torch.cat([h.amax(dim=1), h.sum(dim=1) / count], dim=-1)
 
