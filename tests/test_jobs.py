@@ -134,7 +134,7 @@ def _free_port() -> int:
 
 @pytest.fixture
 def ray_head():
-    """A one-machine Ray cluster on 127.0.0.1 (``ray start --head --block`` in a session of its own,
+    """A one-machine Ray cluster on 127.0.0.1 (``ray start --head --block`` in a process group of its own,
     token authentication with a fresh token, every port chosen here); yields (address, env for a
     driver). Stopped at teardown: SIGTERM to the head, then SIGKILL to its whole process group."""
     ray = shutil.which("ray", path=os.path.dirname(sys.executable)) or shutil.which("ray")
