@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "local-planner": ("services.local_planner.node", "local planner service (sfm expert, ...)"),
     "global-planner": ("services.global_planner.node", "global planner service (CNP with mode selection, ...)"),
     "demo": ("services.tools.demo_cmd", "the whole stack as services (CNP planners, SFM fallback, recorder) on one scenario"),
+    "planners": ("services.tools.planners_cmd", "every planner by name: the navigators first, then local and global planners"),
     "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
     "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
     "report": ("services.tools.report_cmd", "compare planners across results files: table (Markdown, CSV) with intervals, plots"),
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.run(args) or 0)
     except SocnavError as exc:
         print(f"socnav {top.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except KeyboardInterrupt:
         return 130
 

@@ -25,15 +25,17 @@ view built from plain arrays, as a host simulator would each control tick::
 
 A local planner also follows a global path given as ``WorldView(path=points, path_sigma=sigmas)``.
 
-A *navigator* is what ``socnav run``, ``evaluate`` and ``demo`` take as ``--planner``: a global
-planner (or none) whose path the local planner gets, and that local planner. Every local planner
-name is a navigator without a global planner; the composite names are listed in
-:data:`NAVIGATORS` (``cnp``, ``cnp-nofallback``, ``ffnn``, ``astar+dwa``).
+A *navigator* is what ``socnav run``, ``evaluate``, ``demo``, ``launch`` (the stacks' ``planner``
+parameter) and ``collect --driver`` take as ``--planner``: a global planner (or none) whose path the
+local planner gets, and that local planner. Every local planner name is a navigator without a
+global planner; the composite names are listed in :data:`NAVIGATORS` (``cnp``, ``cnp-nofallback``,
+``ffnn``, ``astar+dwa``). ``socnav planners`` lists every name with one line on what it is
+(:func:`planner_table`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from services.global_planner import registry as global_registry
@@ -44,7 +46,7 @@ from shared.planning import GlobalPlanner, LocalPlanner
 
 __all__ = ["NAVIGATORS", "Navigator", "PlannerContractError", "check_global_planner", "check_local_planner",
            "global_planner_names", "guard_expert", "local_planner_names", "make_global_planner", "make_local_planner",
-           "make_planner", "navigator", "navigator_names", "planner_names"]
+           "make_planner", "navigator", "navigator_help", "navigator_names", "planner_names", "planner_table"]
 
 
 def local_planner_names() -> list[str]:
@@ -91,15 +93,46 @@ class Navigator:
     name: str
     local_planner: str
     global_planner: str | None = None
+    description: str = field(default="", compare=False)
+    """One line on what it is, for ``socnav planners``."""
+
+    def parts(self) -> str:
+        """What drives, in words: ``global planner 'cnp' + local planner 'cnp-switch-fallback'``."""
+        local = f"local planner {self.local_planner!r}"
+        return local if self.global_planner is None else f"global planner {self.global_planner!r} + {local}"
 
 
 NAVIGATORS: dict[str, Navigator] = {navigator.name: navigator for navigator in (
-    Navigator("cnp", "cnp-switch-fallback", "cnp"),
-    Navigator("cnp-nofallback", "cnp-switch", "cnp"),
-    Navigator("ffnn", "ffnn-local", "ffnn"),
-    Navigator("astar+dwa", "dwa", "astar"),
+    Navigator("cnp", "cnp-switch-fallback", "cnp",
+              "the one to use: the global CNP's path, followed by the local CNPs with vo guarding them"),
+    Navigator("cnp-nofallback", "cnp-switch", "cnp", "the same learned planners with no expert guarding them"),
+    Navigator("ffnn", "ffnn-local", "ffnn", "the paper's feed-forward baseline, global and local"),
+    Navigator("astar+dwa", "dwa", "astar", "the classical pair: grid A* on the inflated map, DWA following it"),
 )}
 """The composite navigators, each available once both of its planners are registered."""
+
+LOCAL_DESCRIPTIONS = {
+    "sfm": "the Social Force Model expert: the demonstrator the learned planners copy",
+    "dwa": "the Dynamic Window Approach (classical baseline)",
+    "vo": "sampling velocity obstacles with every agent's predicted motion: the crowd expert",
+    "orca": "the robot as an ORCA agent through RVO2 (CrowdNav's baseline)",
+    "cnp-local": "the paper's local CNP learned from sfm demonstrations, driving at the goal",
+    "ffnn-local": "the paper's feed-forward local baseline, learned from the same demonstrations",
+    "cnp-local-fallback": "cnp-local guarded by sfm, which drives where the network is unsure or would collide",
+    "ffnn-local-fallback": "ffnn-local guarded by sfm",
+    "cnp-path": "the local CNP conditioned on the global path it is given (learned from sfm)",
+    "cnp-path-fallback": "cnp-path guarded by sfm",
+    "cnp-crowd": "cnp-path that also sees every agent near it with its velocity, learned from vo",
+    "cnp-crowd-fallback": "cnp-crowd guarded by vo",
+    "cnp-switch": "cnp-path where only obstacles are in view, cnp-crowd where people are",
+    "cnp-switch-fallback": "cnp-switch guarded by vo (the cnp navigator's local planner)",
+}
+"""One line on each local planner, for ``socnav planners`` (registered beside its factory once its
+registry line carries it: ``register(name, factory, description)``)."""
+
+for _name, _line in LOCAL_DESCRIPTIONS.items():
+    if _name in local_registry.REGISTRY and not local_registry.REGISTRY.description(_name):
+        local_registry.REGISTRY.describe(_name, _line)
 
 
 def _available(composite: Navigator) -> bool:
@@ -107,28 +140,53 @@ def _available(composite: Navigator) -> bool:
 
 
 def navigator_names() -> list[str]:
-    """Every name ``--planner`` takes: the local planners and the available composites."""
-    return sorted({*local_planner_names(), *(name for name, c in NAVIGATORS.items() if _available(c))})
+    """Every name ``--planner`` takes: the available composites (in :data:`NAVIGATORS` order), then the
+    local planners (sorted), so a listing or a usage message shows the navigators first."""
+    composites = [name for name, composite in NAVIGATORS.items() if _available(composite)]
+    return [*composites, *(name for name in local_planner_names() if name not in NAVIGATORS)]
 
 
-def navigator(name: str, global_planner: str | None = None) -> Navigator:
+def navigator_help(default: str | None = None) -> str:
+    """``--planner``'s help: the navigators by name, then the local planners, which ``socnav
+    planners`` lists with what each is."""
+    composites = [name for name in navigator_names() if name in NAVIGATORS]
+    shown = f" (default {default})" if default is not None else ""
+    return (f"a navigator{shown}: {', '.join(composites)}; or a local planner alone, e.g. sfm "
+            "(socnav planners lists every name with what it is)")
+
+
+def navigator(name: str, global_planner: str | None = None, *, planner_flag: str = "--planner",
+              global_flag: str = "--global-planner") -> Navigator:
     """The navigator called ``name``; a local planner name gets ``global_planner`` (if any) added.
 
     A composite already names its global planner, so giving another one is a ConfigError, as is an
-    unknown name (both name the flag).
+    unknown name; both name the flag (``planner_flag`` / ``global_flag``: a stack names its
+    parameters instead).
     """
     composite = NAVIGATORS.get(name)
     if composite is not None and _available(composite):
         if global_planner is not None and global_planner != composite.global_planner:
-            raise ConfigError(f"--global-planner: {name!r} already plans with {composite.global_planner!r}; "
-                              f"drop --global-planner or pick a local planner")
+            raise ConfigError(f"{global_flag}: {name!r} already plans with {composite.global_planner!r}; "
+                              f"drop {global_flag} or pick a local planner")
         return composite
     if name not in local_registry.REGISTRY:
-        raise ConfigError(f"--planner: unknown planner {name!r} (known: {', '.join(navigator_names())})")
+        raise ConfigError(f"{planner_flag}: unknown planner {name!r} (known: {', '.join(navigator_names())})")
     if global_planner is not None and global_planner not in global_registry.REGISTRY:
-        raise ConfigError(f"--global-planner: unknown global planner {global_planner!r} "
+        raise ConfigError(f"{global_flag}: unknown global planner {global_planner!r} "
                           f"(known: {', '.join(global_planner_names())})")
     return Navigator(name, name, global_planner)
+
+
+def planner_table() -> list[tuple[str, str, str]]:
+    """Every planner a user can choose by name as (name, kind, one line on what it is): the
+    navigators first (kind ``navigator``, the line naming their parts), then the ``local`` and the
+    ``global`` planners."""
+    composites = [NAVIGATORS[name] for name in navigator_names() if name in NAVIGATORS]
+    rows = [(c.name, "navigator", f"{c.description} (global {c.global_planner}, local {c.local_planner})")
+            for c in composites]
+    rows += [(name, "local", local_registry.REGISTRY.description(name)) for name in local_planner_names()]
+    rows += [(name, "global", global_registry.REGISTRY.description(name)) for name in global_planner_names()]
+    return rows
 
 
 def build_navigator(spec: Navigator, **local_options: Any) -> tuple[LocalPlanner, Any]:

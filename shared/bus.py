@@ -36,7 +36,7 @@ from typing import Callable, Generic, NamedTuple, TypeVar
 import yaml
 import zenoh
 
-from shared.errors import ConfigError, DecodeError
+from shared.errors import ConfigError, DecodeError, UnavailableError
 from shared.messages import Message, check_size
 
 log = logging.getLogger("socnav.bus")
@@ -234,12 +234,13 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
 
 
 def open_session(options: ZenohOptions) -> zenoh.Session:
-    """Open a Zenoh session; a bad option raises ConfigError naming the flag."""
+    """Open a Zenoh session; a bad option raises ConfigError naming the flag, a router or peer that
+    does not answer (not up yet, or refusing the certificate) UnavailableError."""
     config = options.to_config()
     try:
         return zenoh.open(config)
-    except Exception as exc:  # noqa: BLE001
-        raise ConfigError(f"cannot open Zenoh session: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
+        raise UnavailableError(f"cannot open Zenoh session: {exc}") from None
 
 
 class RateLimitedLog:

@@ -6,7 +6,10 @@ import math
 
 
 class SocnavError(Exception):
-    """Base of every error socnav raises on purpose."""
+    """Base of every error socnav raises on purpose. A command that stops on one exits with its
+    ``exit_status``: 2, bad input (run again the same way, it fails the same way)."""
+
+    exit_status = 2
 
 
 class DecodeError(SocnavError, ValueError):
@@ -31,6 +34,13 @@ class ScenarioError(SocnavError, ValueError):
 
 class ConfigError(SocnavError, ValueError):
     """Bad command-line or configuration input (Zenoh options, key segments, ...)."""
+
+
+class UnavailableError(SocnavError):
+    """Something a command needs cannot be reached now (the Zenoh router or peers it connects to).
+    Not bad input: it exits 1, so a launcher's restart policy tries again (exit 2 it does not)."""
+
+    exit_status = 1
 
 
 def require_numbers(owner: str, values: dict[str, object], minimum: float = 0.0, strict: bool = True) -> None:

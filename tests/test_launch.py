@@ -8,6 +8,7 @@ import json
 import os
 import re
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -99,6 +100,87 @@ def test_bad_parameters_and_nodes_are_errors_before_anything_starts(capsys):
         assert cli.main(["launch", EPISODE, *args]) == 2, args
         out, err = capsys.readouterr()
         assert message in err and "started" not in out, (args, err)
+
+
+def test_planner_cnp_starts_the_global_cnp_and_its_local_planner_and_the_run_is_labelled_cnp(tmp_path):
+    """``planner`` is a navigator, as ``--planner`` is everywhere: ``cnp`` resolves into the global
+    planner node and the local planner that follows its path, and metrics.json names it."""
+    done = socnav("launch", EPISODE, "--param", f"scenario={_straight(tmp_path, 2.5)}", "--param", "planner=cnp",
+                  "--param", f"out={tmp_path / 'out'}", timeout=120)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    argv = dict(re.findall(r"^launch *\| started (\S+) \(pid \d+\): socnav (.*)$", done.stdout, re.MULTILINE))
+    assert sorted(argv) == ["global-planner", "local-planner", "pedestrians", "router", "sim"]
+    assert argv["global-planner"].startswith("global-planner --planner cnp ")
+    assert argv["local-planner"].startswith("local-planner --planner cnp-switch-fallback ") and " --path" in argv["local-planner"]
+    assert "--participants pedestrians,local-planner,global-planner " in argv["sim"]
+    assert "restart" not in done.stdout
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["planner"] == "cnp"
+    assert _all_gone(_pids(done.stdout))
+
+
+def test_bad_parameter_values_are_one_line_errors_naming_the_parameter_before_anything_starts(tmp_path, capsys):
+    """Planner names, the label, the scenario, the timing and the tick period are checked by the
+    launcher itself: exit 2, one line naming the parameter, no node started and no log written."""
+    scenario = f"scenario={_straight(tmp_path)}"
+    suite = tmp_path / "suite.json"
+    scenarios.save(scenarios.generate("crowd", 2, 3), suite)
+    for stack, args, message in (
+            (EPISODE, ["--param", "navigator=cnp"],
+             ("params.navigator: 'cnp' is global planner 'cnp' + local planner 'cnp-switch-fallback', but what "
+              "drives is local planner 'sfm'; set planner=cnp instead")),
+            (EPISODE, ["--param", "planner=sfm", "--param", "navigator=cnp-switch-fallback"],
+             "params.navigator: 'cnp-switch-fallback' is local planner 'cnp-switch-fallback', but what drives is"),
+            (EPISODE, ["--param", "planner=nope"], "params.planner: unknown planner 'nope' (known: cnp, cnp-nofallback"),
+            (EPISODE, ["--param", "planner=cnp", "--param", "global_planner=straight"],
+             "params.global_planner: 'cnp' already plans with 'cnp'"),
+            (EPISODE, ["--param", "global_planner=nope"], "params.global_planner: unknown global planner 'nope'"),
+            (str(STACKS / "robot.yaml"), ["--param", "planner=cnp"],
+             "params.planner: 'cnp' plans with the global planner 'cnp', which the robot stack does not run"),
+            (EPISODE, ["--param", f"scenario={tmp_path / 'missing.json'}"], "params.scenario: "),
+            (EPISODE, ["--param", f"scenario={suite}"], "params.scenario: "),
+            (EPISODE, ["--param", f"scenario={suite}", "--param", "scenario_name=nope"], "params.scenario_name: "),
+            (EPISODE, ["--param", "timing=fast"], "params.timing: 'fast' is not one of realtime, lockstep"),
+            (EPISODE, ["--param", "dt=-0.05"], "params.dt: '-0.05' is not a positive number of seconds")):
+        if not any(arg.startswith("scenario=") for arg in args):
+            args = ["--param", scenario, *args]
+        logs = tmp_path / "logs"
+        assert cli.main(["launch", stack, *args, "--logs", str(logs)]) == 2, args
+        out, err = capsys.readouterr()
+        assert message in err and err.count("\n") == 1 and "started" not in out and not logs.exists(), (args, err)
+    assert cli.main(["stack", "check", EPISODE, "--param", "navigator=cnp"]) == 2
+    assert "params.navigator: 'cnp' is global planner 'cnp'" in capsys.readouterr().err
+
+
+def test_a_node_that_exits_with_a_usage_error_is_not_restarted(tmp_path):
+    """Exit 2 is bad input: started again the same way it fails the same way, so its
+    ``unless-stopped`` policy does not restart it and the run fails at once."""
+    stack = tmp_path / "usage.yaml"
+    stack.write_text(json.dumps({
+        "name": "usage", "zenoh": {"router": "router"}, "clock": "pong", "params": {"listen": None, "connect": None},
+        "nodes": {"router": {"command": ["router", "--listen", "{listen}"], "restart": "unless-stopped"},
+                  "pong": {"command": ["bus", "pong"], "restart": "unless-stopped"},
+                  "broken": {"command": ["bus", "pong", "--no-such-flag"], "restart": "unless-stopped"}}}))
+    done = socnav("launch", str(stack), timeout=60)
+    assert done.returncode == 1, done.stdout[-3000:]
+    assert "failed: broken exited with code 2, a usage error (its output says which): not restarted" in done.stdout
+    assert "unrecognized arguments: --no-such-flag" in done.stdout
+    pids = _pids(done.stdout)
+    assert len(pids["broken"]) == 1 and "restart 1 of" not in done.stdout
+    assert _all_gone(pids)
+
+
+def test_a_node_that_cannot_reach_the_router_exits_1_and_is_restarted(tmp_path):
+    """Not reaching the router is no usage error (on another host it may not listen yet): exit 1,
+    and the node's policy restarts it."""
+    with socket.socket() as sock:  # a loopback port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    done = socnav("launch", str(STACKS / "control.yaml"), "--param", f"scenario={_straight(tmp_path)}",
+                  "--param", f"connect=tcp/127.0.0.1:{port}", "--only", "pong", "--max-restarts", "1", timeout=60)
+    assert done.returncode == 1, done.stdout[-3000:]
+    assert "pong exited with code 1; restart 1 of 1 in 0.5 s (restart: unless-stopped)" in done.stdout
+    assert "failed: pong exited with code 1 after 1 restarts" in done.stdout
+    assert "cannot open Zenoh session" in done.stdout and len(_pids(done.stdout)["pong"]) == 2
 
 
 def test_a_killed_node_is_restarted_by_its_policy_and_the_episode_still_succeeds(tmp_path, processes):

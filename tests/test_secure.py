@@ -28,7 +28,7 @@ from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identiti
 from services.tools.router_cmd import GUARD_KEY, may_write
 from shared import scenarios
 from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl, writable_keys
-from shared.errors import ConfigError
+from shared.errors import ConfigError, UnavailableError
 from shared.keys import RobotKeys
 from shared.messages import EpisodeEvent, Notice, VelocityCommand, decode_any
 
@@ -145,7 +145,7 @@ def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_
                                                            **{**secure_options(stranger, "local-planner"),
                                                               "tls_ca": str(certs / "ca.pem")})}
     for what, options in refused.items():
-        with pytest.raises(ConfigError, match="cannot open Zenoh session"):
+        with pytest.raises(UnavailableError, match="cannot open Zenoh session"):
             Bus.open(options).close()
             pytest.fail(f"{what}: connected")
     assert router.poll() is None

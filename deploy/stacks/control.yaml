@@ -14,7 +14,7 @@ params:
   listen: ~
   connect: ~
   scenario: ~
-  planner: sfm
+  planner: sfm       # a navigator, as --planner everywhere: cnp also sets global_planner
   global_planner: ~  # a global planner whose path the local planner follows (`cnp` in the bench); unset: none
   max_ticks: ~       # ticks before the sim stops
 

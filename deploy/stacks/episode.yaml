@@ -23,9 +23,10 @@ params:
   connect: ~         # where the other nodes reach it
   scenario: ~        # scenario or suite file
   scenario_name: ~   # the scenario in a suite
-  planner: sfm       # local planner
-  navigator: ~       # the name metrics.json gives what drives (a composite such as cnp); unset: the planner
-  global_planner: ~  # global planner; unset: none
+  planner: sfm       # a navigator, as --planner everywhere (`socnav planners`): cnp runs the global CNP and
+                     # cnp-switch-fallback; the launcher resolves it into the local planner and global_planner
+  navigator: ~       # the name metrics.json gives what drives: follows from planner (a value given must agree)
+  global_planner: ~  # global planner for a local planner alone; unset: none
   timing: lockstep   # lockstep (deterministic) or realtime
   dt: ~              # tick period, s (unset: the sim's default)
   out: ~             # where the sim writes metrics.json, trajectory.npz, trajectory.png

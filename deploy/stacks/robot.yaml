@@ -22,7 +22,7 @@ params:
   robot: robotino    # robot id; robotino (the default) keeps the single-robot keys
   scenario: ~        # scenario or suite file
   scenario_name: ~   # the scenario in a suite
-  planner: sfm       # local planner
+  planner: sfm       # a local planner (a navigator with a global planner is refused: this stack runs none)
   timing: realtime   # realtime or lockstep (deterministic)
   dt: ~              # tick period, s (unset: the sim's default)
   out: ~             # where the sim writes metrics.json, trajectory.npz, trajectory.png

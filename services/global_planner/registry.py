@@ -5,8 +5,9 @@
 ``cnp`` (mode selection), ``cnp-plain``, ``ffnn`` (shipped weights unless ``weights=`` names
 another checkpoint), ``straight`` and ``astar`` (grid A* on the inflated static map,
 services.global_planner.astar). A factory takes ``points=`` (path length) and may take
-``weights=``. A new planner is one module with its core plus one ``register(name, factory)`` line
-at the end of this file. Factories import torch lazily, so listing names is cheap.
+``weights=``. A new planner is one module with its core plus one ``register(name, factory,
+description)`` line at the end of this file (the description: one line for ``socnav planners``).
+Factories import torch lazily, so listing names is cheap.
 """
 
 from __future__ import annotations
@@ -74,8 +75,8 @@ def make_replanner(name: str, weights: str | None = None, points: int = 101, rep
     return Replanner(make(name, weights, points), replan, StraightPlanner(points))
 
 
-register("cnp", _cnp(True))
-register("cnp-plain", _cnp(False))
-register("ffnn", _ffnn)
-register("straight", _straight)
-register("astar", _astar)
+register("cnp", _cnp(True), "the global CNP with mode selection: the collision-free way round of lowest cost")
+register("cnp-plain", _cnp(False), "the global CNP conditioned on start and goal alone (averages the ways round)")
+register("ffnn", _ffnn, "the paper's feed-forward baseline: one path per start, goal and obstacles")
+register("straight", _straight, "the straight start-goal line (the no-learning reference)")
+register("astar", _astar, "grid A* on the static map inflated by the robot radius")

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from services.planners import navigator
+from services.stack.params import check_params, resolve_planners
 from shared import keys
 from shared import stack as stacks
 from shared.bus import load_acl
@@ -205,13 +206,14 @@ class StackLauncher:
 
     ``extra`` appends arguments to a node's command (e.g. a test's ``--chunk-seconds``). When
     ``params`` leave ``listen`` unset the router listens on a loopback port the OS picks, and
-    ``connect`` becomes the endpoint it reports.
+    ``connect`` becomes the endpoint it reports. ``planner`` is a navigator name
+    (``services.stack.params``).
     """
 
     def __init__(self, stack: stacks.Stack, params: dict[str, Any], out: Path, log_level: str = "INFO",
                  extra: dict[str, list[str]] | None = None):
         self.stack, self.out, self.extra = stack, Path(out), extra or {}
-        self.params = absolute_paths(params)
+        self.params, _ = resolve_planners(stack, absolute_paths(params))
         if self.params.get("listen") is None:
             self.params["listen"] = default_listen(self.params)
         self.nodes = stack.active(self.params)
@@ -325,6 +327,9 @@ RESTART_DELAY = (0.5, 8.0)
 MAX_RESTARTS = 5
 """Restarts in a row before the run fails; a node that ran ``STABLE`` s before it exited counts afresh."""
 STABLE = 30.0
+USAGE = 2
+"""The exit status of a usage error (bad input): run again the same way it fails the same way, so
+no restart policy restarts it."""
 GRACE = 5.0
 """Seconds a node gets after SIGTERM before SIGKILL."""
 OUTCOME_WAIT = 3.0
@@ -462,8 +467,10 @@ class Launch:
     by line, prefixed by its name. A node that exits is restarted by its policy (``on-failure``:
     when its code is not 0, ``unless-stopped``: always; after a delay that doubles from 0.5 s to
     8 s, at most ``max_restarts`` times in a row: one that ran :data:`STABLE` s counts afresh),
-    except the clock node: its exit ends the episode. A node that exits non-zero without a restart
-    fails the run. The launcher follows the robot's ``events`` as a client of the router (and prints
+    except a usage error (exit :data:`USAGE`), which fails the run at once, and the clock node:
+    its exit ends the episode. The parameters are checked before anything starts
+    (``services.stack.params``: ``planner`` is a navigator name). A node that exits non-zero
+    without a restart fails the run. The launcher follows the robot's ``events`` as a client of the router (and prints
     the services' notices, ``events/<service>``, which never end a run); the clock node's clean exit (or, when it runs elsewhere, the outcome event), a failure, ``stop``
     (a signal) or ``timeout`` end the run, and every node is stopped in order (the clock node first,
     the reporting ones after the rest, the router last), SIGKILL after ``grace`` s. :meth:`run`
@@ -474,7 +481,7 @@ class Launch:
                  skip: list[str] = (), output=None, log_level: str = "INFO", log_dir: Path | None = None,
                  max_restarts: int = MAX_RESTARTS, grace: float = GRACE):
         self.stack, self.max_restarts, self.grace = stack, max_restarts, grace
-        self.params = absolute_paths(params)
+        self.params, self.navigator = resolve_planners(stack, absolute_paths(params))
         for flag, names in (("--only", only or []), ("--skip", skip)):
             for name in names:
                 if name not in stack.nodes:
@@ -505,6 +512,7 @@ class Launch:
             probe["connect"] = default_listen(self.params)  # the router's endpoint, known once it listens
         for name in self.here:  # every command expands before anything starts
             stack.argv(name, probe)
+        check_params(stack, self.params, self.here)
         width = max(len(name) for name in [*self.here, "launch"])
         self.output = Output(output if output is not None else sys.stdout, width)
         self.log_level = log_level
@@ -610,6 +618,8 @@ class Launch:
     def _restart_or_fail(self, node: NodeProcess, code: int) -> str | None:
         """Schedule a restart by the node's policy; returns why the run fails, or None."""
         policy = node.node.restart
+        if code == USAGE:
+            return f"{node.name} exited with code {USAGE}, a usage error (its output says which): not restarted"
         if policy == "unless-stopped" or (policy == "on-failure" and code != 0):
             if time.monotonic() - node.started_at >= STABLE:
                 node.restarts = 0
@@ -635,7 +645,8 @@ class Launch:
         stack, router = self.stack, self.stack.zenoh.router
         self.say(f"stack {stack.name}: here {', '.join(self.here)}"
                  + (f"; elsewhere {', '.join(self.elsewhere)}" if self.elsewhere else "")
-                 + f"; robot {self.robot}")
+                 + f"; robot {self.robot}"
+                 + (f"; navigator {self.navigator.name}: {self.navigator.parts()}" if self.navigator else ""))
         status: int | None = None
         try:
             if router in self.here and not self._start_router(min(deadline, time.monotonic() + 30.0)):

@@ -24,7 +24,7 @@ from collections import Counter
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.planners import guard_expert, navigator, navigator_names
+from services.planners import guard_expert, navigator, navigator_help, navigator_names
 from services.recorder.core import read_recording
 from services.recorder.episodes import RecordingError, episode_result, split_episodes
 from services.stack.launch import REPO
@@ -45,9 +45,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default=None,
                         help="scenario or suite file (default: deploy/scenarios/one-obstacle.json of the checkout)")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
-    parser.add_argument("--planner", default="cnp", choices=navigator_names(),
-                        help="a navigator (default %(default)s: the global CNP, the local CNPs and their "
-                             "fallback) or a local planner")
+    parser.add_argument("--planner", default="cnp", choices=navigator_names(), metavar="NAME",
+                        help=navigator_help("cnp"))
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="give a local planner this global planner's path (default: none)")
     parser.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")

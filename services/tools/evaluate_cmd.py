@@ -24,7 +24,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.global_planner import registry as global_registry
-from services.planners import build_navigator, navigator, navigator_names
+from services.planners import build_navigator, navigator, navigator_help
 from services.stack.inprocess import run_episode
 from services.stack.jobs import check_jobs, check_ray_address, run_jobs
 from shared import scenarios
@@ -40,8 +40,8 @@ MAX_DT = 0.5
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--scenarios", required=True, help="scenario or suite JSON file")
-    parser.add_argument("--planner", action="append", required=True,
-                        help=f"planner or navigator name (repeatable): {', '.join(navigator_names())}")
+    parser.add_argument("--planner", action="append", required=True, metavar="NAME",
+                        help=f"repeatable; {navigator_help()}")
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="give every local planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--out", required=True, help="results JSON file (CSV and PNG go beside it)")

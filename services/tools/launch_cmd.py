@@ -2,11 +2,14 @@
 
 The same nodes, commands and parameters as ``docker compose`` (both come from the stack file):
 the router first (``listen`` unset: a loopback port the OS picks), then every other node that runs
-with the given ``--param NAME=VALUE`` as a client of it. Each node's output is printed line by line,
-prefixed by its name (``--logs DIR`` also keeps ``DIR/<node>.log``). A node that exits is restarted
-by its ``restart`` policy (``on-failure``, ``unless-stopped``; the delay doubles from 0.5 s to 8 s,
-``--max-restarts`` times in a row at most, a node that ran 30 s counting afresh); one that fails
-otherwise stops the run. The sim is never
+with the given ``--param NAME=VALUE`` as a client of it. The parameters are checked before anything
+starts: ``planner`` is a navigator, as ``--planner`` is everywhere (``planner=cnp`` runs the global
+CNP and ``cnp-switch-fallback``; ``socnav planners`` lists them), and the name metrics.json gives
+what drives follows from it. Each node's output is printed line by line, prefixed by its name
+(``--logs DIR`` also keeps ``DIR/<node>.log``). A node that exits is restarted by its ``restart``
+policy (``on-failure``, ``unless-stopped``; the delay doubles from 0.5 s to 8 s, ``--max-restarts``
+times in a row at most, a node that ran 30 s counting afresh), except after a usage error (exit
+status 2: it would fail the same way again); one that fails otherwise stops the run. The sim is never
 restarted: its exit (or, when it runs elsewhere, the outcome it publishes) ends the episode, as
 ``compose up --abort-on-container-exit --exit-code-from sim`` does. Ctrl-C (SIGINT) or SIGTERM stops
 every node in order (sim, the others, the recorder, the router; SIGKILL after ``--grace`` s, or at a

@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from services.global_planner import registry as global_registry
-from services.planners import build_navigator, navigator, navigator_names
+from services.planners import build_navigator, navigator, navigator_help, navigator_names
 from services.stack.inprocess import run_episode
 from services.tools.evaluate_cmd import MAX_DT, control_period
 from shared import scenarios
@@ -30,8 +30,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("--scenario", required=True, help="scenario or suite JSON file")
     parser.add_argument("--name", default=None, help="scenario name when the file is a suite (default: first)")
-    parser.add_argument("--planner", default="sfm", choices=navigator_names(),
-                        help="a local planner, or a navigator that also names its global planner (default sfm)")
+    parser.add_argument("--planner", default="sfm", choices=navigator_names(), metavar="NAME",
+                        help=navigator_help("sfm"))
     parser.add_argument("--global-planner", default=None, choices=global_registry.names(),
                         help="give a local planner this global planner's path (the SFM expert follows it)")
     parser.add_argument("--distributed", action="store_true",

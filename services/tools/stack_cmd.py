@@ -1,7 +1,8 @@
 """``socnav stack {check,graph,compose} FILE``: the stack files of ``deploy/stacks/``.
 
 - ``check``: validates the file (errors name the file and field) and prints each node's command
-  with the given ``--param NAME=VALUE`` (placeholders left as ``{NAME}`` where unset).
+  with the given ``--param NAME=VALUE`` (placeholders left as ``{NAME}`` where unset; ``planner``
+  a navigator, resolved as ``socnav launch`` resolves it).
 - ``graph``: the dataflow as a Mermaid flowchart: nodes, the keys they write and read.
 - ``compose``: the docker compose file of the stack (the committed ``docker-compose.yml`` is
   this output for ``deploy/stacks/episode.yaml``, checked by a test). ``--secure``: the secure
@@ -21,6 +22,7 @@ import textwrap
 
 import yaml
 
+from services.stack.params import resolve_planners
 from shared import stack as stacks
 from shared.cli import command_parser, name_value_pairs
 
@@ -181,7 +183,10 @@ def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
 
 
 def check(stack: stacks.Stack, given: dict[str, str]) -> dict:
-    """Each node's command with ``given`` (unset placeholders shown as ``{NAME}``), and who takes part."""
+    """Each node's command with ``given`` (unset placeholders shown as ``{NAME}``; ``planner`` resolved
+    as the launcher resolves it), and who takes part."""
+    resolved, _ = resolve_planners(stack, given)
+    given = {name: value for name, value in resolved.items() if value is not None}
     shown = {name: (f"{{{name}}}" if value is None else value) for name, value in stack.resolve(given).items()}
     shown.update(given)
     return {"stack": stack.name, "clock": stack.clock, "router": stack.zenoh.router,
