@@ -127,8 +127,8 @@ LOCAL_DESCRIPTIONS = {
     "cnp-switch": "cnp-path where only obstacles are in view, cnp-crowd where people are",
     "cnp-switch-fallback": "cnp-switch guarded by vo (the cnp navigator's local planner)",
 }
-"""One line on each local planner, for ``socnav planners`` (registered beside its factory once its
-registry line carries it: ``register(name, factory, description)``)."""
+"""One line on each local planner, for ``socnav planners``; a description given to ``register`` in
+the local registry takes precedence."""
 
 for _name, _line in LOCAL_DESCRIPTIONS.items():
     if _name in local_registry.REGISTRY and not local_registry.REGISTRY.description(_name):
