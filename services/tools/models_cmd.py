@@ -1,10 +1,14 @@
-"""``socnav models rebuild [--only global|local]``: make the shipped weights again from scratch.
+"""``socnav models rebuild [--only global|local|crowd]``: make the shipped weights again from scratch.
 
 Collects the documented demonstration datasets (``services.learning.collect.DEFAULT_DATA``: SFM
 expert noise as in ``socnav collect``, always with the simulator engine, ``--engine sim``, which
 the shipped weights were trained on) into ``--work``, once (a file already there is reused), and
 trains every shipped model with its default hyper-parameters and seed 0, writing ``services/global_planner/weights/{cnp,ffnn}.pt`` and
-``services/local_planner/weights/{cnp,ffnn}.pt`` (or under ``--weights-root``).
+``services/local_planner/weights/{cnp,ffnn}.pt`` (or under ``--weights-root``). The crowd model
+``services/local_planner/weights/cnp_crowd.pt`` follows its own recipe
+(:mod:`services.learning.crowd_recipe`: ``vo``'s demonstrations, a base model, DAgger rounds), its
+datasets in ``--work``/crowd; it runs for about an hour on two cores, so it is rebuilt only when
+asked (``--only crowd``).
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ SHIPPED = (("global", "global", "services/global_planner/weights/cnp.pt"),
            ("ffnn-global", "global", "services/global_planner/weights/ffnn.pt"),
            ("local", "local", "services/local_planner/weights/cnp.pt"),
            ("ffnn-local", "local", "services/local_planner/weights/ffnn.pt"))
-"""(kind, planner, weights path under the weights root) of every shipped model."""
+"""(kind, planner, weights path under the weights root) of every shipped model made by plain training."""
+CROWD = "services/local_planner/weights/cnp_crowd.pt"
+"""The crowd model, made by :func:`services.learning.crowd_recipe.rebuild_crowd`."""
 
 
 def rebuild(only: str | None, work: Path, weights_root: Path, seed: int = 0, progress: bool = True,
@@ -33,6 +39,13 @@ def rebuild(only: str | None, work: Path, weights_root: Path, seed: int = 0, pro
 
     work.mkdir(parents=True, exist_ok=True)
     results = {}
+    if only == "crowd":
+        from services.learning.crowd_recipe import rebuild_crowd
+        began = time.perf_counter()
+        stages = rebuild_crowd(work / "crowd", weights_root / CROWD, progress=progress, **overrides)
+        results["crowd-local"] = {"out": str(weights_root / CROWD), "seconds": round(time.perf_counter() - began, 1),
+                                  "stages": stages}
+        return results
     for kind, planner, target in SHIPPED:
         if only not in (None, planner):
             continue
@@ -49,7 +62,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     sub = parser.add_subparsers(dest="action", required=True)
     again = sub.add_parser("rebuild", help="collect the documented datasets and train every shipped model")
-    again.add_argument("--only", choices=("global", "local"), default=None)
+    again.add_argument("--only", choices=("global", "local", "crowd"), default=None,
+                       help="one planner's models (crowd: the crowd model's recipe, about an hour)")
     again.add_argument("--work", default="/tmp/socnav-models", help="dataset directory (default /tmp/socnav-models)")
     again.add_argument("--weights-root", default=str(REPO), help="where services/*/weights/ live (default: this checkout)")
     again.add_argument("--seed", type=int, default=0, help="training seed (default 0: the shipped weights')")

@@ -1,0 +1,135 @@
+"""The recipe of the shipped crowd model ``cnp_crowd.pt``: ``vo``'s demonstrations, then DAgger.
+
+1. **Demonstrations**: the velocity-obstacle expert ``vo`` drives every family the crowd model
+   meets (:data:`DEMONSTRATIONS`); successful episodes are kept.
+2. **Base model**: ``crowd-local`` trained on them from scratch (:attr:`Recipe.base`).
+3. **DAgger rounds** (Ross, Gordon & Bagnell 2011; :mod:`services.learning.dagger`): each round the
+   current model drives ``cnp-nofallback`` (the global CNP's path, the crowd model wherever people
+   are in view) on fresh scenes of the crowd families (:data:`DAGGER`, each round its own seeds),
+   ``vo`` labels every state it visits, and the model is fine-tuned (``init``) on everything
+   collected so far (:attr:`Recipe.tune`). Its own mistakes are what it learns from: the states
+   just before a collision are ones the expert never visited.
+
+Every step is seeded (scenes by their suites' seeds, collection deterministic for any worker count,
+training by its seed), so the same recipe gives the same file on the same machine and torch build.
+Datasets go to a work directory and are reused when there, as ``socnav models rebuild`` does.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from shared import scenarios
+from shared.dataset import Demonstrations
+from shared.episode import DEFAULT_DT
+
+
+@dataclass(frozen=True)
+class CrowdData:
+    """One dataset of the recipe: ``count`` scenes of ``family`` from ``seed`` (``humans`` and
+    ``visible`` as ``socnav scenarios generate``), at control period ``dt``."""
+
+    family: str
+    count: int
+    seed: int
+    humans: int | None = None
+    visible: bool | None = None
+    dt: float = DEFAULT_DT
+
+    def suite(self, round_index: int = 0) -> list[scenarios.Scenario]:
+        """The scenes; DAgger round ``round_index`` (from 1) draws its own from ``seed + 1000 round``."""
+        options = scenarios.FamilyOptions(self.humans, self.visible)
+        return scenarios.generate(self.family, self.count, self.seed + 1000 * round_index, options)
+
+    def file_name(self, stage: str) -> str:
+        parts = [stage, self.family, str(self.count), f"s{self.seed}"]
+        parts += [f"h{self.humans}"] if self.humans is not None else []
+        parts += ["visible"] if self.visible else []
+        parts += [f"dt{self.dt:g}"] if self.dt != DEFAULT_DT else []
+        return "-".join(parts) + ".npz"
+
+
+DEMONSTRATIONS = (CrowdData("paper", 1000, 201), CrowdData("multi", 1500, 202), CrowdData("multi-static", 1000, 203),
+                  CrowdData("crowd", 1000, 204), CrowdData("crowd-blind", 1000, 205),
+                  CrowdData("circle-crossing", 1500, 206), CrowdData("circle-crossing", 800, 207, visible=True),
+                  CrowdData("circle-crossing", 800, 208, humans=20), CrowdData("square-crossing", 800, 209))
+"""``vo``'s demonstrations (seeds 201-209; the evaluation suites use 2026, validation 3030-5050)."""
+
+DAGGER = (CrowdData("circle-crossing", 600, 301), CrowdData("circle-crossing", 200, 302, visible=True),
+          CrowdData("circle-crossing", 300, 303, humans=20), CrowdData("square-crossing", 300, 304),
+          CrowdData("crowd", 200, 305))
+"""The scenes each DAgger round drives (round r: seeds + 1000 r)."""
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """What ``socnav models rebuild --only crowd`` runs: training options of the base model and of
+    each round's fine-tuning (``crowd-local`` options, ``socnav train --set``), and the round count."""
+
+    demonstrations: tuple[CrowdData, ...] = DEMONSTRATIONS
+    dagger: tuple[CrowdData, ...] = DAGGER
+    rounds: int = 2
+    base: dict[str, Any] = field(default_factory=lambda: {"steps": 8000})
+    tune: dict[str, Any] = field(default_factory=lambda: {"steps": 3000, "lr": 3e-4, "warmup": 100})
+    seed: int = 0
+
+
+RECIPE = Recipe()
+"""The shipped model's recipe."""
+
+
+def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = None, progress: bool = True,
+                  jobs: int | None = None, report: Callable[[str], object] = print, **overrides: Any) -> dict:
+    """Run ``recipe`` (default :data:`RECIPE`) with datasets in ``work`` (reused when there) and write the model to ``out``;
+    ``overrides`` replace training options of every step. Returns each stage's summary (model,
+    seconds, training metrics, the driver's success rate in each DAgger round)."""
+    from services.learning.collect import collect
+    from services.learning.dagger import collect_dagger
+    from services.learning.train import train
+
+    recipe = recipe or RECIPE
+    work, out = Path(work), Path(out)
+    work.mkdir(parents=True, exist_ok=True)
+    data: list[str] = []
+    for spec in recipe.demonstrations:
+        path = work / spec.file_name("vo")
+        if not path.exists():
+            report(f"collecting {path.name}")
+            collect(spec.suite(), workers=jobs, progress=progress, expert="vo", dt=spec.dt,
+                    meta={"family": spec.family, "count": spec.count, "seed": spec.seed}).save(path)
+        data.append(str(path))
+    stages: dict[str, dict] = {}
+    model = work / "crowd-base.pt"
+    began = time.perf_counter()
+    meta = train("crowd-local", data, model, seed=recipe.seed, progress=progress, **{**recipe.base, **overrides})
+    stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"]}
+    for round_index in range(1, recipe.rounds + 1):
+        began, driven = time.perf_counter(), {}
+        for spec in recipe.dagger:
+            path = work / spec.file_name(f"dagger{round_index}")
+            if not path.exists():
+                report(f"DAgger round {round_index}: {path.name}")
+                labelled = collect_dagger(spec.suite(round_index), "cnp-nofallback", driver_weights=model,
+                                          workers=jobs, progress=progress, expert="vo", dt=spec.dt,
+                                          meta={"family": spec.family, "count": spec.count,
+                                                "seed": spec.seed + 1000 * round_index, "round": round_index})
+                labelled.save(path)
+            driven[path.name] = Demonstrations.load(path).meta["driver_success_rate"]
+            data.append(str(path))
+        tuned = work / f"crowd-round{round_index}.pt"
+        meta = train("crowd-local", data, tuned, seed=recipe.seed + round_index, progress=progress,
+                     **{**recipe.tune, **overrides, "init": str(model)})
+        model = tuned
+        stages[f"round{round_index}"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
+                                         "driver_success_rate": driven, "metrics": meta["metrics"]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    partial.write_bytes(model.read_bytes())
+    os.replace(partial, out)
+    stages["out"] = str(out)
+    return stages

@@ -1,0 +1,55 @@
+"""The crowd model's recipe (``socnav models rebuild --only crowd``), run small: demonstrations,
+a base model, DAgger rounds each driven by the model before it, every step seeded."""
+
+from __future__ import annotations
+
+from services.learning.crowd_recipe import RECIPE, CrowdData, Recipe, rebuild_crowd
+from services.tools import models_cmd
+from shared.checkpoint_file import read_checkpoint, weights_digest
+from shared.dataset import Demonstrations
+
+TINY = Recipe(demonstrations=(CrowdData("circle-crossing", 2, 11), CrowdData("crowd", 1, 12)),
+              dagger=(CrowdData("circle-crossing", 2, 13, humans=3),), rounds=2,
+              base={"steps": 4}, tune={"steps": 3, "lr": 3e-4})
+SMALL = {"hidden": (8, 8), "latent": 8, "batch": 16, "eval_every": 2}
+
+
+def test_the_recipe_runs_its_rounds_each_driven_by_the_model_before(tmp_path):
+    stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", TINY, progress=False, jobs=1,
+                           report=lambda _line: None, **SMALL)
+    assert list(stages) == ["base", "round1", "round2", "out"]
+    final = read_checkpoint(tmp_path / "cnp_crowd.pt")
+    assert final.meta["init"]["path"] == stages["round1"]["model"]
+    assert read_checkpoint(stages["round1"]["model"]).meta["init"]["path"] == stages["base"]["model"]
+    assert weights_digest(final.arrays) == weights_digest(read_checkpoint(stages["round2"]["model"]).arrays)
+    datasets = [d["path"] for d in final.meta["data"]["datasets"]]
+    assert [p.rsplit("/", 1)[1] for p in datasets] == [
+        "vo-circle-crossing-2-s11.npz", "vo-crowd-1-s12.npz",
+        "dagger1-circle-crossing-2-s13-h3.npz", "dagger2-circle-crossing-2-s13-h3.npz"]
+    second = Demonstrations.load(datasets[3])
+    assert second.meta["seed"] == 13 + 2000 and second.meta["source"] == "dagger"
+    assert second.meta["driver_weights"] == stages["round1"]["model"]
+    assert 0.0 <= stages["round2"]["driver_success_rate"]["dagger2-circle-crossing-2-s13-h3.npz"] <= 1.0
+
+
+def test_the_same_recipe_gives_the_same_weights(tmp_path):
+    """Seeded throughout, so the rebuilt model's weights hash is the recipe's (another seed: others)."""
+    hashes = []
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        recipe = Recipe(**{**TINY.__dict__, "seed": seed})
+        rebuild_crowd(tmp_path / name, tmp_path / f"{name}.pt", recipe, progress=False, jobs=1,
+                      report=lambda _line: None, **SMALL)
+        hashes.append(weights_digest(read_checkpoint(tmp_path / f"{name}.pt").arrays))
+    assert hashes[0] == hashes[1] != hashes[2]
+
+
+def test_models_rebuild_only_crowd_runs_the_recipe(tmp_path, monkeypatch):
+    monkeypatch.setattr("services.learning.crowd_recipe.RECIPE", TINY)  # the shipped recipe runs an hour
+    parser = models_cmd.build_parser("socnav models")
+    args = parser.parse_args(["rebuild", "--only", "crowd", "--work", str(tmp_path / "work"), "--weights-root",
+                              str(tmp_path / "root"), "--no-progress", "--set", "hidden=(8, 8)", "--set", "latent=8",
+                              "--set", "batch=16"])
+    assert models_cmd.run(args) == 0
+    model = read_checkpoint(tmp_path / "root" / models_cmd.CROWD)
+    assert model.meta["kind"] == "crowd-local" and model.meta["agents"] is True
+    assert RECIPE.rounds >= 1 and RECIPE.demonstrations
