@@ -22,7 +22,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from services.stack.launch import REPO, kill_all, kill_group
+from services.stack.launch import REPO
+from services.stack.processes import kill_all, kill_group
 from shared import keys
 from shared.bus import Bus, ZenohOptions
 

@@ -23,7 +23,8 @@ from services.local_planner.node import BLIND_SPEED, PEDESTRIANS_STALE
 from services.local_planner.registry import make
 from services.sim.node import WATCHDOG
 from services.stack.inprocess import run_episode
-from services.stack.launch import REPO, kill_group
+from services.stack.launch import REPO
+from services.stack.processes import kill_group
 from shared import keys, scenarios
 from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
 from shared.episode import DEFAULT_DT

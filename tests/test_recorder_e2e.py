@@ -16,7 +16,8 @@ from mcap.reader import NonSeekingReader, SeekingReader
 
 from helpers import connect_flags, wait_alive
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
-from services.stack.launch import StackLauncher, kill_group, load_stack
+from services.stack.launch import Launch, load_stack, program_launch
+from services.stack.processes import kill_group
 from services.stack.session import session_params
 from shared import keys
 from shared.bus import RELIABLE, Bus
@@ -32,10 +33,10 @@ def _final_report(processes, child, timeout: float = 20.0) -> dict:
     return json.loads(processes.text(child, "stdout").strip().splitlines()[-1])
 
 
-def _session(tmp_path, mcap_path, metadata=None, extra=None) -> StackLauncher:
+def _session(tmp_path, mcap_path, metadata=None, extra=None) -> Launch:
     """The recorded episode stack of ``tmp_path/scenario.json`` (sfm, lockstep), not yet started."""
     params = session_params(tmp_path / "scenario.json", tmp_path / "run", mcap_path, "sfm", metadata=metadata)
-    return StackLauncher(load_stack("episode"), params, tmp_path / "run", "WARNING", extra)
+    return program_launch(load_stack("episode"), params, tmp_path / "run", "WARNING", extra)
 
 
 def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path):
@@ -45,7 +46,7 @@ def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path)
     with _session(tmp_path, mcap_path, {"scenario": scenario.name}) as run:
         deadline = time.monotonic() + 60
         run.start(deadline)
-        assert run.nodes == ["router", "recorder", "sim", "pedestrians", "local-planner"]
+        assert run.here == ["router", "recorder", "sim", "pedestrians", "local-planner"]
         report = run.finish(deadline)["recorder"]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     ticks, resends = metrics["ticks"], metrics["stats"]["resends"]
@@ -169,13 +170,13 @@ def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
     # the episode lasts only ~1-2 s of wall time: chunks of 0.25 s
     with _session(tmp_path, mcap_path, extra={"recorder": ["--chunk-seconds", "0.25"]}) as run:
         run.start(time.monotonic() + 30)
-        sim = run.group.children["sim"]
+        sim = run.children["sim"]
         deadline = time.monotonic() + 30
         while (not mcap_path.exists() or mcap_path.stat().st_size < 20_000) and time.monotonic() < deadline:
             assert sim.poll() is None, "the episode ended before a few chunks were written"
             time.sleep(0.05)
         time.sleep(0.15)  # into the next, open chunk
-        kill_group(run.group.children["recorder"], signal.SIGKILL)
+        kill_group(run.children["recorder"], signal.SIGKILL)
         killed_at = time.time()
         assert sim.wait(timeout=90) == 0
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())

@@ -24,7 +24,7 @@ from helpers import Collector, socnav, wait_until
 from services import cli
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
-from services.stack.launch import ACL, REPO, STACKS, StackLauncher, acl_identities, load_stack, secure_options
+from services.stack.launch import ACL, REPO, STACKS, acl_identities, load_stack, program_launch, secure_options
 from services.tools.router_cmd import GUARD_KEY, may_write
 from shared import scenarios
 from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl, writable_keys
@@ -264,7 +264,7 @@ def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_change
 
     params = {"scenario": scenario, "out": tmp_path / "attacked", "certs": certs}
     deadline = time.monotonic() + 120
-    with StackLauncher(load_stack("episode"), params, tmp_path / "attacked") as run:
+    with program_launch(load_stack("episode"), params, tmp_path / "attacked") as run:
         run.start(deadline, nodes=[])  # the router alone: the intruders are on before tick 0
         assert run.connect.startswith("tls/127.0.0.1:")
         with Bus.open(_client(certs, "pedestrians", run.connect)) as known, \
@@ -272,7 +272,7 @@ def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_change
             seen = wait_until(lambda: (r := _guard(certs, run.connect))["denied_publisher_declarations"] >= 2 and r, 10)
             assert seen, "the router's guard did not see the intruders' publishers"
             run.start(deadline)
-            run.group.wait_for(run.stack.clock, deadline)
+            run.supervise(deadline=deadline)
             report = _guard(certs, run.connect)
             run.finish(deadline)
     for intruder in (a, b):

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 from services.recorder.core import read_recording
-from services.stack.launch import StackLauncher, kill_group, load_stack
+from services.stack.launch import load_stack, program_launch
+from services.stack.processes import kill_group
 from shared import keys
 from shared.messages import RobotState, VelocityCommand, decode_any
 from shared.scenarios import parse, save
@@ -67,16 +68,16 @@ def test_ten_minutes_of_the_realtime_stack_stay_flat(tmp_path):
               "recording": str(recording), "out": str(out)}
     load_before = os.getloadavg()
     deadline = time.monotonic() + SOAK_SECONDS + 300.0
-    with StackLauncher(load_stack("episode"), params, tmp_path / "logs", log_level="WARNING",
-                       extra={"local-planner": ["--max-speed", str(CREEP)]}) as run:
+    with program_launch(load_stack("episode"), params, tmp_path / "logs", log_level="WARNING",
+                        extra={"local-planner": ["--max-speed", str(CREEP)]}) as run:
         run.start(deadline)
-        children = dict(run.group.children)
+        children = dict(run.children)
         samples: dict[str, list[tuple[float, int]]] = {name: [] for name in children}
         loads = []
         start = time.monotonic()
         while (now := time.monotonic() - start) < SOAK_SECONDS:
             dead = {name: child.returncode for name, child in children.items() if child.poll() is not None}
-            assert not dead, f"exited during the soak: {dead}\n" + "\n".join(run.group.tail(n) for n in dead)
+            assert not dead, f"exited during the soak: {dead}\n" + "\n".join(run.tail(n) for n in dead)
             for name, child in children.items():
                 samples[name].append((now, vm_rss_kb(child.pid)))
             loads.append(os.getloadavg()[0])

@@ -14,7 +14,7 @@ import yaml
 from helpers import REPO, socnav
 from services.local_planner.registry import make
 from services.stack.inprocess import run_episode
-from services.stack.launch import STACKS, DistributedRunError, StackLauncher, load_stack, run_stack
+from services.stack.launch import STACKS, DistributedRunError, load_stack, program_launch, run_stack
 from services.tools.stack_cmd import compose, mermaid
 from shared import keys
 from shared import stack as stacks
@@ -128,8 +128,8 @@ def test_a_stack_launched_from_its_file_equals_the_in_process_run(tmp_path):
     scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 4.0})
     save([scenario], tmp_path / "s.json")
     commands: list[int] = []
-    with StackLauncher(load_stack("episode"), {"scenario": tmp_path / "s.json", "out": tmp_path / "run"},
-                       tmp_path / "run", "WARNING") as run:
+    with program_launch(load_stack("episode"), {"scenario": tmp_path / "s.json", "out": tmp_path / "run"},
+                        tmp_path / "run", "WARNING") as run:
         deadline = time.monotonic() + 60
         run.start(deadline, nodes=[])
         assert run.connect.startswith("tcp/127.0.0.1:") and not run.connect.endswith(":0")
@@ -142,9 +142,18 @@ def test_a_stack_launched_from_its_file_equals_the_in_process_run(tmp_path):
     assert metrics["ticks"] == len(local.times) - 1 and metrics["outcome"] == local.outcome.value
     assert sorted(set(commands)) == list(range(metrics["ticks"]))
     assert np.array_equal(np.load(tmp_path / "run" / "trajectory.npz")["robot"], local.robot)
-    assert all(child.poll() is not None for child in run.group.children.values())
+    assert all(child.poll() is not None for child in run.children.values())
 
 
 def test_a_failing_node_stops_the_run_with_its_log(tmp_path):
+    """A node that exits during the run ends it, with the end of that node's output; a scenario
+    the nodes would refuse is refused before anything starts."""
+    scenario = generate("crowd", 1, 3)[0]
+    save([scenario], tmp_path / "s.json")
+    with pytest.raises(DistributedRunError, match=r"(?s)pedestrians exited with code 2.*unrecognized arguments: --bogus"):
+        run_stack(load_stack("episode"), {"scenario": tmp_path / "s.json"}, tmp_path / "run", 30.0, "WARNING",
+                  extra={"pedestrians": ["--bogus"]})
+    assert "unrecognized arguments: --bogus" in (tmp_path / "run" / "pedestrians.log").read_text()
     with pytest.raises(DistributedRunError, match="missing.json"):
-        run_stack(load_stack("episode"), {"scenario": tmp_path / "missing.json"}, tmp_path / "run", 30.0, "WARNING")
+        run_stack(load_stack("episode"), {"scenario": tmp_path / "missing.json"}, tmp_path / "again", 30.0, "WARNING")
+    assert not (tmp_path / "again").exists()

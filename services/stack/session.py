@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.stack.launch import StackLauncher, load_stack, navigator_params
+from services.stack.launch import load_stack, navigator_params, program_launch
 
 
 def session_params(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, timing: str = "lockstep",
@@ -36,7 +36,7 @@ def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, s
     params = session_params(scenario_file, out, mcap_path, planner, scenario_name=scenario_name,
                             metadata=metadata, global_planner=global_planner)
     deadline = time.monotonic() + timeout
-    with StackLauncher(load_stack("episode"), params, out, log_level) as run:
+    with program_launch(load_stack("episode"), params, out, log_level) as run:
         run.start(deadline)
         reports = run.finish(deadline)
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))

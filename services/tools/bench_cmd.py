@@ -474,7 +474,7 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
     """State -> command latencies (ms) of one run of a control stack seen from this observer, and
     with ``ping`` the back-to-back and paced round trips to its pong (no latency taken meanwhile)."""
     from services.planners import navigator
-    from services.stack.launch import StackLauncher, load_stack
+    from services.stack.launch import load_stack, program_launch
     from services.tools.bus_cmd import measure_round_trips
     from shared import keys
     from shared.bus import Bus, ZenohOptions
@@ -489,7 +489,7 @@ def _control_latencies(stack_name: str, planner: str, scenario_file: Path, out: 
     params = {"scenario": scenario_file, "planner": spec.local_planner, "global_planner": spec.global_planner,
               "max_ticks": 300 * max(1, repeat), **extra}
     deadline = time.monotonic() + 60 + 15 * repeat
-    with StackLauncher(load_stack(stack_name), params, out, "WARNING") as run:
+    with program_launch(load_stack(stack_name), params, out, "WARNING") as run:
         run.start(deadline, nodes=[])
         with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
             bus.subscribe(robot.state, RobotState, lambda _k, m: pinging.is_set()

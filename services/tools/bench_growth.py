@@ -239,34 +239,32 @@ def bench_growth(repeat: int) -> Figures:
 def run_robots(count: int, out: Path, scenario_file: Path, timeout: float = 300.0) -> list[float]:
     """``count`` robots in lockstep on one router (``deploy/stacks/robot.yaml``'s nodes, robot ids
     :data:`ROBOT_IDS`); each sim's ticks/s from its first tick to the outcome."""
-    from services.stack.launch import ServiceGroup, load_stack, wait_listening
+    import contextlib
+
+    from services.stack.launch import DistributedRunError, Launch, load_stack
 
     stack = load_stack("robot")
     deadline = time.monotonic() + timeout
-    out.mkdir(parents=True, exist_ok=True)
-    with ServiceGroup(out, "WARNING") as group:
-        base = {"scenario": scenario_file, "timing": "lockstep", "listen": "tcp/127.0.0.1:0"}
-        router = group.start("router", stack.argv("router", dict(base, connect="tcp/127.0.0.1:1")),
-                             capture_stdout=True)
-        endpoint = wait_listening(router, deadline, "router", lambda: group.tail("router"))[0]
-        for robot in ROBOT_IDS[:count]:
-            params = dict(base, robot=robot, connect=endpoint, out=out / robot)
-            for node in ("pedestrians", "local-planner", "sim"):
-                group.start(f"{node}-{robot}", stack.argv(node, params))
-        sims = {robot: group.children[f"sim-{robot}"] for robot in ROBOT_IDS[:count]}
-        while any(child.poll() is None for child in sims.values()):
-            for name, child in group.children.items():
-                if child.poll() not in (None, 0) or (child.poll() == 0 and not name.startswith("sim-")):
-                    raise SocnavError(f"bench robots: {name} exited with code {child.returncode}:\n"
-                                      f"{group.tail(name)}")
-            if time.monotonic() > deadline:
-                raise SocnavError(f"bench robots: {count} robots did not finish in time")
-            time.sleep(0.05)
-        for robot, child in sims.items():
-            if child.returncode != 0:
-                raise SocnavError(f"bench robots: sim-{robot} exited with code {child.returncode}")
-        return [float(json.loads((out / robot / "metrics.json").read_text())["ticks_per_s"])
-                for robot in ROBOT_IDS[:count]]
+    base = {"scenario": scenario_file, "timing": "lockstep"}
+    quiet = {"log_level": "WARNING", "max_restarts": 0, "observe": False}
+    try:
+        with contextlib.ExitStack() as launches:
+            router = launches.enter_context(Launch(stack, base, only=[stack.zenoh.router], log_dir=out, **quiet))
+            router.start(deadline)
+            robots = [launches.enter_context(Launch(stack, dict(base, robot=robot, connect=router.connect,
+                                                                out=out / robot),
+                                                    skip=[stack.zenoh.router], log_dir=out / f"{robot}-logs", **quiet))
+                      for robot in ROBOT_IDS[:count]]
+            for launch in robots:
+                launch.start(deadline)
+            for launch in robots:  # every node stays up until every sim has finished
+                launch.supervise(deadline=deadline)
+            for launch in robots:
+                launch.finish(deadline)
+    except DistributedRunError as exc:
+        raise SocnavError(f"bench robots ({count}): {exc}") from None
+    return [float(json.loads((out / robot / "metrics.json").read_text())["ticks_per_s"])
+            for robot in ROBOT_IDS[:count]]
 
 
 def bench_robots(repeat: int) -> Figures:
@@ -307,7 +305,7 @@ def measure_stack_memory(planner: str, out: Path, settle: float = 4.0, samples: 
     """The episode stack in realtime (``cnp`` global planner, recorder, ``planner`` local planner) on
     a looping-crowd scene (about 15 s to the goal): per node, (median RSS over ``samples`` samples, MB, taken ``settle`` s
     after tick 0 and 0.5 s apart, torch loaded)."""
-    from services.stack.launch import StackLauncher, load_stack
+    from services.stack.launch import load_stack, program_launch
     from services.tools.bench_cmd import crowd_scenario
     from shared import keys
     from shared.bus import Bus, ZenohOptions
@@ -320,7 +318,7 @@ def measure_stack_memory(planner: str, out: Path, settle: float = 4.0, samples: 
               "out": out / "run", "recording": out / "run.mcap"}
     deadline = time.monotonic() + 120
     measured: dict[str, tuple] = {}
-    with StackLauncher(load_stack("episode"), params, out, "WARNING") as run:
+    with program_launch(load_stack("episode"), params, out, "WARNING") as run:
         run.start(deadline, nodes=[])
         with Bus.open(ZenohOptions(mode="client", connect=[run.connect], multicast=False)) as bus:
             ticked = threading.Event()
@@ -329,7 +327,7 @@ def measure_stack_memory(planner: str, out: Path, settle: float = 4.0, samples: 
             if not ticked.wait(60.0):
                 raise SocnavError(f"bench memory ({planner}): the stack never ticked")
         time.sleep(settle)
-        children = run.group.children
+        children = run.children
         readings: dict[str, list[float]] = {name: [] for name in children}
         for _ in range(samples):
             for name, child in children.items():

@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -106,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         if params.get(CERTS) not in (None, args.secure):
             raise ConfigError(f"--secure: {args.secure} and --param {CERTS}={params[CERTS]} disagree")
         params[CERTS] = args.secure
-    launch = Launch(stack, params, only=_names(args.only), skip=_names(args.skip) or [],
+    launch = Launch(stack, params, only=_names(args.only), skip=_names(args.skip) or [], output=sys.stdout,
                     log_level=logging.getLevelName(logging.getLogger().getEffectiveLevel()),
                     log_dir=Path(args.logs) if args.logs else None, max_restarts=args.max_restarts,
                     grace=args.grace)
