@@ -60,8 +60,9 @@ services:
     volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings',
       '${SOCNAV_CERTS:-./certs}:/certs:ro']
     command: [sim, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}',
-      --participants, 'pedestrians,local-planner,global-planner', --out, '/recordings/${SOCNAV_EPISODE:-episode}',
-      --tls-ca, /certs/ca.pem, --tls-cert, /certs/sim.pem, --tls-key, /certs/sim.key]
+      --participants, 'pedestrians,local-planner,global-planner', --answers, 'cmd_vel,world/pedestrians',
+      --out, '/recordings/${SOCNAV_EPISODE:-episode}', --tls-ca, /certs/ca.pem, --tls-cert, /certs/sim.pem,
+      --tls-key, /certs/sim.key]
     healthcheck:
       test: [CMD, socnav, bus, echo, socnav/clock, --count, '1']
       interval: 10s

@@ -48,7 +48,8 @@ services:
       SOCNAV_ZENOH_CONFIG: /opt/socnav/deploy/zenoh/client.json5}
     volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
     command: [sim, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}',
-      --participants, 'pedestrians,local-planner,global-planner', --out, '/recordings/${SOCNAV_EPISODE:-episode}']
+      --participants, 'pedestrians,local-planner,global-planner', --answers, 'cmd_vel,world/pedestrians',
+      --out, '/recordings/${SOCNAV_EPISODE:-episode}']
     healthcheck:
       test: [CMD, socnav, bus, echo, socnav/clock, --count, '1']
       interval: 10s

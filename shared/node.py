@@ -52,7 +52,6 @@ import signal
 import struct
 import threading
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 from shared import keys
@@ -62,6 +61,7 @@ from shared.errors import ConfigError
 from shared.messages import ClockTick, Message
 from shared.scenarios import Scenario, load
 from shared.status import StatusReporter
+from shared.topics import TOPICS
 
 TIMINGS = ("realtime", "lockstep")
 RESEND_TIMEOUT = 2.0
@@ -247,17 +247,12 @@ class SeqStore:
 Answer = list[tuple[TypedPublisher, Message]]
 
 
-@dataclass(frozen=True)
-class Input:
-    key: str
-    message_type: type[Message]
-
-
 class Participant:
     """A service answering the simulator: per new state in realtime, per clock tick in lockstep.
 
-    Subclasses set ``service`` and implement :meth:`needs`, :meth:`answer_tick`,
-    :meth:`answer_state` and :meth:`reset`; they are never called concurrently. The answer is
+    Subclasses set ``service``, ``reads`` and ``writes`` and implement :meth:`needs`,
+    :meth:`answer_tick`, :meth:`answer_state` and :meth:`reset`; they are never called
+    concurrently. The answer is
     computed in the Zenoh callback that stored the message completing it (a hand-off to another
     thread cost a thread switch, about a tenth of a millisecond, on every command); a callback
     that finds another answering leaves it a note to look again, so none waits. A worker thread
@@ -270,11 +265,12 @@ class Participant:
     """
 
     service = "participant"
+    reads: tuple[str, ...] = ("state", "clock")
+    writes: tuple[str, ...] = ()
     answers_in_callback = True
     """False: the worker answers (woken by every stored input), the callbacks only store."""
 
-    def __init__(self, bus: Bus, inputs: dict[str, Input], timing: str, dt: float, stop: threading.Event,
-                 robot: str = keys.DEFAULT_ROBOT):
+    def __init__(self, bus: Bus, timing: str, dt: float, stop: threading.Event, robot: str = keys.DEFAULT_ROBOT):
         self.bus = bus
         self.robot = robot
         self.alive_key = keys.RobotKeys(robot).alive(self.service)
@@ -284,7 +280,7 @@ class Participant:
         self.mode: str | None = None if timing == "auto" else timing
         self.default_dt = dt
         self.stop = stop
-        self.store = SeqStore(list(inputs), notify=False)
+        self.store = SeqStore(self.reads, notify=False)
         self._answering = threading.Lock()
         self._wake = threading.Event()
         self._pending = False
@@ -296,8 +292,10 @@ class Participant:
         self._last_state_msg: Message | None = None
         self._publishers: dict[tuple[str, str], TypedPublisher] = {}
         self.stats = {"ticks": 0, "resends": 0, "realtime_answers": 0, "sim_resets": 0}
-        for name, spec in inputs.items():
-            bus.subscribe(spec.key, spec.message_type, self._storer(name))
+        robot_keys = keys.RobotKeys(robot)
+        for name in self.reads:
+            topic = TOPICS[name]
+            bus.subscribe(topic.key(robot_keys, self.service), topic.message, self._storer(name))
 
     def _storer(self, name: str) -> Callable[[str, Message], None]:
         def store(_key: str, message: Message) -> None:

@@ -3,14 +3,17 @@
 A stack file is the one description of a topology: each node's ``socnav`` command with
 ``{placeholders}``, the keys it reads and writes, whether the clock node waits for it
 (``lockstep``), its restart policy, and when it is started at all. The launcher
-(``services.stack.launch``), ``socnav stack compose`` and the tests all read it; this module only
-loads, validates and expands it, it starts nothing. See ARCHITECTURE.md for the picture.
+(``services.stack.launch``), ``socnav stack compose``, ``socnav stack acl`` and the tests all
+read it; this module only loads, validates and expands it, it starts nothing. See
+ARCHITECTURE.md for the picture.
 
 Expansion rules (:meth:`Stack.argv`): a placeholder takes the parameter's value; a list value
-makes one argument per item (none for an empty list); ``{participants}`` is the comma-separated
-lockstep nodes that run, the clock node excepted. An ``options`` entry is added only when its
-parameter is set, a ``when`` node runs only when its parameter is set, and a command that needs an
-unset parameter is an error naming the node and the parameter.
+makes one argument per item (none for an empty list); two are computed, never given:
+``{participants}``, the comma-separated lockstep nodes that run, the clock node excepted (whose
+liveliness it waits for), and ``{answers}``, the clock node's reads that those nodes write (what
+it waits for every tick in lockstep), so the clock node names no other node. An ``options``
+entry is added only when its parameter is set, a ``when`` node runs only when its parameter is
+set, and a command that needs an unset parameter is an error naming the node and the parameter.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
 from shared import keys
 from shared.errors import SocnavError
+from shared.topics import TOPICS
 
 
 class StackError(SocnavError, ValueError):
@@ -33,15 +37,13 @@ class StackError(SocnavError, ValueError):
 ParamValue = str | int | float | bool | list[str] | None
 
 ROBOT = keys.RobotKeys()
-KEYS: dict[str, str] = {
-    "state": ROBOT.state, "cmd_vel": ROBOT.cmd_vel, "goal": ROBOT.goal, "path": ROBOT.path,
-    "events": ROBOT.events, "world/pedestrians": keys.PEDESTRIANS, "world/obstacles": keys.OBSTACLES,
-    "clock": keys.CLOCK, "diag/ping": keys.DIAG_PING, "diag/pong": keys.DIAG_PONG, "**": keys.ALL,
-}
-"""The names ``reads`` and ``writes`` may use, and the Zenoh key each stands for (``**`` is every
-``socnav/`` key)."""
+KEYS: dict[str, str] = {name: topic.key(ROBOT) for name, topic in TOPICS.items()}
+"""The names ``reads`` and ``writes`` may use (``shared.topics``), and the Zenoh key each stands
+for with the default robot (``**`` is every ``socnav/`` key, ``notices`` every node's notices)."""
 
-DERIVED = "participants"
+PARTICIPANTS, ANSWERS = "participants", "answers"
+DERIVED = (PARTICIPANTS, ANSWERS)
+"""The placeholders computed from the nodes, never parameters."""
 _PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
@@ -57,7 +59,10 @@ class Node(_Strict):
     when: str | None = None
     """The node runs only when this parameter is set."""
     reads: list[str] = []
+    """The topics (``shared.topics``) it subscribes to: those its service declares (a test holds
+    them equal)."""
     writes: list[str] = []
+    """The topics it publishes on: the ACL lets it write these and no others."""
     lockstep: bool = False
     """The clock node waits for it: its liveliness before the first tick, in lockstep timing its
     answer to every tick."""
@@ -129,13 +134,24 @@ class Stack(_Strict):
         return [name for name in self.active(given)
                 if self.nodes[name].lockstep and name != self.clock and name not in leave_out]
 
+    def answers(self, given: dict[str, Any] | None = None, leave_out: tuple[str, ...] = ()) -> list[str]:
+        """The clock node's reads that a participant writes, in its order: what it waits for
+        every tick in lockstep (``sim --answers``)."""
+        written = {topic for name in self.participants(given, leave_out) for topic in self.nodes[name].writes}
+        return [topic for topic in self.nodes[self.clock].reads if topic in written]
+
+    def writers(self, topic: str) -> list[str]:
+        """The nodes that write ``topic``, in file order."""
+        return [name for name, node in self.nodes.items() if topic in node.writes]
+
     def argv(self, name: str, given: dict[str, Any] | None = None, *, zenoh: bool = True,
              leave_out: tuple[str, ...] = ()) -> list[str]:
         """One node's ``socnav`` arguments; with ``zenoh`` also its flags for joining the router."""
         if name not in self.nodes:
             raise StackError(f"{self.source}: nodes.{name}: no such node (known: {', '.join(self.nodes)})")
         values = self.resolve(given)
-        values[DERIVED] = ",".join(self.participants(given, leave_out))
+        values[PARTICIPANTS] = ",".join(self.participants(given, leave_out))
+        values[ANSWERS] = ",".join(self.answers(given, leave_out))
         node = self.nodes[name]
         args = _expand(node.command, values, f"{self.source}: nodes.{name}.command")
         for param, extra in node.options.items():
@@ -147,7 +163,7 @@ class Stack(_Strict):
 
     def zenoh_flags(self, name: str, given: dict[str, Any] | None = None) -> list[str]:
         """The router listens (its command names ``{listen}``); every other node is its client."""
-        values = self.resolve({k: v for k, v in (given or {}).items() if k != DERIVED})
+        values = self.resolve({k: v for k, v in (given or {}).items() if k not in DERIVED})
         multicast = [] if self.zenoh.multicast else ["--no-multicast"]
         if name == self.zenoh.router:
             return multicast
@@ -200,9 +216,10 @@ def _expand(template: list[str], values: dict[str, ParamValue], where: str) -> l
 def _check(stack: Stack) -> None:
     """The cross-references a schema cannot state; errors name the field."""
     src = stack.source
-    if DERIVED in stack.params:
-        raise StackError(f"{src}: params.{DERIVED}: computed from the lockstep flags, not a parameter")
-    known = {*stack.params, DERIVED}
+    for derived in DERIVED:
+        if derived in stack.params:
+            raise StackError(f"{src}: params.{derived}: computed from the lockstep nodes, not a parameter")
+    known = {*stack.params, *DERIVED}
     for name, node in stack.nodes.items():
         where = f"{src}: nodes.{name}"
         try:

@@ -19,6 +19,8 @@ OFFLINE = ("--no-multicast",)
     (["sim", "--scenario", SCENARIO, "--dt", "0", *OFFLINE], "--dt: must be a positive number of seconds, got 0.0"),
     (["sim", "--scenario", SCENARIO, "--dt", "nan", *OFFLINE], "--dt: must be a positive number of seconds, got nan"),
     (["sim", "--scenario", SCENARIO, "--participants", "a b", *OFFLINE], "--participants: 'a b' is not a valid key segment"),
+    (["sim", "--scenario", SCENARIO, "--answers", "cmd_vel,path", *OFFLINE],
+     "--answers: unknown input 'path' (known: cmd_vel, world/pedestrians)"),
     (["replay", str(GOLDEN), "--rate", "0", *OFFLINE], "--rate: must be positive, got 0.0"),
     (["replay", str(GOLDEN), "--rate", "-1", *OFFLINE], "--rate: must be positive, got -1.0"),
     (["bus", "ping", "--interval", "-1", *OFFLINE], "--interval: the probes' spacing must be in [0, 10] s, got -1.0"),

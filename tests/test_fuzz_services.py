@@ -88,7 +88,7 @@ def test_every_service_survives_a_storm_on_its_inputs(processes, zenoh_hub, tmp_
     states = Collector(bus, ROBOT.state, RobotState)
     children = {
         "sim": processes.socnav(*QUIET, "sim", "--scenario", str(tmp_path / "s.json"), *realtime,
-                                "--participants", "", "--max-ticks", "100000", *connect),
+                                "--participants", "", "--answers", "", "--max-ticks", "100000", *connect),
         "pedestrians": processes.socnav(*QUIET, "pedestrians", "--scenario", str(tmp_path / "s.json"), *realtime,
                                         *connect),
         "local-planner": processes.socnav(*QUIET, "local-planner", "--planner", "cnp-local-fallback", *realtime,

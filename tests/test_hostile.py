@@ -88,7 +88,7 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
     scenario = str(tmp_path / "s.json")
     children = {
         "sim": processes.socnav(*LOG, "sim", "--scenario", scenario, *realtime, "--participants", "",
-                                "--out", str(tmp_path / "episode"), *connect),
+                                "--answers", "", "--out", str(tmp_path / "episode"), *connect),
         "pedestrians": processes.socnav(*LOG, "pedestrians", "--scenario", scenario, *realtime, *connect),
         "local-planner": processes.socnav(*LOG, "local-planner", "--planner", local, *realtime, *connect),
         "global-planner": processes.socnav(*LOG, "global-planner", "--planner", global_, *realtime, *connect),

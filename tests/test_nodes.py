@@ -228,7 +228,7 @@ def test_lockstep_sim_republishes_an_unanswered_tick(processes, zenoh_hub, tmp_p
     bus.subscribe(keys.CLOCK, ClockTick, on_tick)
     bus.liveliness_token(keys.alive("local-planner"))
     sim = processes.socnav(*QUIET, "sim", "--scenario", str(_scenario_file(tmp_path)), "--timing", "lockstep",
-                           "--participants", "local-planner", "--resend-timeout", "1.0",
+                           "--participants", "local-planner", "--answers", "cmd_vel", "--resend-timeout", "1.0",
                            "--max-ticks", "5", "--out", str(out), *connect_flags(endpoint))
     assert processes.exit_code(sim, 60.0) == 0, sim.stderr.read()
     metrics = _metrics(out)
@@ -243,7 +243,7 @@ def test_lockstep_sim_aborts_when_a_live_participant_never_answers(processes, ze
     out = tmp_path / "out"
     bus.liveliness_token(keys.alive("local-planner"))
     sim = processes.socnav(*QUIET, "sim", "--scenario", str(_scenario_file(tmp_path)), "--timing", "lockstep",
-                           "--participants", "local-planner", "--resend-timeout", "0.5",
+                           "--participants", "local-planner", "--answers", "cmd_vel", "--resend-timeout", "0.5",
                            "--answer-timeout", "2", "--out", str(out), *connect_flags(endpoint))
     assert processes.exit_code(sim, 60.0) == 1
     assert "tick 0: no answer within 2 s" in sim.stderr.read()

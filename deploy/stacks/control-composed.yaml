@@ -26,12 +26,12 @@ nodes:
 
   robot:
     command: [compose,
-              --service, "sim --scenario {scenario} --timing realtime --participants local-planner,{participants} --max-ticks {max_ticks}",
+              --service, "sim --scenario {scenario} --timing realtime --participants local-planner,{participants} --answers cmd_vel --max-ticks {max_ticks}",
               --service, "local-planner --planner {planner}"]
     options:
       cpu_latency: [--cpu-latency, "{cpu_latency}"]
     reads: [cmd_vel, state, goal, world/obstacles, world/pedestrians, path, clock]
-    writes: [state, goal, world/obstacles, clock, events, cmd_vel]
+    writes: [state, goal, world/obstacles, clock, events, cmd_vel, notices]
     restart: unless-stopped
 
   pong:

@@ -25,15 +25,15 @@ nodes:
 
   sim:
     command: [sim, --scenario, "{scenario}", --timing, realtime, --participants, "{participants}",
-              --max-ticks, "{max_ticks}"]
-    reads: [cmd_vel]
+              --answers, "{answers}", --max-ticks, "{max_ticks}"]
+    reads: [cmd_vel, world/pedestrians]
     writes: [state, goal, world/obstacles, clock, events]
     restart: unless-stopped
 
   local-planner:
     command: [local-planner, --planner, "{planner}"]
     reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
-    writes: [cmd_vel]
+    writes: [cmd_vel, notices]
     lockstep: true     # the sim waits for it before the first tick
     restart: unless-stopped
 

@@ -13,7 +13,8 @@ zenoh:
   multicast: false
 
 # The node that runs the episode: it waits for the lockstep nodes (their liveliness, and in
-# lockstep timing their answers to every tick) and its exit ends the run.
+# lockstep timing their answers to every tick: {participants} and {answers}, computed from the
+# lockstep flags and the writes) and its exit ends the run.
 clock: sim
 
 # Every parameter the commands use, with its default; ~ means unset: a `when` node or an `options`
@@ -36,6 +37,8 @@ params:
                      # node then reaches the router over mutual TLS with its own certificate and the router
                      # enforces deploy/secure/acl.yaml (listen and connect must be tls/ endpoints)
 
+# Each node's reads and writes (shared/topics.py names) are those its service declares (a test holds
+# them equal); deploy/secure/acl.yaml is generated from them: `socnav stack acl deploy/stacks/episode.yaml`.
 nodes:
   router:
     command: [router, --listen, "{listen}"]
@@ -56,7 +59,8 @@ nodes:
     restart: "no"
 
   sim:
-    command: [sim, --scenario, "{scenario}", --timing, "{timing}", --participants, "{participants}"]
+    command: [sim, --scenario, "{scenario}", --timing, "{timing}", --participants, "{participants}",
+              --answers, "{answers}"]
     options:
       navigator: [--planner, "{navigator}"]
       scenario_name: [--scenario-name, "{scenario_name}"]
@@ -85,7 +89,7 @@ nodes:
       global_planner: [--path]   # wait for the global planner's path of every tick
       certs: [--tls-ca, "{certs}/ca.pem", --tls-cert, "{certs}/local-planner.pem", --tls-key, "{certs}/local-planner.key"]
     reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
-    writes: [cmd_vel]
+    writes: [cmd_vel, notices]
     lockstep: true
     restart: unless-stopped
 

@@ -45,7 +45,7 @@ nodes:
 
   sim:
     command: [sim, --robot, "{robot}", --scenario, "{scenario}", --timing, "{timing}",
-              --participants, "{participants}"]
+              --participants, "{participants}", --answers, "{answers}"]
     options:
       scenario_name: [--scenario-name, "{scenario_name}"]
       dt: [--dt, "{dt}"]
@@ -68,7 +68,7 @@ nodes:
     command: [local-planner, --robot, "{robot}", --planner, "{planner}", --timing, "{timing}"]
     options:
       dt: [--dt, "{dt}"]
-    reads: [state, goal, world/obstacles, world/pedestrians, clock]
-    writes: [cmd_vel]
+    reads: [state, goal, world/obstacles, world/pedestrians, path, clock]
+    writes: [cmd_vel, notices]
     lockstep: true
     restart: unless-stopped

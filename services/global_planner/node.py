@@ -39,8 +39,8 @@ from services.global_planner import core, registry
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
-from shared.messages import ClockTick, Goal, Obstacles, Path, RobotState
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, node_bus, stop_event
+from shared.messages import Goal, Obstacles, Path, RobotState
+from shared.node import TIMINGS, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import WorldView, view_from_messages
 
 log = logging.getLogger("socnav.global_planner")
@@ -59,16 +59,15 @@ class GlobalPlannerNode(Participant):
     """Runs a :class:`Replanner` against the simulator's ticks (lockstep) or states (realtime)."""
 
     service = SERVICE
+    reads = ("state", "goal", "world/obstacles", "clock")
+    writes = ("path",)
     answers_in_callback = False
     """A plan takes up to seconds (mode selection over many obstacles, far from the training data),
     so the worker plans; the callbacks only store the newest inputs and keep the link flowing."""
 
     def __init__(self, bus: Bus, replanner: core.Replanner, robot: str, timing: str, dt: float, stop):
-        robot_keys = self.keys = keys.RobotKeys(robot)
-        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
-                               "goal": Input(robot_keys.goal, Goal),
-                               "obstacles": Input(robot_keys.obstacles, Obstacles),
-                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
+        self.keys = keys.RobotKeys(robot)
+        super().__init__(bus, timing, dt, stop, robot)
         self.replanner = replanner
         self.published = 0
         self._sent_at = -np.inf
@@ -77,7 +76,7 @@ class GlobalPlannerNode(Participant):
         self.replanner.reset()
 
     def needs(self, k: int) -> list[tuple[str, int]]:
-        return [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
+        return [("clock", k), ("state", k), ("goal", k), ("world/obstacles", k)]
 
     def _plan(self, state: RobotState, goal: Goal, obstacles: Obstacles | None) -> bool:
         rejected = self.replanner.rejected
@@ -93,7 +92,7 @@ class GlobalPlannerNode(Participant):
         return planned
 
     def answer_tick(self, k: int, inputs) -> list:
-        self._plan(inputs["state"], inputs["goal"], inputs["obstacles"])
+        self._plan(inputs["state"], inputs["goal"], inputs["world/obstacles"])
         path = self.replanner.message(inputs["state"].stamp, k)
         return [] if path is None else [(self.publisher(self.keys.path, Path, RELIABLE), path)]
 
@@ -101,7 +100,7 @@ class GlobalPlannerNode(Participant):
         goal, _ = self.store.newest("goal")
         if goal is None:
             return []
-        if self._plan(state, goal, self.store.newest("obstacles")[0]):
+        if self._plan(state, goal, self.store.newest("world/obstacles")[0]):
             self.published += 1
             log.info("path %d to (%.2f, %.2f) by %s", self.published - 1, goal.x, goal.y, self.replanner.source)
         elif self.replanner.points is None or state.stamp - self._sent_at < REPUBLISH:

@@ -31,8 +31,8 @@ from services.local_planner import registry
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
-from shared.messages import ClockTick, Goal, Notice, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
-from shared.node import TIMINGS, Input, Participant, add_timing_arguments, node_bus, stop_event
+from shared.messages import Goal, Notice, Path, RobotState, VelocityCommand
+from shared.node import TIMINGS, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
 log = logging.getLogger("socnav.local_planner")
@@ -46,17 +46,14 @@ class LocalPlannerNode(Participant):
     """Runs one planner core; the world view is rebuilt from bus messages at every answer."""
 
     service = "local-planner"
+    reads = ("state", "goal", "world/obstacles", "world/pedestrians", "path", "clock")
+    writes = ("cmd_vel", "notices")
 
     def __init__(self, bus: Bus, planner, robot: str, timing: str, dt: float, stop, *,
                  wait_for_pedestrians: bool = True, max_speed: float = DEFAULT_MAX_SPEED,
                  max_omega: float = DEFAULT_MAX_OMEGA, wait_for_path: bool = False):
         robot_keys = self.keys = keys.RobotKeys(robot)
-        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
-                               "goal": Input(robot_keys.goal, Goal),
-                               "obstacles": Input(robot_keys.obstacles, Obstacles),
-                               "pedestrians": Input(robot_keys.pedestrians, Pedestrians),
-                               "path": Input(robot_keys.path, Path),
-                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
+        super().__init__(bus, timing, dt, stop, robot)
         self.planner = planner
         self.wait_for_pedestrians = wait_for_pedestrians
         self.wait_for_path = wait_for_path
@@ -105,12 +102,12 @@ class LocalPlannerNode(Participant):
         """Lockstep with pedestrians: only once the pedestrians -> planner data path has worked."""
         if self.timing != "lockstep" or not self.wait_for_pedestrians:
             return True
-        return self.store.newest("pedestrians")[0] is not None
+        return self.store.newest("world/pedestrians")[0] is not None
 
     def needs(self, k: int) -> list[tuple[str, int]]:
-        wanted = [("clock", k), ("state", k), ("goal", k), ("obstacles", k)]
+        wanted = [("clock", k), ("state", k), ("goal", k), ("world/obstacles", k)]
         if self.wait_for_pedestrians:
-            wanted.append(("pedestrians", k))
+            wanted.append(("world/pedestrians", k))
         if self.wait_for_path:
             wanted.append(("path", k))
         return wanted
@@ -130,8 +127,8 @@ class LocalPlannerNode(Participant):
         return self.publisher(self.keys.cmd_vel, VelocityCommand, CONTROL)
 
     def answer_tick(self, k: int, inputs) -> list:
-        command = self._command(inputs["state"], inputs["goal"], inputs["obstacles"],
-                                inputs.get("pedestrians"), k, inputs.get("path"))
+        command = self._command(inputs["state"], inputs["goal"], inputs["world/obstacles"],
+                                inputs.get("world/pedestrians"), k, inputs.get("path"))
         return [(self._publisher(), command)]
 
     def answer_state(self, state: RobotState) -> list:
@@ -141,8 +138,8 @@ class LocalPlannerNode(Participant):
                 log.warning("no goal yet: not driving")
                 self._warned_no_goal = True
             return []
-        obstacles, _ = self.store.newest("obstacles")
-        pedestrians, received = self.store.newest("pedestrians")
+        obstacles, _ = self.store.newest("world/obstacles")
+        pedestrians, received = self.store.newest("world/pedestrians")
         age = time.monotonic() - received
         blind = pedestrians is not None and bool(pedestrians.pedestrians) and age > PEDESTRIANS_STALE
         if blind != self._blind:

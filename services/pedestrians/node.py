@@ -21,11 +21,10 @@ from shared import keys
 from shared.bus import Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import add_scenario_arguments, command_parser
 from shared.episode import stamp_of
-from shared.messages import ClockTick, Obstacles, Pedestrians, RobotState
+from shared.messages import Obstacles, Pedestrians, RobotState
 from shared.node import (
     ANNOUNCE_PERIOD,
     TIMINGS,
-    Input,
     Participant,
     add_timing_arguments,
     load_scenario,
@@ -41,13 +40,12 @@ class PedestriansNode(Participant):
     """Steps the crowd once per tick (lockstep) or per new robot state (realtime)."""
 
     service = "pedestrians"
+    reads = ("state", "world/obstacles", "clock")
+    writes = ("world/pedestrians",)
 
     def __init__(self, bus: Bus, scenario, robot: str, timing: str, dt: float, stop):
-        robot_keys = keys.RobotKeys(robot)
-        super().__init__(bus, {"state": Input(robot_keys.state, RobotState),
-                               "obstacles": Input(robot_keys.obstacles, Obstacles),
-                               "clock": Input(robot_keys.clock, ClockTick)}, timing, dt, stop, robot)
-        self.keys = robot_keys
+        super().__init__(bus, timing, dt, stop, robot)
+        self.keys = keys.RobotKeys(robot)
         self.scenario = scenario
         self._announced = float("-inf")
         self.reset()
@@ -74,19 +72,19 @@ class PedestriansNode(Participant):
         self._publisher().put(pedestrians_message(self.crowd.states(), stamp_of(0, self.default_dt), 0))
 
     def needs(self, k: int) -> list[tuple[str, int]]:
-        return [("clock", k), ("state", k), ("obstacles", k)]
+        return [("clock", k), ("state", k), ("world/obstacles", k)]
 
     def answer_tick(self, k: int, inputs) -> list:
         dt = inputs["clock"].dt
         if self._seq != k:
             log.warning("crowd is at seq %d but tick %d came", self._seq, k)
         current = pedestrians_message(self._states, stamp_of(k, dt), k)
-        self._advance(dt, inputs["state"], inputs["obstacles"])
+        self._advance(dt, inputs["state"], inputs["world/obstacles"])
         publisher = self._publisher()
         return [(publisher, current), (publisher, pedestrians_message(self._states, stamp_of(k + 1, dt), k + 1))]
 
     def answer_state(self, state: RobotState) -> list:
-        obstacles, _ = self.store.newest("obstacles")
+        obstacles, _ = self.store.newest("world/obstacles")
         clock, _ = self.store.newest("clock")
         dt = self.dt_of(clock)
         self._advance(dt, state, obstacles)

@@ -71,6 +71,10 @@ class RecorderNode:
     """Subscribes to one or more key expressions (comma-separated, see :func:`key_expressions`) and
     feeds a writer thread through a bounded queue."""
 
+    reads: tuple[str, ...] = ("**",)
+    """In the stack files' vocabulary (``shared.topics``): every ``socnav/`` key (``--keys`` narrows it)."""
+    writes: tuple[str, ...] = ()
+
     def __init__(self, bus: Bus, out: Path, key_expr: str = keys.ALL, *, queue_size: int = DEFAULT_QUEUE,
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  validate: bool = False, metadata: dict[str, str] | None = None,

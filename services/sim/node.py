@@ -23,6 +23,11 @@ Timing (``--timing``; ``--mode`` is the Zenoh session mode):
 
 Both modes first wait (``--start-timeout``) for the liveliness tokens of ``--participants``. The
 sim's own token ``alive/sim`` lets the participants notice a restarted sim (shared.node).
+``--answers`` names which of its inputs the participants answer each tick with (``cmd_vel``: the
+command of tick k; ``world/pedestrians``: the crowd of tick k+1, and of tick 0 first): lockstep
+waits for each, and the crowd is taken from the bus only when it is one. A stack computes both
+from its nodes' ``lockstep`` flags and ``writes`` (``shared.stack``), so the sim names no other
+service; the defaults are the episode stack's (``deploy/stacks/episode.yaml``, held equal by a test).
 """
 
 from __future__ import annotations
@@ -38,10 +43,10 @@ from services.sim.core import Simulator
 from services.sim.safety import Takeover
 from shared import keys
 from shared.bus import RELIABLE, STREAM, Bus, add_zenoh_arguments, resolve_timing_alias
-from shared.cli import add_scenario_arguments, command_parser
+from shared.cli import add_scenario_arguments, command_parser, known_names
 from shared.episode import EpisodeRecorder, tick_limit, write_episode
 from shared.errors import ConfigError, SocnavError
-from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, Pedestrians, RobotState, VelocityCommand
+from shared.messages import ClockTick, EpisodeEvent, Goal, Obstacles, RobotState
 from shared.node import (
     RESEND_TIMEOUT,
     TIMINGS,
@@ -55,6 +60,7 @@ from shared.node import (
 from shared.outcomes import Outcome
 from shared.planning import base_to_world
 from shared.status import StatusReporter
+from shared.topics import TOPICS
 from shared.wire import obstacles_message, pedestrians_array, robot_message
 
 log = logging.getLogger("socnav.sim")
@@ -62,7 +68,15 @@ log = logging.getLogger("socnav.sim")
 WATCHDOG = 0.5
 ANSWER_TIMEOUT = 30.0
 START_TIMEOUT = 30.0
-KNOWN_PARTICIPANTS = ("pedestrians", "local-planner")
+READS = ("cmd_vel", "world/pedestrians")
+"""The sim's inputs (``shared.topics``)."""
+WRITES = ("state", "goal", "world/obstacles", "clock", "events")
+DEFAULT_PARTICIPANTS = ("pedestrians", "local-planner")
+"""Whose liveliness a sim started by hand waits for: the episode stack's participants."""
+DEFAULT_ANSWERS = READS
+ANSWER_SEQS = {"cmd_vel": lambda k: [k], "world/pedestrians": lambda k: [k + 1, 0] if k == 0 else [k + 1]}
+"""The seqs of tick k's answer on each input: the command of tick k; the crowd after the tick
+(and at k = 0 the crowd it starts from)."""
 
 
 class LockstepAborted(SocnavError):
@@ -70,20 +84,28 @@ class LockstepAborted(SocnavError):
 
 
 class SimNode:
-    """One episode of a scenario, stepped in realtime or lockstep and published on the bus."""
+    """One episode of a scenario, stepped in realtime or lockstep and published on the bus.
+
+    ``participants`` are the names whose liveliness it waits for; ``answers`` the inputs (of
+    :data:`READS`) they answer every tick with."""
+
+    service = "sim"
+    reads, writes = READS, WRITES
 
     def __init__(self, bus: Bus, scenario, *, dt: float, timing: str, participants: list[str], robot: str,
-                 stop: threading.Event, max_ticks: int | None = None, resend_timeout: float = RESEND_TIMEOUT,
-                 answer_timeout: float = ANSWER_TIMEOUT, start_timeout: float = START_TIMEOUT):
+                 stop: threading.Event, answers: tuple[str, ...] = DEFAULT_ANSWERS, max_ticks: int | None = None,
+                 resend_timeout: float = RESEND_TIMEOUT, answer_timeout: float = ANSWER_TIMEOUT,
+                 start_timeout: float = START_TIMEOUT):
         self.bus, self.scenario, self.dt, self.timing = bus, scenario, dt, timing
         self.participants = participants
+        self.answers = [name for name in READS if name in answers]
         self.stop = stop
         self.max_ticks = max_ticks
         self.resend_timeout, self.answer_timeout, self.start_timeout = resend_timeout, answer_timeout, start_timeout
         self.keys = keys.RobotKeys(robot)
         self.sim = Simulator(scenario, dt=dt)
         self.recorder = EpisodeRecorder(scenario, tick_limit(scenario, dt) + 1, spill=True)
-        self.has_crowd = bool(scenario.pedestrians) and "pedestrians" in participants
+        self.has_crowd = bool(scenario.pedestrians) and "world/pedestrians" in self.answers
         self.planner_name = "unknown"
         self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0,
                       "max_command_age": 0.0}
@@ -96,13 +118,15 @@ class SimNode:
         self.pub_goal = bus.publisher(self.keys.goal, Goal, world_qos)
         self.pub_clock = bus.publisher(self.keys.clock, ClockTick, world_qos)
         self.pub_events = bus.publisher(self.keys.events, EpisodeEvent, RELIABLE)
-        self.store = SeqStore(["cmd", "peds"])
-        bus.subscribe(self.keys.cmd_vel, VelocityCommand, lambda _k, m: self.store.put("cmd", m))
-        bus.subscribe(self.keys.pedestrians, Pedestrians, lambda _k, m: self.store.put("peds", m))
+        self.store = SeqStore(READS)
+        for name in READS:
+            topic = TOPICS[name]
+            bus.subscribe(topic.key(self.keys, self.service), topic.message,
+                          lambda _k, m, name=name: self.store.put(name, m))
         self._alive: set[str] = set()
         bus.watch_liveliness(self.keys.alive_all, self._on_alive)
-        self.status = StatusReporter(bus, "sim", robot, stamp=lambda: self.sim.time)
-        bus.liveliness_token(self.keys.alive("sim"))
+        self.status = StatusReporter(bus, self.service, robot, stamp=lambda: self.sim.time)
+        bus.liveliness_token(self.keys.alive(self.service))
 
     # Bus ---------------------------------------------------------------------------------------
 
@@ -231,14 +255,7 @@ class SimNode:
         self.recorder.add(sim.view())
 
     def _wanted(self, k: int) -> list[tuple[str, int]]:
-        wanted = []
-        if "local-planner" in self.participants:
-            wanted.append(("cmd", k))
-        if "pedestrians" in self.participants:
-            wanted.append(("peds", k + 1))
-            if k == 0:
-                wanted.append(("peds", 0))
-        return wanted
+        return [(name, seq) for name in self.answers for seq in ANSWER_SEQS[name](k)]
 
     def _await_answers(self, k: int):
         """(cmd_k | None, peds_k | None, peds_{k+1} | None) once held; None when stopped."""
@@ -261,14 +278,14 @@ class SimNode:
             self.stats["resends"] += 1
             self._publish_world(k)
             resend_at = now + self.resend_timeout
-        peds_now, peds_next = self.store.get("peds", k), self.store.get("peds", k + 1)
+        peds_now, peds_next = self.store.get("world/pedestrians", k), self.store.get("world/pedestrians", k + 1)
         if self.has_crowd:
             count = len(self.scenario.pedestrians)
             for message in (peds_now, peds_next):
                 if message is not None and len(message.pedestrians) != count:
                     raise LockstepAborted(f"tick {k}: pedestrians carries {len(message.pedestrians)} states, "
                                           f"the scenario has {count} (different scenario?)")
-        return self.store.get("cmd", k), peds_now, peds_next
+        return self.store.get("cmd_vel", k), peds_now, peds_next
 
     def _run_realtime(self) -> None:
         sim, dt, limit = self.sim, self.dt, self._limit()
@@ -286,7 +303,7 @@ class SimNode:
             if now - due > dt:
                 self.stats["overruns"] += 1
                 base = now - (k + 1) * dt
-            message, received = self.store.newest("cmd")
+            message, received = self.store.newest("cmd_vel")
             fresh = message is not None and (now - received) + dt <= WATCHDOG
             command = (message.vx, message.vy, message.omega) if fresh else None
             if fresh:
@@ -304,7 +321,7 @@ class SimNode:
                 if command is None:
                     sim.brake()
             self._record_command(k, command, float(sim.robot_state()[2]))
-            peds, _ = self.store.newest("peds")
+            peds, _ = self.store.newest("world/pedestrians")
             if peds is not None and self.has_crowd and peds.seq > applied_peds:
                 try:
                     sim.set_pedestrians(pedestrians_array(peds))
@@ -324,9 +341,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     add_scenario_arguments(parser)
     add_timing_arguments(parser, participant=False)
-    parser.add_argument("--participants", default=",".join(KNOWN_PARTICIPANTS),
-                        help="comma-separated services to wait for (liveliness) and, in lockstep, for "
-                             f"answers (default {','.join(KNOWN_PARTICIPANTS)}; '' for none)")
+    parser.add_argument("--participants", default=",".join(DEFAULT_PARTICIPANTS),
+                        help="comma-separated services whose liveliness to wait for before the first tick "
+                             f"(default {','.join(DEFAULT_PARTICIPANTS)}; '' for none)")
+    parser.add_argument("--answers", default=",".join(DEFAULT_ANSWERS),
+                        help="comma-separated inputs the participants answer every tick with: lockstep waits "
+                             "for each, and the crowd comes from the bus only when world/pedestrians is one "
+                             f"(of {', '.join(READS)}; default {','.join(DEFAULT_ANSWERS)}; '' for none)")
     parser.add_argument("--out", default=None, metavar="DIR", help="write trajectory.npz, metrics.json, trajectory.png")
     parser.add_argument("--planner", default=None, metavar="NAME",
                         help="the driving planner's name for metrics.json (default: the newest command's source)")
@@ -351,10 +372,12 @@ def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event 
     participants = [p.strip() for p in args.participants.split(",") if p.strip()]
     for name in participants:
         keys.check_segment(name, "--participants")
+    answers = tuple(known_names([a.strip() for a in args.answers.split(",") if a.strip()], READS, "input",
+                                "--answers"))
     stop = stop or stop_event()
     with node_bus(args, bus) as session:
         node = SimNode(session, scenario, dt=args.dt, timing=args.timing, participants=participants,
-                       robot=args.robot, stop=stop, max_ticks=args.max_ticks,
+                       answers=answers, robot=args.robot, stop=stop, max_ticks=args.max_ticks,
                        resend_timeout=args.resend_timeout, answer_timeout=args.answer_timeout,
                        start_timeout=args.start_timeout)
         code = node.run()

@@ -18,6 +18,10 @@ from shared import keys
 from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, options_from_args
 from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
+from shared.topics import TOPICS
+
+PONG_READS, PONG_WRITES = ("diag/ping",), ("diag/pong",)
+"""``pong``'s topics (``shared.topics``): it echoes every probe of ``diag/ping`` on ``diag/pong``."""
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -202,9 +206,10 @@ def run(args: argparse.Namespace) -> int:
         if args.action == "answer":
             _answer(bus, args.inputs, args.name)
         elif args.action == "pong":
-            publisher = bus.session.declare_publisher(keys.DIAG_PONG, congestion_control=CONTROL.congestion,
+            ping, pong = (TOPICS[name].key() for name in (*PONG_READS, *PONG_WRITES))
+            publisher = bus.session.declare_publisher(pong, congestion_control=CONTROL.congestion,
                                                       priority=CONTROL.priority, express=CONTROL.express)
-            bus.session.declare_subscriber(keys.DIAG_PING, lambda sample: publisher.put(sample.payload))
+            bus.session.declare_subscriber(ping, lambda sample: publisher.put(sample.payload))
             bus.liveliness_token(keys.alive("pong"))
         elif args.action == "echo":
             def on_sample(sample) -> None:

@@ -1,4 +1,4 @@
-"""``socnav stack {check,graph,compose} FILE``: the stack files of ``deploy/stacks/``.
+"""``socnav stack {check,graph,compose,acl} FILE``: the stack files of ``deploy/stacks/``.
 
 - ``check``: validates the file (errors name the file and field) and prints each node's command
   with the given ``--param NAME=VALUE`` (placeholders left as ``{NAME}`` where unset; ``planner``
@@ -10,6 +10,10 @@
   parameter set to ``/certs``, where ``${SOCNAV_CERTS:-./certs}`` (made by ``socnav certs make``)
   is mounted read-only in every container; the router listens on ``tls/`` and enforces the ACL,
   every node connects with its own certificate, the health checks as ``monitor``.
+- ``acl``: the secure profile's access control from the nodes' reads and writes
+  (``services.stack.acl``; the committed ``deploy/secure/acl.yaml`` is this output for
+  ``deploy/stacks/episode.yaml``, checked by a test). It admits every node that can run: a
+  ``when`` node unless ``--param NAME=`` leaves its parameter unset.
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ import textwrap
 
 import yaml
 
+from services.stack import acl
 from services.stack.params import resolve_planners
+from services.tools.launch_cmd import parse_params
 from shared import stack as stacks
 from shared.cli import command_parser, name_value_pairs
 
@@ -198,10 +204,10 @@ def check(stack: stacks.Stack, given: dict[str, str]) -> dict:
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
-    parser.add_argument("action", choices=("check", "graph", "compose"))
+    parser.add_argument("action", choices=("check", "graph", "compose", "acl"))
     parser.add_argument("file", metavar="FILE", help="a stack file, e.g. deploy/stacks/episode.yaml")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="a parameter for check (repeatable)")
+                        help="a parameter for check and acl (repeatable; acl: NAME= leaves a when node out)")
     parser.add_argument("--secure", action="store_true",
                         help="compose: the secure profile (mutual TLS, the ACL, certificates mounted from SOCNAV_CERTS)")
     return parser
@@ -213,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(mermaid(stack))
     elif args.action == "compose":
         sys.stdout.write(compose(stack, args.file, secure=args.secure))
+    elif args.action == "acl":
+        sys.stdout.write(acl.render(stack, args.file, parse_params(stack, args.param)))
     else:
         sys.stdout.write(json.dumps(check(stack, name_value_pairs(args.param, "--param")), indent=1) + "\n")
     return 0
