@@ -23,7 +23,8 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
      (``crowd.step(dt, robot_k, obstacles_k)``); it also publishes seq 0 at startup.
    - local-planner answers with ``VelocityCommand`` seq k computed from
      ``view_from_messages(state_k, goal_k, obstacles_k, pedestrians_k)``.
-4. The sim steps once it holds ``cmd_k`` and ``peds_{k+1}`` (and ``peds_0`` at k = 0), in the
+4. The sim steps once it holds ``cmd_k`` and ``peds_{k+1}`` (and ``peds_0`` at k = 0), of those
+   inputs its ``--answers`` names (a stack computes them from what its lockstep nodes write), in the
    in-process runner's order: ``place_pedestrians(peds_0)`` (k = 0 only), record view_k,
    ``set_pedestrians(peds_{k+1})``, ``step(cmd_k)``.
 5. Loss recovery: if answers are missing after ``--resend-timeout`` (2 s) the sim re-publishes
