@@ -21,7 +21,7 @@ from typing import Callable, TextIO
 
 
 def kill_group(child: subprocess.Popen, sig: int) -> None:
-    """Send ``sig`` to a child's whole process group (it runs in a session of its own)."""
+    """Send ``sig`` to a child's whole process group (it leads a process group of its own)."""
     try:
         os.killpg(child.pid, sig)
     except (ProcessLookupError, PermissionError):
