@@ -15,8 +15,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from shared.messages import Goal, Obstacles, Pedestrians, RobotState
-from shared.messages import Path as PathMessage
+from shared.messages import Goal, Obstacles, Pedestrians, PlannedPath, RobotState
 from shared.planning import ROBOT_RADIUS
 
 FRAME = "world"
@@ -162,7 +161,7 @@ def robot_pose(state: RobotState) -> dict[str, Any]:
     return {"timestamp": time_of(state.stamp), "frame_id": FRAME, "pose": pose(state.x, state.y, 0.0, state.theta)}
 
 
-def path_poses(message: PathMessage) -> dict[str, Any]:
+def path_poses(message: PlannedPath) -> dict[str, Any]:
     """foxglove.PosesInFrame of a planned path (each pose heading along the path)."""
     points = list(message.points)
     poses = []
@@ -173,7 +172,7 @@ def path_poses(message: PathMessage) -> dict[str, Any]:
     return {"timestamp": time_of(message.stamp), "frame_id": FRAME, "poses": poses}
 
 
-def path_scene(message: PathMessage) -> dict[str, Any]:
+def path_scene(message: PlannedPath) -> dict[str, Any]:
     """The planned path as a line strip."""
     return scene_update([entity("path", message.stamp, lines=[line_strip(list(message.points), PATH)])],
                         message.stamp)

@@ -83,6 +83,9 @@ class Message(BaseModel):
     model_config = _MODEL_CONFIG
 
     VERSION: ClassVar[int] = 1
+    WIRE_NAME: ClassVar[str | None] = None
+    """The type's name on the wire (schema ``socnav.<name>``) and in its JSON Schema, where it is
+    not the class's: a class renamed in Python keeps its messages and recordings as they were."""
 
     stamp: Annotated[float, Field(ge=0.0, le=1.0e9)] = Field(
         description="Simulation time the message refers to, s."
@@ -93,7 +96,7 @@ class Message(BaseModel):
 
     @classmethod
     def schema_name(cls) -> str:
-        return f"socnav.{cls.__name__}"
+        return f"socnav.{cls.WIRE_NAME or cls.__name__}"
 
     def to_dict(self) -> dict[str, Any]:
         """The wire map: fields plus the ``schema`` and ``version`` envelope."""
@@ -207,8 +210,14 @@ class Goal(Message):
     tolerance: Annotated[float, Field(gt=0.0, le=MAX_RADIUS)] = 0.2
 
 
-class Path(Message):
+class PlannedPath(Message):
     """Planned path: world-frame points and per-point standard deviation (sigma_x, sigma_y)."""
+
+    # The docstring is the JSON Schema's description. On the wire and in its JSON Schema the type
+    # keeps the name Path (schema socnav.Path), so recordings made before the class was named
+    # apart from pathlib.Path read and replay as they did.
+    model_config = ConfigDict(**_MODEL_CONFIG, title="Path")
+    WIRE_NAME: ClassVar[str | None] = "Path"
 
     points: tuple[Vec2, ...] = Field(max_length=MAX_PATH_POINTS)
     sigmas: tuple[Sigma2, ...] = Field(max_length=MAX_PATH_POINTS)
@@ -334,7 +343,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RobotState,
     VelocityCommand,
     Goal,
-    Path,
+    PlannedPath,
     Pedestrians,
     Obstacles,
     ClockTick,
@@ -343,6 +352,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ServiceStatus,
 )
 MESSAGE_TYPES_BY_SCHEMA: dict[str, type[Message]] = {t.schema_name(): t for t in MESSAGE_TYPES}
+Path = PlannedPath
+"""The message's former Python name, for the node modules that still import it."""
 
 
 def _unpack(type_name: str, payload: Any) -> Any:

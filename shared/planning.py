@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from shared.messages import Goal, Obstacles, Path, Pedestrians, RobotState, VelocityCommand
+from shared.messages import Goal, Obstacles, Pedestrians, PlannedPath, RobotState, VelocityCommand
 
 ROBOT_RADIUS = 0.225
 PATH_END_TOLERANCE = 0.5
@@ -160,7 +160,7 @@ def safe_twist(twist: Twist, max_speed: float, max_omega: float) -> Twist:
 
 
 def view_from_messages(state: RobotState, goal: Goal, obstacles: Obstacles | None,
-                       pedestrians: Pedestrians | None, path: Path | None = None) -> WorldView:
+                       pedestrians: Pedestrians | None, path: PlannedPath | None = None) -> WorldView:
     """Build the planner's view from the latest bus messages."""
     obstacle_rows = [] if obstacles is None else [
         (o.x, o.y, o.radius, o.vx, o.vy) for o in obstacles.obstacles]

@@ -28,8 +28,7 @@ from services.stack.processes import kill_group
 from shared import keys, scenarios
 from shared.bus import DEFAULT_LEASE_MS, Bus, ZenohOptions
 from shared.episode import DEFAULT_DT
-from shared.messages import EpisodeEvent, Notice, Pedestrians, RobotState, VelocityCommand
-from shared.messages import Path as PathMessage
+from shared.messages import EpisodeEvent, Notice, Pedestrians, PlannedPath, RobotState, VelocityCommand
 
 RETRY_MAX = 4.0
 """Zenoh's longest wait between reconnection attempts of a client (connect/retry/period_max_ms)."""
@@ -233,7 +232,7 @@ def test_the_global_planner_killed_the_local_planner_keeps_its_last_path_and_say
     global_planner_args = ("global-planner", "--planner", "straight", "--timing", "realtime", *client(endpoint))
     with watcher(endpoint) as bus:
         states = Collector(bus, ROBOT.state, RobotState)
-        paths = Collector(bus, ROBOT.path, PathMessage)
+        paths = Collector(bus, ROBOT.path, PlannedPath)
         notices = Collector(bus, ROBOT.notices, Notice)
         events = Collector(bus, ROBOT.events, EpisodeEvent)
         sim = processes.socnav(*QUIET, "sim", "--scenario", str(path), "--timing", "realtime", "--out", str(out),

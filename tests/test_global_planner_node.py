@@ -17,7 +17,7 @@ from services.stack.inprocess import run_episode
 from services.stack.launch import run_distributed
 from shared import keys
 from shared.bus import RELIABLE
-from shared.messages import Goal, Obstacles, ObstacleState, Path, RobotState, Room
+from shared.messages import Goal, Obstacles, ObstacleState, PlannedPath, RobotState, Room
 from shared.planning import WorldView
 from shared.scenarios import generate, save
 
@@ -41,7 +41,7 @@ def test_replanner_plans_for_a_new_goal_and_not_again_for_the_same():
     points = np.array(path.points)
     assert path.planner == "cnp" and path.seq == 7 and path.stamp == 1.5 and len(points) == 101
     assert np.linalg.norm(points[-1] - [0.0, 13.0]) < 0.2 and core.clearance(points, np.array([BLOCKER])) > 0
-    assert Path.from_msgpack(path.to_msgpack()) == path
+    assert PlannedPath.from_msgpack(path.to_msgpack()) == path
     assert not replanner.update(_view(robot=(1.0, 2.0), goal=(0.02, 13.0), time=5.0))
     assert replanner.update(_view(robot=(1.0, 0.0), goal=(-2.0, 13.0), time=5.0)) and replanner.plans == 2
     seen = replanner.with_path(_view())
@@ -93,16 +93,16 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
     bus, endpoint = zenoh_hub
     planner = processes.socnav("--log-level", "WARNING", "global-planner", "--planner", "cnp", "--timing",
                                "realtime", *connect_flags(endpoint))
-    paths: list[Path] = []
+    paths: list[PlannedPath] = []
     arrived = threading.Condition()
 
-    def on_path(_key, message: Path) -> None:
+    def on_path(_key, message: PlannedPath) -> None:
         with arrived:
             paths.append(message)
             arrived.notify_all()
 
     wait_alive(bus, "global-planner")
-    bus.subscribe(ROBOT.path, Path, on_path)
+    bus.subscribe(ROBOT.path, PlannedPath, on_path)
     state = bus.publisher(ROBOT.state, RobotState, RELIABLE)
     goal = bus.publisher(ROBOT.goal, Goal, RELIABLE)
     obstacles = bus.publisher(keys.OBSTACLES, Obstacles, RELIABLE)
@@ -110,13 +110,13 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
         assert publisher.wait_for_subscribers(10.0)
     obstacles.put(BLOCKING)
 
-    def for_goal(robot_xy, new_goal: Goal) -> list[Path]:
+    def for_goal(robot_xy, new_goal: Goal) -> list[PlannedPath]:
         """The paths from robot_xy to new_goal (a state that beats the goal may be replanned for the
         old goal first, when it is off that path's corridor)."""
         return [p for p in paths if np.hypot(p.points[0][0] - robot_xy[0], p.points[0][1] - robot_xy[1]) <= 0.5
                 and np.hypot(p.points[-1][0] - new_goal.x, p.points[-1][1] - new_goal.y) <= 0.5]
 
-    def drive(robot_xy, stamp: float, new_goal: Goal) -> Path:
+    def drive(robot_xy, stamp: float, new_goal: Goal) -> PlannedPath:
         """Publish the goal and then states every 0.05 s of wall time until its path arrives (messages
         on different keys are not ordered, so the first state may beat the goal); the stamps advance
         0.005 s each, so 15 s of waiting stays within the stall trigger's 3 s of sim time."""
@@ -132,7 +132,7 @@ def test_the_realtime_service_publishes_a_path_for_each_new_goal(processes, zeno
 
     first = [drive((0.0, 0.0), 1.5, _goal()), drive((1.0, 0.0), 20.0, _goal(-2.0, 13.0)),
              drive((-1.0, 5.0), 40.0, _goal(2.5, 12.0))]  # mid-room: outside the CNP's training starts
-    bus.subscribe(ROBOT.path, Path, on_path)  # a late subscriber gets the current path again
+    bus.subscribe(ROBOT.path, PlannedPath, on_path)  # a late subscriber gets the current path again
     state.put(_state(-1.0, 5.0, stamp=42.0))  # before the stall trigger (3 s without progress) would replan
     with arrived:
         assert arrived.wait_for(lambda: paths[-1].stamp == 42.0, 10.0), "the current path is not re-sent"

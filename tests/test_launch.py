@@ -18,6 +18,7 @@ from helpers import socnav, wait_until
 from services import cli
 from services.stack.launch import OUTCOME_STATUS, STACKS
 from shared import scenarios
+from shared.outcomes import ENDINGS
 
 EPISODE = str(STACKS / "episode.yaml")
 PREFIXED = re.compile(r"^(launch|router|sim|pedestrians|local-planner|recorder|pong) *\| ")
@@ -88,6 +89,11 @@ def test_an_episode_stopped_by_max_ticks_exits_with_its_status(tmp_path):
     assert done.returncode == OUTCOME_STATUS["stopped"] == 5, done.stdout[-3000:] + done.stderr[-2000:]
     assert "episode straight: stopped" in done.stdout and _all_gone(_pids(done.stdout))
     assert sorted(_pids(done.stdout)) == ["local-planner", "pong", "router", "sim"]
+
+
+def test_every_ending_of_an_episode_has_its_own_exit_status():
+    assert set(OUTCOME_STATUS) == set(ENDINGS) and len(set(OUTCOME_STATUS.values())) == len(ENDINGS)
+    assert not {1, 2} & set(OUTCOME_STATUS.values()), "1 and 2 are a failed node and bad input"
 
 
 def test_bad_parameters_and_nodes_are_errors_before_anything_starts(capsys):

@@ -23,14 +23,16 @@ from shared.messages import (
     MESSAGE_TYPES,
     ClockTick,
     EpisodeEvent,
+    EventKind,
     Goal,
     Message,
-    Path,
     Pedestrians,
+    PlannedPath,
     RobotState,
     Room,
     decode_any,
 )
+from shared.outcomes import ENDINGS, STOPPED, Outcome
 
 ROUND_TRIP_EXAMPLES = 250
 MUTATION_EXAMPLES = 150
@@ -99,7 +101,7 @@ def _try_build(model: type[BaseModel], values: dict[str, Any]) -> BaseModel | No
     try:
         return model(**values)
     except ValueError:
-        return None  # a cross-field rule (e.g. Path lengths, room order) rejects it
+        return None  # a cross-field rule (e.g. path lengths, room order) rejects it
 
 
 def room_strategy() -> st.SearchStrategy:
@@ -111,12 +113,12 @@ def room_strategy() -> st.SearchStrategy:
 
 def path_strategy() -> st.SearchStrategy:
     """Paths whose points and sigmas have equal length (a random pair rarely does)."""
-    point = strategy_for(Path.model_fields["points"].annotation.__args__[0])
-    sigma = strategy_for(Path.model_fields["sigmas"].annotation.__args__[0])
+    point = strategy_for(PlannedPath.model_fields["points"].annotation.__args__[0])
+    sigma = strategy_for(PlannedPath.model_fields["sigmas"].annotation.__args__[0])
     return st.integers(0, SMALL_LISTS).flatmap(
         lambda n: st.builds(
-            Path,
-            stamp=strategy_for(Path.model_fields["stamp"].annotation, Path.model_fields["stamp"].metadata),
+            PlannedPath,
+            stamp=strategy_for(PlannedPath.model_fields["stamp"].annotation, PlannedPath.model_fields["stamp"].metadata),
             seq=st.integers(0, 2**63 - 1),
             points=st.lists(point, min_size=n, max_size=n).map(tuple),
             sigmas=st.lists(sigma, min_size=n, max_size=n).map(tuple),
@@ -126,7 +128,7 @@ def path_strategy() -> st.SearchStrategy:
 
 
 def messages_of(message_type: type[Message]) -> st.SearchStrategy:
-    return path_strategy() if message_type is Path else model_strategy(message_type)
+    return path_strategy() if message_type is PlannedPath else model_strategy(message_type)
 
 
 TYPE_IDS = [t.__name__ for t in MESSAGE_TYPES]
@@ -188,7 +190,7 @@ def test_mutated_bytes_give_only_decode_error(message_type: type[Message], scale
 @given(st.binary(max_size=256))
 def test_random_bytes_give_only_decode_error(payload: bytes) -> None:
     """Any bytes either raise DecodeError or decode to a valid message that re-encodes to itself."""
-    for decoder in (RobotState.from_msgpack, Path.from_msgpack, decode_any):
+    for decoder in (RobotState.from_msgpack, PlannedPath.from_msgpack, decode_any):
         try:
             decoded = decoder(payload)
         except DecodeError:
@@ -264,9 +266,9 @@ def test_wrong_schema_and_unknown_field_are_refused() -> None:
 
 
 def test_path_lengths_must_match() -> None:
-    body = Path(stamp=0.0, seq=0, points=((0.0, 0.0),), sigmas=((0.1, 0.1),)).to_dict()
+    body = PlannedPath(stamp=0.0, seq=0, points=((0.0, 0.0),), sigmas=((0.1, 0.1),)).to_dict()
     body["sigmas"] = []
-    assert _error(msgpack.packb(body), Path).field == "sigmas"
+    assert _error(msgpack.packb(body), PlannedPath).field == "sigmas"
 
 
 def test_non_bytes_and_extension_types_are_refused() -> None:
@@ -289,3 +291,19 @@ def test_decode_any_dispatches_on_schema() -> None:
     assert decode_any(event.to_msgpack()) == event
     with pytest.raises(DecodeError):
         decode_any(msgpack.packb({"schema": "socnav.Nope", "version": 1}))
+
+
+def test_the_path_message_keeps_its_wire_name_and_bytes() -> None:
+    """The class is PlannedPath (apart from pathlib.Path); on the wire, in its JSON Schema and in
+    recordings it is still socnav.Path, byte for byte."""
+    path = PlannedPath(stamp=1.5, seq=3, points=((0.0, 1.0),), sigmas=((0.1, 0.2),), planner="cnp")
+    assert PlannedPath.schema_name() == "socnav.Path" and path.to_dict()["schema"] == "socnav.Path"
+    assert PlannedPath.json_schema()["title"] == "Path" and PlannedPath.json_schema()["$id"] == "socnav.Path/v1"
+    assert path.to_msgpack() == msgpack.packb({"stamp": 1.5, "seq": 3, "points": [[0.0, 1.0]], "sigmas": [[0.1, 0.2]],
+                                               "planner": "cnp", "schema": "socnav.Path", "version": 1})
+    assert decode_any(path.to_msgpack()) == path
+
+
+def test_event_kinds_are_started_and_every_episode_ending() -> None:
+    assert typing.get_args(EventKind) == ("started", *ENDINGS)
+    assert {o.value for o in Outcome} | {STOPPED} == set(ENDINGS)

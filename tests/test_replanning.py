@@ -14,7 +14,7 @@ from services.global_planner.registry import make_replanner
 from services.local_planner.registry import make
 from services.stack.inprocess import run_episode
 from shared.errors import SocnavError
-from shared.messages import Goal, Obstacles, ObstacleState, Path, RobotState, Room
+from shared.messages import Goal, Obstacles, ObstacleState, PlannedPath, RobotState, Room
 from shared.planning import ROBOT_RADIUS, WorldView, view_from_messages
 from shared.scenarios import generate
 
@@ -241,12 +241,12 @@ def test_config_errors_name_the_field():
 
 
 def test_sigma_travels_with_the_path_to_the_local_planner():
-    """The chosen plan's per-point sigma: in the in-process view and through the Path message."""
+    """The chosen plan's per-point sigma: in the in-process view and through the PlannedPath message."""
     replanner = make_replanner("cnp")
     view = _view(obstacles=((0.05, 6.0, 0.45, 0.0, 0.0),))
     assert replanner.update(view) and replanner.sigmas.max() > 0.0
     assert np.array_equal(replanner.with_path(view).path_sigma, replanner.sigmas)
-    message = Path.from_msgpack(replanner.message(0.0, 0).to_msgpack())
+    message = PlannedPath.from_msgpack(replanner.message(0.0, 0).to_msgpack())
     room = Room(x_min=-4.0, x_max=4.0, y_min=-1.0, y_max=14.0)
     seen = view_from_messages(RobotState(stamp=0.0, seq=0, x=0.0, y=0.0, theta=0.0, vx=0.0, vy=0.0, omega=0.0),
                               Goal(stamp=0.0, seq=0, x=0.0, y=13.0),

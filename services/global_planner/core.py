@@ -37,7 +37,7 @@ import torch
 
 from shared import scenarios
 from shared.errors import ConfigError, require_numbers
-from shared.messages import Path as PathMessage
+from shared.messages import PlannedPath
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
 
@@ -702,11 +702,11 @@ class Replanner:
         self.stalled(view)
         return True
 
-    def message(self, stamp: float, seq: int) -> PathMessage | None:
+    def message(self, stamp: float, seq: int) -> PlannedPath | None:
         """The current plan as a Path message (None before the first usable plan)."""
         if self.points is None:
             return None
-        return PathMessage(stamp=stamp, seq=seq, points=tuple(map(tuple, self.points.tolist())),
+        return PlannedPath(stamp=stamp, seq=seq, points=tuple(map(tuple, self.points.tolist())),
                     sigmas=tuple(map(tuple, self.sigmas.tolist())), planner=self.source)
 
     def with_path(self, view: WorldView) -> WorldView:

@@ -37,7 +37,7 @@ from shared.messages import (
     RobotState,
     VelocityCommand,
 )
-from shared.outcomes import Outcome
+from shared.outcomes import STOPPED, Outcome
 from shared.planning import (
     DEFAULT_MAX_OMEGA,
     DEFAULT_MAX_SPEED,
@@ -58,7 +58,7 @@ class RecordedEpisode:
     """One episode's messages by seq (first arrival of each seq wins; re-sends are identical)."""
 
     scenario: str = ""
-    outcome: str = "stopped"
+    outcome: str = STOPPED
     detail: str = ""
     dt: float | None = None
     states: dict[int, RobotState] = field(default_factory=dict)

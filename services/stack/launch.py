@@ -30,6 +30,7 @@ from shared import keys
 from shared import stack as stacks
 from shared.bus import load_acl
 from shared.errors import SocnavError
+from shared.outcomes import STOPPED, Outcome
 
 REPO = Path(__file__).resolve().parents[2]
 """The checkout (or installed tree) holding ``services/``, ``shared/`` and ``deploy/``."""
@@ -91,7 +92,7 @@ class DistributedRunError(SocnavError):
     """The distributed episode did not complete (a service failed or the run timed out)."""
 
 
-OUTCOME_STATUS = {"success": 0, "collision": 3, "timeout": 4, "stopped": 5}
+OUTCOME_STATUS = {Outcome.SUCCESS: 0, Outcome.COLLISION: 3, Outcome.TIMEOUT: 4, STOPPED: 5}
 """``socnav launch``'s exit status for each episode outcome; 1 is a failed node or a run that
 ended without an outcome, 2 a bad stack or parameter, 128 + N a stop by signal N (130: Ctrl-C)."""
 FAILED = 1
@@ -502,10 +503,12 @@ def run_stack(stack: stacks.Stack, params: dict[str, Any], out_dir, timeout: flo
 
 
 def navigator_params(planner: str, global_planner: str | None = None) -> dict[str, Any]:
-    """The ``episode`` stack's planner parameters for a navigator name (``services.planners``): the
-    local planner, its global planner (or None) and the name the sim's metrics give what drives."""
-    spec = navigator(planner, global_planner)
-    return {"planner": spec.local_planner, "global_planner": spec.global_planner, "navigator": spec.name}
+    """The ``episode`` stack's planner parameters for a navigator name (``services.planners``; with
+    ``global_planner`` for a local planner alone): the names as given, checked here, resolved by
+    the launcher as ``planner=NAME`` is everywhere, so the label the sim's metrics give follows
+    from what drives (``services.stack.params``)."""
+    navigator(planner, global_planner)
+    return {"planner": planner, "global_planner": global_planner}
 
 
 def run_distributed(scenario_file, scenario_name: str | None, planner: str, out_dir,

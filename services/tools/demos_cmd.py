@@ -21,11 +21,10 @@ from shared import keys
 from shared.cli import command_parser
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError, DecodeError
+from shared.outcomes import ENDINGS, Outcome
 
-OUTCOMES = ("success", "collision", "timeout", "stopped")
 
-
-def demonstrations_from_recordings(paths: list[str | Path], outcomes: tuple[str, ...] | None = ("success",),
+def demonstrations_from_recordings(paths: list[str | Path], outcomes: tuple[str, ...] | None = (Outcome.SUCCESS.value,),
                                    robot: str = keys.DEFAULT_ROBOT) -> Demonstrations:
     """Every episode of the recordings (with a wanted outcome; None: all) as one dataset."""
     episodes = []
@@ -48,7 +47,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     parser.add_argument("inputs", nargs="+", metavar="IN.mcap", help="recordings")
     parser.add_argument("--out", required=True, metavar="FILE.npz", help="dataset to write")
-    parser.add_argument("--outcome", action="append", choices=OUTCOMES, default=None,
+    parser.add_argument("--outcome", action="append", choices=ENDINGS, default=None,
                         help="keep episodes with this outcome (repeatable; default success)")
     parser.add_argument("--all-outcomes", action="store_true", help="keep every episode")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
@@ -58,7 +57,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     if args.all_outcomes and args.outcome:
         raise ConfigError("--outcome and --all-outcomes exclude each other")
-    outcomes = None if args.all_outcomes else tuple(args.outcome or ("success",))
+    outcomes = None if args.all_outcomes else tuple(args.outcome or (Outcome.SUCCESS.value,))
     dataset = demonstrations_from_recordings(args.inputs, outcomes, args.robot)
     dataset.save(args.out)
     sys.stdout.write(json.dumps({"out": args.out, "episodes": len(dataset), "samples": dataset.samples}) + "\n")

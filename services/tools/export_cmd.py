@@ -35,8 +35,7 @@ from mcap.writer import CompressionType, Writer
 from shared import foxglove, keys
 from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError
-from shared.messages import Goal, Message, Obstacles, Pedestrians, RobotState, decode_any
-from shared.messages import Path as PathMessage
+from shared.messages import Goal, Message, Obstacles, Pedestrians, PlannedPath, RobotState, decode_any
 
 JSON_ENCODING = "json"
 CHUNK_BYTES = 1 << 20
@@ -47,8 +46,8 @@ FOXGLOVE_TOPICS: dict[str, tuple[str, type[Message]]] = {
     "/foxglove/scene/pedestrians": ("foxglove.SceneUpdate", Pedestrians),
     "/foxglove/scene/robot": ("foxglove.SceneUpdate", RobotState),
     "/foxglove/robot/pose": ("foxglove.PoseInFrame", RobotState),
-    "/foxglove/path": ("foxglove.PosesInFrame", PathMessage),
-    "/foxglove/scene/path": ("foxglove.SceneUpdate", PathMessage),
+    "/foxglove/path": ("foxglove.PosesInFrame", PlannedPath),
+    "/foxglove/scene/path": ("foxglove.SceneUpdate", PlannedPath),
 }
 
 
@@ -73,7 +72,7 @@ class FoxgloveConverter:
         elif isinstance(message, RobotState) and topic == self.robot_keys.state:
             yield "/foxglove/scene/robot", foxglove.robot_scene(message, self.goal)
             yield "/foxglove/robot/pose", foxglove.robot_pose(message)
-        elif isinstance(message, PathMessage) and topic == self.robot_keys.path:
+        elif isinstance(message, PlannedPath) and topic == self.robot_keys.path:
             yield "/foxglove/path", foxglove.path_poses(message)
             yield "/foxglove/scene/path", foxglove.path_scene(message)
 
