@@ -3,6 +3,7 @@ the ``orca`` local planner, and ORCA scenarios end to end (in-process and lockst
 
 from __future__ import annotations
 
+import inspect
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.local_planner.registry import make
-from services.pedestrians import make_crowd
+from services.pedestrians import Crowd, make_crowd
 from services.pedestrians.core import PedestrianCrowd
 from services.pedestrians.orca import DEFAULT_ORCA, OrcaCrowd
 from services.stack.inprocess import run_episode
@@ -39,6 +40,23 @@ def _min_pair_gap(states: np.ndarray) -> float:
     d = np.linalg.norm(xy[:, :, None] - xy[:, None, :], axis=-1) - (radius[:, None] + radius[None, :])
     d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
     return float(d.min())
+
+
+@pytest.mark.parametrize("model", ["sfm", "orca"])
+def test_both_crowds_implement_the_one_crowd_protocol(model):
+    """Every member the runner, the node and the benchmarks call, with the protocol's signature,
+    and what it returns shaped as the protocol says."""
+    crowd = make_crowd(_scenario([{"start": [-1.0, 0.0], "goal": [1.0, 0.0]},
+                                  {"start": [1.0, 2.0], "goal": [-1.0, 2.0]}], model=model))
+    assert isinstance(crowd, Crowd) and type(crowd) is {"sfm": PedestrianCrowd, "orca": OrcaCrowd}[model]
+    for name in ("count", "arrived", "targets"):
+        assert isinstance(getattr(type(crowd), name), property), name
+    for name in ("states", "step"):
+        assert inspect.signature(getattr(type(crowd), name)) == inspect.signature(getattr(Crowd, name)), name
+    robot, obstacles = np.array([0.0, -3.0, 0.0, 0.0, 0.5, 0.0]), np.array([[0.0, 4.0, 0.3, 0.0, 0.0]])
+    for states in (crowd.states(), crowd.step(DT, robot, obstacles), crowd.step(DT, None, None)):
+        assert states.shape == (crowd.count, 5) == (2, 5) and states.dtype == np.float64
+    assert crowd.arrived.shape == (2,) and crowd.arrived.dtype == bool and crowd.targets.shape == (2, 2)
 
 
 @pytest.mark.parametrize("humans", [5, 20])

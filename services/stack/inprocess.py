@@ -23,21 +23,21 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from typing import Any
 
+from services.pedestrians.crowd import Crowd, make_crowd
 from services.sim.core import Simulator
 from shared.episode import DEFAULT_DT, EpisodeRecorder, EpisodeResult, tick_limit
 from shared.outcomes import Outcome
 from shared.planning import LocalPlanner, world_to_base
 from shared.scenarios import Scenario
 
-CrowdFactory = Callable[[Scenario], Any]
+CrowdFactory = Callable[[Scenario], Crowd]
+"""Builds a scenario's crowd (default: :func:`services.pedestrians.make_crowd`)."""
 
 
-def default_crowd(scenario: Scenario):
+def default_crowd(scenario: Scenario) -> Crowd:
     """The scenario's crowd, SFM or ORCA by its ``pedestrian_model`` (services.pedestrians.make_crowd,
-    as the pedestrians node builds it; imported lazily)."""
-    from services.pedestrians import make_crowd
+    as the pedestrians node builds it)."""
     return make_crowd(scenario)
 
 
