@@ -10,13 +10,15 @@ from shared.dataset import Demonstrations
 
 TINY = Recipe(demonstrations=(CrowdData("circle-crossing", 2, 11), CrowdData("crowd", 1, 12)),
               dagger=(CrowdData("circle-crossing", 2, 13, humans=3),), rounds=2,
-              base={"steps": 4}, tune={"steps": 3, "lr": 3e-4})
+              base={"steps": 4}, tune={"steps": 3, "lr": 3e-4}, validation=(CrowdData("circle-crossing", 2, 3030),))
 SMALL = {"hidden": (8, 8), "latent": 8, "batch": 16, "eval_every": 2}
 
 
 def test_the_recipe_runs_its_rounds_each_driven_by_the_model_before(tmp_path):
+    lines: list[str] = []
     stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", TINY, progress=False, jobs=1,
-                           report=lambda _line: None, **SMALL)
+                           report=lines.append, **SMALL)
+    assert [line.split(" validation ")[0] for line in lines if " validation " in line] == ["base", "round 1", "round 2"]
     assert list(stages) == ["base", "round1", "round2", "out"]
     final = read_checkpoint(tmp_path / "cnp_crowd.pt")
     assert final.meta["init"]["path"] == stages["round1"]["model"]
@@ -30,6 +32,9 @@ def test_the_recipe_runs_its_rounds_each_driven_by_the_model_before(tmp_path):
     assert second.meta["seed"] == 13 + 2000 and second.meta["source"] == "dagger"
     assert second.meta["driver_weights"] == stages["round1"]["model"]
     assert 0.0 <= stages["round2"]["driver_success_rate"]["dagger2-circle-crossing-2-s13-h3.npz"] <= 1.0
+    for stage in ("base", "round1", "round2"):
+        rates = stages[stage]["validation"]["circle-crossing-2-s3030"]
+        assert rates["success_rate"] + rates["collision_rate"] <= 1.0
 
 
 def test_the_same_recipe_gives_the_same_weights(tmp_path):

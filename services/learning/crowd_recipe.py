@@ -10,6 +10,10 @@
    collected so far (:attr:`Recipe.tune`). Its own mistakes are what it learns from: the states
    just before a collision are ones the expert never visited.
 
+After each stage the model drives ``cnp-nofallback`` on the validation scenes (:attr:`Recipe.validation`,
+seeds disjoint from training and from the reported suites) and its success and collision rates are
+reported as the recipe goes, beside the training loss.
+
 Every step is seeded (scenes by their suites' seeds, collection deterministic for any worker count,
 training by its seed), so the same recipe gives the same file on the same machine and torch build.
 Datasets go to a work directory and are reused when there, as ``socnav models rebuild`` does.
@@ -46,12 +50,17 @@ class CrowdData:
         options = scenarios.FamilyOptions(self.humans, self.visible)
         return scenarios.generate(self.family, self.count, self.seed + 1000 * round_index, options)
 
-    def file_name(self, stage: str) -> str:
-        parts = [stage, self.family, str(self.count), f"s{self.seed}"]
+    @property
+    def name(self) -> str:
+        """E.g. ``circle-crossing-800-s208-h20``: family, count, seed, and the options that differ."""
+        parts = [self.family, str(self.count), f"s{self.seed}"]
         parts += [f"h{self.humans}"] if self.humans is not None else []
         parts += ["visible"] if self.visible else []
         parts += [f"dt{self.dt:g}"] if self.dt != DEFAULT_DT else []
-        return "-".join(parts) + ".npz"
+        return "-".join(parts)
+
+    def file_name(self, stage: str) -> str:
+        return f"{stage}-{self.name}.npz"
 
 
 DEMONSTRATIONS = (CrowdData("paper", 1000, 201), CrowdData("multi", 1500, 202), CrowdData("multi-static", 1000, 203),
@@ -77,6 +86,8 @@ class Recipe:
     base: dict[str, Any] = field(default_factory=lambda: {"steps": 8000})
     tune: dict[str, Any] = field(default_factory=lambda: {"steps": 3000, "lr": 3e-4, "warmup": 100})
     seed: int = 0
+    validation: tuple[CrowdData, ...] = (CrowdData("circle-crossing", 100, 3030),
+                                         CrowdData("circle-crossing", 50, 3030, humans=20))
 
 
 RECIPE = Recipe()
@@ -107,7 +118,8 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     model = work / "crowd-base.pt"
     began = time.perf_counter()
     meta = train("crowd-local", data, model, seed=recipe.seed, progress=progress, **{**recipe.base, **overrides})
-    stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"]}
+    stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"],
+                      "validation": validate(model, recipe.validation, jobs, progress, report, "base")}
     for round_index in range(1, recipe.rounds + 1):
         began, driven = time.perf_counter(), {}
         for spec in recipe.dagger:
@@ -126,10 +138,39 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
                      **{**recipe.tune, **overrides, "init": str(model)})
         model = tuned
         stages[f"round{round_index}"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
-                                         "driver_success_rate": driven, "metrics": meta["metrics"]}
+                                         "driver_success_rate": driven, "metrics": meta["metrics"],
+                                         "validation": validate(model, recipe.validation, jobs, progress, report,
+                                                                f"round {round_index}")}
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     partial.write_bytes(model.read_bytes())
     os.replace(partial, out)
     stages["out"] = str(out)
     return stages
+
+
+def validate(model: str | Path, suites: tuple[CrowdData, ...], jobs: int | None = None, progress: bool = True,
+             report: Callable[[str], object] = print, label: str = "") -> dict[str, dict[str, float]]:
+    """``cnp-nofallback`` with ``model`` as its crowd model on each validation suite: success and
+    collision rates by suite name (reported as a line each)."""
+    from services.learning.collect import run_episodes
+
+    rates = {}
+    for spec in suites:
+        jobs_list = [(scenario, str(model), spec.dt) for scenario in spec.suite()]
+        outcomes = run_episodes(_outcome, jobs_list, jobs, f"validate {spec.name}", progress)
+        rates[spec.name] = {"success_rate": outcomes.count("success") / len(outcomes),
+                            "collision_rate": outcomes.count("collision") / len(outcomes)}
+        report(f"{label} validation {spec.name}: success {rates[spec.name]['success_rate']:.3f}, "
+               f"collision {rates[spec.name]['collision_rate']:.3f}")
+    return rates
+
+
+def _outcome(job: tuple[scenarios.Scenario, str, float]) -> str:
+    """The outcome of one validation episode of ``cnp-nofallback`` driven by a crowd model."""
+    from services.learning.dagger import build_driver
+    from services.stack.inprocess import run_episode
+
+    scenario, model, dt = job
+    planner, replanner = build_driver("cnp-nofallback", driver_weights=model)
+    return run_episode(scenario, planner, global_planner=replanner, dt=dt).outcome.value
