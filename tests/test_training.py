@@ -5,7 +5,9 @@ schedule and split are as documented, the global CNP learns, bad options are cle
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ import torch
 
 from services.global_planner import core
 from services.learning.collect import DEFAULT_DATA, collect
-from services.learning.train import KINDS, TrainConfig, learning_rate, split, train
+from services.learning.train import KINDS, TrainConfig, learning_rate, split, task_type, train
 from services.local_planner.learned import CNPLocalPlanner, FFNNLocalPlanner
 from services.tools import models_cmd, train_cmd
 from shared import scenarios
@@ -184,6 +186,23 @@ def test_bad_options_are_clear_errors(tiny_data, tmp_path):
         train("local", tiny_data, tmp_path / "x.pt", progress=False, phase_points=3)
     with pytest.raises(ConfigError, match="features: unknown feature 'smell'"):
         train("local", tiny_data, tmp_path / "x.pt", progress=False, features=("goal", "smell"))
+
+
+def test_the_train_commands_kinds_are_the_training_codes_and_the_docs_name_them_all():
+    """One list of kinds: the command's choices are the tasks' kinds, each one trains through
+    task_type, and the README's synopsis and docs/learning.md name exactly these."""
+    choices = next(a.choices for a in train_cmd.build_parser("socnav train")._actions if a.dest == "kind")
+    assert list(choices) == train_cmd.kinds() and set(KINDS) < set(choices)
+    for kind in choices:
+        assert kind in task_type(kind)[1]
+    with pytest.raises(ConfigError, match="not a model kind") as refused:
+        task_type("local-ish")
+    assert str(refused.value).rsplit("(known: ", 1)[1].rstrip(")").split(", ") == list(choices)
+    root = Path(__file__).resolve().parents[1]
+    synopsis = re.search(r"socnav train \{([^}]*)\}", (root / "README.md").read_text()).group(1)
+    assert set(synopsis.split(",")) == set(choices)
+    named = re.search(r"`socnav train` takes the kinds (.*?);", (root / "docs" / "learning.md").read_text(), re.S)
+    assert set(re.findall(r"`([a-z-]+)`", named.group(1))) == set(choices)
 
 
 def test_train_command_writes_a_checkpoint_with_provenance(tiny_data, tmp_path, capsys):

@@ -1,11 +1,11 @@
-"""``socnav train {global,local,ffnn-global,ffnn-local,path-local,crowd-local} --data FILE [FILE ...] --out CKPT``.
+"""``socnav train KIND --data FILE [FILE ...] --out CKPT``.
 
 Trains one model from demonstration datasets (``socnav collect``): seeded, with a progress bar,
 validation on held-out demonstrations, and an atomically written checkpoint holding the config,
 normalisation, data provenance and metrics. Several datasets are joined (e.g. paper +
 multi-static); ``--set NAME=VALUE`` overrides any training option (e.g. ``--set steps=2000``;
 the options: ``services.learning.train.TrainConfig`` and each kind's config). The one training
-loop of every kind is ``services.learning.train``.
+loop of every kind is ``services.learning.train``, and the kinds are its tasks' (:func:`kinds`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,13 @@ import json
 
 from shared.cli import command_parser
 
-KINDS = ("global", "local", "ffnn-global", "ffnn-local", "path-local", "crowd-local")
+
+def kinds() -> list[str]:
+    """Every model kind the training code has a task for (each task module's ``DEFAULTS``, in the
+    order ``services.learning.train.task_type`` looks them up): the command's choices."""
+    from services.learning import train_global, train_local, train_path_local
+
+    return [kind for module in (train_global, train_local, train_path_local) for kind in module.DEFAULTS]
 
 
 def train_option(text: str) -> tuple[str, object]:
@@ -32,7 +38,7 @@ def train_option(text: str) -> tuple[str, object]:
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
-    parser.add_argument("kind", choices=KINDS)
+    parser.add_argument("kind", choices=kinds(), help="the model kind: %(choices)s")
     parser.add_argument("--data", nargs="+", required=True, help="demonstration dataset(s) (.npz)")
     parser.add_argument("--out", required=True, help="checkpoint file to write (.pt)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
