@@ -3,6 +3,8 @@ permutation-invariantly, trained end to end from a tiny crowd dataset, same in n
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -189,3 +191,37 @@ def test_a_model_with_approach_tokens_trains_and_the_planner_matches_torch(crowd
     np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
     with pytest.raises(ConfigError, match="agent_token"):
         train("crowd-local", crowd_data, tmp_path / "bad.pt", progress=False, agent_token="gossip", **FEW)
+
+
+def test_the_period_is_an_input_measured_as_the_planner_measures_it(tmp_path):
+    """``period``: a sample's time since the episode's previous one (the default at its first),
+    and at run time the same from consecutive view times; a model trained on demonstrations at
+    several rates reads it."""
+    from services.learning.train_local import sample_periods
+    from shared.episode import DEFAULT_DT
+
+    fast = collect(scenarios.generate("crowd", 1, 9), progress=False, workers=1, expert="vo", keep_failures=True)
+    slow = collect(scenarios.generate("crowd", 1, 9), progress=False, workers=1, expert="vo", keep_failures=True,
+                   dt=0.25)
+    both = Demonstrations.concatenate([fast, slow])
+    periods = sample_periods(both)
+    assert periods[0] == DEFAULT_DT and periods[fast.samples] == DEFAULT_DT
+    np.testing.assert_allclose(periods[1:fast.samples - 1], 0.05)  # the last sample: where the episode ended
+    np.testing.assert_allclose(periods[fast.samples + 1:-1], 0.25)
+    names = ("goal", "walls", "period")
+    cu, _cy, mask = trajectory_context(both, names, 0.5, 6)
+    np.testing.assert_allclose(cu[mask][:, -1], np.repeat(periods, 6)[mask.reshape(-1)])
+    data = tmp_path / "rates.npz"
+    both.save(data)
+    out = tmp_path / "period.pt"
+    train("crowd-local", str(data), out, seed=2, progress=False, features=names, **FEW)
+    planner = PathCNPLocalPlanner(out)
+    scene = view(pedestrians=np.array([[0.5, 2.0, 0.3, 0.0, -1.0]]))
+    later = dataclasses.replace(scene, time=scene.time + 0.25)
+    planner.step(scene)
+    planner.step(later)
+    u = view_features(later, names, 0.25)
+    assert u[-1] == 0.25 and planner.period(later.time + 0.1) == pytest.approx(0.1)
+    planner.reset()
+    planner.step(later)
+    assert planner.period(later.time + 0.05) == pytest.approx(0.05)

@@ -23,6 +23,7 @@ import torch
 from services.learning.train import TrainConfig, fit_normaliser
 from services.local_planner.learned import MAX_SPEED, ROLE, check_features, context_digest, features, in_dim
 from shared.dataset import Demonstrations
+from shared.episode import DEFAULT_DT
 from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, gaussian_nll
 
 
@@ -41,11 +42,25 @@ DEFAULTS: dict[str, LocalConfig] = {
 }
 
 
+PERIOD_DIGITS = 4
+"""Decimal digits (0.1 ms) of the training samples' periods."""
+
+
+def sample_periods(data: Demonstrations) -> np.ndarray:
+    """(S,) each sample's control period as a planner measures it (:class:`shared.planning.ControlPeriod`):
+    the time since its episode's previous sample, ``DEFAULT_DT`` at the first. Rounded to
+    ``PERIOD_DIGITS``: the stored times are float32, a few microseconds off after a minute."""
+    periods = np.round(np.diff(data.times.astype(np.float64), prepend=0.0), PERIOD_DIGITS)
+    periods[data.offsets[:-1][np.diff(data.offsets) > 0]] = DEFAULT_DT
+    return np.where(periods > 0.0, periods, DEFAULT_DT)
+
+
 def pairs(data: Demonstrations, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """All (input, velocity) pairs of a dataset: (S, in_dim), (S, 2), each sample in its episode's room."""
     episode = data.episode_index()
     discs = np.concatenate([data.obstacles, data.pedestrians], axis=1)
-    return (features(data.robot, data.goal[episode], discs, names, data.room[episode]),
+    period = sample_periods(data) if "period" in names else DEFAULT_DT
+    return (features(data.robot, data.goal[episode], discs, names, data.room[episode], period),
             data.commands[:, :2].astype(np.float64))
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from services.learning.train import TrainConfig, fit_normaliser
-from services.learning.train_local import pairs
+from services.learning.train_local import pairs, sample_periods
 from services.local_planner.learned import (
     AGENT_TOKENS,
     MAX_AGENTS,
@@ -104,6 +104,7 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
     crowded = [bool((data.pedestrians[int(data.offsets[e]):int(data.offsets[e + 1]), :, 2] > 0).any())
                for e in range(len(data))]
     offsets = spacing * np.arange(1, count + 1)
+    periods = sample_periods(data)
     for e in range(len(data)):
         a, b = int(data.offsets[e]), int(data.offsets[e + 1])
         path = data.robot[a:b, :2].astype(np.float64)
@@ -128,7 +129,8 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
         rows = np.zeros(((b - a) * count, 6))
         rows[:, :2] = points.reshape(-1, 2)
         discs = np.repeat(discs_all[a:b], count, axis=0)
-        u = features(rows, np.broadcast_to(goal, (len(rows), 2)), discs, names, data.room[e])
+        u = features(rows, np.broadcast_to(goal, (len(rows), 2)), discs, names, data.room[e],
+                     np.repeat(periods[a:b], count))
         context_u[a:b] = u.reshape(b - a, count, width)
         context_y[a:b] = path_velocities(points, tangents, goal, max_speed, STOP_DECEL)
         mask[a:b] = query <= s[-1]

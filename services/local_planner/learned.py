@@ -19,7 +19,10 @@ global planner). The model input is a row of named features, listed in the check
   ``obstacle_velocity``); missing ones are virtual still discs where ``obstacle`` puts one;
 - ``velocity``: the robot's current world-frame velocity, m/s;
 - ``walls``: distance from the robot centre to the walls x_min, x_max, y_min, y_max, each clipped
-  at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range).
+  at ``WALL_RANGE`` (a wall further away does not matter; an open side reads as that range);
+- ``period``: the control period, s, from consecutive view times as
+  :class:`shared.planning.ControlPeriod` measures it (``DEFAULT_DT`` on the first view): a command
+  is held that long, so a model shown demonstrations at several rates can act for the one it runs at.
 
 The shipped ``cnp-local`` and ``ffnn-local`` use ``goal, goal_direction, obstacle, walls`` (the
 training default of services.learning.train_local); the shipped ``cnp-path`` uses ``goal,
@@ -38,7 +41,7 @@ into one affine map and ``step()`` is a small numpy MLP. The planners read their
 ``cnp-local`` loads torch, once, to encode its stored context as it was trained.
 
 ``step()`` always returns a finite twist with speed <= ``max_speed`` and keeps no state between
-steps (so it assumes no control period); the model's sigma (m/s) and the largest normalised input
+steps but the last view's time (the ``period`` feature's control period); the model's sigma (m/s) and the largest normalised input
 |z| of the last step are kept in ``last_sigma`` and ``last_input_z`` for extrapolation detection
 (services.local_planner.fallback). Sigma alone is a weak signal: it collapses for inputs far
 outside the data, which |z| flags.
@@ -53,13 +56,14 @@ from pathlib import Path
 import numpy as np
 
 from shared.checkpoint_file import CheckpointData, CheckpointError, linears, read_checkpoint
+from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
-from shared.planning import Twist, WorldView
+from shared.planning import ControlPeriod, Twist, WorldView
 
 ROLE = "local"
 NEAREST_DISCS = 3
 FEATURES: dict[str, int] = {"goal": 2, "goal_direction": 2, "obstacle": 2, "radius": 1, "obstacle_velocity": 2,
-                            "discs": 5 * NEAREST_DISCS, "velocity": 2, "walls": 4}
+                            "discs": 5 * NEAREST_DISCS, "velocity": 2, "walls": 4, "period": 1}
 OUTPUTS = ("vx", "vy")
 NO_OBSTACLE_DISTANCE = 10.0
 NO_OBSTACLE_RADIUS = 0.4
@@ -86,9 +90,10 @@ def wall_distances(x, y, room) -> np.ndarray:
 
 
 def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
-             names: tuple[str, ...] | list[str], room=(-np.inf, np.inf, -np.inf, np.inf)) -> np.ndarray:
-    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5), room (4,) or (S, 4)
-    -> (S, in_dim).
+             names: tuple[str, ...] | list[str], room=(-np.inf, np.inf, -np.inf, np.inf),
+             period=DEFAULT_DT) -> np.ndarray:
+    """Model inputs for S samples: robot (S, 6), goal (S, 2), discs (S, K, 5), room (4,) or (S, 4),
+    period (s; scalar or (S,)) -> (S, in_dim).
 
     Disc rows with radius <= 0 are padding. Vectorised: used to build training sets.
     """
@@ -116,6 +121,8 @@ def features(robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
         parts["discs"] = _nearest_discs(offset, discs, gap, heading)
     if "walls" in names:
         parts["walls"] = wall_distances(pos[:, 0], pos[:, 1], room)
+    if "period" in names:
+        parts["period"] = np.broadcast_to(np.asarray(period, dtype=np.float64), (len(robot),))[:, None]
     return np.concatenate([parts[n] for n in names], axis=1)
 
 
@@ -219,8 +226,9 @@ def _clip_wall(gap: float) -> float:
     return WALL_RANGE if gap != gap else min(max(gap, 0.0), WALL_RANGE)  # NaN (inf - inf): out of range
 
 
-def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """Model inputs (in_dim,) for one world view (same maths as :func:`features`, one sample).
+def view_features(view: WorldView, names: tuple[str, ...] | list[str], period: float = DEFAULT_DT) -> np.ndarray:
+    """Model inputs (in_dim,) for one world view at control period ``period`` (same maths as
+    :func:`features`, one sample).
 
     Plain Python floats: for one sample, numpy's per-call overhead (and the code it runs, which
     a control loop that sleeps between ticks finds cold in the caches each tick) would dominate.
@@ -242,7 +250,7 @@ def view_features(view: WorldView, names: tuple[str, ...] | list[str]) -> np.nda
         ox, oy, radius = -NO_OBSTACLE_DISTANCE * ux, -NO_OBSTACLE_DISTANCE * uy, NO_OBSTACLE_RADIUS
         ovx = ovy = 0.0
     parts = {"goal": (gx, gy), "goal_direction": (ux, uy), "obstacle": (ox, oy),
-             "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (vx, vy)}
+             "radius": (radius,), "obstacle_velocity": (ovx, ovy), "velocity": (vx, vy), "period": (period,)}
     if "walls" in names:
         x_min, x_max, y_min, y_max = np.asarray(view.room, dtype=np.float64).reshape(4).tolist()
         parts["walls"] = (_clip_wall(x - x_min), _clip_wall(x_max - x), _clip_wall(y - y_min), _clip_wall(y_max - y))
@@ -334,6 +342,7 @@ class LearnedLocalPlanner:
     def reset(self) -> None:
         self.last_sigma = np.full(2, math.nan)
         self.last_input_z = math.nan
+        self.period = ControlPeriod(DEFAULT_DT)
 
     def predict(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raw model output for one input row: mean (vx, vy) and sigma (m/s; NaN for the FFNN)."""
@@ -350,7 +359,7 @@ class LearnedLocalPlanner:
 
     def step(self, view: WorldView) -> Twist:
         """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
-        u = view_features(view, self.features)
+        u = view_features(view, self.features, self.period(view.time))
         if not np.all(np.isfinite(u)):
             self.last_sigma, self.last_input_z = np.full(2, math.inf), math.inf
             return Twist(0.0, 0.0, 0.0)
@@ -464,7 +473,7 @@ def path_velocities(points: np.ndarray, tangents: np.ndarray, goal: np.ndarray,
 def path_context(path: np.ndarray | None, robot: np.ndarray, goal: np.ndarray, discs: np.ndarray,
                  names: tuple[str, ...] | list[str], room, spacing: float = PATH_CONTEXT_SPACING,
                  count: int = PATH_CONTEXT_POINTS, max_speed: float = MAX_SPEED,
-                 stop_decel: float = STOP_DECEL) -> tuple[np.ndarray, np.ndarray]:
+                 stop_decel: float = STOP_DECEL, period: float = DEFAULT_DT) -> tuple[np.ndarray, np.ndarray]:
     """The context set of ``cnp-path`` at run time: for each path point ``spacing``, 2 ``spacing``,
     ... ahead of the robot's projection (up to ``count``, none beyond the path's end), the
     observation the robot would have there (:func:`features`, same goal, discs and room) and the
@@ -482,7 +491,7 @@ def path_context(path: np.ndarray | None, robot: np.ndarray, goal: np.ndarray, d
     rows = np.zeros((len(points), 6))
     rows[:, :2] = points
     discs = np.broadcast_to(np.asarray(discs, dtype=np.float64).reshape(1, -1, 5), (len(points), len(discs), 5))
-    u = features(rows, np.broadcast_to(goal, (len(points), 2)), discs, names, room)
+    u = features(rows, np.broadcast_to(goal, (len(points), 2)), discs, names, room, period)
     return u, path_velocities(points, tangents, goal, max_speed, stop_decel)
 
 
@@ -521,7 +530,8 @@ class PathCNPLocalPlanner:
     drives towards the goal. A checkpoint whose CNP has an agent set (``agent_dim``) also sees
     every disc within :data:`AGENT_RANGE` with its velocity (:func:`agent_tokens`), pooled
     permutation-invariantly (``last_agents`` counts them). Same output rules and
-    ``last_sigma``/``last_input_z`` as :class:`LearnedLocalPlanner`; no state between steps.
+    ``last_sigma``/``last_input_z`` as :class:`LearnedLocalPlanner`; no state between steps but the
+    last view's time.
     """
 
     kind = "cnp"
@@ -561,6 +571,7 @@ class PathCNPLocalPlanner:
         self.last_support_gap = math.nan
         self.last_context = 0
         self.last_agents = 0
+        self.period = ControlPeriod(DEFAULT_DT)
 
     def support_gap(self, u: np.ndarray) -> float:
         """How far ``u`` lies outside the training inputs' range, in standard deviations of the
@@ -605,11 +616,12 @@ class PathCNPLocalPlanner:
 
     def step(self, view: WorldView) -> Twist:
         """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
-        u = view_features(view, self.features)
+        period = self.period(view.time)
+        u = view_features(view, self.features, period)
         robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
         context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
                                             view.discs(), self.features, view.room, self.spacing,
-                                            self.count, self.max_speed, self.stop_decel)
+                                            self.count, self.max_speed, self.stop_decel, period)
         keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
         context_u, context_y = context_u[keep], context_y[keep]
         self.last_context = len(context_u)
