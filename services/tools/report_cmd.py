@@ -21,9 +21,7 @@ from shared.cli import command_parser
 from shared.outcomes import Outcome
 
 COLUMNS = (
-    ("success_rate", "success"),
-    ("collision_rate", "collision"),
-    ("timeout_rate", "timeout"),
+    *((f"{outcome.value}_rate", outcome.value) for outcome in Outcome),  # as shared.report.planner_row keys them
     ("time_to_goal", "time to goal (s)"),
     ("path_length", "path length (m)"),
     ("spl", "SPL"),
