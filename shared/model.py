@@ -41,6 +41,7 @@ __all__ = [
     "Normaliser",
     "gaussian_nll",
     "load_checkpoint",
+    "mixture_nll",
     "save_checkpoint",
     "weights_digest",
 ]
@@ -49,7 +50,11 @@ __all__ = [
 @dataclass(frozen=True)
 class CNPConfig:
     """``agent_dim`` > 0 gives the CNP a second, permutation-invariant set: agent tokens of that
-    width, each through ``agent_hidden`` to ``agent_latent`` features, pooled by max and mean."""
+    width, each through ``agent_hidden`` to ``agent_latent`` features, pooled by max and mean.
+    ``components`` > 1 makes the output a mixture of that many Gaussians with weights (a mixture
+    density network's head): where the expert either passes in front of a person or behind, one
+    Gaussian averages the two into the person, a mixture keeps both, and the most probable one is
+    the answer."""
 
     in_dim: int
     out_dim: int
@@ -59,6 +64,12 @@ class CNPConfig:
     agent_dim: int = 0
     agent_hidden: tuple[int, ...] = (64, 64)
     agent_latent: int = 64
+    components: int = 1
+
+    @property
+    def output_width(self) -> int:
+        """The decoder's outputs: means and raw sigmas per component, then the components' logits."""
+        return 2 * self.out_dim * self.components + (self.components if self.components > 1 else 0)
 
     @property
     def agent_width(self) -> int:
@@ -89,7 +100,9 @@ class CNP(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = _mlp([config.in_dim + config.out_dim, *config.hidden, config.latent])
-        self.decoder = _mlp([config.latent + config.agent_width + config.in_dim, *config.hidden, 2 * config.out_dim])
+        if config.components < 1:
+            raise ValueError(f"components: {config.components!r}, need at least one")
+        self.decoder = _mlp([config.latent + config.agent_width + config.in_dim, *config.hidden, config.output_width])
         if config.agent_dim:
             self.agents = _mlp([config.agent_dim, *config.agent_hidden, config.agent_latent])
 
@@ -112,23 +125,43 @@ class CNP(nn.Module):
         count = agent_mask.to(agents.dtype).sum(dim=1, keepdim=True).clamp_min(1.0)
         return torch.cat([h.amax(dim=1), h.sum(dim=1) / count], dim=-1)
 
-    def decode(self, r: torch.Tensor, query_u: torch.Tensor,
-               agents_r: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """r (B, latent), query (B, T, in), pooled agents (B, agent_width) -> mean, sigma (B, T, out)."""
+    def decode_mixture(self, r: torch.Tensor, query_u: torch.Tensor, agents_r: torch.Tensor | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """r (B, latent), query (B, T, in), pooled agents (B, agent_width) -> means, sigmas (B, T, K, out)
+        and the components' log weights (B, T, K) (zeros for one component)."""
         if agents_r is not None:
             r = torch.cat([r, agents_r], dim=-1)
         r = r.unsqueeze(1).expand(-1, query_u.shape[1], -1)
         out = self.decoder(torch.cat([r, query_u], dim=-1))
-        mean, raw = out.chunk(2, dim=-1)
-        return mean, self.config.sigma_floor + F.softplus(raw)
+        k, width = self.config.components, self.config.out_dim * self.config.components
+        means = out[..., :width].unflatten(-1, (k, self.config.out_dim))
+        sigmas = self.config.sigma_floor + F.softplus(out[..., width:2 * width].unflatten(-1, (k, self.config.out_dim)))
+        logits = out[..., 2 * width:] if k > 1 else out.new_zeros((*out.shape[:-1], 1))
+        return means, sigmas, F.log_softmax(logits, dim=-1)
+
+    def decode(self, r: torch.Tensor, query_u: torch.Tensor,
+               agents_r: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """r (B, latent), query (B, T, in), pooled agents (B, agent_width) -> mean, sigma (B, T, out):
+        the most probable component's."""
+        means, sigmas, log_weights = self.decode_mixture(r, query_u, agents_r)
+        best = log_weights.argmax(dim=-1)[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1])
+        return means.gather(-2, best).squeeze(-2), sigmas.gather(-2, best).squeeze(-2)
+
+    def _agents_r(self, agents, agent_mask) -> torch.Tensor | None:
+        if not self.config.agent_dim:
+            return None
+        if agents is None:
+            raise ValueError("this CNP reads an agent set: pass agents and agent_mask")
+        return self.encode_agents(agents, agent_mask)
 
     def forward(self, context_u, context_y, query_u, context_mask=None, agents=None, agent_mask=None):
-        agents_r = None
-        if self.config.agent_dim:
-            if agents is None:
-                raise ValueError("this CNP reads an agent set: pass agents and agent_mask")
-            agents_r = self.encode_agents(agents, agent_mask)
-        return self.decode(self.encode(context_u, context_y, context_mask), query_u, agents_r)
+        """Mean and sigma (B, T, out) at the queries: the most probable component's."""
+        return self.decode(self.encode(context_u, context_y, context_mask), query_u, self._agents_r(agents, agent_mask))
+
+    def mixture(self, context_u, context_y, query_u, context_mask=None, agents=None, agent_mask=None):
+        """Every component at the queries: means, sigmas (B, T, K, out), log weights (B, T, K)."""
+        return self.decode_mixture(self.encode(context_u, context_y, context_mask), query_u,
+                                   self._agents_r(agents, agent_mask))
 
 
 class FFNN(nn.Module):
@@ -141,6 +174,15 @@ class FFNN(nn.Module):
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         return self.net(u)
+
+
+def mixture_nll(means: torch.Tensor, sigmas: torch.Tensor, log_weights: torch.Tensor,
+                target: torch.Tensor) -> torch.Tensor:
+    """Mean negative log-likelihood of ``target`` (B, T, out) under Gaussian mixtures: means and
+    sigmas (B, T, K, out), log weights (B, T, K). With one component, :func:`gaussian_nll`."""
+    z = (target.unsqueeze(-2) - means) / sigmas
+    log_p = -(torch.log(sigmas) + 0.5 * z**2 + 0.5 * math.log(2 * math.pi)).sum(dim=-1)
+    return -torch.logsumexp(log_weights + log_p, dim=-1).mean()
 
 
 def gaussian_nll(mean: torch.Tensor, sigma: torch.Tensor, target: torch.Tensor,

@@ -27,7 +27,7 @@ from shared import scenarios
 from shared.checks import check_local_planner, view
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
-from shared.model import CNP, CNPConfig, load_checkpoint
+from shared.model import CNP, CNPConfig, gaussian_nll, load_checkpoint, mixture_nll
 
 FEW = {"steps": 12, "batch": 64, "hidden": (16, 16), "latent": 16, "eval_every": 5, "path_blend": 0.5}
 ROBOT = np.array([[0.0, 0.0, 0.0, 0.3, 0.1, 0.0]])
@@ -225,3 +225,53 @@ def test_the_period_is_an_input_measured_as_the_planner_measures_it(tmp_path):
     planner.reset()
     planner.step(later)
     assert planner.period(later.time + 0.05) == pytest.approx(0.05)
+
+
+def test_a_mixture_keeps_both_ways_round_where_one_gaussian_averages_them():
+    """Half the targets go left at 1 m/s, half right, for the same input: one Gaussian learns the
+    mean (straight on, into the person); a mixture learns both, and the answer is one of them."""
+    torch.manual_seed(0)
+    u = torch.zeros(512, 1, 3)
+    y = torch.where(torch.arange(512)[:, None, None] % 2 == 0, torch.tensor([[[-1.0, 0.0]]]),
+                    torch.tensor([[[1.0, 0.0]]]))
+    answers = {}
+    for components in (1, 3):
+        model = CNP(CNPConfig(in_dim=3, out_dim=2, hidden=(32,), latent=8, components=components))
+        optimiser = torch.optim.Adam(model.parameters(), lr=0.003)
+        empty = torch.zeros(512, 1, 3), torch.zeros(512, 1, 2), u, torch.zeros(512, 1, dtype=torch.bool)
+        for _ in range(600):
+            loss = mixture_nll(*model.mixture(*empty), y)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        with torch.no_grad():
+            answers[components] = model(*(t[:1] for t in empty))[0][0, 0]
+    assert abs(float(answers[1][0])) < 0.2
+    assert abs(abs(float(answers[3][0])) - 1.0) < 0.1
+    assert mixture_nll(torch.zeros(1, 1, 1, 2), torch.ones(1, 1, 1, 2), torch.zeros(1, 1, 1),
+                       torch.ones(1, 1, 2)).item() == pytest.approx(
+        gaussian_nll(torch.zeros(1, 1, 2), torch.ones(1, 1, 2), torch.ones(1, 1, 2)).item())
+
+
+def test_a_mixture_crowd_model_trains_and_the_planner_matches_torch(crowd_data, tmp_path):
+    out = tmp_path / "mixture.pt"
+    train("crowd-local", crowd_data, out, seed=2, progress=False, features=("goal", "walls"), components=3, **FEW)
+    planner = PathCNPLocalPlanner(out)
+    trained = load_checkpoint(out)
+    assert planner.components == 3 == trained.model.config.components
+    check_local_planner(lambda: PathCNPLocalPlanner(out))
+    scene = view(pedestrians=np.array([[0.5, 2.0, 0.3, 0.0, -1.0], [-1.0, 3.0, 0.3, 1.0, 0.0]]))
+    twist = planner.step(scene)
+    tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians)
+    u = view_features(scene, planner.features)
+    norm, model = trained.normaliser, trained.model.double()
+    with torch.no_grad():
+        mean, sigma = model(torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
+                            norm.u(torch.from_numpy(u)[None, None]), torch.zeros(1, 1, dtype=torch.bool),
+                            torch.from_numpy(tokens), torch.from_numpy(mask))
+        expected = norm.y_back(mean)[0, 0].numpy()
+    speed = np.hypot(*expected)
+    np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
+    np.testing.assert_allclose(planner.last_sigma, norm.sigma_back(sigma)[0, 0].numpy(), atol=1e-9)
+    with pytest.raises(ConfigError, match="components"):
+        train("crowd-local", crowd_data, tmp_path / "bad.pt", progress=False, components=0, **FEW)

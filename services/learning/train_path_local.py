@@ -45,7 +45,7 @@ from services.local_planner.learned import (
 )
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
-from shared.model import CNP, Checkpoint, CNPConfig, gaussian_nll
+from shared.model import CNP, Checkpoint, CNPConfig, gaussian_nll, mixture_nll
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,8 @@ class PathLocalConfig(TrainConfig):
     ``max_speed``: m/s, the planner's speed limit and the cruise speed of the path velocities in
     the context (the demonstrator's: 0.8 for the SFM expert, 1.0 for ``vo``); ``agent_token``: the
     agent token layout (:data:`services.local_planner.learned.AGENT_TOKENS`: ``agent`` or
-    ``approach``, the same with each agent's closest approach to the robot's way)."""
+    ``approach``, the same with each agent's closest approach to the robot's way); ``components``:
+    Gaussians in the output mixture (1: one Gaussian, :class:`shared.model.CNPConfig`)."""
 
     features: tuple[str, ...] = ("goal", "goal_direction", "obstacle", "walls")
     context_spacing: float = 0.5
@@ -71,6 +72,7 @@ class PathLocalConfig(TrainConfig):
     agents: bool = False
     max_speed: float = MAX_SPEED
     agent_token: str = "agent"
+    components: int = 1
 
 
 INPUT_QUANTILE = 0.001
@@ -149,6 +151,8 @@ class PathLocalTask:
     def __init__(self, kind: str, demos: Demonstrations, fit: np.ndarray, val: np.ndarray,
                  config: PathLocalConfig, rng: np.random.Generator):
         check_features(config.features)
+        if not (isinstance(config.components, int) and config.components >= 1):
+            raise ConfigError(f"components: {config.components!r} is not a whole number of Gaussians >= 1")
         if config.agent_token not in AGENT_TOKENS:
             raise ConfigError(f"agent_token: {config.agent_token!r} is not a token layout (known: {', '.join(AGENT_TOKENS)})")
         self.token = AGENT_TOKENS[config.agent_token]
@@ -209,13 +213,16 @@ class PathLocalTask:
     def build(self) -> torch.nn.Module:
         c = self.config
         return CNP(CNPConfig(in_dim=in_dim(self.names), out_dim=2, hidden=c.hidden, latent=c.latent,
-                             agent_dim=len(self.token) if c.agents else 0))
+                             agent_dim=len(self.token) if c.agents else 0, components=c.components))
 
     def loss(self, model: torch.nn.Module, generator: torch.Generator) -> torch.Tensor:
         u, y, cu, cy, mask = self.train
         index = torch.randint(len(u), (self.config.batch,), generator=generator)
         keep = torch.rand(len(index), 1, generator=generator) >= self.config.context_drop
         agents, agent_mask = self.agents(self.train_discs, index.numpy())
+        if self.config.components > 1:
+            return mixture_nll(*model.mixture(cu[index], cy[index], u[index, None], mask[index] & keep, agents,
+                                              agent_mask), y[index, None])
         mean, sigma = model(cu[index], cy[index], u[index, None], mask[index] & keep, agents, agent_mask)
         return gaussian_nll(mean, sigma, y[index, None])
 

@@ -556,7 +556,9 @@ class PathCNPLocalPlanner:
         width, out_dim, agent_dim = int(config["in_dim"]), int(config["out_dim"]), int(config.get("agent_dim", 0))
         agent_width = 2 * int(config.get("agent_latent", 64)) if agent_dim else 0
         self._encoder = linears(self.checkpoint, "encoder", path, width + out_dim, self._latent)
-        self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width, 2 * out_dim)
+        self.components = int(config.get("components", 1))
+        self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width,
+                                2 * out_dim * self.components + (self.components if self.components > 1 else 0))
         self._agents = (linears(self.checkpoint, "agents", path, agent_dim, int(config.get("agent_latent", 64)))
                         if agent_dim else None)
         self.agent_token = tuple(meta.get("agent_token", AGENT_TOKEN))
@@ -609,9 +611,12 @@ class PathCNPLocalPlanner:
         return np.concatenate([h.max(axis=0), h.mean(axis=0)])
 
     def predict(self, u: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (vx, vy) and sigma (m/s) for one input row given r (the path's, then the pooled agents')."""
+        """Mean (vx, vy) and sigma (m/s) for one input row given r (the path's, then the pooled
+        agents'): the most probable component's, for a mixture."""
         out = self._mlp(self._decoder, np.concatenate([r, (u - self._u_mean) / self._u_std]))
-        mean, raw = out[:2], out[2:]
+        k = self.components
+        best = int(np.argmax(out[4 * k:])) if k > 1 else 0
+        mean, raw = out[2 * best:2 * best + 2], out[2 * k + 2 * best:2 * k + 2 * best + 2]
         return mean * self._y_std + self._y_mean, (self._sigma_floor + np.logaddexp(0.0, raw)) * self._y_std
 
     def step(self, view: WorldView) -> Twist:
