@@ -10,7 +10,8 @@ from shared.dataset import Demonstrations
 
 TINY = Recipe(demonstrations=(CrowdData("circle-crossing", 2, 11), CrowdData("crowd", 1, 12)),
               dagger=(CrowdData("circle-crossing", 2, 13, humans=3),), rounds=2,
-              base={"steps": 4}, tune={"steps": 3, "lr": 3e-4}, validation=(CrowdData("circle-crossing", 2, 3030),))
+              model={"agent_token": "approach", "components": 2}, base={"steps": 4}, tune={"steps": 3, "lr": 3e-4},
+              validation=(CrowdData("circle-crossing", 2, 3030),))
 SMALL = {"hidden": (8, 8), "latent": 8, "batch": 16, "eval_every": 2}
 
 
@@ -56,5 +57,5 @@ def test_models_rebuild_only_crowd_runs_the_recipe(tmp_path, monkeypatch):
                               "--set", "batch=16"])
     assert models_cmd.run(args) == 0
     model = read_checkpoint(tmp_path / "root" / models_cmd.CROWD)
-    assert model.meta["kind"] == "crowd-local" and model.meta["agents"] is True
+    assert model.meta["kind"] == "crowd-local" and model.meta["agents"] is True and model.config["components"] == 2
     assert RECIPE.rounds >= 1 and RECIPE.demonstrations

@@ -15,7 +15,8 @@ seeds disjoint from training and from the reported suites) and its success and c
 reported as the recipe goes, beside the training loss.
 
 Every step is seeded (scenes by their suites' seeds, collection deterministic for any worker count,
-training by its seed), so the same recipe gives the same file on the same machine and torch build.
+training by its seed), so the same recipe gives the same weights on the same machine, torch build
+and thread count.
 Datasets go to a work directory and are reused when there, as ``socnav models rebuild`` does.
 """
 
@@ -77,14 +78,16 @@ DAGGER = (CrowdData("circle-crossing", 600, 301), CrowdData("circle-crossing", 2
 
 @dataclass(frozen=True)
 class Recipe:
-    """What ``socnav models rebuild --only crowd`` runs: training options of the base model and of
-    each round's fine-tuning (``crowd-local`` options, ``socnav train --set``), and the round count."""
+    """What ``socnav models rebuild --only crowd`` runs: the network (``crowd-local`` options,
+    ``socnav train --set``, for every stage), the training options of the base model and of each
+    round's fine-tuning, and the round count."""
 
     demonstrations: tuple[CrowdData, ...] = DEMONSTRATIONS
     dagger: tuple[CrowdData, ...] = DAGGER
     rounds: int = 2
-    base: dict[str, Any] = field(default_factory=lambda: {"steps": 8000})
-    tune: dict[str, Any] = field(default_factory=lambda: {"steps": 3000, "lr": 3e-4, "warmup": 100})
+    model: dict[str, Any] = field(default_factory=lambda: {"agent_token": "approach", "components": 3})
+    base: dict[str, Any] = field(default_factory=lambda: {"steps": 8000, "threads": 2})
+    tune: dict[str, Any] = field(default_factory=lambda: {"steps": 3000, "lr": 3e-4, "warmup": 100, "threads": 2})
     seed: int = 0
     validation: tuple[CrowdData, ...] = (CrowdData("circle-crossing", 100, 3030),
                                          CrowdData("circle-crossing", 50, 3030, humans=20))
@@ -117,7 +120,8 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     stages: dict[str, dict] = {}
     model = work / "crowd-base.pt"
     began = time.perf_counter()
-    meta = train("crowd-local", data, model, seed=recipe.seed, progress=progress, **{**recipe.base, **overrides})
+    meta = train("crowd-local", data, model, seed=recipe.seed, progress=progress,
+                 **{**recipe.model, **recipe.base, **overrides})
     stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"],
                       "validation": validate(model, recipe.validation, jobs, progress, report, "base")}
     for round_index in range(1, recipe.rounds + 1):
@@ -135,7 +139,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
             data.append(str(path))
         tuned = work / f"crowd-round{round_index}.pt"
         meta = train("crowd-local", data, tuned, seed=recipe.seed + round_index, progress=progress,
-                     **{**recipe.tune, **overrides, "init": str(model)})
+                     **{**recipe.model, **recipe.tune, **overrides, "init": str(model)})
         model = tuned
         stages[f"round{round_index}"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
                                          "driver_success_rate": driven, "metrics": meta["metrics"],
