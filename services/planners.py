@@ -111,30 +111,6 @@ NAVIGATORS: dict[str, Navigator] = {navigator.name: navigator for navigator in (
 )}
 """The composite navigators, each available once both of its planners are registered."""
 
-LOCAL_DESCRIPTIONS = {
-    "sfm": "the Social Force Model expert: the demonstrator the learned planners copy",
-    "dwa": "the Dynamic Window Approach (classical baseline)",
-    "vo": "sampling velocity obstacles with every agent's predicted motion: the crowd expert",
-    "orca": "the robot as an ORCA agent through RVO2 (CrowdNav's baseline)",
-    "cnp-local": "the paper's local CNP learned from sfm demonstrations, driving at the goal",
-    "ffnn-local": "the paper's feed-forward local baseline, learned from the same demonstrations",
-    "cnp-local-fallback": "cnp-local guarded by sfm, which drives where the network is unsure or would collide",
-    "ffnn-local-fallback": "ffnn-local guarded by sfm",
-    "cnp-path": "the local CNP conditioned on the global path it is given (learned from sfm)",
-    "cnp-path-fallback": "cnp-path guarded by sfm",
-    "cnp-crowd": "cnp-path that also sees every agent near it with its velocity, learned from vo",
-    "cnp-crowd-fallback": "cnp-crowd guarded by vo",
-    "cnp-switch": "cnp-path where only obstacles are in view, cnp-crowd where people are",
-    "cnp-switch-fallback": "cnp-switch guarded by vo (the cnp navigator's local planner)",
-}
-"""One line on each local planner, for ``socnav planners``; a description given to ``register`` in
-the local registry takes precedence."""
-
-for _name, _line in LOCAL_DESCRIPTIONS.items():
-    if _name in local_registry.REGISTRY and not local_registry.REGISTRY.description(_name):
-        local_registry.REGISTRY.describe(_name, _line)
-
-
 def _available(composite: Navigator) -> bool:
     return composite.local_planner in local_registry.REGISTRY and composite.global_planner in global_registry.REGISTRY
 

@@ -106,33 +106,21 @@ def guard_expert(name: str) -> str | None:
 
 
 PATH_FALLBACK = {"horizon": 0.5, "max_sigma": 0.45, "margin": 0.0}
-"""``cnp-path-fallback``'s thresholds, chosen on validation suites (seeds 3030 and 4040, disjoint
-from training and from the reported suites). A 0.5 s horizon is the time to brake from 0.8 m/s at
-1.5 m/s^2, so no extra margin: predicted contact within it is the hand-over. The defaults flagged
-the model's proposals in gaps a few cm wider than the robot (and its wider sigma there) and handed
-those passages to an expert that stalls in them: 0.983 vs 0.997 success on 300 seed-4040
-``multi-static`` scenes, with no collision either way."""
+"""``cnp-path-fallback``'s thresholds, chosen on validation suites (docs/learning.md). A 0.5 s horizon is
+the time to brake from 0.8 m/s at 1.5 m/s^2, so no extra margin: a contact predicted within it is the
+hand-over. Tighter defaults handed passages a few cm wider than the robot to an expert that stalls in them."""
 
 
 CROWD_FALLBACK = {**PATH_FALLBACK, "horizon": 1.0 / 1.5, "pedestrian_horizon": 1.0, "stall_window": 2.0,
                   "periods_in_horizon": 1.0, "max_crowd_period": 0.15}
-"""``cnp-crowd-fallback``'s thresholds (``vo`` takes over): ``cnp-path-fallback``'s, with the horizon
-the time to brake from ``cnp-crowd``'s and ``vo``'s 1.0 m/s at 1.5 m/s^2 (with 0.5 s, the time
-from 0.8 m/s, ``vo`` took over 0.55 s before a contact it could no longer avoid), plus the stall
-check (less than 0.2 m closer to the goal in 2 s: ``cnp-crowd`` stopped in front of people who had
-stopped, where ``vo`` goes round) and one control period added to the collision check's horizon.
-On the validation suites (seed 3030) the stall check took ``circle-crossing`` from 0.960 to 0.985
-success with the robot invisible and from 0.975 to 1.000 with it visible (every timeout gone),
-and changed nothing on 20 humans, ``crowd`` and ``multi``; the period took the invisible suite at
-4 Hz from 0.950 to 0.960 and left it at 20 Hz unchanged (0.985); the longer horizon changed no
-outcome there (``multi``, ``multi-static``, 5 humans invisible and visible, 20 humans). People get
-a 1.0 s look ahead (``pedestrian_horizon``): among 20 humans who do not see the robot, ``vo`` needs
-the extra time to get out of a person's way (chosen on 600 validation scenes of seeds 3030, 4040
-and 5050; figures in the README's crowd section). Obstacles keep the shorter horizon, so rooms
-without people drive as before. At control periods beyond 0.15 s ``vo`` drives while people are in view
-(``max_crowd_period``): the learned planners saw 20 Hz demonstrations only; at 10 Hz the guarded
-learner matched 20 Hz, at 4 Hz it fell behind ``vo`` alone on every crowd suite (README) but not
-in rooms of obstacles (``multi`` 1.000 either way)."""
+"""``cnp-crowd-fallback``'s thresholds (``vo`` takes over), chosen on validation suites (docs/crowds.md):
+``cnp-path-fallback``'s, with the horizon the time to brake from 1.0 m/s at 1.5 m/s^2 (``cnp-crowd``'s
+and ``vo``'s top speed), a 1.0 s look ahead for people (``vo`` needs the time to get out of the way of
+people who do not see the robot; obstacles keep the shorter horizon, so rooms without people drive as
+before), the stall check (less than 0.2 m closer to the goal in 2 s: the learner had stopped in front
+of people who had stopped, where ``vo`` goes round), one control period added to the horizon (a
+command is held that long), and ``vo`` driving among people at control periods beyond 0.15 s, which
+the learned planner was not shown."""
 
 
 REGISTRY: Registry[LocalPlanner] = Registry("local planner")
@@ -142,17 +130,31 @@ register = REGISTRY.register
 names = REGISTRY.names
 make = REGISTRY.make
 
-register("sfm", _sfm)
-register("dwa", _dwa)
-register("vo", _vo)
-register("orca", _orca)
-register("cnp-local", _cnp_local)
-register("ffnn-local", _ffnn_local)
-register("cnp-local-fallback", _guarded(_cnp_local))
-register("ffnn-local-fallback", _guarded(_ffnn_local))
-register("cnp-path", _cnp_path)
-register("cnp-path-fallback", _guarded(_cnp_path, **PATH_FALLBACK))
-register("cnp-crowd", _cnp_crowd)
-register("cnp-crowd-fallback", _guarded(_cnp_crowd, _vo, **CROWD_FALLBACK))
-register("cnp-switch", _cnp_switch)
-register("cnp-switch-fallback", _guarded(_cnp_switch, _vo, **CROWD_FALLBACK))
+register("sfm", _sfm,
+         "the Social Force Model expert: the demonstrator the learned planners copy")
+register("dwa", _dwa,
+         "the Dynamic Window Approach (classical baseline)")
+register("vo", _vo,
+         "sampling velocity obstacles with every agent's predicted motion: the crowd expert")
+register("orca", _orca,
+         "the robot as an ORCA agent through RVO2 (CrowdNav's baseline)")
+register("cnp-local", _cnp_local,
+         "the paper's local CNP learned from sfm demonstrations, driving at the goal")
+register("ffnn-local", _ffnn_local,
+         "the paper's feed-forward local baseline, learned from the same demonstrations")
+register("cnp-local-fallback", _guarded(_cnp_local),
+         "cnp-local guarded by sfm, which drives where the network is unsure or would collide")
+register("ffnn-local-fallback", _guarded(_ffnn_local),
+         "ffnn-local guarded by sfm")
+register("cnp-path", _cnp_path,
+         "the local CNP conditioned on the global path it is given (learned from sfm)")
+register("cnp-path-fallback", _guarded(_cnp_path, **PATH_FALLBACK),
+         "cnp-path guarded by sfm")
+register("cnp-crowd", _cnp_crowd,
+         "cnp-path that also sees every agent near it with its velocity, learned from vo")
+register("cnp-crowd-fallback", _guarded(_cnp_crowd, _vo, **CROWD_FALLBACK),
+         "cnp-crowd guarded by vo")
+register("cnp-switch", _cnp_switch,
+         "cnp-path where only obstacles are in view, cnp-crowd where people are")
+register("cnp-switch-fallback", _guarded(_cnp_switch, _vo, **CROWD_FALLBACK),
+         "cnp-switch guarded by vo (the cnp navigator's local planner)")
