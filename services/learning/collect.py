@@ -39,6 +39,7 @@ from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
+from shared.outcomes import Outcome
 
 DEFAULT_NOISE_STD = 0.15
 ENGINES = ("batch", "sim")
@@ -127,7 +128,7 @@ def collect(suite: list[scenarios.Scenario], noise_std: float = DEFAULT_NOISE_ST
         engine_meta = {} if dt == DEFAULT_DT else {"dt": dt}
     else:
         raise ConfigError(f"--engine: unknown engine {engine!r} (known: {', '.join(ENGINES)})")
-    kept = [p for p in parts if keep_failures or p.outcome[0] == "success"]
+    kept = [p for p in parts if keep_failures or p.outcome[0] == Outcome.SUCCESS]
     info = {"source": "collect", "expert": expert, **engine_meta, "noise_std": noise_std,
             "episodes_run": len(parts), "episodes_kept": len(kept), **(meta or {})}
     return Demonstrations.concatenate(kept, meta=info)

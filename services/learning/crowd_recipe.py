@@ -32,6 +32,7 @@ from typing import Any
 from shared import scenarios
 from shared.dataset import Demonstrations
 from shared.episode import DEFAULT_DT
+from shared.outcomes import Outcome
 
 
 @dataclass(frozen=True)
@@ -163,8 +164,8 @@ def validate(model: str | Path, suites: tuple[CrowdData, ...], jobs: int | None 
     for spec in suites:
         jobs_list = [(scenario, str(model), spec.dt) for scenario in spec.suite()]
         outcomes = run_episodes(_outcome, jobs_list, jobs, f"validate {spec.name}", progress)
-        rates[spec.name] = {"success_rate": outcomes.count("success") / len(outcomes),
-                            "collision_rate": outcomes.count("collision") / len(outcomes)}
+        rates[spec.name] = {"success_rate": outcomes.count(Outcome.SUCCESS) / len(outcomes),
+                            "collision_rate": outcomes.count(Outcome.COLLISION) / len(outcomes)}
         report(f"{label} validation {spec.name}: success {rates[spec.name]['success_rate']:.3f}, "
                f"collision {rates[spec.name]['collision_rate']:.3f}")
     return rates

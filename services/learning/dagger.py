@@ -25,6 +25,7 @@ from shared import scenarios
 from shared.dataset import Demonstrations, from_episode
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
+from shared.outcomes import Outcome
 from shared.planning import LocalPlanner, Twist, WorldView
 
 
@@ -96,6 +97,6 @@ def collect_dagger(suite: list[scenarios.Scenario], driver: str, global_planner:
     info = {"source": "dagger", "expert": expert, "driver": driver, "global_planner": global_planner,
             "driver_weights": weights,
             "episodes_run": len(parts), "episodes_kept": len(parts),
-            "driver_success_rate": outcomes.count("success") / max(len(parts), 1),
+            "driver_success_rate": outcomes.count(Outcome.SUCCESS) / max(len(parts), 1),
             **({} if dt == DEFAULT_DT else {"dt": dt}), **(meta or {})}
     return Demonstrations.concatenate(parts, meta=info)

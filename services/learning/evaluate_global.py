@@ -16,6 +16,7 @@ import numpy as np
 
 from services.global_planner import core
 from shared import scenarios
+from shared.outcomes import Outcome
 
 AMBIGUOUS_OFFSET = 0.1
 
@@ -98,7 +99,7 @@ def expert_path(scenario: scenarios.Scenario) -> np.ndarray | None:
     from services.learning.collect import demonstrate
 
     demo = demonstrate(scenario)
-    return demo.robot[:, :2] if demo.outcome[0] == "success" else None
+    return demo.robot[:, :2] if demo.outcome[0] == Outcome.SUCCESS else None
 
 
 STYLES = {"expert": ("black", "-", "SFM expert"), "cnp": ("tab:blue", "-", "CNP + mode selection"),

@@ -57,7 +57,7 @@ from shared.node import (
     settle,
     stop_event,
 )
-from shared.outcomes import Outcome
+from shared.outcomes import STOPPED, Outcome
 from shared.planning import base_to_world
 from shared.status import StatusReporter
 from shared.topics import TOPICS
@@ -110,7 +110,7 @@ class SimNode:
         self.stats = {"ticks": 0, "resends": 0, "overruns": 0, "watchdog_stops": 0, "bad_pedestrians": 0,
                       "max_command_age": 0.0}
         self.safety = Takeover()
-        self.outcome_kind = "stopped"
+        self.outcome_kind = STOPPED
 
         world_qos = RELIABLE if timing == "lockstep" else STREAM
         self.pub_state = bus.publisher(self.keys.state, RobotState, world_qos)
@@ -186,7 +186,7 @@ class SimNode:
             (self._run_lockstep if self.timing == "lockstep" else self._run_realtime)()
         except LockstepAborted as exc:
             log.error("lockstep aborted: %s", exc)
-            self.outcome_kind = "stopped"
+            self.outcome_kind = STOPPED
             self._finish(str(exc))
             return 1
         self._finish()
