@@ -85,16 +85,24 @@ class Task(Protocol):
         """Final metrics of the trained model; may add the kind's entries to ``checkpoint.meta``."""
 
 
-def task_type(kind: str) -> tuple[type, dict[str, TrainConfig]]:
-    """The task class owning ``kind`` and its kinds' default configs (imported lazily)."""
+def task_modules() -> tuple:
+    """The modules that each own a training task and its kinds (``TASK``, ``DEFAULTS``), imported lazily."""
     from services.learning import train_global, train_local, train_path_local
 
-    modules = (train_global, train_local, train_path_local)
-    for module in modules:
+    return train_global, train_local, train_path_local
+
+
+def kinds() -> list[str]:
+    """Every model kind there is a training task for, in lookup order (``socnav train``'s choices)."""
+    return [kind for module in task_modules() for kind in module.DEFAULTS]
+
+
+def task_type(kind: str) -> tuple[type, dict[str, TrainConfig]]:
+    """The task class owning ``kind`` and its kinds' default configs."""
+    for module in task_modules():
         if kind in module.DEFAULTS:
             return module.TASK, module.DEFAULTS
-    known = [name for module in modules for name in module.DEFAULTS]
-    raise ConfigError(f"kind: {kind!r} is not a model kind (known: {', '.join(known)})")
+    raise ConfigError(f"kind: {kind!r} is not a model kind (known: {', '.join(kinds())})")
 
 
 KINDS = ("global", "ffnn-global", "local", "ffnn-local")

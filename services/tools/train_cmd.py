@@ -18,11 +18,10 @@ from shared.cli import command_parser
 
 
 def kinds() -> list[str]:
-    """Every model kind the training code has a task for (each task module's ``DEFAULTS``, in the
-    order ``services.learning.train.task_type`` looks them up): the command's choices."""
-    from services.learning import train_global, train_local, train_path_local
+    """The command's choices: every model kind the training code has a task for."""
+    from services.learning.train import kinds as training_kinds
 
-    return [kind for module in (train_global, train_local, train_path_local) for kind in module.DEFAULTS]
+    return training_kinds()
 
 
 def train_option(text: str) -> tuple[str, object]:
