@@ -12,17 +12,16 @@ import torch
 from services.learning.collect import collect
 from services.learning.train import train
 from services.learning.train_path_local import trajectory_context
-from services.local_planner.learned import (
+from services.local_planner.inputs import (
     AGENT_DIM,
     AGENT_RANGE,
     AGENT_SCALE,
     APPROACH_HORIZON,
     APPROACH_TOKEN,
-    PathCNPLocalPlanner,
     agent_tokens,
-    path_context,
     view_features,
 )
+from services.local_planner.learned import PathCNPLocalPlanner, path_context
 from shared import scenarios
 from shared.checks import check_local_planner, view
 from shared.dataset import Demonstrations

@@ -12,14 +12,8 @@ from services.learning.collect import collect
 from services.learning.train import train
 from services.learning.train_local import pairs
 from services.local_planner import registry
-from services.local_planner.learned import (
-    DEFAULT_WEIGHTS,
-    FEATURES,
-    CNPLocalPlanner,
-    FFNNLocalPlanner,
-    features,
-    view_features,
-)
+from services.local_planner.inputs import FEATURES, features, view_features
+from services.local_planner.learned import DEFAULT_WEIGHTS, CNPLocalPlanner, FFNNLocalPlanner
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.dataset import Demonstrations

@@ -11,15 +11,14 @@ from services.learning.collect import collect
 from services.learning.train import train
 from services.learning.train_path_local import trajectory_context
 from services.local_planner import registry
+from services.local_planner.inputs import features, view_features
 from services.local_planner.learned import (
     PATH_CONTEXT_POINTS,
     WEIGHTS,
     PathCNPLocalPlanner,
     along,
     arc_length,
-    features,
     path_context,
-    view_features,
 )
 from shared import scenarios
 from shared.checks import check_local_planner, view

@@ -1,7 +1,7 @@
 """The local planners' training task: the CNP (``local``) and the FFNN (``ffnn-local``).
 
 Every sample of a demonstration is one (input, velocity) pair: the input row of
-:func:`services.local_planner.learned.features` and the expert's world-frame (vx, vy) command.
+:func:`services.local_planner.inputs.features` and the expert's world-frame (vx, vy) command.
 Inputs and outputs are normalised on the training pairs.
 
 CNP: each batch holds ``tasks`` tasks; a task is 1..``max_context`` context pairs and
@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from services.learning.train import TrainConfig, fit_normaliser
-from services.local_planner.learned import MAX_SPEED, ROLE, check_features, context_digest, features, in_dim
+from services.local_planner.inputs import check_features, features, in_dim
+from services.local_planner.learned import MAX_SPEED, ROLE, context_digest
 from shared.dataset import Demonstrations
 from shared.episode import DEFAULT_DT
 from shared.model import CNP, FFNN, Checkpoint, CNPConfig, FFNNConfig, gaussian_nll

@@ -1,7 +1,7 @@
 """The training task of the path-conditioned local CNP (``path-local``, the ``cnp-path`` planner).
 
 A task is one demonstration sample (the target: its input row of
-:func:`services.local_planner.learned.features` and the expert's (vx, vy)) with the context the
+:func:`services.local_planner.inputs.features` and the expert's (vx, vy)) with the context the
 planner builds at run time from a global path, here built from the same demonstration's own
 future trajectory: the points ``context_spacing``, 2 ``context_spacing``, ... (up to
 ``context_points``, none past the trajectory's end) ahead of the sample along it, each with the
@@ -29,20 +29,8 @@ import torch
 
 from services.learning.train import TrainConfig, fit_normaliser
 from services.learning.train_local import pairs, sample_periods
-from services.local_planner.learned import (
-    AGENT_TOKENS,
-    MAX_AGENTS,
-    MAX_SPEED,
-    ROLE,
-    STOP_DECEL,
-    agent_tokens,
-    along,
-    arc_length,
-    check_features,
-    features,
-    in_dim,
-    path_velocities,
-)
+from services.local_planner.inputs import AGENT_TOKENS, MAX_AGENTS, agent_tokens, check_features, features, in_dim
+from services.local_planner.learned import MAX_SPEED, ROLE, STOP_DECEL, along, arc_length, path_velocities
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
 from shared.model import CNP, Checkpoint, CNPConfig, gaussian_nll, mixture_nll
@@ -56,10 +44,10 @@ class PathLocalConfig(TrainConfig):
     of each training episode whose samples are no targets (the expert is still accelerating from
     rest there, and without the velocity as input those small commands make the model creep);
     ``agents``: the CNP also reads the agent set (every disc near the robot with its velocity,
-    :func:`services.local_planner.learned.agent_tokens`), built per batch from the stored discs;
+    :func:`services.local_planner.inputs.agent_tokens`), built per batch from the stored discs;
     ``max_speed``: m/s, the planner's speed limit and the cruise speed of the path velocities in
     the context (the demonstrator's: 0.8 for the SFM expert, 1.0 for ``vo``); ``agent_token``: the
-    agent token layout (:data:`services.local_planner.learned.AGENT_TOKENS`: ``agent`` or
+    agent token layout (:data:`services.local_planner.inputs.AGENT_TOKENS`: ``agent`` or
     ``approach``, the same with each agent's closest approach to the robot's way); ``components``:
     Gaussians in the output mixture (1: one Gaussian, :class:`shared.model.CNPConfig`)."""
 
@@ -80,9 +68,9 @@ INPUT_QUANTILE = 0.001
 every state of the training episodes (those of the first ``skip_start`` s too: the robot is there
 at run time, and the model does well there)."""
 
-DEFAULTS: dict[str, PathLocalConfig] = {"path-local": PathLocalConfig(),
-                                         "crowd-local": PathLocalConfig(features=("goal", "goal_direction", "discs", "walls"),
-                                                                        agents=True, max_speed=1.0)}
+DEFAULTS: dict[str, PathLocalConfig] = {
+    "path-local": PathLocalConfig(),
+    "crowd-local": PathLocalConfig(features=("goal", "goal_direction", "discs", "walls"), agents=True, max_speed=1.0)}
 
 
 def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: float, count: int,
@@ -154,7 +142,8 @@ class PathLocalTask:
         if not (isinstance(config.components, int) and config.components >= 1):
             raise ConfigError(f"components: {config.components!r} is not a whole number of Gaussians >= 1")
         if config.agent_token not in AGENT_TOKENS:
-            raise ConfigError(f"agent_token: {config.agent_token!r} is not a token layout (known: {', '.join(AGENT_TOKENS)})")
+            raise ConfigError(f"agent_token: {config.agent_token!r} is not a token layout "
+                              f"(known: {', '.join(AGENT_TOKENS)})")
         self.token = AGENT_TOKENS[config.agent_token]
         if config.context_points < 1 or not config.context_spacing > 0:
             raise ConfigError("context_points/context_spacing: need at least one point a positive distance apart")
