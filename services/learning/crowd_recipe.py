@@ -101,8 +101,9 @@ RECIPE = Recipe()
 def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = None, progress: bool = True,
                   jobs: int | None = None, report: Callable[[str], object] = print, **overrides: Any) -> dict:
     """Run ``recipe`` (default :data:`RECIPE`) with datasets in ``work`` (reused when there) and
-    write the model to ``out``; ``overrides`` replace training options of every step. Returns each stage's summary (model,
-    seconds, training metrics, the driver's success rate in each DAgger round)."""
+    write the model to ``out``; ``overrides`` replace training options of every step. Returns each
+    stage's summary (model, seconds, training metrics, validation, the driver's success rate in
+    each DAgger round)."""
     from services.learning.collect import collect
     from services.learning.dagger import collect_dagger
     from services.learning.train import train
