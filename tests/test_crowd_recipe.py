@@ -59,3 +59,20 @@ def test_models_rebuild_only_crowd_runs_the_recipe(tmp_path, monkeypatch):
     model = read_checkpoint(tmp_path / "root" / models_cmd.CROWD)
     assert model.meta["kind"] == "crowd-local" and model.meta["agents"] is True and model.config["components"] == 2
     assert RECIPE.rounds >= 1 and RECIPE.demonstrations
+
+
+def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
+    """Stage models made from the same datasets, seed and options are kept; anything else retrains."""
+    one = Recipe(**{**TINY.__dict__, "rounds": 1})
+    rebuild_crowd(tmp_path / "work", tmp_path / "one.pt", one, progress=False, jobs=1, report=lambda _line: None, **SMALL)
+    lines: list[str] = []
+    rebuild_crowd(tmp_path / "work", tmp_path / "two.pt", TINY, progress=False, jobs=1, report=lines.append, **SMALL)
+    kept = [line.split(":")[0] for line in lines if "up to date" in line]
+    assert kept == ["crowd-base.pt", "crowd-round1.pt"]
+    fresh = tmp_path / "fresh.pt"
+    rebuild_crowd(tmp_path / "other", fresh, TINY, progress=False, jobs=1, report=lambda _line: None, **SMALL)
+    assert weights_digest(read_checkpoint(tmp_path / "two.pt").arrays) == weights_digest(read_checkpoint(fresh).arrays)
+    lines.clear()
+    rebuild_crowd(tmp_path / "work", tmp_path / "wider.pt", TINY, progress=False, jobs=1, report=lines.append,
+                  **{**SMALL, "latent": 12})
+    assert not [line for line in lines if "up to date" in line]

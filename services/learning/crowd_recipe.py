@@ -22,10 +22,11 @@ Datasets go to a work directory and are reused when there, as ``socnav models re
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +107,6 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     each DAgger round)."""
     from services.learning.collect import collect
     from services.learning.dagger import collect_dagger
-    from services.learning.train import train
 
     recipe = recipe or RECIPE
     work, out = Path(work), Path(out)
@@ -122,8 +122,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     stages: dict[str, dict] = {}
     model = work / "crowd-base.pt"
     began = time.perf_counter()
-    meta = train("crowd-local", data, model, seed=recipe.seed, progress=progress,
-                 **{**recipe.model, **recipe.base, **overrides})
+    meta = trained(model, data, recipe.seed, progress, report, **{**recipe.model, **recipe.base, **overrides})
     stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"],
                       "validation": validate(model, recipe.validation, jobs, progress, report, "base")}
     for round_index in range(1, recipe.rounds + 1):
@@ -140,8 +139,8 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
             driven[path.name] = Demonstrations.load(path).meta["driver_success_rate"]
             data.append(str(path))
         tuned = work / f"crowd-round{round_index}.pt"
-        meta = train("crowd-local", data, tuned, seed=recipe.seed + round_index, progress=progress,
-                     **{**recipe.model, **recipe.tune, **overrides, "init": str(model)})
+        meta = trained(tuned, data, recipe.seed + round_index, progress, report,
+                       **{**recipe.model, **recipe.tune, **overrides, "init": str(model)})
         model = tuned
         stages[f"round{round_index}"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
                                          "driver_success_rate": driven, "metrics": meta["metrics"],
@@ -153,6 +152,41 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     os.replace(partial, out)
     stages["out"] = str(out)
     return stages
+
+
+def trained(out: Path, data: list[str], seed: int, progress: bool, report: Callable[[str], object],
+            **options: Any) -> dict:
+    """``out`` trained on ``data`` with ``options``, or kept if it already is: a checkpoint there
+    made from the same datasets (by SHA-256), seed and options is reused, so a recipe given more
+    rounds trains only the new ones. Returns the checkpoint's meta."""
+    from services.learning.train import configure, task_type, train
+    from shared.checkpoint_file import CheckpointError, read_checkpoint
+
+    if out.exists():
+        try:
+            meta = read_checkpoint(out).meta
+        except CheckpointError:
+            meta = {}
+        wanted = asdict(configure(task_type("crowd-local")[1]["crowd-local"], seed=seed, **options))
+        same = ([d.get("sha256") for d in meta.get("data", {}).get("datasets", [])] == [_sha256(p) for p in data]
+                and {k: v for k, v in meta.get("train", {}).items() if k != "kind"} == _listed(wanted))
+        if same:
+            report(f"{out.name}: up to date, kept")
+            return meta
+    return train("crowd-local", data, out, seed=seed, progress=progress, **options)
+
+
+def _sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _listed(config: dict) -> dict:
+    """A config as a checkpoint's meta holds it after a round trip (tuples read back as lists or tuples)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
 
 
 def validate(model: str | Path, suites: tuple[CrowdData, ...], jobs: int | None = None, progress: bool = True,
