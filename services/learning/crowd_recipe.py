@@ -86,7 +86,7 @@ class Recipe:
 
     demonstrations: tuple[CrowdData, ...] = DEMONSTRATIONS
     dagger: tuple[CrowdData, ...] = DAGGER
-    rounds: int = 2
+    rounds: int = 3
     model: dict[str, Any] = field(default_factory=lambda: {"agent_token": "approach", "components": 3})
     base: dict[str, Any] = field(default_factory=lambda: {"steps": 8000, "threads": 2})
     tune: dict[str, Any] = field(default_factory=lambda: {"steps": 3000, "lr": 3e-4, "warmup": 100, "threads": 2})
