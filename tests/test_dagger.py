@@ -98,10 +98,10 @@ def test_demonstrations_and_labels_at_another_control_period(tmp_path):
     """``--dt``: the expert (or the driver) commands every dt s, and the dataset says so."""
     suite = scenarios.generate("crowd", 1, 53)
     demos = collect(suite, workers=1, progress=False, expert="vo", dt=0.25, keep_failures=True)
-    np.testing.assert_allclose(np.diff(demos.times), 0.25)
+    np.testing.assert_allclose(np.diff(demos.times)[:-1], 0.25)  # the last: where the episode ended
     assert demos.meta["dt"] == 0.25
     labelled = collect_dagger(suite, "cnp-nofallback", workers=1, progress=False, expert="vo", dt=0.1)
-    np.testing.assert_allclose(np.diff(labelled.times), 0.1)
+    np.testing.assert_allclose(np.diff(labelled.times)[:-1], 0.1)  # the last: where the episode ended
     assert labelled.meta["dt"] == 0.1
     out = tmp_path / "slow.npz"
     done = socnav("collect", "--family", "crowd", "--count", "1", "--seed", "53", "--expert", "vo",

@@ -412,7 +412,7 @@ def test_an_expert_that_only_observes_while_the_model_drives_gives_the_same_epis
     """``vo`` carries only the control period between views, so the guard plans with it only on
     the ticks it drives: bit for bit the episode of stepping it on every tick."""
     from services.local_planner.registry import CROWD_FALLBACK
-    scenario = scenarios.generate("circle-crossing", 1, 6)[0]  # vo drives 4 of 42 ticks at 4 Hz
+    scenario = scenarios.generate("circle-crossing", 1, 1)[0]  # vo drives 7 of 44 ticks at 4 Hz
     config = FallbackConfig(**{**CROWD_FALLBACK, "max_crowd_period": 0.0})  # else vo drives every tick at 4 Hz
     lazy = FallbackPlanner(registry.make("cnp-crowd"), registry.make("vo"), config)
     eager = FallbackPlanner(registry.make("cnp-crowd"), EagerVO(), config)
