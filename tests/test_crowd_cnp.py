@@ -179,13 +179,7 @@ def test_a_model_with_approach_tokens_trains_and_the_planner_matches_torch(crowd
     twist = planner.step(scene)
     tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians, goal=scene.goal[None],
                                 names=APPROACH_TOKEN, max_speed=planner.max_speed)
-    u = view_features(scene, planner.features)
-    norm, model = trained.normaliser, trained.model.double()
-    with torch.no_grad():
-        mean, _ = model(torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
-                        norm.u(torch.from_numpy(u)[None, None]), torch.zeros(1, 1, dtype=torch.bool),
-                        torch.from_numpy(tokens), torch.from_numpy(mask))
-        expected = norm.y_back(mean)[0, 0].numpy()
+    expected, _ = _torch_answer(trained, view_features(scene, planner.features), tokens, mask)
     speed = np.hypot(*expected)
     np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
     with pytest.raises(ConfigError, match="agent_token"):
@@ -262,15 +256,19 @@ def test_a_mixture_crowd_model_trains_and_the_planner_matches_torch(crowd_data, 
     scene = view(pedestrians=np.array([[0.5, 2.0, 0.3, 0.0, -1.0], [-1.0, 3.0, 0.3, 1.0, 0.0]]))
     twist = planner.step(scene)
     tokens, mask = agent_tokens(scene.robot, scene.obstacles, scene.pedestrians)
-    u = view_features(scene, planner.features)
+    expected, sigma = _torch_answer(trained, view_features(scene, planner.features), tokens, mask)
+    speed = np.hypot(*expected)
+    np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
+    np.testing.assert_allclose(planner.last_sigma, sigma, atol=1e-9)
+    with pytest.raises(ConfigError, match="components"):
+        train("crowd-local", crowd_data, tmp_path / "bad.pt", progress=False, components=0, **FEW)
+
+
+def _torch_answer(trained, u: np.ndarray, tokens: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The torch model's mean and sigma (m/s) for one input row with an empty context and the agent set."""
     norm, model = trained.normaliser, trained.model.double()
     with torch.no_grad():
         mean, sigma = model(torch.zeros(1, 1, len(u), dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
                             norm.u(torch.from_numpy(u)[None, None]), torch.zeros(1, 1, dtype=torch.bool),
                             torch.from_numpy(tokens), torch.from_numpy(mask))
-        expected = norm.y_back(mean)[0, 0].numpy()
-    speed = np.hypot(*expected)
-    np.testing.assert_allclose([twist.vx, twist.vy], expected * min(1.0, planner.max_speed / speed), atol=1e-9)
-    np.testing.assert_allclose(planner.last_sigma, norm.sigma_back(sigma)[0, 0].numpy(), atol=1e-9)
-    with pytest.raises(ConfigError, match="components"):
-        train("crowd-local", crowd_data, tmp_path / "bad.pt", progress=False, components=0, **FEW)
+    return norm.y_back(mean)[0, 0].numpy(), norm.sigma_back(sigma)[0, 0].numpy()
