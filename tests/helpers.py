@@ -20,7 +20,9 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+import pytest
 
 from services.stack.launch import REPO
 from services.stack.processes import kill_all, kill_group
@@ -36,6 +38,19 @@ def socnav(*args: str, timeout: float = 300, cwd: Path | str = REPO,
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=cwd, stdin=subprocess.DEVNULL, check=False,
                           env=dict(os.environ, **(env or {})))
+
+
+def in_ci() -> bool:
+    """Whether this run is CI's: the ``CI`` variable set, and not to 0, false or no."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def skip_or_fail(reason: str, what: str) -> NoReturn:
+    """Skip the test for ``reason``, except under CI (:func:`in_ci`), where a skip would hide that
+    ``what`` never ran and is a failure instead."""
+    if in_ci():
+        pytest.fail(f"CI is set, so {what} may not be skipped: {reason}")
+    pytest.skip(reason)
 
 
 def wait_until(predicate: Callable[[], Any], timeout: float, interval: float = 0.02) -> Any:

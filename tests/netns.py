@@ -5,7 +5,8 @@ pairs on 198.18.<n>.0/24 (RFC 2544's benchmarking range, nothing routes it), run
 them with ``ip netns exec``, cuts and restores a link, and on exit kills every process left in its
 namespaces and deletes them (which deletes the veths too). Traffic goes only to those namespaces.
 :func:`unavailable` says why namespaces cannot be had here (not root, no ``ip``, a kernel that
-refuses), for a skip.
+refuses); :func:`require` skips a test for that reason, or fails it under CI, where a skip would hide
+that the tests across hosts never ran.
 
 ``python tests/netns.py probe --connect EP --robot ID`` joins a router as a client and prints one
 JSON line per state, command and event of the robot with the monotonic receive time (the same clock
@@ -53,6 +54,16 @@ def unavailable() -> str | None:
     finally:
         _ip("netns", "del", name, check=False)
     return None
+
+
+def require() -> None:
+    """Return where network namespaces can be made; else skip the test with the reason why not, or
+    under CI (the ``CI`` variable set, not 0/false) fail it (``helpers.skip_or_fail``)."""
+    reason = unavailable()
+    if reason is not None:
+        from helpers import skip_or_fail  # here: the probe (this file as a script) does without them
+
+        skip_or_fail(reason, "the network-namespace tests")
 
 
 def remove_stale() -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import REPO
+from helpers import REPO, in_ci, skip_or_fail
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
 
@@ -31,10 +31,6 @@ COMPOSE_FILE = REPO / "docker-compose.yml"
 SECURE_COMPOSE_FILE = REPO / "docker-compose.secure.yml"
 UP_TIMEOUT = 300.0
 OUTCOME = re.compile(r"socnav\.sim: episode (\S+): (\w+) after (\d+) ticks in ([0-9.]+) s")
-
-
-def in_ci() -> bool:
-    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
 
 
 def _report(config: pytest.Config, text: str) -> None:
@@ -50,10 +46,7 @@ def engine() -> tuple[str, list[str]]:
     done = subprocess.run(["bash", str(ENGINE), "env"], capture_output=True, text=True, timeout=180)
     if done.returncode != 0:
         lines = done.stderr.strip().splitlines()
-        reason = lines[-1] if lines else "no container engine"
-        if in_ci():
-            pytest.fail(f"CI is set, so the compose test may not be skipped: {reason}")
-        pytest.skip(reason)
+        skip_or_fail(lines[-1] if lines else "no container engine", "the compose test")
     values = dict(line.split("=", 1) for line in done.stdout.splitlines() if "=" in line)
     return values["engine"], shlex.split(values["compose"])
 
@@ -276,6 +269,13 @@ def test_episodes_loop_only_when_asked(engine, image, tmp_path, pytestconfig):
 
 
 def test_no_engine_is_a_skip_outside_ci_and_a_failure_in_it(monkeypatch):
-    for value, expected in (("", False), ("0", False), ("false", False), ("true", True), ("1", True)):
+    for value, expected in (("", False), ("0", False), ("false", False), ("no", False), ("true", True),
+                            ("1", True)):
         monkeypatch.setenv("CI", value)
         assert in_ci() is expected, value
+        outcome = pytest.fail.Exception if expected else pytest.skip.Exception
+        with pytest.raises(outcome, match="no container engine") as raised:
+            skip_or_fail("no container engine", "the compose test")
+        assert ("CI is set, so the compose test may not be skipped" in str(raised.value)) is expected, value
+    monkeypatch.delenv("CI")
+    assert not in_ci()

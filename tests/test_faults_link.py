@@ -90,9 +90,7 @@ def check_takeover(out, lost_stamp: float, label: str) -> dict:
 
 @pytest.fixture(scope="module")
 def namespaces():
-    reason = netns.unavailable()
-    if reason is not None:
-        pytest.skip(reason)
+    netns.require()
 
 
 def test_the_planners_link_lost_at_7_s_the_safe_controller_keeps_clear_and_hands_back(namespaces, tmp_path,

@@ -6,7 +6,8 @@ stack file, each picking its nodes (``--skip local-planner`` / ``--only local-pl
 the episode across hosts (lockstep: bit for bit the in-process run), cutting the link (the sim's
 watchdog stops the robot within 0.5 s plus one tick) and restoring it (the client reconnects by
 itself and the robot moves again, no process restarted), and a hot swap of the planner across
-hosts. Skipped, with the reason, only where network namespaces cannot be made.
+hosts. Skipped, with the reason, only where network namespaces cannot be made, and failed
+instead under CI (``netns.require``).
 """
 
 from __future__ import annotations
@@ -15,9 +16,12 @@ import itertools
 import json
 import math
 import re
+import os
 import signal
+import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
@@ -27,7 +31,7 @@ from helpers import wait_until
 from services.local_planner.registry import make
 from services.sim.node import WATCHDOG
 from services.stack.inprocess import run_episode
-from services.stack.launch import STACKS
+from services.stack.launch import REPO, STACKS
 from shared import scenarios
 from shared.bus import DEFAULT_LEASE_MS
 from shared.episode import DEFAULT_DT
@@ -42,9 +46,38 @@ RETRY_MAX = 4.0
 
 @pytest.fixture(scope="module")
 def namespaces():
-    reason = netns.unavailable()
-    if reason is not None:
-        pytest.skip(reason)
+    netns.require()
+
+
+NAMESPACE_TESTS = [
+    "tests/test_hosts.py::test_an_episode_with_the_planner_on_another_host_equals_the_in_process_run",
+    "tests/test_faults_link.py::test_the_planners_link_lost_at_7_s_the_safe_controller_keeps_clear_and_hands_back",
+    "tests/test_robots.py::test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_recorder_"
+    "records_both",
+]
+"""One test of each file that needs network namespaces (by fixture or inline)."""
+
+
+def test_no_namespaces_is_a_skip_outside_ci_and_a_failure_in_it(tmp_path):
+    """The tests across hosts, run by a child pytest whose PATH is an empty folder (so no ``ip``):
+    each skipped with the reason, and under CI failed with it instead."""
+    empty = tmp_path / "bin"
+    empty.mkdir()
+    for ci, fails in (("", False), ("1", True)):
+        report = tmp_path / f"ci-{ci or 'unset'}.xml"
+        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                               f"--junitxml={report}", *NAMESPACE_TESTS], cwd=REPO, capture_output=True, text=True,
+                              timeout=300, stdin=subprocess.DEVNULL, env=dict(os.environ, PATH=str(empty), CI=ci))
+        assert done.returncode == (1 if fails else 0), done.stdout[-3000:] + done.stderr[-3000:]
+        cases = ET.parse(report).getroot().iter("testcase")
+        outcomes = {case.get("name"): [(child.tag, child.get("message", "")) for child in case] for case in cases}
+        assert sorted(outcomes) == sorted(test.rsplit("::", 1)[1] for test in NAMESPACE_TESTS), outcomes
+        for name, results in outcomes.items():
+            assert len(results) == 1, (name, results)
+            tag, message = results[0]
+            assert ("no `ip` command" in message
+                    and ("CI is set, so the network-namespace tests may not be skipped" in message) is fails), message
+            assert (tag in ("failure", "error")) if fails else tag == "skipped", (ci, name, tag)
 
 
 def _scenario(tmp_path, goal_y: float = 6.0, time_limit: float = 30.0):

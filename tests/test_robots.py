@@ -5,7 +5,7 @@ by one recorder.
 The two-robot run is lockstep, so "each robot hears only its own commands" (and its own crowd, clock
 and participants) is checked exactly: each robot's trajectory is bit for bit its in-process run,
 which any message of the other robot's would break. Skipped, with the reason, only where network
-namespaces cannot be made.
+namespaces cannot be made, and failed instead under CI (``netns.require``).
 """
 
 from __future__ import annotations
@@ -66,9 +66,7 @@ def _scenario(tmp_path, family: str, seed: int):
 
 def test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_recorder_records_both(
         tmp_path, processes):
-    reason = netns.unavailable()
-    if reason is not None:
-        pytest.skip(reason)
+    netns.require()
     robots = {"alpha": ("a", "sfm", *_scenario(tmp_path, "crowd", 3)),
               "beta": ("b", "vo", *_scenario(tmp_path, "paper", 11))}
     recording = tmp_path / "fleet.mcap"
