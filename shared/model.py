@@ -54,7 +54,14 @@ class CNPConfig:
     ``components`` > 1 makes the output a mixture of that many Gaussians with weights (a mixture
     density network's head): where the expert either passes in front of a person or behind, one
     Gaussian averages the two into the person, a mixture keeps both, and the most probable one is
-    the answer."""
+    the answer.
+
+    ``candidate_dim`` > 0 makes the head a scorer of candidate actions instead (the
+    one-step look-ahead of CrowdNav's value networks, as a CNP decoder queried at each candidate):
+    every candidate (a row of ``candidate_dim`` features) is scored from r, the query row and the
+    agent set pooled *for that candidate*, each agent's token joined by ``pair_dim`` features of
+    its encounter with a robot taking that candidate (the cross-attention of an attentive NP from a
+    target to its context, here by learned pooling). The output is one logit per candidate."""
 
     in_dim: int
     out_dim: int
@@ -65,10 +72,15 @@ class CNPConfig:
     agent_hidden: tuple[int, ...] = (64, 64)
     agent_latent: int = 64
     components: int = 1
+    candidate_dim: int = 0
+    pair_dim: int = 0
 
     @property
     def output_width(self) -> int:
-        """The decoder's outputs: means and raw sigmas per component, then the components' logits."""
+        """The decoder's outputs: means and raw sigmas per component, then the components' logits
+        (one logit for a candidate scorer)."""
+        if self.candidate_dim:
+            return 1
         return 2 * self.out_dim * self.components + (self.components if self.components > 1 else 0)
 
     @property
@@ -102,9 +114,12 @@ class CNP(nn.Module):
         self.encoder = _mlp([config.in_dim + config.out_dim, *config.hidden, config.latent])
         if config.components < 1:
             raise ValueError(f"components: {config.components!r}, need at least one")
-        self.decoder = _mlp([config.latent + config.agent_width + config.in_dim, *config.hidden, config.output_width])
+        self.decoder = _mlp([config.latent + config.agent_width + config.in_dim + config.candidate_dim, *config.hidden,
+                             config.output_width])
+        if config.candidate_dim and not config.agent_dim:
+            raise ValueError("a candidate scorer needs an agent set (agent_dim)")
         if config.agent_dim:
-            self.agents = _mlp([config.agent_dim, *config.agent_hidden, config.agent_latent])
+            self.agents = _mlp([config.agent_dim + config.pair_dim, *config.agent_hidden, config.agent_latent])
 
     def encode(self, context_u: torch.Tensor, context_y: torch.Tensor,
                context_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -146,6 +161,25 @@ class CNP(nn.Module):
         means, sigmas, log_weights = self.decode_mixture(r, query_u, agents_r)
         best = log_weights.argmax(dim=-1)[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1])
         return means.gather(-2, best).squeeze(-2), sigmas.gather(-2, best).squeeze(-2)
+
+    def score(self, context_u: torch.Tensor, context_y: torch.Tensor, query_u: torch.Tensor,
+              candidates: torch.Tensor, agents: torch.Tensor, pairs: torch.Tensor, agent_mask: torch.Tensor,
+              context_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """A candidate scorer's logits (B, C): query (B, in), candidates (B, C, candidate_dim),
+        agents (B, A, agent_dim), their encounters with each candidate (B, C, A, pair_dim), mask (B, A).
+
+        Each (candidate, agent) pair goes through the agent network; a candidate's agents pool by
+        max and mean over the present ones (an empty set pools to zeros)."""
+        if not self.config.candidate_dim:
+            raise ValueError("this CNP has a Gaussian head; score() is for candidate scorers")
+        r = self.encode(context_u, context_y, context_mask)
+        count = candidates.shape[1]
+        tokens = agents.unsqueeze(1).expand(-1, count, -1, -1)
+        weights = agent_mask.to(agents.dtype)[:, None, :, None]
+        h = F.relu(self.agents(torch.cat([tokens, pairs], dim=-1))) * weights
+        pooled = torch.cat([h.amax(dim=2), h.sum(dim=2) / weights.sum(dim=2).clamp_min(1.0)], dim=-1)
+        shared = torch.cat([r, query_u], dim=-1).unsqueeze(1).expand(-1, count, -1)
+        return self.decoder(torch.cat([shared, pooled, candidates], dim=-1)).squeeze(-1)
 
     def _agents_r(self, agents, agent_mask) -> torch.Tensor | None:
         if not self.config.agent_dim:

@@ -87,9 +87,9 @@ class Task(Protocol):
 
 def task_modules() -> tuple:
     """The modules that each own a training task and its kinds (``TASK``, ``DEFAULTS``), imported lazily."""
-    from services.learning import train_global, train_local, train_path_local
+    from services.learning import train_crowd_candidates, train_global, train_local, train_path_local
 
-    return train_global, train_local, train_path_local
+    return train_global, train_local, train_path_local, train_crowd_candidates
 
 
 def kinds() -> list[str]:

@@ -61,7 +61,15 @@ def _orca(**options: Any) -> LocalPlanner:
 
 
 def _cnp_crowd(**options: Any) -> LocalPlanner:
-    from services.local_planner.learned import CrowdCNPLocalPlanner
+    """The crowd CNP of the checkpoint's head: a candidate scorer (``crowd-candidates``) or a
+    Gaussian one (``crowd-local``)."""
+    from services.local_planner.candidates import HEAD, CandidateCrowdPlanner
+    from services.local_planner.learned import WEIGHTS, CrowdCNPLocalPlanner
+    from shared.checkpoint_file import read_checkpoint
+
+    checkpoint = options.get("checkpoint") or WEIGHTS / "cnp_crowd.pt"
+    if read_checkpoint(checkpoint).meta.get("head") == HEAD:
+        return CandidateCrowdPlanner(**options)
     return CrowdCNPLocalPlanner(**options)
 
 
