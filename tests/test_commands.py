@@ -39,7 +39,7 @@ def test_run_takes_the_control_period(tmp_path):
     times = np.load(tmp_path / "trajectory.npz")["times"]
     assert np.allclose(np.diff(times)[:-1], 0.25) and 0.0 < times[-1] - times[-2] <= 0.25  # the last ends on arrival
     bad = socnav("run", "--scenario", EXAMPLE, "--dt", "0", "--out", str(tmp_path / "bad"))
-    assert bad.returncode != 0 and "--dt" in bad.stderr
+    assert bad.returncode == 2 and "--dt" in bad.stderr, bad.stderr
 
 
 def test_evaluate_writes_the_results_of_each_episode_and_their_summary(tmp_path):
@@ -85,7 +85,7 @@ def test_evaluate_with_a_global_planner_gives_the_expert_its_path(tmp_path):
     assert runs[0] != runs[2], "following the CNP's path must change the expert's runs"
     bad = socnav("evaluate", "--scenarios", str(suite), "--planner", "sfm", "--global-planner", "nope",
                  "--out", str(tmp_path / "x.json"))
-    assert bad.returncode != 0 and "nope" in bad.stderr
+    assert bad.returncode == 2 and "nope" in bad.stderr, bad.stderr
     assert out.with_suffix(".png").stat().st_size > 5_000
 
 
@@ -137,14 +137,15 @@ def test_evaluate_distributed_passes_dt_to_the_stack(tmp_path):
 
 
 def test_bad_input_gives_a_clear_error(tmp_path):
+    """Bad input exits 2 (a usage error, which a launcher never restarts) with a line naming it."""
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"name": "x", "robot": {"start": [0, 0], "goal": [0, 13]}, "oops": 1}))
     result = socnav("evaluate", "--scenarios", str(bad), "--planner", "sfm", "--out", str(tmp_path / "r.json"))
-    assert result.returncode != 0 and "oops: unknown field" in result.stderr
+    assert result.returncode == 2 and "oops: unknown field" in result.stderr, result.stderr
     result = socnav("evaluate", "--scenarios", EXAMPLE, "--planner", "nope", "--out", str(tmp_path / "r.json"))
-    assert result.returncode != 0 and "--planner: unknown planner 'nope'" in result.stderr
+    assert result.returncode == 2 and "--planner: unknown planner 'nope'" in result.stderr, result.stderr
     result = socnav("run", "--scenario", EXAMPLE, "--name", "missing", "--out", str(tmp_path))
-    assert result.returncode != 0 and "no scenario named 'missing'" in result.stderr
+    assert result.returncode == 2 and "no scenario named 'missing'" in result.stderr, result.stderr
 
 
 def test_run_with_a_global_planner_in_process(tmp_path):
