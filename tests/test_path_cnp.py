@@ -15,12 +15,12 @@ from services.local_planner.inputs import features, view_features
 from services.local_planner.learned import (
     PATH_CONTEXT_POINTS,
     WEIGHTS,
+    TANGENT_CHORD,
     PathCNPLocalPlanner,
-    along,
-    arc_length,
     path_context,
 )
 from shared import scenarios
+from shared.polyline import along, arc_length, tangents
 from shared.checks import check_local_planner, view
 from shared.errors import ConfigError
 from shared.model import CheckpointError, load_checkpoint, save_checkpoint
@@ -80,9 +80,9 @@ def test_the_two_ways_round_give_mirrored_contexts():
 
 def test_along_an_l_shaped_path_follows_each_leg():
     path = np.array([[0.0, 0.0], [0.0, 1.0], [0.0, 1.0], [1.0, 1.0]])
-    points, tangents = along(path, arc_length(path), np.array([0.5, 1.5, 9.0]))
-    np.testing.assert_allclose(points, [[0.0, 0.5], [0.5, 1.0], [1.0, 1.0]])
-    np.testing.assert_allclose(tangents, [[0.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
+    s, query = arc_length(path), np.array([0.5, 1.5, 9.0])
+    np.testing.assert_allclose(along(path, s, query), [[0.0, 0.5], [0.5, 1.0], [1.0, 1.0]])
+    np.testing.assert_allclose(tangents(path, s, query, TANGENT_CHORD), [[0.0, 1.0], [1.0, 0.0], [1.0, 0.0]])
 
 
 def test_tangents_turn_smoothly_along_a_coarse_path():
@@ -92,8 +92,8 @@ def test_tangents_turn_smoothly_along_a_coarse_path():
     path = np.column_stack([8.0 * np.sin(angle), 8.0 * (1.0 - np.cos(angle))])
     s = arc_length(path)
     query = np.arange(1.0, s[-1] - 1.0, 0.005)
-    _, tangents = along(path, s, query)
-    heading = np.unwrap(np.arctan2(tangents[:, 1], tangents[:, 0]))
+    chord = tangents(path, s, query, TANGENT_CHORD)
+    heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
     assert np.abs(np.diff(heading)).max() < 3 * 0.005 / 8.0
     segment_heading = np.arctan2(*np.diff(path, axis=0).T[::-1])
     assert np.abs(np.diff(segment_heading)).min() > 0.015

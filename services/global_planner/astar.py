@@ -30,6 +30,7 @@ import numpy as np
 
 from shared.errors import ConfigError
 from shared.planning import ROBOT_RADIUS
+from shared.polyline import resample
 
 MAX_CELLS = 250_000
 """Upper bound on grid cells; a larger room is rasterised more coarsely to stay within it."""
@@ -51,18 +52,6 @@ def _wall_gap(points: np.ndarray, room: np.ndarray) -> np.ndarray:
     x_min, x_max, y_min, y_max = room
     return np.minimum(np.minimum(points[:, 0] - x_min, x_max - points[:, 0]),
                       np.minimum(points[:, 1] - y_min, y_max - points[:, 1]))
-
-
-def resample(polyline: np.ndarray, count: int) -> np.ndarray:
-    """``count`` points evenly spaced along the polyline (M, 2), its ends kept exactly."""
-    lengths = np.linalg.norm(np.diff(polyline, axis=0), axis=1)
-    along = np.concatenate([[0.0], np.cumsum(lengths)])
-    if along[-1] <= 0.0:
-        return np.repeat(polyline[:1], count, axis=0)
-    s = np.linspace(0.0, along[-1], count)
-    points = np.column_stack([np.interp(s, along, polyline[:, 0]), np.interp(s, along, polyline[:, 1])])
-    points[0], points[-1] = polyline[0], polyline[-1]
-    return points
 
 
 class AStarPlanner:

@@ -31,21 +31,20 @@ from services.global_planner.geometry import (
     DEFAULT_ROOM,
     STATIC_SPEED,
     clearance,
-    path_length,
     real_obstacles,
     repair,
-    resample,
     segment_distance,
 )
 from services.global_planner.learned import WEIGHTS, Candidate, CNPPlanner, FFNNPlanner, feature_spec, task_parameters
 from shared.errors import ConfigError, require_numbers
 from shared.messages import PlannedPath
 from shared.planning import PATH_END_TOLERANCE, ROBOT_RADIUS, WorldView
+from shared.polyline import project
 
 __all__ = [
     "CLEARANCE_MARGIN", "DEFAULT_ROOM", "ROBOT_RADIUS", "STATIC_SPEED", "WEIGHTS", "Candidate", "CNPPlanner", "FFNNPlanner",
-    "ReplanConfig", "ReplanReason", "Replanner", "StraightPlanner", "clearance", "feature_spec", "path_length",
-    "project", "repair", "resample", "segment_distance", "static_obstacles", "task_parameters", "usable",
+    "ReplanConfig", "ReplanReason", "Replanner", "StraightPlanner", "clearance", "feature_spec", "repair",
+    "segment_distance", "static_obstacles", "task_parameters", "usable",
 ]
 
 
@@ -83,21 +82,6 @@ def usable(points: np.ndarray, sigmas: np.ndarray, start: np.ndarray, goal: np.n
     inside = (points[:, 0] >= x_min) & (points[:, 0] <= x_max) & (points[:, 1] >= y_min) & (points[:, 1] <= y_max)
     return bool(inside.all() and np.hypot(*(points[0] - start)) <= END_TOLERANCE
                 and np.hypot(*(points[-1] - goal)) <= END_TOLERANCE)
-
-
-def project(points: np.ndarray, position: np.ndarray) -> tuple[float, float, int, np.ndarray]:
-    """Nearest point of the polyline to ``position``: (distance m, arc length m, segment index, point)."""
-    if len(points) == 1:
-        return float(np.hypot(*(position - points[0]))), 0.0, 0, points[0]
-    a, b = points[:-1], points[1:]
-    ab = b - a
-    length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
-    s = np.clip(((position - a) * ab).sum(-1) / length2, 0.0, 1.0)
-    nearest = a + s[:, None] * ab
-    distance = np.hypot(*(nearest - position).T)
-    i = int(np.argmin(distance))
-    along = float(np.linalg.norm(ab[:i], axis=1).sum() + s[i] * np.sqrt(length2[i]))
-    return float(distance[i]), along, i, nearest[i]
 
 
 class ReplanReason(StrEnum):

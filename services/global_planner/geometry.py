@@ -1,6 +1,7 @@
 """Paths among circular obstacles in a rectangular room: the swept clearance of the robot disc
-along a polyline, its length, even respacing and an elastic-band repair. No I/O, no models; the
-global planners (``learned.py``) and the :class:`~services.global_planner.core.Replanner` share them.
+along a polyline and an elastic-band repair. No I/O, no models; the global planners
+(``learned.py``) and the :class:`~services.global_planner.core.Replanner` share them. A
+polyline's length, respacing and projection are ``shared.polyline``.
 
 Obstacles are (N, 5) rows x, y, radius, vx, vy (rows of radius <= 0 are padding); a room is (4,)
 x_min, x_max, y_min, y_max.
@@ -13,6 +14,7 @@ import numpy as np
 from shared import scenarios
 from shared.errors import require_numbers
 from shared.planning import ROBOT_RADIUS
+from shared.polyline import resample
 
 DEFAULT_ROOM = np.array(scenarios.DEFAULT_ROOM)
 CLEARANCE_MARGIN = 0.05
@@ -55,20 +57,6 @@ def clearance(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM) -> f
     return float(min(walls, gaps.min()))
 
 
-def path_length(points: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
-
-
-def resample(points: np.ndarray) -> np.ndarray:
-    """The polyline's points moved along it to even arc-length spacing (same count, same ends)."""
-    points = np.asarray(points, dtype=np.float64)
-    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if len(points) < 3 or along[-1] <= 1e-9:
-        return points.copy()
-    even = np.linspace(0.0, along[-1], len(points))
-    return np.stack([np.interp(even, along, points[:, 0]), np.interp(even, along, points[:, 1])], axis=1)
-
-
 def repair(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM, margin: float = CLEARANCE_MARGIN,
            extra: float = 0.02, iterations: int = 60, relax: int = 10, smoothing: float = 0.5) -> np.ndarray:
     """An elastic band: the path deformed until its swept clearance exceeds ``margin`` (m).
@@ -96,7 +84,7 @@ def repair(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM, margin:
     reach = real[:, 2] + keep
     band, best, clear, relaxed = points.copy(), points, None, 0
     for _ in range(int(iterations)):
-        band = resample(band)
+        band = resample(band, min_length=1e-9)
         inner = band[1:-1]
         offset = inner[:, None, :] - real[None, :, :2]
         distance = np.linalg.norm(offset, axis=-1)

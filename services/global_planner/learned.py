@@ -26,11 +26,11 @@ from services.global_planner.geometry import (
     CLEARANCE_MARGIN,
     DEFAULT_ROOM,
     clearance,
-    path_length,
     real_obstacles,
     repair,
     segment_distance,
 )
+from shared import polyline
 from shared.errors import require_numbers
 from shared.model import CNP, FFNN, Checkpoint, CheckpointError, load_checkpoint
 from shared.planning import ROBOT_RADIUS
@@ -188,7 +188,7 @@ class CNPPlanner:
         return self.norm.y_back(mean).double().numpy(), self.norm.sigma_back(sigma).double().numpy()
 
     def _candidate(self, vias, points, sigmas, obstacles, room) -> Candidate:
-        gap, length = clearance(points, obstacles, room), path_length(points)
+        gap, length = clearance(points, obstacles, room), polyline.length(points)
         spread = float(np.linalg.norm(sigmas, axis=-1).mean())
         cost = (length + self.sigma_weight * spread
                 + self.clearance_weight * max(0.0, self.preferred_clearance - gap))

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from services.global_planner import core
-from shared import scenarios
+from shared import polyline, scenarios
 from shared.outcomes import Outcome
 
 AMBIGUOUS_OFFSET = 0.1
@@ -49,7 +49,7 @@ def evaluate_scene(planner, scenario: scenarios.Scenario) -> dict:
     gap = core.clearance(points, obstacles, room)
     return {"scenario": scenario.name, "planner": planner.name, "collision_free": gap > 0.0,
             "clearance": round(gap, 4), "endpoint_error": round(float(np.linalg.norm(points[-1] - goal)), 4),
-            "path_length": round(core.path_length(points), 3),
+            "path_length": round(polyline.length(points), 3),
             "mean_sigma": round(float(np.linalg.norm(sigmas, axis=-1).mean()), 4),
             "plan_ms": round(1000 * elapsed, 3), "repaired": repaired, **classify(start, goal, obstacles)}
 

@@ -30,7 +30,8 @@ import torch
 from services.learning.train import TrainConfig, fit_normaliser
 from services.learning.train_local import pairs, sample_periods
 from services.local_planner.inputs import AGENT_TOKENS, MAX_AGENTS, agent_tokens, check_features, features, in_dim
-from services.local_planner.learned import MAX_SPEED, ROLE, STOP_DECEL, along, arc_length, path_velocities
+from services.local_planner.learned import MAX_SPEED, ROLE, STOP_DECEL, TANGENT_CHORD, path_velocities
+from shared import polyline
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError
 from shared.model import CNP, Checkpoint, CNPConfig, gaussian_nll, mixture_nll
@@ -98,9 +99,9 @@ def trajectory_context(data: Demonstrations, names: tuple[str, ...], spacing: fl
     for e in range(len(data)):
         a, b = int(data.offsets[e]), int(data.offsets[e + 1])
         path = data.robot[a:b, :2].astype(np.float64)
-        s = arc_length(path)
+        s = polyline.arc_length(path)
         query = s[:, None] + offsets[None, :]
-        points, tangents = along(path, s, query)
+        points, tangents = polyline.along(path, s, query), polyline.tangents(path, s, query, TANGENT_CHORD)
         goal = data.goal[e].astype(np.float64)
         if crowded[e]:
             start = data.start[e].astype(np.float64)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from shared import polyline
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
@@ -94,7 +95,7 @@ class DWAPlanner:
         position, velocity = robot[:2], robot[3:5]
         goal = np.asarray(view.goal, dtype=float).reshape(2)
         goal_dist = float(np.hypot(*(goal - position)))
-        to_target = lookahead_point(position, goal, view.path, cfg.lookahead) - position
+        to_target = polyline.lookahead_point(view.path, position, cfg.lookahead, goal) - position
         norm = float(np.hypot(*to_target))
         direction = to_target / norm if norm > 1e-9 else np.zeros(2)
 
@@ -136,17 +137,3 @@ class DWAPlanner:
                                np.minimum(end[:, 1] - y_min, y_max - end[:, 1]))
             gap = np.minimum(gap, walls)
         return gap - ROBOT_RADIUS
-
-
-def lookahead_point(position: np.ndarray, goal: np.ndarray, path: np.ndarray | None, lookahead: float) -> np.ndarray:
-    """The point ``lookahead`` m along the path after the path point nearest ``position``; the goal
-    without a path or when the path ends sooner."""
-    if path is None or len(path) < 2:
-        return goal
-    path = np.asarray(path, dtype=float).reshape(-1, 2)
-    nearest = int(np.argmin(np.hypot(*(path - position).T)))
-    ahead = path[nearest:]
-    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ahead, axis=0).T))])
-    if along[-1] < lookahead:
-        return goal
-    return np.array([np.interp(lookahead, along, ahead[:, 0]), np.interp(lookahead, along, ahead[:, 1])])

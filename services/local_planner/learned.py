@@ -37,6 +37,7 @@ from services.local_planner.inputs import (
     in_dim,
     view_features,
 )
+from shared import polyline
 from shared.checkpoint_file import CheckpointData, CheckpointError, linears, read_checkpoint
 from shared.episode import DEFAULT_DT
 from shared.planning import ControlPeriod, Twist, WorldView
@@ -191,51 +192,10 @@ PATH_CONTEXT_SPACING = 0.5
 PATH_CONTEXT_POINTS = 6
 """How many path points condition ``cnp-path`` (0.5 m to 3 m ahead)."""
 TANGENT_CHORD = 0.25
-"""m before and after a path point between which its tangent is taken (see :func:`along`): about
+"""m before and after a path point between which its tangent is taken (:func:`shared.polyline.tangents`): about
 two segments of a 101-point global path over a 13 m route."""
 STOP_DECEL = 0.5
 """m/s^2 of the arrival profile of the path velocities (the SFM expert's ``stop_decel``)."""
-
-
-def arc_length(path: np.ndarray) -> np.ndarray:
-    """(K,) cumulative length of a polyline (K, 2), m, starting at 0."""
-    steps = np.hypot(*np.diff(path, axis=0).T)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
-def along(path: np.ndarray, s: np.ndarray, query: np.ndarray, chord: float = TANGENT_CHORD
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Points and unit tangents (query.shape + (2,)) of polyline ``path`` (K, 2) with arc
-    lengths ``s`` (K,) at arc lengths ``query`` (clamped to the path; zero tangent on a point path).
-
-    The tangent is the direction of the chord between the points ``chord`` m before and after
-    (clamped to the ends): it turns continuously as the query slides along a coarse path, where
-    a segment's own direction jumps at every vertex and a context built from it jitters.
-    """
-    query = np.clip(query, 0.0, s[-1])
-    points = _interpolate(path, s, query)
-    if len(path) < 2 or s[-1] <= 0.0:
-        return points, np.zeros_like(points)
-    ahead = _interpolate(path, s, np.minimum(query + chord, s[-1]))
-    step = ahead - _interpolate(path, s, np.maximum(query - chord, 0.0))
-    length = np.hypot(step[..., 0], step[..., 1])[..., None]
-    return points, np.where(length > 1e-9, step / np.maximum(length, 1e-9), 0.0)
-
-
-def _interpolate(path: np.ndarray, s: np.ndarray, query: np.ndarray) -> np.ndarray:
-    return np.stack([np.interp(query, s, path[:, 0]), np.interp(query, s, path[:, 1])], axis=-1)
-
-
-def project(path: np.ndarray, s: np.ndarray, position: np.ndarray) -> float:
-    """Arc length of the point of polyline ``path`` nearest to ``position``, m."""
-    if len(path) < 2:
-        return 0.0
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", position - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0, 1)
-    nearest = a + t[:, None] * ab
-    k = int(np.argmin(np.hypot(*(nearest - position).T)))
-    return float(s[k] + t[k] * (s[k + 1] - s[k]))
 
 
 def path_velocities(points: np.ndarray, tangents: np.ndarray, goal: np.ndarray,
@@ -258,12 +218,13 @@ def path_context(path: np.ndarray | None, robot: np.ndarray, goal: np.ndarray, d
     if path is None or len(path) < 2:
         return np.zeros((0, width)), np.zeros((0, 2))
     path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-    s = arc_length(path)
-    query = project(path, s, np.asarray(robot, dtype=np.float64)[:2]) + spacing * np.arange(1, count + 1)
+    s = polyline.arc_length(path)
+    query = polyline.project(path, np.asarray(robot, dtype=np.float64)[:2], s, floor=1e-18).arc \
+        + spacing * np.arange(1, count + 1)
     query = query[query <= s[-1]]
     if not len(query):
         return np.zeros((0, width)), np.zeros((0, 2))
-    points, tangents = along(path, s, query)
+    points, tangents = polyline.along(path, s, query), polyline.tangents(path, s, query, TANGENT_CHORD)
     rows = np.zeros((len(points), 6))
     rows[:, :2] = points
     discs = np.broadcast_to(np.asarray(discs, dtype=np.float64).reshape(1, -1, 5), (len(points), len(discs), 5))

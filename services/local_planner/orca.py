@@ -5,7 +5,7 @@ Per control tick the robot is one RVO2 agent (radius ROBOT_RADIUS + ``safety``, 
 ``max_speed``) among the view's pedestrians and obstacles, each an agent whose velocity and
 preferred velocity are its own (CrowdNav's ORCA policy); the room's walls are a bounding polygon.
 The robot prefers ``delta / max(|delta|, slow_radius) * max_speed`` towards its target: the point
-``lookahead`` m along ``view.path`` when one is given (dwa's lookahead_point), else the goal. One RVO2 step
+``lookahead`` m along ``view.path`` when one is given (shared.polyline.lookahead_point), else the goal. One RVO2 step
 of the control period (from ``view.time``, shared.planning.ControlPeriod) gives the robot's new
 velocity, returned as the world-frame twist (omega 0: the heading is kept).
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.local_planner.dwa import lookahead_point
+from shared import polyline
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
@@ -83,7 +83,7 @@ class ORCAPlanner:
         robot = np.asarray(view.robot, dtype=float).reshape(6)
         origin = robot[:2]
         goal = np.asarray(view.goal, dtype=float).reshape(2)
-        delta = lookahead_point(origin, goal, view.path, cfg.lookahead) - origin
+        delta = polyline.lookahead_point(view.path, origin, cfg.lookahead, goal) - origin
         distance = float(np.hypot(*delta))
         pref = delta * (cfg.max_speed / max(distance, cfg.slow_radius))
         discs = np.vstack([np.asarray(view.pedestrians, dtype=float).reshape(-1, 5),

@@ -40,8 +40,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.local_planner.dwa import lookahead_point
 from services.local_planner.route import first_waypoint
+from shared import polyline
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError, require_numbers
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
@@ -236,7 +236,7 @@ class VOPlanner:
         """The velocity wanted: towards the target, slowing onto the goal, and round the standing
         discs on the way (:meth:`around_standing`)."""
         cfg = self.config
-        to_target = lookahead_point(position, goal, path, cfg.lookahead) - position
+        to_target = polyline.lookahead_point(path, position, cfg.lookahead, goal) - position
         norm = float(np.hypot(*to_target))
         if norm < 1e-9:
             return np.zeros(2)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.local_planner.expert.kernel import pedestrian_term
+from shared import polyline
 from shared.episode import DEFAULT_DT
 from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
 from shared.sfm import DEFAULT_PARAMS, TIE, TINY, SFMParams
@@ -243,16 +244,12 @@ class SFMExpert:
 
     def _target(self, x: float, y: float, gx: float, gy: float,
                 path: np.ndarray | None) -> tuple[float, float]:
-        """The goal, or the first path point after the nearest one that is ``lookahead`` away (then the goal)."""
-        if path is None or len(path) < 2:
+        """The goal, or the first path point after the nearest one that is ``lookahead`` away
+        (:func:`shared.polyline.lookahead_vertex`; then the goal)."""
+        vertex = polyline.lookahead_vertex(path, (x, y), self.config.lookahead)
+        if vertex is None:
             return gx, gy
-        path = np.asarray(path, dtype=float).reshape(-1, 2)
-        dist = np.hypot(path[:, 0] - x, path[:, 1] - y)
-        nearest = int(np.argmin(dist))
-        ahead = np.nonzero(dist[nearest + 1:] >= self.config.lookahead)[0]
-        if not len(ahead):
-            return gx, gy
-        tx, ty = path[nearest + 1 + ahead[0]].tolist()
+        tx, ty = vertex.tolist()
         return tx, ty
 
     def _advance_noise(self, dt: float) -> float:
