@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from helpers import wait_alive
+from helpers import socnav, wait_alive
 from services.cli import COMMANDS
 from shared.bus import ZenohOptions, options_from_args
 
@@ -135,16 +135,15 @@ def test_the_alive_check_answers_from_liveliness(zenoh_hub, processes):
     env = {key: "" for key in ("SOCNAV_ZENOH_MODE", "SOCNAV_ZENOH_CONNECT", "SOCNAV_ZENOH_CONFIG")}
     pong = processes.socnav("bus", "pong", *flags, env=env)
     wait_alive(bus, "pong")
-    run = lambda *names: subprocess.run(["socnav", "bus", "alive", "--check", *names, *flags], capture_output=True,
-                                        text=True, timeout=60, env=dict(os.environ, **env))
+    run = lambda *names: socnav("bus", "alive", "--check", *names, *flags, timeout=60, env=env)
     healthy, missing, reached = run("pong"), run("pong", "nobody"), run()
     assert healthy.returncode == 0 and '"alive": ["pong"]' in healthy.stdout, healthy
     assert missing.returncode == 1 and '"missing": ["nobody"]' in missing.stdout, missing
     assert reached.returncode == 0, reached
     processes.kill(pong)
-    unreachable = subprocess.run(["socnav", "bus", "alive", "--check", "--mode", "client", "--connect",
-                                  "tcp/127.0.0.1:9", "--no-multicast"], capture_output=True, text=True, timeout=60)
-    assert unreachable.returncode != 0
+    unreachable = socnav("bus", "alive", "--check", "--mode", "client", "--connect", "tcp/127.0.0.1:9",
+                         "--no-multicast", timeout=60, env=env)
+    assert unreachable.returncode == 1 and "cannot open Zenoh session" in unreachable.stderr, unreachable
 
 
 def test_the_client_config_loads_and_keeps_trying_to_connect():
