@@ -22,6 +22,7 @@ from services.recorder.episodes import split_episodes
 from services.stack.inprocess import run_episode
 from services.stack.launch import STACKS, load_stack
 from shared import keys, scenarios
+from shared.errors import ConfigError
 
 ROBOT_STACK = str(STACKS / "robot.yaml")
 PORT = 7447
@@ -36,7 +37,7 @@ def test_robot_ids_namespace_every_key_but_the_default_robot_keeps_the_single_ro
         "socnav/beta/clock", "socnav/beta/alive/sim"]
     assert beta.alive_all == "socnav/beta/alive/*"
     for reserved in ("world", "clock", "alive"):  # so socnav/<robot>/... never meets the default's keys
-        with pytest.raises(Exception, match="reserved"):
+        with pytest.raises(ConfigError, match=f"robot id: '{reserved}' is reserved"):
             keys.RobotKeys(reserved)
 
 
