@@ -22,6 +22,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from services.local_planner.inputs import AGENT_RANGE, MAX_AGENTS, view_features
 from services.local_planner.learned import (
@@ -213,6 +214,7 @@ class CandidateCrowdPlanner:
     def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
         path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_crowd.pt"
         self.checkpoint = read_checkpoint(path, role=ROLE, kind=self.kind)
+        threadpool_limits(limits=1, user_api="blas")  # products of a few hundred rows: threads only contend
         if self.checkpoint.meta.get("head") != HEAD:
             raise CheckpointError(f"{path}: meta.head is not {HEAD!r}: not a candidate scorer")
         self.features = check_path_local(self.checkpoint, path)
@@ -275,9 +277,13 @@ class CandidateCrowdPlanner:
         self.last_agents = int(present.sum())
         count = candidates.shape[1]
         if self.last_agents:
-            joined = np.concatenate([np.broadcast_to(tokens[0][present], (count, self.last_agents, len(TOKEN))),
-                                     pairs[0][:, present]], axis=-1)
-            h = np.maximum(self._mlp(self._agents, joined), 0.0)
+            weight, bias = self._agents[0]
+            first = (tokens[0][present] @ weight[:, :len(TOKEN)].T + bias)[None] + (
+                pairs[0][:, present].reshape(-1, len(PAIR)) @ weight[:, len(TOKEN):].T).reshape(count, self.last_agents, -1)
+            h = first.reshape(count * self.last_agents, -1)
+            if len(self._agents) > 1:
+                h = self._mlp(self._agents[1:], np.maximum(h, 0.0))
+            h = np.maximum(h, 0.0).reshape(count, self.last_agents, -1)
             pooled = np.concatenate([h.max(axis=1), h.mean(axis=1)], axis=1)
         else:
             pooled = np.zeros((count, 2 * self._agents[-1][0].shape[0]))
