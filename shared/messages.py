@@ -352,8 +352,6 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ServiceStatus,
 )
 MESSAGE_TYPES_BY_SCHEMA: dict[str, type[Message]] = {t.schema_name(): t for t in MESSAGE_TYPES}
-Path = PlannedPath
-"""The message's former Python name, for the node modules that still import it."""
 
 
 def _unpack(type_name: str, payload: Any) -> Any:

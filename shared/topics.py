@@ -26,8 +26,8 @@ from shared.messages import (
     Message,
     Notice,
     Obstacles,
-    Path,
     Pedestrians,
+    PlannedPath,
     RobotState,
     VelocityCommand,
 )
@@ -61,7 +61,7 @@ TOPICS: dict[str, Topic] = {topic.name: topic for topic in (
     Topic("state", _robot("state"), RobotState),
     Topic("cmd_vel", _robot("cmd_vel"), VelocityCommand),
     Topic("goal", _robot("goal"), Goal),
-    Topic("path", _robot("path"), Path, follows_writer=True),
+    Topic("path", _robot("path"), PlannedPath, follows_writer=True),
     Topic("events", _robot("events"), EpisodeEvent),
     Topic("notices", lambda robot, node: robot.notices if node is None else robot.notice(node), Notice),
     Topic("world/pedestrians", _robot("pedestrians"), Pedestrians),

@@ -12,7 +12,7 @@ A learned planner asked about a start or goal far from its training data can ret
 that leaves the room or misses its ends (the shipped CNP does for a start mid-room). A plan is
 used only if it is finite, stays in the room, starts and ends within ``END_TOLERANCE`` of the
 robot and the goal and keeps ``CLEARANCE_MARGIN`` beyond the robot radius from static obstacles
-and walls; otherwise the straight line is used instead (``Path.planner`` says which), and
+and walls; otherwise the straight line is used instead (``PlannedPath.planner`` says which), and
 ``rejected`` counts it.
 
 Timing (shared.node): plans run on the node's worker thread, never in a Zenoh callback (a
@@ -20,7 +20,7 @@ callback that plans for a second holds the link it came on, and the router holds
 behind it). In realtime each newest state may trigger a plan; a new plan is
 published at once (RELIABLE) and the current one again every ``REPUBLISH`` s of sim time with the
 same seq, so a local planner that joins late (a hot swap) or missed it gets it. In lockstep the service is a
-participant: it answers tick k with ``Path`` seq k (a new plan or the current one again) from
+participant: it answers tick k with ``PlannedPath`` seq k (a new plan or the current one again) from
 exactly ``goal_k``, ``state_k`` and ``obstacles_k``, and a local planner started with ``--path``
 waits for it, so a distributed run with a global planner is as reproducible as the in-process
 one (``socnav run --global-planner NAME``).
@@ -39,7 +39,7 @@ from services.global_planner import core, registry
 from shared import keys
 from shared.bus import RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
-from shared.messages import Goal, Obstacles, Path, RobotState
+from shared.messages import Goal, Obstacles, PlannedPath, RobotState
 from shared.node import TIMINGS, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import WorldView, view_from_messages
 
@@ -94,7 +94,7 @@ class GlobalPlannerNode(Participant):
     def answer_tick(self, k: int, inputs) -> list:
         self._plan(inputs["state"], inputs["goal"], inputs["world/obstacles"])
         path = self.replanner.message(inputs["state"].stamp, k)
-        return [] if path is None else [(self.publisher(self.keys.path, Path, RELIABLE), path)]
+        return [] if path is None else [(self.publisher(self.keys.path, PlannedPath, RELIABLE), path)]
 
     def answer_state(self, state: RobotState) -> list:
         goal, _ = self.store.newest("goal")
@@ -106,7 +106,7 @@ class GlobalPlannerNode(Participant):
         elif self.replanner.points is None or state.stamp - self._sent_at < REPUBLISH:
             return []
         self._sent_at = state.stamp
-        return [(self.publisher(self.keys.path, Path, RELIABLE), self.replanner.message(state.stamp,
+        return [(self.publisher(self.keys.path, PlannedPath, RELIABLE), self.replanner.message(state.stamp,
                                                                                         self.published - 1))]
 
 

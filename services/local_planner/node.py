@@ -31,7 +31,7 @@ from services.local_planner import registry
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
-from shared.messages import Goal, Notice, Path, RobotState, VelocityCommand
+from shared.messages import Goal, Notice, PlannedPath, RobotState, VelocityCommand
 from shared.node import TIMINGS, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
 
@@ -60,7 +60,7 @@ class LocalPlannerNode(Participant):
         self.max_speed, self.max_omega = max_speed, max_omega
         self._warned_no_goal = False
         self._blind = False
-        self._kept: Path | None = None
+        self._kept: PlannedPath | None = None
         self._notices = bus.publisher(robot_keys.notice(self.service), Notice, RELIABLE)
         self._notice_lock = threading.Lock()
         self.stats.update(blind_answers=0, paths_kept=0)
@@ -86,7 +86,7 @@ class LocalPlannerNode(Participant):
             log.warning("%s", detail)
             self._notice("path_kept", detail)
 
-    def _check_restored(self, path: Path | None) -> None:
+    def _check_restored(self, path: PlannedPath | None) -> None:
         """The first path other than the one kept ends the degraded mode."""
         kept = self._kept
         if kept is not None and path is not None and path is not kept:
@@ -113,7 +113,7 @@ class LocalPlannerNode(Participant):
         return wanted
 
     def _command(self, state: RobotState, goal: Goal, obstacles, pedestrians, seq: int,
-                 path: Path | None = None, max_speed: float | None = None) -> VelocityCommand:
+                 path: PlannedPath | None = None, max_speed: float | None = None) -> VelocityCommand:
         if path is None:
             path, _ = self.store.newest("path")
         self._check_restored(path)

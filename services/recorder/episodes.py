@@ -32,8 +32,8 @@ from shared.messages import (
     Goal,
     Message,
     Obstacles,
-    Path,
     Pedestrians,
+    PlannedPath,
     RobotState,
     VelocityCommand,
 )
@@ -67,7 +67,7 @@ class RecordedEpisode:
     pedestrians: dict[int, Pedestrians] = field(default_factory=dict)
     commands: dict[int, VelocityCommand] = field(default_factory=dict)
     clock: dict[int, ClockTick] = field(default_factory=dict)
-    paths: dict[int, Path] = field(default_factory=dict)
+    paths: dict[int, PlannedPath] = field(default_factory=dict)
 
     @property
     def seqs(self) -> list[int]:
@@ -103,7 +103,7 @@ class RecordedEpisode:
 
 
 _TABLES = {RobotState: "states", Goal: "goals", Obstacles: "obstacles", Pedestrians: "pedestrians",
-           VelocityCommand: "commands", ClockTick: "clock", Path: "paths"}
+           VelocityCommand: "commands", ClockTick: "clock", PlannedPath: "paths"}
 
 
 def _late(table: dict[int, Message], message: Message, outcome_stamp: float) -> bool:

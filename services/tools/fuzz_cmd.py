@@ -53,9 +53,9 @@ from shared.messages import (
     Message,
     Obstacles,
     ObstacleState,
-    Path,
     Pedestrians,
     PedestrianState,
+    PlannedPath,
     RobotState,
     Room,
     VelocityCommand,
@@ -93,7 +93,7 @@ def base_messages(robot: str = keys.DEFAULT_ROBOT) -> dict[str, list[Message]]:
     by_key[robot_keys.obstacles].append(Obstacles(
         stamp=1.0, seq=4, room=Room(x_min=-far, x_max=far, y_min=-far, y_max=far),
         obstacles=tuple(ObstacleState(id=i, x=0.0, y=float(i), radius=100.0) for i in range(MAX_AGENTS))))
-    by_key[robot_keys.path].append(Path(stamp=1.0, seq=6, points=tuple((far * (-1) ** i, float(i)) for i in
+    by_key[robot_keys.path].append(PlannedPath(stamp=1.0, seq=6, points=tuple((far * (-1) ** i, float(i)) for i in
                                                                       range(MAX_PATH_POINTS)),
                                         sigmas=((0.0, 0.0),) * MAX_PATH_POINTS))
     return by_key
