@@ -12,13 +12,13 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from helpers import socnav, wait_until
+from services.stack.processes import kill_group
 from services.stack.jobs import check_jobs, check_ray_address, chunks, each, run_jobs
 from shared.errors import ConfigError
 
@@ -132,11 +132,27 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
+def _group(pgid: int) -> list[str]:
+    """The live processes (zombies left out) of process group ``pgid``: their command lines."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        try:
+            state, _parent, group = (entry / "stat").read_text().rsplit(")", 1)[1].split()[:3]
+            if entry.name.isdigit() and int(group) == pgid and state != "Z":
+                members.append((entry / "cmdline").read_text().replace("\0", " ").strip())
+        except (OSError, ValueError):
+            pass  # gone meanwhile, or not a process
+    return members
+
+
 @pytest.fixture
 def ray_head():
     """A one-machine Ray cluster on 127.0.0.1 (``ray start --head --block`` in a process group of its own,
     token authentication with a fresh token, every port chosen here); yields (address, env for a
-    driver). Stopped at teardown: SIGTERM to the head, then SIGKILL to its whole process group."""
+    driver). Stopped at teardown the way Ray stops a blocking head: SIGTERM to ``ray start``, whose
+    handler stops every process of the node (GCS, raylet, workers) and exits. ``ray stop`` is not used:
+    it stops every Ray process on the machine, another run's cluster too. Teardown fails if the head
+    outlives that or leaves a process of its group behind (then killed, so nothing leaks)."""
     ray = shutil.which("ray", path=os.path.dirname(sys.executable)) or shutil.which("ray")
     assert ray is not None, "the ray extra is not installed: pip install -e '.[ray]'"
     root = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # unix socket paths must stay short
@@ -157,17 +173,18 @@ def ray_head():
     finally:
         head.send_signal(signal.SIGTERM)
         try:
-            head.wait(timeout=20)
+            head.wait(timeout=60)
         except subprocess.TimeoutExpired:
             pass
-        try:
-            os.killpg(head.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        head.wait(timeout=10)
-        time.sleep(0.2)
+        stopped = head.poll() is not None and wait_until(lambda: not _group(head.pid), 20, 0.1)
+        left = [] if stopped else _group(head.pid)
+        if not stopped:
+            kill_group(head, signal.SIGKILL)  # what Ray left: nothing outlives the test
+            head.wait(timeout=10)
         log.close()
+        tail = (Path(root) / "head.log").read_text()[-3000:]
         shutil.rmtree(root, ignore_errors=True)
+        assert stopped, f"the Ray head did not stop on SIGTERM (still running: {left}):\n{tail}"
 
 
 def test_ray_run_gives_the_results_of_jobs_1(suites, baseline, ray_head, tmp_path):
