@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Callable, TextIO
 
 from services.planners import navigator
+from services.stack.acl import MONITOR
 from services.stack.observer import EpisodeObserver
 from services.stack.params import check_params, resolve_planners
 from services.stack.processes import NodeProcess, Output
@@ -38,8 +39,6 @@ STACKS = REPO / "deploy" / "stacks"
 """The stack files."""
 ACL = REPO / "deploy" / "secure" / "acl.yaml"
 """The secure profile's access control: who may do what, by certificate name."""
-MONITOR = "monitor"
-"""The identity of read-only tools in the secure profile (the launcher's observer)."""
 CERTS = "certs"
 """The stack parameter naming a certificate directory (``socnav certs make``): the secure profile."""
 
