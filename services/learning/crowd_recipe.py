@@ -80,10 +80,11 @@ DAGGER = (CrowdData("circle-crossing", 600, 301), CrowdData("circle-crossing", 2
 
 @dataclass(frozen=True)
 class Recipe:
-    """What ``socnav models rebuild --only crowd`` runs: the network (``crowd-local`` options,
-    ``socnav train --set``, for every stage), the training options of the base model and of each
-    round's fine-tuning, and the round count."""
+    """What ``socnav models rebuild --only crowd`` runs: the model ``kind`` and its network (its
+    ``socnav train --set`` options, for every stage), the training options of the base model and
+    of each round's fine-tuning, and the round count."""
 
+    kind: str = "crowd-local"
     demonstrations: tuple[CrowdData, ...] = DEMONSTRATIONS
     dagger: tuple[CrowdData, ...] = DAGGER
     rounds: int = 3
@@ -122,7 +123,8 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     stages: dict[str, dict] = {}
     model = work / "crowd-base.pt"
     began = time.perf_counter()
-    meta = trained(model, data, recipe.seed, progress, report, **{**recipe.model, **recipe.base, **overrides})
+    meta = trained(model, data, recipe.seed, progress, report, recipe.kind,
+                   **{**recipe.model, **recipe.base, **overrides})
     stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"],
                       "validation": validate(model, recipe.validation, jobs, progress, report, "base")}
     for round_index in range(1, recipe.rounds + 1):
@@ -139,7 +141,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
             driven[path.name] = Demonstrations.load(path).meta["driver_success_rate"]
             data.append(str(path))
         tuned = work / f"crowd-round{round_index}.pt"
-        meta = trained(tuned, data, recipe.seed + round_index, progress, report,
+        meta = trained(tuned, data, recipe.seed + round_index, progress, report, recipe.kind,
                        **{**recipe.model, **recipe.tune, **overrides, "init": str(model)})
         model = tuned
         stages[f"round{round_index}"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
@@ -155,8 +157,8 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
 
 
 def trained(out: Path, data: list[str], seed: int, progress: bool, report: Callable[[str], object],
-            **options: Any) -> dict:
-    """``out`` trained on ``data`` with ``options``, or kept if it already is: a checkpoint there
+            kind: str = "crowd-local", **options: Any) -> dict:
+    """``out``, a ``kind`` model, trained on ``data`` with ``options``, or kept if it already is: a checkpoint there
     made from the same datasets (by SHA-256), seed and options is reused, so a recipe given more
     rounds trains only the new ones. Returns the checkpoint's meta."""
     from services.learning.train import configure, task_type, train
@@ -167,13 +169,13 @@ def trained(out: Path, data: list[str], seed: int, progress: bool, report: Calla
             meta = read_checkpoint(out).meta
         except CheckpointError:
             meta = {}
-        wanted = asdict(configure(task_type("crowd-local")[1]["crowd-local"], seed=seed, **options))
+        wanted = asdict(configure(task_type(kind)[1][kind], seed=seed, **options))
         same = ([d.get("sha256") for d in meta.get("data", {}).get("datasets", [])] == [_sha256(p) for p in data]
                 and {k: v for k, v in meta.get("train", {}).items() if k != "kind"} == _listed(wanted))
         if same:
             report(f"{out.name}: up to date, kept")
             return meta
-    return train("crowd-local", data, out, seed=seed, progress=progress, **options)
+    return train(kind, data, out, seed=seed, progress=progress, **options)
 
 
 def _sha256(path: str | Path) -> str:

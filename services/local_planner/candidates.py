@@ -240,7 +240,8 @@ class CandidateCrowdPlanner:
         decoder = linears(self.checkpoint, "decoder", path, latent + width + 2 * agent_latent + candidate_dim, 1)
         weight, bias = decoder[0]
         self._shared_in = latent + width
-        self._first_shared, self._first_rest, self._first_bias = weight[:, :self._shared_in], weight[:, self._shared_in:], bias
+        self._first_shared, self._first_rest = weight[:, :self._shared_in], weight[:, self._shared_in:]
+        self._first_bias = bias
         self._decoder_rest = decoder[1:]
         self.reset()
 
@@ -278,8 +279,9 @@ class CandidateCrowdPlanner:
         count = candidates.shape[1]
         if self.last_agents:
             weight, bias = self._agents[0]
-            first = (tokens[0][present] @ weight[:, :len(TOKEN)].T + bias)[None] + (
-                pairs[0][:, present].reshape(-1, len(PAIR)) @ weight[:, len(TOKEN):].T).reshape(count, self.last_agents, -1)
+            per_pair = pairs[0][:, present].reshape(-1, len(PAIR)) @ weight[:, len(TOKEN):].T
+            first = (tokens[0][present] @ weight[:, :len(TOKEN)].T + bias)[None] + per_pair.reshape(
+                count, self.last_agents, -1)
             h = first.reshape(count * self.last_agents, -1)
             if len(self._agents) > 1:
                 h = self._mlp(self._agents[1:], np.maximum(h, 0.0))
