@@ -13,6 +13,7 @@ import logging
 import os
 import sys
 
+from shared.cli import CommandParser
 from shared.errors import SocnavError
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -49,7 +50,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _top_parser() -> argparse.ArgumentParser:
     width = max(len(name) for name in COMMANDS)
     listing = "\n".join(f"  {name:<{width}}  {summary}" for name, (_, summary) in COMMANDS.items())
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="socnav",
         description="Social navigation learned from demonstrations, as Zenoh services.",
         epilog=f"commands:\n{listing}\n\nRun 'socnav COMMAND --help' for a command's options.",

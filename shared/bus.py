@@ -28,6 +28,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -36,7 +37,7 @@ from typing import Callable, Generic, NamedTuple, TypeVar
 import yaml
 import zenoh
 
-from shared.errors import ConfigError, DecodeError, UnavailableError
+from shared.errors import ConfigError, DecodeError, UnavailableError, yaml_problem
 from shared.messages import Message, check_size
 
 log = logging.getLogger("socnav.bus")
@@ -87,14 +88,16 @@ class ZenohOptions:
             try:
                 config = zenoh.Config.from_file(self.config_file)
             except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
-                raise ConfigError(f"--config: cannot load {self.config_file}: {exc}") from None
+                raise ConfigError(f"--config: cannot load {self.config_file}: {zenoh_reason(exc)}") from None
         else:
             config = zenoh.Config()
         if self.mode is not None or not self.config_file:
             _insert(config, "mode", self.mode or "peer", "--mode")
         if self.connect:
+            _check_endpoints(self.connect, "--connect")
             _insert(config, "connect/endpoints", self.connect, "--connect")
         if self.listen:
+            _check_endpoints(self.listen, "--listen")
             _insert(config, "listen/endpoints", self.listen, "--listen")
         if not self.multicast:
             _insert(config, "scouting/multicast/enabled", False, "--no-multicast")
@@ -132,14 +135,24 @@ def load_acl(path: str) -> dict:
             acl = yaml.safe_load(handle)
     except OSError as exc:
         raise ConfigError(f"--acl: cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"--acl: {path} is not UTF-8 text (byte {exc.start})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"--acl: {path} is not valid YAML: {exc}") from None
+        raise ConfigError(f"--acl: {path} is not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(acl, dict):
         raise ConfigError(f"--acl: {path}: expected a mapping (enabled, default_permission, rules, subjects, "
                           "policies)")
     for section in ("rules", "subjects", "policies"):
-        if not isinstance(acl.get(section), list):
+        entries = acl.get(section)
+        if not isinstance(entries, list):
             raise ConfigError(f"--acl: {path}: {section}: expected a list")
+        for index, entry in enumerate(entries):
+            if not isinstance(entry, dict):
+                raise ConfigError(f"--acl: {path}: {section}[{index}]: expected a mapping")
+    for index, subject in enumerate(acl["subjects"]):
+        names = subject.get("cert_common_names", [])
+        if not (isinstance(names, list) and all(isinstance(name, str) for name in names)):
+            raise ConfigError(f"--acl: {path}: subjects[{index}].cert_common_names: expected a list of names")
     return acl
 
 
@@ -147,7 +160,38 @@ def _insert(config: zenoh.Config, key: str, value: object, flag: str) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except Exception as exc:  # noqa: BLE001
-        raise ConfigError(f"{flag}: invalid value {value!r}: {exc}") from None
+        raise ConfigError(f"{flag}: invalid value {value!r}: {zenoh_reason(exc)}") from None
+
+
+PORTED_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+"""Endpoint protocols whose address is ``HOST:PORT``."""
+
+
+def _check_endpoints(endpoints: list[str], flag: str) -> None:
+    """Each ``HOST:PORT`` endpoint's port is 0-65535: Zenoh takes any other into its config and
+    refuses it only when the session opens, which would read as an unreachable peer (exit 1)."""
+    for endpoint in endpoints:
+        protocol, _, address = endpoint.partition("/")
+        if protocol not in PORTED_PROTOCOLS:
+            continue
+        host, colon, port = address.split("?")[0].split("#")[0].rpartition(":")
+        if not colon or not host:
+            raise ConfigError(f"{flag}: {endpoint}: expected {protocol}/HOST:PORT")
+        if not (port.isascii() and port.isdigit() and int(port) <= 65535):
+            raise ConfigError(f"{flag}: {endpoint}: the port must be a number in 0-65535, got {port!r}")
+
+
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+
+
+def zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error text in one line, without what only its developers read (the Rust source
+    locations, the JSON5 parser's wrapper)."""
+    text = str(exc)
+    wrapped = re.search(r'msg: "(.*?)", location', text)
+    if wrapped:
+        text = wrapped.group(1)
+    return " ".join(_RUST_LOCATION.sub("", text).split())
 
 
 def writable_keys(acl: dict) -> dict[str, list[zenoh.KeyExpr]]:
@@ -240,7 +284,7 @@ def open_session(options: ZenohOptions) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
-        raise UnavailableError(f"cannot open Zenoh session: {exc}") from None
+        raise UnavailableError(f"cannot open Zenoh session: {zenoh_reason(exc)}") from None
 
 
 class RateLimitedLog:
@@ -413,7 +457,8 @@ class Bus:
         try:
             return cls(zenoh.open(config))
         except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with a message
-            raise ConfigError(f"--listen: cannot open a router on {', '.join(options.listen)}: {exc}") from None
+            raise ConfigError(f"--listen: cannot open a router on {', '.join(options.listen)}: "
+                              f"{zenoh_reason(exc)}") from None
 
     def endpoints(self) -> list[str]:
         """The locators this router session listens on, read from its own admin space."""

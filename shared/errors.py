@@ -51,3 +51,12 @@ def require_numbers(owner: str, values: dict[str, object], minimum: float = 0.0,
         if not (number and (value > minimum if strict else value >= minimum)):
             bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
             raise ConfigError(f"{owner} {name}: must be a number {bound}, got {value!r}")
+
+
+def yaml_problem(exc: Exception) -> str:
+    """A YAML parse error in one line, what is wrong and where (``line L, column C``, from 1), for a
+    message that names the file itself: PyYAML's own text spans lines and names the parser's input."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return " ".join(f"{where}{problem}".split())

@@ -54,6 +54,15 @@ def alive(service: str) -> str:
     return f"{ROOT}/alive/{check_segment(service, 'service')}"
 
 
+def check_robot(value: str, what: str = "robot id") -> str:
+    """A robot id: a key segment that is not one of the reserved ones (``what`` names it in the error,
+    e.g. ``--robot``)."""
+    check_segment(value, what)
+    if value in RESERVED_SEGMENTS:
+        raise ConfigError(f"{what}: {value!r} is reserved")
+    return value
+
+
 @dataclass(frozen=True)
 class RobotKeys:
     """The keys of one robot."""
@@ -61,9 +70,7 @@ class RobotKeys:
     robot: str = DEFAULT_ROBOT
 
     def __post_init__(self) -> None:
-        check_segment(self.robot, "robot id")
-        if self.robot in RESERVED_SEGMENTS:
-            raise ConfigError(f"robot id: {self.robot!r} is reserved")
+        check_robot(self.robot)
 
     @property
     def prefix(self) -> str:

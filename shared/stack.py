@@ -26,7 +26,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
 from shared import keys
-from shared.errors import SocnavError
+from shared.errors import SocnavError, yaml_problem
 from shared.topics import TOPICS
 
 
@@ -291,8 +291,10 @@ def load(path: str | Path) -> Stack:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise StackError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise StackError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise StackError(f"{path}: not valid YAML: {exc}") from None
+        raise StackError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     return parse(data, str(path))

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import IO, Iterator, NamedTuple
 
 import msgpack
+import zstandard
 from mcap._chunk_builder import ChunkBuilder
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
@@ -46,6 +47,10 @@ NS = 1_000_000_000
 MAX_STAMP = 1.0e9
 MAX_REJECTED_KEYS = 64
 OTHER_KEYS = "socnav/**"
+UNREADABLE = (McapError, ValueError, struct.error, zstandard.ZstdError)
+"""What reading a damaged or foreign file through the mcap reader raises: its McapError (bad magic,
+CRC or record length, a short read), ValueError (a record's text not UTF-8), a record cut short
+(struct.error) or a chunk zstd cannot decompress. :func:`iter_recording` raises McapError for all."""
 
 _STAMP_KEY = b"\xa5stamp\xcb"
 _SCHEMA_KEY = b"\xa6schema"
@@ -356,7 +361,10 @@ def iter_recording(stream: IO[bytes], *, seeking: bool = True, validate_crcs: bo
     ``allow_truncated`` (non-seeking only) ends quietly at a cut-off tail, as a killed recorder
     leaves it; ``stats["truncated"]`` then says whether it was. CRC errors are always raised.
     """
-    reader = (SeekingReader if seeking else NonSeekingReader)(stream, validate_crcs=validate_crcs)
+    try:
+        reader = (SeekingReader if seeking else NonSeekingReader)(stream, validate_crcs=validate_crcs)
+    except struct.error:
+        raise McapError("not an MCAP file (shorter than the magic it starts with)") from None
     if stats is not None:
         stats["truncated"] = False
     try:
@@ -367,6 +375,8 @@ def iter_recording(stream: IO[bytes], *, seeking: bool = True, validate_crcs: bo
             raise McapError(f"truncated MCAP file ({type(exc).__name__})") from None
         if stats is not None:
             stats["truncated"] = True
+    except zstandard.ZstdError as exc:
+        raise McapError(f"corrupt MCAP chunk ({exc})") from None
 
 
 def read_recording(path, **options) -> list[Recorded]:

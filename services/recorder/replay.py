@@ -30,7 +30,7 @@ from mcap.exceptions import McapError
 
 from services.recorder.core import NS, Recorded, read_envelope, read_recording
 from shared import keys
-from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args
+from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args, zenoh_reason
 from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import ClockTick, decode_any
@@ -50,7 +50,7 @@ def key_expr(text: str, flag: str) -> zenoh.KeyExpr:
     try:
         return zenoh.KeyExpr(text)
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
-        raise ConfigError(f"{flag}: invalid key expression {text!r}: {exc}") from None
+        raise ConfigError(f"{flag}: invalid key expression {text!r}: {zenoh_reason(exc)}") from None
 
 
 def select(records: Iterable[Recorded], include: str = keys.ALL, exclude: Iterable[str] = ()) -> list[Recorded]:
@@ -227,10 +227,19 @@ def run(args: argparse.Namespace) -> int:
         keys.check_segment(service, "--wait-for")
     for expr in args.await_key:
         key_expr(expr, "--await-key")
+    key_expr(args.keys, "--keys")
+    for expr in args.exclude:
+        key_expr(expr, "--exclude")
+    for flag, seconds in (("--await-timeout", args.await_timeout), ("--wait-timeout", args.wait_timeout)):
+        if not seconds > 0:
+            raise ConfigError(f"{flag}: must be a positive number of seconds, got {seconds}")
     try:
-        records = select(read_recording(args.file), args.keys, args.exclude)
-    except (OSError, McapError, ValueError) as exc:
+        recorded = read_recording(args.file)
+    except OSError as exc:
+        raise ConfigError(f"FILE: cannot read {args.file}: {exc.strerror or exc}") from None
+    except (McapError, ValueError) as exc:
         raise ConfigError(f"FILE: cannot read {args.file}: {exc}") from None
+    records = select(recorded, args.keys, args.exclude)
     stop = stop_event()
     with Bus.open(options_from_args(args)) as bus:
         if args.wait_for:

@@ -16,6 +16,7 @@ import time
 
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, options_from_args
+from shared.cli import command_parser
 from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import MESSAGE_TYPES_BY_SCHEMA, Message, decode_any
 from shared.topics import TOPICS
@@ -25,7 +26,7 @@ PONG_READS, PONG_WRITES = ("diag/ping",), ("diag/pong",)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__)
+    parser = command_parser(prog, __doc__)
     sub = parser.add_subparsers(dest="action", required=True)
     echo = sub.add_parser("echo", help="print every decoded message as a JSON line")
     echo.add_argument("key", nargs="?", default=keys.ALL, help=f"key expression (default {keys.ALL})")

@@ -18,6 +18,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -27,12 +28,15 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from services.stack.launch import ACL, acl_identities
-from shared.cli import command_parser
+from shared.cli import command_parser, output_dir
 from shared.errors import ConfigError
 from shared.keys import check_segment
 
 ROUTER = "router"
 ROUTER_HOSTS = ("localhost", "127.0.0.1", ROUTER)
+MAX_DAYS = 36_500
+"""The longest validity asked for (100 years; X.509 dates end at 9999)."""
+_DNS_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -45,7 +49,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="one more identity to certify (repeatable)")
     parser.add_argument("--host", action="append", default=[], metavar="HOST",
                         help="another DNS name or IP address the router is reached at (repeatable)")
-    parser.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    parser.add_argument("--days", type=int, default=365, help=f"validity in days, 1-{MAX_DAYS} (default 365)")
     parser.add_argument("--force", action="store_true", help="replace existing certificates (the CA too)")
     return parser
 
@@ -69,6 +73,20 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
 
 def _cert_pem(cert: x509.Certificate) -> bytes:
     return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def check_host(host: str, flag: str = "--host") -> str:
+    """``host`` if it is an IP address or a DNS name (dot-separated labels of letters, digits and
+    inner hyphens), else a ConfigError naming the flag: it becomes a name in the router's certificate."""
+    try:
+        ipaddress.ip_address(host)
+        return host
+    except ValueError:
+        pass
+    labels = host[:-1].split(".") if host.endswith(".") else host.split(".")
+    if not (len(host) <= 253 and all(_DNS_LABEL.match(label) for label in labels)):
+        raise ConfigError(f"{flag}: {host!r} is neither an IP address nor a DNS name")
+    return host
 
 
 def _san(host: str) -> x509.GeneralName:
@@ -132,10 +150,13 @@ def make_identity(out: Path, name: str, ca: tuple[x509.Certificate, ec.EllipticC
 def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = (), force: bool = False) -> list[str]:
     """The CA and a certificate for the router and each name (kept when present, unless ``force``);
     returns the identities written."""
-    if days <= 0:
-        raise ConfigError(f"--days: must be positive, got {days}")
+    if not 0 < days <= MAX_DAYS:
+        raise ConfigError(f"--days: must be in 1-{MAX_DAYS}, got {days}")
     for name in names:
         check_segment(name, "--name")
+    for host in hosts:
+        check_host(host)
+    output_dir(out, "--out")
     out.mkdir(parents=True, exist_ok=True)
     ca = make_ca(out, days, force)
     written = []
@@ -148,7 +169,10 @@ def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = 
 
 
 def run(args: argparse.Namespace) -> int:
-    names = [*acl_identities(Path(args.acl)), *args.name]
+    identities = acl_identities(Path(args.acl))
+    for name in identities:
+        check_segment(name, f"--acl: {args.acl}: cert_common_names")
+    names = [*identities, *args.name]
     out = Path(args.out)
     written = make(out, names, args.days, tuple(args.host), args.force)
     sys.stdout.write(json.dumps({"certs": str(out), "written": written,

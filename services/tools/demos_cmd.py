@@ -18,7 +18,7 @@ from mcap.exceptions import McapError
 from services.recorder.core import read_recording
 from services.recorder.episodes import RecordingError, split_episodes, to_demonstrations
 from shared import keys
-from shared.cli import command_parser
+from shared.cli import command_parser, output_file
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError, DecodeError
 from shared.outcomes import ENDINGS, Outcome
@@ -58,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
     if args.all_outcomes and args.outcome:
         raise ConfigError("--outcome and --all-outcomes exclude each other")
     outcomes = None if args.all_outcomes else tuple(args.outcome or (Outcome.SUCCESS.value,))
+    out = output_file(args.out, "--out")
+    keys.check_robot(args.robot, "--robot")
     dataset = demonstrations_from_recordings(args.inputs, outcomes, args.robot)
-    dataset.save(args.out)
+    dataset.save(out)
     sys.stdout.write(json.dumps({"out": args.out, "episodes": len(dataset), "samples": dataset.samples}) + "\n")
     return 0

@@ -17,7 +17,8 @@ from pathlib import Path
 from services.global_planner import registry
 from services.learning.evaluate_global import evaluate, plot_comparison
 from shared import scenarios
-from shared.cli import command_parser
+from shared.cli import command_parser, output_file
+from shared.errors import ConfigError
 from shared.model import CheckpointError
 
 
@@ -41,6 +42,14 @@ def _planner(name: str, args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    out = output_file(args.out, "--out")
+    if args.figure_scenes < 0:
+        raise ConfigError(f"--figure-scenes: must be >= 0 (0: no figure), got {args.figure_scenes}")
+    if args.figure_scenes > 0 and out.suffix.lower() == ".png":
+        raise ConfigError(f"--out: {out} would be overwritten by the figure, which goes beside it as .png")
+    for flag, weights in (("--cnp-weights", args.cnp_weights), ("--ffnn-weights", args.ffnn_weights)):
+        if weights is not None and not Path(weights).is_file():
+            raise ConfigError(f"{flag}: {weights}: no such checkpoint file")
     import torch
 
     torch.set_num_threads(1)  # plans are small batches: threads only contend
@@ -48,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
     names = list(dict.fromkeys(args.planner))
     planners = {name: _planner(name, args) for name in names}
     results = evaluate(suite, planners, progress=not args.no_progress)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")

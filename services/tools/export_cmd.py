@@ -23,17 +23,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import IO, Iterator
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from services.recorder.core import UNREADABLE
 from shared import foxglove, keys
-from shared.cli import command_parser
+from shared.cli import atomic_output, command_parser, output_file
 from shared.errors import ConfigError, DecodeError
 from shared.messages import Goal, Message, Obstacles, Pedestrians, PlannedPath, RobotState, decode_any
 
@@ -132,19 +131,19 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    source, target = Path(args.input), Path(args.output)
+    source, target = Path(args.input), output_file(args.output, "OUT")
     if source.resolve() == target.resolve():
         raise ConfigError("OUT: must differ from IN")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
+    keys.check_robot(args.robot, "--robot")
     try:
-        with open(source, "rb") as src, open(tmp, "wb") as dst:
-            counts = export_foxglove(src, dst, args.robot)
+        src = open(source, "rb")
     except OSError as exc:
-        raise ConfigError(f"IN: cannot read {source}: {exc}") from None
-    except (McapError, ValueError) as exc:
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
-    os.replace(tmp, target)
+        raise ConfigError(f"IN: cannot read {source}: {exc.strerror or exc}") from None
+    with src:
+        try:
+            with atomic_output(target) as tmp, open(tmp, "wb") as dst:
+                counts = export_foxglove(src, dst, args.robot)
+        except UNREADABLE as exc:
+            raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
     sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")
     return 0

@@ -66,6 +66,8 @@ CATEGORIES = ("random_bytes", "mutated", "wrong_types", "non_finite", "huge_arra
 WEIGHTS = (0.22, 0.27, 0.17, 0.17, 0.05, 0.10, 0.02)
 SOURCE = "fuzz"
 """The ``source`` of every command the fuzzer sends, so a test can tell them from the planner's."""
+MAX_COUNT = 1_000_000
+"""Payloads per key at most: the categories of every payload are drawn up front (8 bytes each per key)."""
 DEFAULT_LINGER = 2.0
 """s: how long the session stays open after the last payload (see the module docstring)."""
 
@@ -224,15 +226,23 @@ def recorder_refuses(payload: bytes) -> bool:
     return False
 
 
+def fuzzed_keys(robot: str, only: list[str] | None) -> list[str]:
+    """The keys to fuzz: every key a service reads, or those of ``only`` (a ConfigError names a stranger)."""
+    known = list(base_messages(robot))
+    if not only:
+        return known
+    for key in only:
+        if key not in known:
+            raise ConfigError(f"--keys: {key!r} is not one of {', '.join(known)}")
+    return only
+
+
 def fuzz(session: zenoh.Session, count: int, seed: int, robot: str = keys.DEFAULT_ROBOT,
          only: list[str] | None = None, sent: Callable[[dict], None] | None = None) -> dict:
     """Send ``count`` payloads on every key (or the keys in ``only``); returns the per-key report.
     ``sent`` gets the report once the last payload is out, while the publishers still exist."""
     by_key = base_messages(robot)
-    wanted = list(by_key) if not only else only
-    for key in wanted:
-        if key not in by_key:
-            raise ConfigError(f"--keys: {key!r} is not one of {', '.join(by_key)}")
+    wanted = fuzzed_keys(robot, only)
     root = np.random.default_rng(seed)
     fuzzers = {key: Fuzzer(by_key[key], np.random.default_rng(root.integers(2**63))) for key in wanted}
     publishers = {key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -269,7 +279,8 @@ def fuzz(session: zenoh.Session, count: int, seed: int, robot: str = keys.DEFAUL
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
-    parser.add_argument("--count", type=int, default=10_000, help="payloads per key (default 10000)")
+    parser.add_argument("--count", type=int, default=10_000,
+                        help=f"payloads per key, 1-{MAX_COUNT} (default 10000)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
     parser.add_argument("--keys", default=None, metavar="KEY,...", help="only these keys (default: every key)")
@@ -287,8 +298,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
     if not args.linger >= 0:
         raise ConfigError(f"--linger: must be >= 0 seconds, got {args.linger}")
-    keys.RobotKeys(args.robot)
-    only = [k.strip() for k in args.keys.split(",") if k.strip()] if args.keys else None
+    if args.count > MAX_COUNT:
+        raise ConfigError(f"--count: must be at most {MAX_COUNT:,} payloads per key, got {args.count:,}")
+    keys.check_robot(args.robot, "--robot")
+    only = None
+    if args.keys is not None:
+        only = [k.strip() for k in args.keys.split(",") if k.strip()]
+        if not only:
+            raise ConfigError(f"--keys: no key in {args.keys!r} (leave the flag out for every key)")
+    fuzzed_keys(args.robot, only)
     with Bus.open(options_from_args(args)) as bus:
         stop = stop_event()
 

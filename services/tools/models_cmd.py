@@ -19,8 +19,9 @@ import time
 from pathlib import Path
 
 from services.stack.launch import REPO
-from services.tools.train_cmd import train_option
-from shared.cli import command_parser
+from services.tools.train_cmd import check_options, train_option
+from shared.cli import command_parser, output_dir
+from shared.errors import ConfigError
 
 SHIPPED = (("global", "global", "services/global_planner/weights/cnp.pt"),
            ("ffnn-global", "global", "services/global_planner/weights/ffnn.pt"),
@@ -74,7 +75,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    results = rebuild(args.only, Path(args.work), Path(args.weights_root), args.seed, not args.no_progress,
-                      **dict(args.overrides))
+    overrides = dict(args.overrides)
+    trained = ["crowd-local"] if args.only == "crowd" else [
+        kind for kind, planner, _ in SHIPPED if args.only in (None, planner)]
+    check_options(trained, overrides)
+    if args.seed < 0:
+        raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+    work, weights_root = output_dir(args.work, "--work"), output_dir(args.weights_root, "--weights-root")
+    results = rebuild(args.only, work, weights_root, args.seed, not args.no_progress, **overrides)
     print(json.dumps(results, indent=1, default=str))
     return 0

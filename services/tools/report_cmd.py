@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from shared import report
-from shared.cli import command_parser
+from shared.cli import command_parser, output_dir
 from shared.outcomes import Outcome
 
 COLUMNS = (
@@ -206,6 +206,6 @@ def write_report(paths: list[str | Path], out_dir: Path) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    written = write_report(args.results, Path(args.out))
+    written = write_report(args.results, output_dir(args.out, "--out"))
     print(f"wrote {', '.join(str(p) for p in written)}")
     return 0

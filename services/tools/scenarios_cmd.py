@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 
 from shared import scenarios
+from shared.cli import command_parser
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__)
+    parser = command_parser(prog, __doc__)
     sub = parser.add_subparsers(dest="action", required=True)
     gen = sub.add_parser("generate", help="write a seeded suite of one family")
     gen.add_argument("--family", required=True, choices=sorted(scenarios.FAMILIES))

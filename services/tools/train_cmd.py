@@ -13,8 +13,10 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+from dataclasses import fields
 
 from shared.cli import command_parser
+from shared.errors import ConfigError
 
 
 def kinds() -> list[str]:
@@ -33,6 +35,25 @@ def train_option(text: str) -> tuple[str, object]:
         return name.replace("-", "_"), ast.literal_eval(value)
     except (ValueError, SyntaxError):
         return name.replace("-", "_"), value
+
+
+def check_options(model_kinds: list[str], overrides: dict[str, object]) -> None:
+    """Refuse before any work (a ConfigError naming ``--set NAME``) an option one of ``model_kinds`` does not
+    have, or a value of another type than its default's (a tuple may be given as a list)."""
+    from services.learning.train import task_type
+
+    if "seed" in overrides:
+        raise ConfigError("--set seed: the seed is --seed")
+    for kind in model_kinds:
+        defaults = task_type(kind)[1][kind]
+        known = sorted(f.name for f in fields(defaults) if f.name != "seed")
+        for name, value in overrides.items():
+            if name not in known:
+                raise ConfigError(f"--set {name}: not a training option of {kind} (known: {', '.join(known)})")
+            default = getattr(defaults, name)
+            wanted = {float: (int, float), tuple: (tuple, list)}.get(type(default), (type(default),))
+            if not isinstance(value, wanted) or isinstance(value, bool) != isinstance(default, bool):
+                raise ConfigError(f"--set {name}: expected {type(default).__name__} like {default!r}, got {value!r}")
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -54,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = dict(args.overrides)
     if args.steps is not None:
         overrides["steps"] = args.steps
+    check_options([args.kind], overrides)
     data = args.data[0] if len(args.data) == 1 else list(args.data)
     meta = train(args.kind, data, args.out, seed=args.seed, progress=not args.no_progress, **overrides)
     print(json.dumps(meta["metrics"], indent=1, default=str))
