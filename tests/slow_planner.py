@@ -30,7 +30,7 @@ class Slow:
         self.inner.reset()
 
     def step(self, view):
-        time.sleep(self.delay)
+        time.sleep(self.delay)  # the slowness is what the tests that run this planner test
         return self.inner.step(view)
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import REPO, in_ci, skip_or_fail
+from helpers import REPO, in_ci, skip_or_fail, wait_until
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
 
@@ -105,13 +105,10 @@ class Stack:
         return None
 
     def wait_for(self, pattern: str, timeout: float, child: subprocess.Popen):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            found = self.first(pattern)
-            if found or child.poll() is not None:
-                return found or self.first(pattern)
-            time.sleep(0.1)
-        return None
+        """The first line matching ``pattern`` (as ``first``), waiting up to ``timeout`` s; None if none
+        came, or none before ``child`` exited."""
+        ended = wait_until(lambda: self.first(pattern) or child.poll() is not None, timeout, 0.1)
+        return ended and self.first(pattern)
 
     def containers(self) -> dict[str, str]:
         """service -> container name (both compose tools label the containers alike)."""
@@ -252,12 +249,16 @@ def test_episodes_loop_only_when_asked(engine, image, tmp_path, pytestconfig):
     try:
         assert stack.up("-d").wait(timeout=300) == 0, stack.log()
         sim = stack.containers()["sim"]
-        deadline, outcomes, log = time.monotonic() + 240, [], ""
-        while len(outcomes) < 2 and time.monotonic() < deadline:
-            time.sleep(1.0)
+        seen = {"log": "", "outcomes": []}
+
+        def two_episodes() -> bool:
             done = subprocess.run([engine[0], "logs", sim], capture_output=True, text=True, timeout=60)
-            log = done.stdout + done.stderr
-            outcomes = OUTCOME.findall(log)
+            seen["log"] = done.stdout + done.stderr
+            seen["outcomes"] = OUTCOME.findall(seen["log"])
+            return len(seen["outcomes"]) >= 2
+
+        wait_until(two_episodes, 240, 1.0)
+        log, outcomes = seen["log"], seen["outcomes"]
         restarts = subprocess.run([engine[0], "inspect", sim, "--format", "{{.RestartCount}}"],
                                   capture_output=True, text=True, timeout=60).stdout.strip()
     finally:

@@ -115,7 +115,7 @@ def test_the_planners_link_lost_at_7_s_the_safe_controller_keeps_clear_and_hands
         assert wait_until(lambda: stamp_now() >= LOST_AT, 90, 0.005), processes.text(laptop, "stdout")[-3000:]
         hosts.set_link("a", "b", up=False)
         lost_stamp = stamp_now()
-        time.sleep(LOST_FOR)
+        time.sleep(LOST_FOR)  # the link down this long (wall time, as the lease counts) is what is tested
         hosts.set_link("a", "b", up=True)
         assert processes.exit_code(laptop, 90) == 0, processes.text(laptop, "stdout")[-3000:]
         assert processes.exit_code(robot, 30) == 0, processes.text(robot, "stdout")[-3000:]
@@ -137,7 +137,7 @@ def test_the_planner_sigkilled_at_7_s_the_safe_controller_keeps_clear_until_a_ne
     assert reached, processes.text(sim)[-3000:]
     processes.kill(planner)
     lost_stamp = states.items[-1][2].stamp
-    time.sleep(LOST_FOR)
+    time.sleep(LOST_FOR)  # the planner gone this long is what is tested
     processes.socnav(*QUIET, "local-planner", "--planner", "sfm", *flags)
     assert states.wait_for(lambda s: speed(s) > 0.3, 30, since=time.monotonic()), "the new planner never drove"
     assert processes.exit_code(sim, 90) == 0, processes.text(sim)[-3000:]

@@ -122,14 +122,17 @@ def run_hostile(processes, zenoh_hub, tmp_path, count: int, local: str, global_:
 
     # settled: the counts did not change over SETTLED fresh statuses of every service (a service
     # whose statuses stop coming is still catching up behind a held link, not done)
-    deadline, got, unchanged_since = time.monotonic() + 60.0 + count * 0.02, since_fuzz(), status_seqs()
-    while not exact(got) and time.monotonic() < deadline:
-        time.sleep(0.5)
+    seen = {"got": since_fuzz(), "unchanged_since": status_seqs()}
+
+    def settled() -> bool:
         now, seqs = since_fuzz(), status_seqs()
-        if now != got:
-            got, unchanged_since = now, seqs
-        elif all(seqs[name] - unchanged_since[name] >= SETTLED for name in SERVICES):
-            break
+        if now != seen["got"]:
+            seen.update(got=now, unchanged_since=seqs)
+            return False
+        return exact(now) or all(seqs[name] - seen["unchanged_since"][name] >= SETTLED for name in SERVICES)
+
+    wait_until(lambda: exact(seen["got"]) or settled(), 60.0 + count * 0.02, 0.5)
+    got = seen["got"]
     newest = _newest(statuses)
     for name in SERVICES:
         for key, (rejected, kinds) in got[name].items():
@@ -262,7 +265,7 @@ def test_a_service_that_stalls_at_the_end_of_the_flood_still_counts_every_payloa
     try:
         assert near_end.wait(60.0), processes.text(fuzzer)[-2000:]
         os.kill(planner.pid, signal.SIGSTOP)
-        time.sleep(1.2)
+        time.sleep(1.2)  # the stall, under the 2 s lease, is what is tested
     finally:
         os.kill(planner.pid, signal.SIGCONT)
         probe.undeclare()

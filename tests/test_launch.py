@@ -193,7 +193,8 @@ def test_a_killed_node_is_restarted_by_its_policy_and_the_episode_still_succeeds
     launch = processes.socnav("launch", EPISODE, "--param", f"scenario={_straight(tmp_path, 2.5)}",
                               "--param", "timing=realtime", "--param", f"out={tmp_path / 'out'}")
     processes.wait_text(launch, "episode straight started", stream="stdout", timeout=60)
-    time.sleep(0.3)
+    # killed once its commands drive the robot, so the sim's watchdog has a fresh command to lose
+    processes.wait_text(launch, "socnav.sim: cmd_vel from sfm: driving", stream="stdout", timeout=30)
     first = _pids(processes.text(launch, "stdout"))["local-planner"][0]
     os.kill(first, signal.SIGKILL)
     assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]

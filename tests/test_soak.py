@@ -81,7 +81,7 @@ def test_ten_minutes_of_the_realtime_stack_stay_flat(tmp_path):
             for name, child in children.items():
                 samples[name].append((now, vm_rss_kb(child.pid)))
             loads.append(os.getloadavg()[0])
-            time.sleep(SAMPLE_EVERY)
+            time.sleep(SAMPLE_EVERY)  # the sampling period of the soak, not a wait for anything
         kill_group(children["sim"], signal.SIGTERM)  # the episode ends as if stopped: metrics, events, file
         reports = run.finish(deadline)
 
