@@ -113,9 +113,8 @@ sys.stdin.readline()
 """
 
 
-def test_liveliness_delete_within_the_lease_of_sigkill(processes, zenoh_hub):
-    """A killed process's token vanishes at the latest when its 2 s lease runs out (on loopback
-    the closed socket usually tells sooner)."""
+def _token_vanishes_after_sigkill(processes, zenoh_hub) -> float:
+    """A child's liveliness token seen, the child SIGKILLed: the wall seconds until its DELETE came."""
     bus, endpoint = zenoh_hub
     events: list[tuple[str, bool, float]] = []
     appeared, vanished = threading.Event(), threading.Event()
@@ -134,8 +133,21 @@ def test_liveliness_delete_within_the_lease_of_sigkill(processes, zenoh_hub):
     assert vanished.wait(30.0), "no DELETE after SIGKILL"
     key, alive, seen_at = events[-1]
     assert key == "socnav/alive/victim" and not alive
-    assert seen_at - killed_at < DEFAULT_LEASE_MS / 1000 + 1.0
     print(f"liveliness DELETE {1000 * (seen_at - killed_at):.1f} ms after SIGKILL")
+    return seen_at - killed_at
+
+
+def test_liveliness_delete_after_sigkill(processes, zenoh_hub):
+    """A killed process's token vanishes (its DELETE comes within the helper's 30 s): the others hear
+    of it without the process saying goodbye."""
+    _token_vanishes_after_sigkill(processes, zenoh_hub)
+
+
+@pytest.mark.slow  # a bound on wall time, which a loaded machine stretches
+def test_liveliness_delete_within_the_lease_of_sigkill(processes, zenoh_hub):
+    """A killed process's token vanishes at the latest when its 2 s lease runs out (on loopback
+    the closed socket usually tells sooner)."""
+    assert _token_vanishes_after_sigkill(processes, zenoh_hub) < DEFAULT_LEASE_MS / 1000 + 1.0
 
 
 def test_handler_exceptions_are_counted_not_raised(zenoh_hub):
@@ -160,12 +172,13 @@ def test_latest_keeps_newest_and_its_age(zenoh_hub):
         assert latest.get() == (None, float("inf"))
         publisher = a.publisher(ROBOT.goal, Goal)
         assert publisher.wait_for_subscribers(30.0)
+        sent = time.monotonic()
         publisher.put(Goal(stamp=0.0, seq=0, x=1.0, y=2.0))
         publisher.put(Goal(stamp=1.0, seq=1, x=3.0, y=4.0))
         assert latest.wait(30.0) is not None
         assert wait_until(lambda: latest.get()[0].seq == 1, 30.0)
         message, age = latest.get()
-        assert (message.x, message.y) == (3.0, 4.0) and 0 <= age < 30
+        assert (message.x, message.y) == (3.0, 4.0) and 0 <= age <= time.monotonic() - sent, age
 
 
 def test_publisher_refuses_the_wrong_type(zenoh_hub):

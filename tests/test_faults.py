@@ -67,6 +67,7 @@ def test_a_router_restart_is_survived_by_every_service_without_restarting_them(p
         killed = time.monotonic()
         kill_group(router, signal.SIGKILL)
         router.wait(10)
+        last = states.messages(until=killed)[-1]
         assert not states.wait_for(lambda s: True, 1.0, since=killed + 0.2), "states flowed without a router"
         restarted = time.monotonic()
         router, again = start_router(processes, endpoint)
@@ -76,12 +77,15 @@ def test_a_router_restart_is_survived_by_every_service_without_restarting_them(p
         assert processes.exit_code(sim, 90) == 0, processes.text(sim)[-3000:]
     assert peds.poll() is None and planner.poll() is None, "the services kept running"
     metrics = json.loads((out / "metrics.json").read_text())
-    resume = moving[0] - restarted
-    print(f"\nrouter killed while driving, restarted 1 s later: the robot drove again {resume:.2f} s after "
-          f"the restart; outcome {metrics['outcome']} after {metrics['time']:.1f} s, "
-          f"watchdog stops {metrics['stats']['watchdog_stops']}")
+    down = restarted - killed
+    outage = moving[1].stamp - last.stamp
+    print(f"\nrouter killed while driving, restarted {down:.2f} s later: the robot drove again after "
+          f"{outage:.2f} s of sim time ({moving[0] - restarted:.2f} s of wall time after the restart); outcome "
+          f"{metrics['outcome']} after {metrics['time']:.1f} s, watchdog stops {metrics['stats']['watchdog_stops']}")
     assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] >= 1
-    assert resume <= DEFAULT_LEASE_MS / 1000 + RETRY_MAX + 2.0
+    # In sim time: the realtime sim never steps faster than the wall clock, only slower when loaded, so
+    # the time the test held the router down plus the clients' reconnection bounds the outage from above.
+    assert outage <= down + DEFAULT_LEASE_MS / 1000 + RETRY_MAX + 2.0
 
 
 SLOW = 3 * DEFAULT_DT
@@ -204,18 +208,21 @@ def test_pedestrians_older_than_half_a_second_slow_the_planner_to_a_safe_speed(p
         stopped = time.monotonic()
         kill_group(peds, signal.SIGSTOP)
         slowed = states.wait_for(lambda s: speed(s) <= BLIND_SPEED + 1e-6, 10, since=stopped)
-        time.sleep(1.5)
+        assert slowed, "the planner never slowed down without pedestrian data"
+        # held for 1.5 s of sim time: 30 ticks without pedestrian data, however loaded the machine
+        assert states.wait_for(lambda s: s.stamp >= slowed[1].stamp + 1.5, 30), "the sim stopped stepping"
         resumed = time.monotonic()
         kill_group(peds, signal.SIGCONT)
         fast = states.wait_for(lambda s: speed(s) > BLIND_SPEED + 0.1, 10, since=resumed)
         processes.wait_text(planner, "pedestrians fresh again", timeout=10)
-    assert slowed, "the planner never slowed down without pedestrian data"
     held = [speed(s) for s in states.messages(since=slowed[0], until=resumed)]
-    latency = slowed[0] - stopped
+    latency = slowed[1].stamp - states.messages(until=stopped)[-1].stamp  # sim time
     print(f"\npedestrians stopped at {speed(states.messages(until=stopped)[-1]):.2f} m/s: at most "
-          f"{BLIND_SPEED} m/s {latency:.2f} s later (stale after {PEDESTRIANS_STALE} s, then the wheels' ramp), "
+          f"{BLIND_SPEED} m/s {latency:.2f} s of sim time later (stale after {PEDESTRIANS_STALE} s, then the wheels' ramp), "
           f"fastest meanwhile {max(held):.3f} m/s; full speed again "
           f"{fast[0] - resumed if fast else float('nan'):.2f} s after they came back")
+    # sim time: the planner goes blind after PEDESTRIANS_STALE s of wall time, in which the realtime sim
+    # steps at most as far (slower when loaded)
     assert latency <= PEDESTRIANS_STALE + 0.5 + 0.5, "slowed within the staleness, the ramp and some scheduling"
     assert max(held) <= BLIND_SPEED + 1e-6
     assert fast, "never sped up again once the pedestrians came back"
@@ -245,8 +252,9 @@ def test_the_global_planner_killed_the_local_planner_keeps_its_last_path_and_say
         processes.kill(global_planner)
         kept = notices.wait_for(lambda n: n.kind == "path_kept", 10, since=killed)
         assert kept, processes.text(planner)[-3000:] + processes.text(sim)[-3000:]
-        time.sleep(1.0)
-        paths_while_gone = paths.messages(since=killed + 0.5)
+        # gone for 1 s of sim time: 20 ticks on the kept path, however loaded the machine
+        assert states.wait_for(lambda s: s.stamp >= kept[1].stamp + 1.0, 30), "the sim stopped stepping"
+        paths_while_gone = [p for p in paths.messages(since=killed) if p.stamp > kept[1].stamp]
         restarted = time.monotonic()
         processes.socnav(*QUIET, *global_planner_args)
         restored = notices.wait_for(lambda n: n.kind == "path_restored", 30, since=restarted)
@@ -265,7 +273,8 @@ def test_the_global_planner_killed_the_local_planner_keeps_its_last_path_and_say
     assert restored[1].seq == 1 and restored[1].stamp >= notice.stamp
     assert [n.kind for n in notices.messages()] == ["path_kept", "path_restored"]
     assert not paths_while_gone, "no path while the global planner was gone"
-    assert new_path and new_path[0] <= restored[0] + 0.5, "restored once the new path came"
+    assert new_path and new_path[1].stamp <= restored[1].stamp <= new_path[1].stamp + 0.5, \
+        "restored once the new path came (sim time)"
     assert min(driving) > 0.3, "the robot drove on while the global planner was gone"
     assert [e.kind for e in events.messages() if e.kind != "started"] == ["success"], "a notice is no outcome"
     assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] == 0

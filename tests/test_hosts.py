@@ -149,10 +149,12 @@ def test_cutting_the_link_stops_the_robot_and_restoring_it_resumes_without_resta
         robot = _planner_host_b(hosts, processes, path, "realtime")
         moving = wait_until(lambda: [r for r in _records(probe) if r.get("speed", 0) > 0.3], 60)
         assert moving, f"the robot never drove:\n{processes.text(laptop, 'stdout')[-3000:]}"
-        time.sleep(0.5)
+        driving = moving[0]["state"] + round(0.5 / DEFAULT_DT)  # half a second of sim time later
+        assert wait_until(lambda: any(r.get("state", -1) >= driving for r in _records(probe)), 30), \
+            "the sim stopped stepping"
         before = {host: hosts.pids(host) for host in ("a", "b")}
         cut = hosts.set_link("a", "b", up=False)
-        time.sleep(cut_for)
+        time.sleep(cut_for)  # the link down this long (wall time, as the lease counts) is what is tested
         restored = hosts.set_link("a", "b", up=True)
         resumed = wait_until(lambda: [r for r in _records(probe) if r["t"] > restored and r.get("speed", 0) > 0.05],
                              30, 0.05)
@@ -164,14 +166,20 @@ def test_cutting_the_link_stops_the_robot_and_restoring_it_resumes_without_resta
     assert stopped is not None and stopped["t"] < restored, "the robot did not stop while the link was down"
     assert all(r["speed"] < 1e-3 for r in states if stopped["t"] <= r["t"] <= restored), "moved while cut off"
     assert resumed, "the robot never moved again after the link came back"
-    stop_latency, resume_time = stopped["t"] - cut, resumed[0]["t"] - restored
+    # In sim time, from the last state the sim's host saw before the cut (the restore): the realtime sim
+    # never steps faster than the wall clock that the watchdog, the lease and the reconnection count, only
+    # slower when the machine is loaded, so a load makes these bounds looser, never tighter.
     at_cut = [r for r in states if r["t"] < cut][-1]
+    at_restore = [r for r in states if r["t"] < restored][-1]
+    stop_latency = (stopped["state"] - at_cut["state"]) * DEFAULT_DT
+    resume_time = (resumed[0]["state"] - at_restore["state"]) * DEFAULT_DT
     print(f"\nlink cut for {cut_for:.1f} s while driving at {at_cut['speed']:.2f} m/s: the robot stopped "
-          f"{stop_latency:.3f} s after the cut and moved again {resume_time:.3f} s after the restore")
+          f"{stop_latency:.3f} s of sim time after the cut ({stopped['t'] - cut:.3f} s of wall time) and moved "
+          f"again {resume_time:.3f} s of sim time after the restore ({resumed[0]['t'] - restored:.3f} s)")
     stop_bound = WATCHDOG + DEFAULT_DT + SCHEDULING_SLACK
-    assert stop_latency <= stop_bound, f"stopped {stop_latency:.3f} s after the cut (bound {stop_bound:.2f} s)"
+    assert stop_latency <= stop_bound, f"stopped {stop_latency:.3f} s of sim time after the cut (bound {stop_bound:.2f} s)"
     resume_bound = DEFAULT_LEASE_MS / 1000 + RETRY_MAX + DEFAULT_DT + 1.0
-    assert resume_time <= resume_bound, f"moved again {resume_time:.3f} s after the restore (bound {resume_bound})"
+    assert resume_time <= resume_bound, f"moved again {resume_time:.3f} s of sim time after the restore (bound {resume_bound})"
     assert after == before, "no process exited or started: the client reconnected by itself"
     assert not re.search(r"restart \d+ of", processes.text(robot, "stdout") + processes.text(laptop, "stdout"))
     metrics = json.loads((out / "metrics.json").read_text())

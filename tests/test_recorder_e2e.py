@@ -14,7 +14,7 @@ import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 
-from helpers import connect_flags, wait_alive
+from helpers import connect_flags, wait_alive, wait_until
 from services.recorder.core import NS, iter_recording, read_recording, recording_metadata
 from services.stack.launch import Launch, load_stack, program_launch
 from services.stack.processes import kill_group
@@ -104,11 +104,13 @@ def _publish_for(bus: Bus, seconds: float, rate_hz: float) -> list[tuple[int, fl
         publisher.put(template.model_copy(update={"seq": seq, "stamp": seq / rate_hz}))
         sent.append((seq, time.monotonic()))
         seq += 1
-        time.sleep(max(0.0, start + seq / rate_hz - time.monotonic()))
+        time.sleep(max(0.0, start + seq / rate_hz - time.monotonic()))  # the publishing rate, not a wait
     return sent
 
 
-def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_hub, tmp_path):
+def _sigkill_while_publishing(processes, zenoh_hub, tmp_path) -> tuple[list[tuple[int, float]], list[int], float]:
+    """The recorder SIGKILLed after 3.5 s of states at 200 Hz: its file holds a gap-free prefix of
+    them, read without the summary (which it never wrote). (sent, seqs in the file, kill time)."""
     bus, recorder, mcap_path = _publisher_and_recorder(processes, zenoh_hub, tmp_path)
     sent = _publish_for(bus, 3.5, 200.0)
     os.killpg(recorder.pid, signal.SIGKILL)
@@ -118,15 +120,26 @@ def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_hub, tmp_path):
     with open(mcap_path, "rb") as stream:
         seqs = [decode_any(r.payload).seq for r in iter_recording(stream, seeking=False, allow_truncated=True,
                                                                  stats=stats)]
-    assert seqs == list(range(len(seqs))), "a gap-free prefix of what was sent"
+    assert len(seqs) > 0 and seqs == list(range(len(seqs))), "a gap-free prefix of what was sent"
+    assert stats["truncated"]
+    with pytest.raises(McapError):
+        list(iter_recording(open(mcap_path, "rb"), seeking=True))
+    return sent, seqs, killed_at
+
+
+def test_sigkill_leaves_a_gap_free_prefix(processes, zenoh_hub, tmp_path):
+    _sigkill_while_publishing(processes, zenoh_hub, tmp_path)
+
+
+@pytest.mark.slow  # a bound on wall time (chunks close by it), which a loaded machine stretches
+def test_sigkill_loses_at_most_the_open_chunk(processes, zenoh_hub, tmp_path):
+    sent, seqs, killed_at = _sigkill_while_publishing(processes, zenoh_hub, tmp_path)
     lost = len(sent) - len(seqs)
     last_sent_time = dict(sent)
     oldest_lost = last_sent_time[len(seqs)] if lost else killed_at
     print(f"SIGKILL: sent {len(sent)}, recovered {len(seqs)}, lost {lost} "
           f"({killed_at - oldest_lost:.2f} s before the kill)")
-    assert len(seqs) > 0 and killed_at - oldest_lost <= 1.5
-    with pytest.raises(McapError):
-        list(iter_recording(open(mcap_path, "rb"), seeking=True))
+    assert killed_at - oldest_lost <= 1.5
 
 
 def test_sigterm_finishes_the_file_and_bad_payloads_are_counted(processes, zenoh_hub, tmp_path):
@@ -162,8 +175,9 @@ def test_recorder_rejects_bad_flags(processes, tmp_path):
     assert child.wait(timeout=20) == 2 and "--keys" in child.stderr.read()
 
 
-def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
-    """The sim, pedestrians and planner go on; the file keeps a gap-free prefix of every key."""
+def _sigkill_mid_run_of_the_stack(tmp_path) -> tuple[list, dict, float]:
+    """The recorder of a lockstep episode SIGKILLed a few chunks in: the sim, pedestrians and planner
+    go on to the end, and the file keeps a gap-free prefix of every key. (records, metrics, kill time)."""
     scenario = generate("crowd", 1, 3)[0].model_copy(update={"time_limit": 40.0})
     save([scenario], tmp_path / "scenario.json")
     mcap_path = tmp_path / "session.mcap"
@@ -171,11 +185,15 @@ def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
     with _session(tmp_path, mcap_path, extra={"recorder": ["--chunk-seconds", "0.25"]}) as run:
         run.start(time.monotonic() + 30)
         sim = run.children["sim"]
-        deadline = time.monotonic() + 30
-        while (not mcap_path.exists() or mcap_path.stat().st_size < 20_000) and time.monotonic() < deadline:
+
+        def some_chunks() -> bool:
+            if mcap_path.exists() and mcap_path.stat().st_size >= 20_000:
+                return True
             assert sim.poll() is None, "the episode ended before a few chunks were written"
-            time.sleep(0.05)
-        time.sleep(0.15)  # into the next, open chunk
+            return False
+
+        assert wait_until(some_chunks, 30, 0.05), "no chunks written within 30 s"
+        time.sleep(0.15)  # the kill lands this far into the next, open chunk: part of what is tested
         kill_group(run.children["recorder"], signal.SIGKILL)
         killed_at = time.time()
         assert sim.wait(timeout=90) == 0
@@ -187,8 +205,18 @@ def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
     answers = [decode_any(r.payload).seq for r in records if r.topic == ROBOT.cmd_vel]
     assert stats["truncated"] and states == list(range(len(states))) and answers == list(range(len(answers)))
     assert 0 < len(states) < metrics["ticks"]
+    print(f"stack SIGKILL: recovered {len(records)} messages ({len(states)} of {metrics['ticks'] + 1} states)")
+    return records, metrics, killed_at
+
+
+def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
+    _sigkill_mid_run_of_the_stack(tmp_path)
+
+
+@pytest.mark.slow  # a bound on wall time (chunks close by it), which a loaded machine stretches
+def test_sigkill_of_the_recorder_mid_run_loses_at_most_the_open_chunk(tmp_path):
+    records, metrics, killed_at = _sigkill_mid_run_of_the_stack(tmp_path)
     unrecorded = killed_at - max(r.log_time for r in records) / NS
-    print(f"stack SIGKILL: recovered {len(records)} messages ({len(states)} of {metrics['ticks'] + 1} states); "
-          f"the last {unrecorded:.2f} s before the kill (~{unrecorded * metrics['ticks_per_s']:.0f} ticks at "
+    print(f"the last {unrecorded:.2f} s before the kill (~{unrecorded * metrics['ticks_per_s']:.0f} ticks at "
           f"{metrics['ticks_per_s']:.0f} ticks/s) were in the open chunk")
     assert unrecorded <= 0.25 + 0.5
