@@ -110,7 +110,7 @@ def test_every_service_survives_a_storm_on_its_inputs(processes, zenoh_hub, tmp_
             key, payload = input_keys[int(rng.integers(len(input_keys)))], _garbage(rng, valid)
         bus.session.put(key, payload)
         if sent % 20 == 0:
-            time.sleep(0.01)  # the storm's pace (about 2,000 payloads a second), not a wait for anything
+            time.sleep(0.01)  # the storm's pace (at most 2,000 payloads a second), not a wait for anything
     storm_end = time.monotonic()
     # after the storm the sim still steps and the planner still answers the sim's states
     last = max(m.seq for m in states.messages() if m.seq < 10**9)
