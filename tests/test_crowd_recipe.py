@@ -3,7 +3,8 @@ a base model, DAgger rounds each driven by the model before it, every step seede
 
 from __future__ import annotations
 
-from services.learning.crowd_recipe import RECIPE, CrowdData, Recipe, rebuild_crowd
+from services.learning.crowd_recipe import CANDIDATE_RECIPE, RECIPE, CrowdData, Recipe, rebuild_crowd
+from services.local_planner.candidates import HEAD
 from services.tools import models_cmd
 from shared.checkpoint_file import read_checkpoint, weights_digest
 from shared.dataset import Demonstrations
@@ -28,11 +29,11 @@ def test_the_recipe_runs_its_rounds_each_driven_by_the_model_before(tmp_path):
     datasets = [d["path"] for d in final.meta["data"]["datasets"]]
     assert [p.rsplit("/", 1)[1] for p in datasets] == [
         "vo-circle-crossing-2-s11.npz", "vo-crowd-1-s12.npz",
-        "dagger1-circle-crossing-2-s13-h3.npz", "dagger2-circle-crossing-2-s13-h3.npz"]
+        "crowd-local-dagger1-circle-crossing-2-s13-h3.npz", "crowd-local-dagger2-circle-crossing-2-s13-h3.npz"]
     second = Demonstrations.load(datasets[3])
     assert second.meta["seed"] == 13 + 2000 and second.meta["source"] == "dagger"
     assert second.meta["driver_weights"] == stages["round1"]["model"]
-    assert 0.0 <= stages["round2"]["driver_success_rate"]["dagger2-circle-crossing-2-s13-h3.npz"] <= 1.0
+    assert 0.0 <= stages["round2"]["driver_success_rate"]["crowd-local-dagger2-circle-crossing-2-s13-h3.npz"] <= 1.0
     for stage in ("base", "round1", "round2"):
         rates = stages[stage]["validation"]["circle-crossing-2-s3030"]
         assert rates["success_rate"] + rates["collision_rate"] <= 1.0
@@ -68,7 +69,7 @@ def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
     lines: list[str] = []
     rebuild_crowd(tmp_path / "work", tmp_path / "two.pt", TINY, progress=False, jobs=1, report=lines.append, **SMALL)
     kept = [line.split(":")[0] for line in lines if "up to date" in line]
-    assert kept == ["crowd-base.pt", "crowd-round1.pt"]
+    assert kept == ["crowd-local-base.pt", "crowd-local-round1.pt"]
     fresh = tmp_path / "fresh.pt"
     rebuild_crowd(tmp_path / "other", fresh, TINY, progress=False, jobs=1, report=lambda _line: None, **SMALL)
     assert weights_digest(read_checkpoint(tmp_path / "two.pt").arrays) == weights_digest(read_checkpoint(fresh).arrays)
@@ -76,3 +77,17 @@ def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
     rebuild_crowd(tmp_path / "work", tmp_path / "wider.pt", TINY, progress=False, jobs=1, report=lines.append,
                   **{**SMALL, "latent": 12})
     assert not [line for line in lines if "up to date" in line]
+
+
+def test_the_candidate_scorers_recipe_runs_small_and_names_its_stages_by_kind(tmp_path):
+    """The shipped recipe's kind, run small: its DAgger rounds are driven by candidate scorers, and
+    its datasets and stage models are named after the kind, so a Gaussian recipe's are never reused."""
+    assert RECIPE is CANDIDATE_RECIPE
+    recipe = Recipe(**{**TINY.__dict__, "kind": CANDIDATE_RECIPE.kind, "model": {}, "rounds": 1})
+    stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", recipe, progress=False, jobs=1,
+                           report=lambda _line: None, **SMALL)
+    final = read_checkpoint(tmp_path / "cnp_crowd.pt")
+    assert final.meta["kind"] == "crowd-candidates" and final.meta["head"] == HEAD
+    assert stages["base"]["model"].endswith("crowd-candidates-base.pt")
+    driven = Demonstrations.load(tmp_path / "work" / "crowd-candidates-dagger1-circle-crossing-2-s13-h3.npz")
+    assert driven.meta["driver_weights"] == stages["base"]["model"]

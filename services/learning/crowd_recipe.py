@@ -17,7 +17,9 @@ reported as the recipe goes, beside the training loss.
 Every step is seeded (scenes by their suites' seeds, collection deterministic for any worker count,
 training by its seed), so the same recipe gives the same weights on the same machine, torch build
 and thread count.
-Datasets go to a work directory and are reused when there, as ``socnav models rebuild`` does.
+Datasets go to a work directory and are reused when there, as ``socnav models rebuild`` does; the
+DAgger rounds' datasets and the stage models are named after the recipe's model kind (each was
+driven by a model of that kind).
 """
 
 from __future__ import annotations
@@ -96,7 +98,16 @@ class Recipe:
                                          CrowdData("circle-crossing", 50, 3030, humans=20))
 
 
-RECIPE = Recipe()
+GAUSSIAN_RECIPE = Recipe()
+"""The recipe of the Gaussian-mixture crowd model (approach tokens, three components, three rounds)."""
+
+CANDIDATE_RECIPE = Recipe(kind="crowd-candidates", demonstrations=DEMONSTRATIONS[3:], rounds=2, model={},
+                          base={"steps": 4000, "threads": 2},
+                          tune={"steps": 2000, "lr": 3e-4, "warmup": 100, "threads": 2})
+"""The candidate scorer's recipe: ``vo``'s demonstrations of the families with people (the crowd
+model drives only where people are in view), then two DAgger rounds."""
+
+RECIPE = CANDIDATE_RECIPE
 """The shipped model's recipe."""
 
 
@@ -121,7 +132,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
                     meta={"family": spec.family, "count": spec.count, "seed": spec.seed}).save(path)
         data.append(str(path))
     stages: dict[str, dict] = {}
-    model = work / "crowd-base.pt"
+    model = work / f"{recipe.kind}-base.pt"
     began = time.perf_counter()
     meta = trained(model, data, recipe.seed, progress, report, recipe.kind,
                    **{**recipe.model, **recipe.base, **overrides})
@@ -130,7 +141,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     for round_index in range(1, recipe.rounds + 1):
         began, driven = time.perf_counter(), {}
         for spec in recipe.dagger:
-            path = work / spec.file_name(f"dagger{round_index}")
+            path = work / spec.file_name(f"{recipe.kind}-dagger{round_index}")
             if not path.exists():
                 report(f"DAgger round {round_index}: {path.name}")
                 labelled = collect_dagger(spec.suite(round_index), "cnp-nofallback", driver_weights=model,
@@ -140,7 +151,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
                 labelled.save(path)
             driven[path.name] = Demonstrations.load(path).meta["driver_success_rate"]
             data.append(str(path))
-        tuned = work / f"crowd-round{round_index}.pt"
+        tuned = work / f"{recipe.kind}-round{round_index}.pt"
         meta = trained(tuned, data, recipe.seed + round_index, progress, report, recipe.kind,
                        **{**recipe.model, **recipe.tune, **overrides, "init": str(model)})
         model = tuned
