@@ -3,7 +3,8 @@ a base model, DAgger rounds each driven by the model before it, every step seede
 
 from __future__ import annotations
 
-from services.learning.crowd_recipe import CANDIDATE_RECIPE, RECIPE, CrowdData, Recipe, rebuild_crowd
+from services.learning.crowd_recipe import CANDIDATE_RECIPE, RECIPE, SHIPPED_DIGEST, CrowdData, Recipe, rebuild_crowd
+from services.stack.launch import REPO
 from services.local_planner.candidates import HEAD
 from services.tools import models_cmd
 from shared.checkpoint_file import read_checkpoint, weights_digest
@@ -80,9 +81,8 @@ def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
 
 
 def test_the_candidate_scorers_recipe_runs_small_and_names_its_stages_by_kind(tmp_path):
-    """The shipped recipe's kind, run small: its DAgger rounds are driven by candidate scorers, and
+    """The candidate scorer's recipe, run small: its DAgger rounds are driven by candidate scorers, and
     its datasets and stage models are named after the kind, so a Gaussian recipe's are never reused."""
-    assert RECIPE is CANDIDATE_RECIPE
     recipe = Recipe(**{**TINY.__dict__, "kind": CANDIDATE_RECIPE.kind, "model": {}, "rounds": 1})
     stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", recipe, progress=False, jobs=1,
                            report=lambda _line: None, **SMALL)
@@ -91,3 +91,22 @@ def test_the_candidate_scorers_recipe_runs_small_and_names_its_stages_by_kind(tm
     assert stages["base"]["model"].endswith("crowd-candidates-base.pt")
     driven = Demonstrations.load(tmp_path / "work" / "crowd-candidates-dagger1-circle-crossing-2-s13-h3.npz")
     assert driven.meta["driver_weights"] == stages["base"]["model"]
+
+
+def test_the_shipped_crowd_model_is_the_recipes_last_stage():
+    """The shipped ``cnp_crowd.pt`` was made by :data:`RECIPE`: its kind, its last round's seed and
+    training options, the recipe's datasets in the recipe's order, fine-tuned from the round before,
+    and the weights whose digest the recipe records."""
+    shipped = read_checkpoint(REPO / models_cmd.CROWD)
+    train = shipped.meta["train"]
+    assert shipped.meta["kind"] == train["kind"] == RECIPE.kind
+    assert train["seed"] == RECIPE.seed + RECIPE.rounds
+    assert {k: train[k] for k in RECIPE.tune} == RECIPE.tune
+    names = [d["path"].rsplit("/", 1)[1] for d in shipped.meta["data"]["datasets"]]
+    stages = [("vo", spec) for spec in RECIPE.demonstrations] + [
+        (f"dagger{r}", spec) for r in range(1, RECIPE.rounds + 1) for spec in RECIPE.dagger]
+    assert len(names) == len(stages) == len(RECIPE.final_datasets())
+    for name, (stage, spec) in zip(names, stages):  # each stage's file, by scene set and round
+        assert name.endswith(f"{stage}-{spec.name}.npz"), (name, stage, spec.name)
+    assert shipped.meta["init"]["path"].endswith(f"-round{RECIPE.rounds - 1}.pt")
+    assert weights_digest(shipped.arrays) == SHIPPED_DIGEST

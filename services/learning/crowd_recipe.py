@@ -97,6 +97,19 @@ class Recipe:
     validation: tuple[CrowdData, ...] = (CrowdData("circle-crossing", 100, 3030),
                                          CrowdData("circle-crossing", 50, 3030, humans=20))
 
+    def demonstration_file(self, spec: CrowdData) -> str:
+        """The file name of ``vo``'s demonstrations of ``spec``."""
+        return spec.file_name("vo")
+
+    def dagger_file(self, spec: CrowdData, round_index: int) -> str:
+        """The file name of DAgger round ``round_index``'s states of ``spec``, labelled by ``vo``."""
+        return spec.file_name(f"{self.kind}-dagger{round_index}")
+
+    def final_datasets(self) -> list[str]:
+        """The file names the last stage trains on, in order: the demonstrations, then every round's."""
+        return [self.demonstration_file(spec) for spec in self.demonstrations] + [
+            self.dagger_file(spec, r) for r in range(1, self.rounds + 1) for spec in self.dagger]
+
 
 GAUSSIAN_RECIPE = Recipe()
 """The recipe of the Gaussian-mixture crowd model (approach tokens, three components, three rounds)."""
@@ -107,8 +120,14 @@ CANDIDATE_RECIPE = Recipe(kind="crowd-candidates", demonstrations=DEMONSTRATIONS
 """The candidate scorer's recipe: ``vo``'s demonstrations of the families with people (the crowd
 model drives only where people are in view), then two DAgger rounds."""
 
-RECIPE = CANDIDATE_RECIPE
-"""The shipped model's recipe."""
+RECIPE = GAUSSIAN_RECIPE
+"""The shipped model's recipe. The candidate scorer's drives better alone but not behind the guard,
+and its demonstrations hold no obstacles, so among obstacles and people ``vo`` drives (docs/crowds.md)."""
+
+SHIPPED_DIGEST = "7f637334d47099dde1274c78049e9cb19b8e93a9eecbbc5bc0b89dd5ab95f653"
+""":func:`shared.checkpoint_file.weights_digest` of the shipped ``cnp_crowd.pt``: what :data:`RECIPE`
+gave (``socnav models rebuild --only crowd``) on two x86-64 cores with the CPU build of torch 2.13.0.
+Every step is seeded, so the same machine, torch build and thread count give these weights again."""
 
 
 def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = None, progress: bool = True,
@@ -125,7 +144,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     work.mkdir(parents=True, exist_ok=True)
     data: list[str] = []
     for spec in recipe.demonstrations:
-        path = work / spec.file_name("vo")
+        path = work / recipe.demonstration_file(spec)
         if not path.exists():
             report(f"collecting {path.name}")
             collect(spec.suite(), workers=jobs, progress=progress, expert="vo", dt=spec.dt,
@@ -141,7 +160,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     for round_index in range(1, recipe.rounds + 1):
         began, driven = time.perf_counter(), {}
         for spec in recipe.dagger:
-            path = work / spec.file_name(f"{recipe.kind}-dagger{round_index}")
+            path = work / recipe.dagger_file(spec, round_index)
             if not path.exists():
                 report(f"DAgger round {round_index}: {path.name}")
                 labelled = collect_dagger(spec.suite(round_index), "cnp-nofallback", driver_weights=model,
