@@ -93,6 +93,7 @@ def namespaces():
     netns.require()
 
 
+@pytest.mark.slow  # 25 s of realtime episode; tests/test_hosts.py cuts a link in the default tier
 def test_the_planners_link_lost_at_7_s_the_safe_controller_keeps_clear_and_hands_back(namespaces, tmp_path,
                                                                                       processes):
     out = tmp_path / "out"
