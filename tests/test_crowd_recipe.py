@@ -64,13 +64,16 @@ def test_models_rebuild_only_crowd_runs_the_recipe(tmp_path, monkeypatch):
 
 
 def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
-    """Stage models made from the same datasets, seed and options are kept; anything else retrains."""
+    """Stage models made from the same datasets, seed and options are kept; anything else retrains,
+    and a DAgger round's states are kept only while the model that drove them is the one before it."""
     one = Recipe(**{**TINY.__dict__, "rounds": 1})
     rebuild_crowd(tmp_path / "work", tmp_path / "one.pt", one, progress=False, jobs=1, report=lambda _line: None, **SMALL)
     lines: list[str] = []
     rebuild_crowd(tmp_path / "work", tmp_path / "two.pt", TINY, progress=False, jobs=1, report=lines.append, **SMALL)
     kept = [line.split(":")[0] for line in lines if "up to date" in line]
     assert kept == ["crowd-local-base.pt", "crowd-local-round1.pt"]
+    assert [line for line in lines if line.startswith("DAgger")] == [
+        "DAgger round 2: crowd-local-dagger2-circle-crossing-2-s13-h3.npz"]  # round 1's states kept
     fresh = tmp_path / "fresh.pt"
     rebuild_crowd(tmp_path / "other", fresh, TINY, progress=False, jobs=1, report=lambda _line: None, **SMALL)
     assert weights_digest(read_checkpoint(tmp_path / "two.pt").arrays) == weights_digest(read_checkpoint(fresh).arrays)
@@ -78,6 +81,9 @@ def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
     rebuild_crowd(tmp_path / "work", tmp_path / "wider.pt", TINY, progress=False, jobs=1, report=lines.append,
                   **{**SMALL, "latent": 12})
     assert not [line for line in lines if "up to date" in line]
+    assert [line for line in lines if line.startswith("DAgger")] == [
+        f"DAgger round {r}: crowd-local-dagger{r}-circle-crossing-2-s13-h3.npz (driven by another model: again)"
+        for r in (1, 2)]
 
 
 def test_the_candidate_scorers_recipe_runs_small_and_names_its_stages_by_kind(tmp_path):

@@ -65,7 +65,7 @@ def test_no_namespaces_is_a_skip_outside_ci_and_a_failure_in_it(tmp_path):
     empty.mkdir()
     for ci, fails in (("", False), ("1", True)):
         report = tmp_path / f"ci-{ci or 'unset'}.xml"
-        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "",  # slow ones too
                                f"--junitxml={report}", *NAMESPACE_TESTS], cwd=REPO, capture_output=True, text=True,
                               timeout=300, stdin=subprocess.DEVNULL, env=dict(os.environ, PATH=str(empty), CI=ci))
         assert done.returncode == (1 if fails else 0), done.stdout[-3000:] + done.stderr[-3000:]

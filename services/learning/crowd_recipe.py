@@ -132,8 +132,9 @@ Every step is seeded, so the same machine, torch build and thread count give the
 
 def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = None, progress: bool = True,
                   jobs: int | None = None, report: Callable[[str], object] = print, **overrides: Any) -> dict:
-    """Run ``recipe`` (default :data:`RECIPE`) with datasets in ``work`` (reused when there) and
-    write the model to ``out``; ``overrides`` replace training options of every step. Returns each
+    """Run ``recipe`` (default :data:`RECIPE`) with datasets in ``work`` (reused when there; a DAgger
+    round's only when its ``meta.driver_sha256`` is the driving model's, so a changed model before
+    it is driven again) and write the model to ``out``; ``overrides`` replace training options of every step. Returns each
     stage's summary (model, seconds, training metrics, validation, the driver's success rate in
     each DAgger round)."""
     from services.learning.collect import collect
@@ -161,14 +162,17 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
         began, driven = time.perf_counter(), {}
         for spec in recipe.dagger:
             path = work / recipe.dagger_file(spec, round_index)
-            if not path.exists():
-                report(f"DAgger round {round_index}: {path.name}")
-                labelled = collect_dagger(spec.suite(round_index), "cnp-nofallback", driver_weights=model,
-                                          workers=jobs, progress=progress, expert="vo", dt=spec.dt,
-                                          meta={"family": spec.family, "count": spec.count,
-                                                "seed": spec.seed + 1000 * round_index, "round": round_index})
-                labelled.save(path)
-            driven[path.name] = Demonstrations.load(path).meta["driver_success_rate"]
+            driver = _sha256(model)
+            kept = Demonstrations.load(path).meta if path.exists() else {}
+            if kept.get("driver_sha256") != driver:
+                report(f"DAgger round {round_index}: {path.name}" + (" (driven by another model: again)" if kept else ""))
+                kept = collect_dagger(spec.suite(round_index), "cnp-nofallback", driver_weights=model,
+                                      workers=jobs, progress=progress, expert="vo", dt=spec.dt,
+                                      meta={"family": spec.family, "count": spec.count, "driver_sha256": driver,
+                                            "seed": spec.seed + 1000 * round_index, "round": round_index})
+                kept.save(path)
+                kept = kept.meta
+            driven[path.name] = kept["driver_success_rate"]
             data.append(str(path))
         tuned = work / f"{recipe.kind}-round{round_index}.pt"
         meta = trained(tuned, data, recipe.seed + round_index, progress, report, recipe.kind,
