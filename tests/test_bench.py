@@ -60,7 +60,9 @@ def test_bench_collect(tmp_path):
     assert 0.9 <= figures["collect_1000_success_rate"]["value"] <= 1.0
 
 
+@pytest.mark.slow
 def test_bench_recorder(tmp_path):
+    """Slow (10 s: the recorder fed through Zenoh, paced and flooded)."""
     figures = _bench(tmp_path, "recorder")
     assert figures["recorder_msgs_per_s"]["floor"] == 100_000.0
     _positive(figures, "recorder_msgs_per_s", "recorder_stock_chunk_builder_msgs_per_s",

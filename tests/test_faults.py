@@ -109,6 +109,7 @@ def slow_planner(processes: Processes, endpoint: str, *extra: str):
                             "--planner", "sfm", *extra, *client(endpoint)])
 
 
+@pytest.mark.slow  # 9 s; tests/test_nodes.py's lockstep sim republishing an unanswered tick is the default tier's
 def test_lockstep_waits_for_a_planner_three_ticks_slow_and_stays_bit_identical(processes, tmp_path):
     path, scenario = corridor(tmp_path, goal_y=1.5)
     router, endpoint = start_router(processes)
