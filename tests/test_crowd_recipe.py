@@ -3,8 +3,8 @@ a base model, DAgger rounds each driven by the model before it, every step seede
 
 from __future__ import annotations
 
+from helpers import REPO
 from services.learning.crowd_recipe import CANDIDATE_RECIPE, RECIPE, SHIPPED_DIGEST, CrowdData, Recipe, rebuild_crowd
-from services.stack.launch import REPO
 from services.local_planner.candidates import HEAD
 from services.tools import models_cmd
 from shared.checkpoint_file import read_checkpoint, weights_digest

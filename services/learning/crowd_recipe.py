@@ -125,18 +125,19 @@ RECIPE = GAUSSIAN_RECIPE
 and its demonstrations hold no obstacles, so among obstacles and people ``vo`` drives (docs/crowds.md)."""
 
 SHIPPED_DIGEST = "7f637334d47099dde1274c78049e9cb19b8e93a9eecbbc5bc0b89dd5ab95f653"
-""":func:`shared.checkpoint_file.weights_digest` of the shipped ``cnp_crowd.pt``: what :data:`RECIPE`
-gave (``socnav models rebuild --only crowd``) on two x86-64 cores with the CPU build of torch 2.13.0.
-Every step is seeded, so the same machine, torch build and thread count give these weights again."""
+""":func:`shared.checkpoint_file.weights_digest` of the shipped ``cnp_crowd.pt``, the weights
+:data:`RECIPE` gave when the model was made (``socnav models rebuild --only crowd``, two x86-64
+cores, the CPU build of torch 2.13.0; docs/crowds.md). Another machine, torch build or thread count
+may give other weights."""
 
 
 def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = None, progress: bool = True,
                   jobs: int | None = None, report: Callable[[str], object] = print, **overrides: Any) -> dict:
     """Run ``recipe`` (default :data:`RECIPE`) with datasets in ``work`` (reused when there; a DAgger
     round's only when its ``meta.driver_sha256`` is the driving model's, so a changed model before
-    it is driven again) and write the model to ``out``; ``overrides`` replace training options of every step. Returns each
-    stage's summary (model, seconds, training metrics, validation, the driver's success rate in
-    each DAgger round)."""
+    it is driven again) and write the model to ``out``; ``overrides`` replace training options of
+    every step. Returns each stage's summary (model, seconds, training metrics, validation, the
+    driver's success rate in each DAgger round)."""
     from services.learning.collect import collect
     from services.learning.dagger import collect_dagger
 
@@ -159,10 +160,9 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     stages["base"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1), "metrics": meta["metrics"],
                       "validation": validate(model, recipe.validation, jobs, progress, report, "base")}
     for round_index in range(1, recipe.rounds + 1):
-        began, driven = time.perf_counter(), {}
+        began, driven, driver = time.perf_counter(), {}, _sha256(model)
         for spec in recipe.dagger:
             path = work / recipe.dagger_file(spec, round_index)
-            driver = _sha256(model)
             kept = Demonstrations.load(path).meta if path.exists() else {}
             if kept.get("driver_sha256") != driver:
                 report(f"DAgger round {round_index}: {path.name}" + (" (driven by another model: again)" if kept else ""))

@@ -24,17 +24,16 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from services.local_planner.inputs import AGENT_RANGE, MAX_AGENTS, view_features
+from services.local_planner.inputs import AGENT_RANGE, MAX_AGENTS
 from services.local_planner.learned import (
     ROLE,
     WEIGHTS,
+    PathContextPlanner,
     check_path_local,
     limited_twist,
-    path_context,
 )
 from shared.checkpoint_file import CheckpointError, linears, read_checkpoint
-from shared.episode import DEFAULT_DT
-from shared.planning import ROBOT_RADIUS, ControlPeriod, Twist, WorldView
+from shared.planning import ROBOT_RADIUS, Twist, WorldView
 
 HEAD = "candidates"
 """``meta.head`` of a candidate scorer's checkpoint."""
@@ -201,7 +200,7 @@ def refined_command(velocities: np.ndarray, logits: np.ndarray, radius: float = 
     return (weights[..., None] * velocities).sum(1) / weights.sum(1, keepdims=True)
 
 
-class CandidateCrowdPlanner:
+class CandidateCrowdPlanner(PathContextPlanner):
     """``cnp-crowd`` from a candidate scorer's checkpoint (``crowd-candidates``): each tick scores
     :data:`CANDIDATES` velocities and drives :func:`refined_command` of them. ``last_sigma`` is the
     spread (m/s, per axis) of the candidates under the scores' softmax, so the guard reads a
@@ -221,13 +220,7 @@ class CandidateCrowdPlanner:
         meta, config = self.checkpoint.meta, self.checkpoint.config
         self.max_speed = float(max_speed if max_speed is not None else meta["max_speed"])
         self.trained_speed = float(meta["max_speed"])
-        self.spacing, self.count = float(meta["context_spacing"]), int(meta["context_points"])
-        self.stop_decel = float(meta["stop_decel"])
-        norm = self.checkpoint.normaliser
-        self._u_mean, self._u_std = np.array(norm.u_mean), np.array(norm.u_std)
-        self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
-        self._low = np.array(meta["input_low"], dtype=np.float64) if "input_low" in meta else None
-        self._high = np.array(meta["input_high"], dtype=np.float64) if "input_high" in meta else None
+        self._load_inputs(meta)
         width, latent = int(config["in_dim"]), int(config.get("latent", 128))
         agent_dim, pair_dim, candidate_dim = (int(config.get(k, 0)) for k in ("agent_dim", "pair_dim", "candidate_dim"))
         if (agent_dim, pair_dim, candidate_dim) != (len(TOKEN), len(PAIR), len(CANDIDATE)):
@@ -244,28 +237,6 @@ class CandidateCrowdPlanner:
         self._first_bias = bias
         self._decoder_rest = decoder[1:]
         self.reset()
-
-    def reset(self) -> None:
-        self.last_sigma = np.full(2, math.nan)
-        self.last_input_z = math.nan
-        self.last_support_gap = math.nan
-        self.last_context = 0
-        self.last_agents = 0
-        self.period = ControlPeriod(DEFAULT_DT)
-
-    @staticmethod
-    def _mlp(layers, h: np.ndarray) -> np.ndarray:
-        for i, (weight, bias) in enumerate(layers):
-            h = h @ weight.T + bias
-            if i < len(layers) - 1:
-                h = np.maximum(h, 0.0)
-        return h
-
-    def support_gap(self, u: np.ndarray) -> float:
-        """How far ``u`` lies outside the training inputs' range, in standard deviations (0 inside)."""
-        if self._low is None:
-            return math.nan
-        return float(max(0.0, (np.maximum(self._low - u, u - self._high) / self._u_std).max()))
 
     def scores(self, view: WorldView, u: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Candidate velocities (C, 2) and their logits (C,) for ``view``."""
@@ -297,26 +268,12 @@ class CandidateCrowdPlanner:
 
     def step(self, view: WorldView) -> Twist:
         """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
-        period = self.period(view.time)
-        u = view_features(view, self.features, period)
-        robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
-        context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
-                                            view.discs(), self.features, view.room, self.spacing,
-                                            self.count, self.trained_speed, self.stop_decel, period)
-        keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
-        context_u, context_y = context_u[keep], context_y[keep]
-        self.last_context = len(context_u)
-        if not np.all(np.isfinite(u)) or not np.all(np.isfinite(np.asarray(view.robot, dtype=np.float64))):
+        observed = self.observe(view, self.trained_speed)
+        if observed is None or not np.all(np.isfinite(np.asarray(view.robot, dtype=np.float64))):
             self.last_sigma, self.last_input_z, self.last_support_gap = np.full(2, math.inf), math.inf, math.inf
             return Twist(0.0, 0.0, 0.0)
-        self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
-        self.last_support_gap = self.support_gap(u)
-        if len(context_u):
-            z = np.concatenate([(context_u - self._u_mean) / self._u_std, (context_y - self._y_mean) / self._y_std], 1)
-            r = self._mlp(self._encoder, z).mean(axis=0)
-        else:
-            r = np.zeros(self._latent)
-        velocities, logits = self.scores(view, u, r)
+        u, context_u, context_y = observed
+        velocities, logits = self.scores(view, u, self.represent(context_u, context_y))
         if not np.all(np.isfinite(logits)):
             self.last_sigma = np.full(2, math.inf)
             return Twist(0.0, 0.0, 0.0)

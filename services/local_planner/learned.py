@@ -258,51 +258,21 @@ def check_path_local(checkpoint: CheckpointData, path: str | Path) -> tuple[str,
     return tuple(names)
 
 
-class PathCNPLocalPlanner:
-    """The local CNP conditioned at run time on the global path (``cnp-path``).
+class PathContextPlanner:
+    """What the planners conditioned on the global path share (``cnp-path`` and ``cnp-crowd``'s
+    two heads): the normaliser and input range of their checkpoint, the per-tick inputs (the view's
+    features and :func:`path_context`), the context encoder and the diagnostics the guard reads."""
 
-    Each step the context is :func:`path_context` of the view's path, so r says which way round
-    the path goes and one network follows either side. Without a path (or past its end) the
-    context is empty and r is 0, which training also shows it (context dropout): the model then
-    drives towards the goal. A checkpoint whose CNP has an agent set (``agent_dim``) also sees
-    every disc within :data:`AGENT_RANGE` with its velocity (:func:`agent_tokens`), pooled
-    permutation-invariantly (``last_agents`` counts them). Same output rules and
-    ``last_sigma``/``last_input_z`` as :class:`LearnedLocalPlanner`; no state between steps but the
-    last view's time.
-    """
-
-    kind = "cnp"
-    name = "cnp-path"
-
-    def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
-        path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_path.pt"
-        self.checkpoint = read_checkpoint(path, role=ROLE, kind=self.kind)
-        self.features = check_path_local(self.checkpoint, path)
-        meta = self.checkpoint.meta
-        self.max_speed = float(max_speed if max_speed is not None else meta.get("max_speed", MAX_SPEED))
+    def _load_inputs(self, meta: dict) -> None:
+        """The normaliser, training input range and path-context options of ``self.checkpoint``."""
         self.spacing, self.count = float(meta["context_spacing"]), int(meta["context_points"])
         self.stop_decel = float(meta["stop_decel"])
         norm = self.checkpoint.normaliser
         self._u_mean, self._u_std = np.array(norm.u_mean), np.array(norm.u_std)
         self._y_mean, self._y_std = np.array(norm.y_mean), np.array(norm.y_std)
-        config = self.checkpoint.config
-        self._latent, self._sigma_floor = int(config.get("latent", 128)), float(config.get("sigma_floor", 0.01))
         ranged = "input_low" in meta and "input_high" in meta
         self._low = np.array(meta["input_low"], dtype=np.float64) if ranged else None
         self._high = np.array(meta["input_high"], dtype=np.float64) if ranged else None
-        width, out_dim, agent_dim = int(config["in_dim"]), int(config["out_dim"]), int(config.get("agent_dim", 0))
-        agent_width = 2 * int(config.get("agent_latent", 64)) if agent_dim else 0
-        self._encoder = linears(self.checkpoint, "encoder", path, width + out_dim, self._latent)
-        self.components = int(config.get("components", 1))
-        self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width,
-                                2 * out_dim * self.components + (self.components if self.components > 1 else 0))
-        self._agents = (linears(self.checkpoint, "agents", path, agent_dim, int(config.get("agent_latent", 64)))
-                        if agent_dim else None)
-        self.agent_token = tuple(meta.get("agent_token", AGENT_TOKEN))
-        if agent_dim and (len(self.agent_token) != agent_dim or any(n not in AGENT_SCALES for n in self.agent_token)):
-            raise CheckpointError(f"{path}: meta.agent_token {list(self.agent_token)} is not {agent_dim} of "
-                                  f"{list(AGENT_SCALES)}")
-        self.reset()
 
     def reset(self) -> None:
         self.last_sigma = np.full(2, math.nan)
@@ -335,6 +305,66 @@ class PathCNPLocalPlanner:
         z = np.concatenate([(context_u - self._u_mean) / self._u_std, (context_y - self._y_mean) / self._y_std], 1)
         return self._mlp(self._encoder, z).mean(axis=0)
 
+    def observe(self, view: WorldView, context_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The tick's input row u and its path context (points with velocities at ``context_speed``,
+        the finite ones), with ``last_context``, ``last_input_z`` and ``last_support_gap`` set; None
+        (the diagnostics infinite) when u is not finite."""
+        period = self.period(view.time)
+        u = view_features(view, self.features, period)
+        robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
+        context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
+                                            view.discs(), self.features, view.room, self.spacing,
+                                            self.count, context_speed, self.stop_decel, period)
+        keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
+        context_u, context_y = context_u[keep], context_y[keep]
+        self.last_context = len(context_u)
+        if not np.all(np.isfinite(u)):
+            self.last_sigma, self.last_input_z, self.last_support_gap = np.full(2, math.inf), math.inf, math.inf
+            return None
+        self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
+        self.last_support_gap = self.support_gap(u)
+        return u, context_u, context_y
+
+
+class PathCNPLocalPlanner(PathContextPlanner):
+    """The local CNP conditioned at run time on the global path (``cnp-path``).
+
+    Each step the context is :func:`path_context` of the view's path, so r says which way round
+    the path goes and one network follows either side. Without a path (or past its end) the
+    context is empty and r is 0, which training also shows it (context dropout): the model then
+    drives towards the goal. A checkpoint whose CNP has an agent set (``agent_dim``) also sees
+    every disc within :data:`AGENT_RANGE` with its velocity (:func:`agent_tokens`), pooled
+    permutation-invariantly (``last_agents`` counts them). Same output rules and
+    ``last_sigma``/``last_input_z`` as :class:`LearnedLocalPlanner`; no state between steps but the
+    last view's time.
+    """
+
+    kind = "cnp"
+    name = "cnp-path"
+
+    def __init__(self, checkpoint: str | Path | None = None, max_speed: float | None = None):
+        path = Path(checkpoint) if checkpoint is not None else WEIGHTS / "cnp_path.pt"
+        self.checkpoint = read_checkpoint(path, role=ROLE, kind=self.kind)
+        self.features = check_path_local(self.checkpoint, path)
+        meta = self.checkpoint.meta
+        self.max_speed = float(max_speed if max_speed is not None else meta.get("max_speed", MAX_SPEED))
+        self._load_inputs(meta)
+        config = self.checkpoint.config
+        self._latent, self._sigma_floor = int(config.get("latent", 128)), float(config.get("sigma_floor", 0.01))
+        width, out_dim, agent_dim = int(config["in_dim"]), int(config["out_dim"]), int(config.get("agent_dim", 0))
+        agent_width = 2 * int(config.get("agent_latent", 64)) if agent_dim else 0
+        self._encoder = linears(self.checkpoint, "encoder", path, width + out_dim, self._latent)
+        self.components = int(config.get("components", 1))
+        self._decoder = linears(self.checkpoint, "decoder", path, self._latent + agent_width + width,
+                                2 * out_dim * self.components + (self.components if self.components > 1 else 0))
+        self._agents = (linears(self.checkpoint, "agents", path, agent_dim, int(config.get("agent_latent", 64)))
+                        if agent_dim else None)
+        self.agent_token = tuple(meta.get("agent_token", AGENT_TOKEN))
+        if agent_dim and (len(self.agent_token) != agent_dim or any(n not in AGENT_SCALES for n in self.agent_token)):
+            raise CheckpointError(f"{path}: meta.agent_token {list(self.agent_token)} is not {agent_dim} of "
+                                  f"{list(AGENT_SCALES)}")
+        self.reset()
+
     def pool_agents(self, view: WorldView) -> np.ndarray:
         """The pooled agent set of ``view`` (max and mean of the tokens' features); empty without agents."""
         if self._agents is None:
@@ -358,20 +388,10 @@ class PathCNPLocalPlanner:
 
     def step(self, view: WorldView) -> Twist:
         """One control tick: the world-frame velocity for ``view`` (finite, speed-limited)."""
-        period = self.period(view.time)
-        u = view_features(view, self.features, period)
-        robot = np.asarray(view.robot, dtype=np.float64).reshape(6)
-        context_u, context_y = path_context(view.path, robot, np.asarray(view.goal, dtype=np.float64).reshape(2),
-                                            view.discs(), self.features, view.room, self.spacing,
-                                            self.count, self.max_speed, self.stop_decel, period)
-        keep = np.all(np.isfinite(context_u), axis=1) & np.all(np.isfinite(context_y), axis=1)
-        context_u, context_y = context_u[keep], context_y[keep]
-        self.last_context = len(context_u)
-        if not np.all(np.isfinite(u)):
-            self.last_sigma, self.last_input_z, self.last_support_gap = np.full(2, math.inf), math.inf, math.inf
+        observed = self.observe(view, self.max_speed)
+        if observed is None:
             return Twist(0.0, 0.0, 0.0)
-        self.last_input_z = float(np.max(np.abs((u - self._u_mean) / self._u_std)))
-        self.last_support_gap = self.support_gap(u)
+        u, context_u, context_y = observed
         r = np.concatenate([self.represent(context_u, context_y), self.pool_agents(view)])
         mean, self.last_sigma = self.predict(u, r)
         return limited_twist(mean, self.max_speed)
