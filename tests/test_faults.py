@@ -51,6 +51,7 @@ def watcher(endpoint: str) -> Bus:
     return Bus.open(ZenohOptions(mode="client", connect=[endpoint], multicast=False))
 
 
+@pytest.mark.slow  # 11 s; tests/test_hosts.py's cut link, restored without restarts, is the default tier's
 def test_a_router_restart_is_survived_by_every_service_without_restarting_them(processes, tmp_path):
     """The router SIGKILLed while the robot drives and started again on its port 1 s later:
     every client reconnects by itself, the robot drives again, the episode succeeds."""

@@ -229,6 +229,7 @@ def test_a_deeply_nested_field_gives_a_decode_error_not_a_recursion_error():
                 decode(payload)
 
 
+@pytest.mark.slow  # 10 s; each category refused for its reason and the fuzz storm are the default tier's
 def test_hostile_input_on_every_key_is_refused_and_counted(processes, zenoh_hub, tmp_path):
     summary = run_hostile(processes, zenoh_hub, tmp_path, 1000, "sfm", "straight", ("sfm",))
     assert all(entry["sent"] == 1000 for entry in summary["per_key"].values())

@@ -258,6 +258,7 @@ class Intruder:
         self.elapsed = time.monotonic() - self.started
 
 
+@pytest.mark.slow  # 9 s; a stranger refused a session and a forged notice unheard are the default tier's
 def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_changes_nothing(certs, scenario, tmp_path):
     started = time.monotonic()
     clean = socnav("launch", EPISODE, "--secure", str(certs), "--param", f"scenario={scenario}",
