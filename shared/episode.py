@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from shared.errors import ConfigError
-from shared.metrics import episode_metrics
+from shared.metrics import collision_by, episode_metrics, human_metrics
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import Scenario
@@ -109,14 +109,17 @@ class EpisodeRecorder:
             raise IndexError(f"tick {k} was already spilled to disk (ticks from {self._base} are in memory)")
         return row
 
-    def add(self, view) -> int:
-        """Record state_k from a WorldView; returns k. Grows (or spills) the buffers when full."""
+    def add(self, view, pedestrians=None) -> int:
+        """Record state_k from a WorldView; returns k. Grows (or spills) the buffers when full.
+        ``pedestrians`` (M, 5), every row of the scenario's pedestrians (radius 0 for one not in the
+        scene), replaces the view's, which holds only those in it."""
         k = self.count
         if k >= self.capacity:
             self._spill_chunk() if self._spill else self._grow()
         row, arrays = k - self._base, self._arrays
         arrays["times"][row], arrays["robot"][row] = view.time, view.robot
-        arrays["peds"][row], arrays["obs"][row] = view.pedestrians, view.obstacles
+        arrays["peds"][row] = view.pedestrians if pedestrians is None else pedestrians
+        arrays["obs"][row] = view.obstacles
         self.count = k + 1
         return k
 
@@ -177,6 +180,13 @@ class EpisodeRecorder:
         goal = np.asarray(self.scenario.robot.goal, dtype=float)
         metrics = episode_metrics(columns["times"], columns["robot"][:, :2], columns["peds"], columns["obs"],
                                   outcome, goal)
+        if self.scenario.reference:
+            metrics |= human_metrics(columns["times"], columns["robot"], self.scenario.reference, outcome,
+                                     metrics["time"], metrics["path_length"])
+            hit = collided_with.split(":") if outcome is Outcome.COLLISION and collided_with else None
+            metrics["collision_by"] = None if hit is None else (
+                collision_by(columns["robot"][-1], columns["peds"][-1, int(hit[1])]) if hit[0] == "pedestrian"
+                else "robot")
         return EpisodeResult(scenario=self.scenario.name, outcome=outcome, metrics=metrics,
                              times=columns["times"], robot=columns["robot"], pedestrians=columns["peds"],
                              obstacles=columns["obs"], commands=columns["commands"], twists=columns["twists"],
@@ -300,11 +310,14 @@ def draw_episode(ax, result: EpisodeResult, scenario: Scenario) -> dict[str, Any
         label = "global path (±2σ)" if len(result.paths) == 1 else f"global path (±2σ), {len(result.paths)} plans"
         artists["path"], = ax.plot(points[:, 0], points[:, 1], c=PATH_COLOR, lw=1.5, ls="--", label=label)
     for j in range(result.pedestrians.shape[1]):
-        track = result.pedestrians[:, j, :2]
+        there = result.pedestrians[:, j, 2] > 0.0   # a replayed person only while in the scene
+        if not there.any():
+            continue
+        track = result.pedestrians[there, j, :2]
         color = PEDESTRIAN_COLORS[j % len(PEDESTRIAN_COLORS)]
         ax.plot(track[:, 0], track[:, 1], lw=1.0, alpha=0.8, c=color)
         ax.plot(*track[0], marker="x", ms=5, c=color, ls="none")
-        ax.add_patch(Circle(tuple(track[-1]), result.pedestrians[-1, j, 2], fc=color, alpha=0.4))
+        ax.add_patch(Circle(tuple(track[-1]), result.pedestrians[there, j, 2][-1], fc=color, alpha=0.4))
     xy = result.robot[:, :2]
     if len(xy) > 1:
         segments = np.stack([xy[:-1], xy[1:]], axis=1)
@@ -409,7 +422,8 @@ def animate_episode(result: EpisodeResult, scenario: Scenario, out_gif, fps: flo
         for i, patch in enumerate(obstacles):
             patch.center = tuple(result.obstacles[k, i, :2])
         for j, (line, disc) in enumerate(walkers):
-            past = result.pedestrians[max(0, k - trail):k + 1, j, :2]
+            window = result.pedestrians[max(0, k - trail):k + 1, j]
+            past = window[window[:, 2] > 0.0, :2] if result.pedestrians[k, j, 2] > 0.0 else window[-1:, :2]
             line.set_data(past[:, 0], past[:, 1])
             disc.center, disc.radius = tuple(past[-1]), float(result.pedestrians[k, j, 2])
         index = result.path_at(k)

@@ -23,6 +23,9 @@ EPISODE_KEYS = ("outcome", "time", "path_length", "min_pedestrian_distance", "mi
                 "personal_space_time", "jerk")
 EXTRA_KEYS = ("spl", "mean_pedestrian_distance", "min_time_to_collision")
 _MEAN_KEYS = ("path_length", "min_pedestrian_distance", "min_obstacle_distance", "personal_space_time", "jerk")
+HUMAN_KEYS = ("displacement_mean", "displacement_final", "human_path_ratio", "human_time_ratio")
+"""The metrics of an episode in a real person's place (:func:`human_metrics`), averaged in the summary
+beside ``collision_by_robot_rate`` and ``collision_by_pedestrian_rate``."""
 
 
 def _tracks(tracks, steps: int) -> np.ndarray:
@@ -43,9 +46,11 @@ def _tracks(tracks, steps: int) -> np.ndarray:
 
 
 def _edge_gaps(robot_xy: np.ndarray, discs: np.ndarray) -> np.ndarray:
-    """(T, K) robot-disc edge-to-edge gaps (negative when overlapping)."""
+    """(T, K) robot-disc edge-to-edge gaps (negative when overlapping; inf for a row of radius 0,
+    a disc not in the scene)."""
     delta = discs[:, :, :2] - robot_xy[:, None, :]
-    return np.hypot(delta[..., 0], delta[..., 1]) - discs[:, :, 2] - ROBOT_RADIUS
+    gaps = np.hypot(delta[..., 0], delta[..., 1]) - discs[:, :, 2] - ROBOT_RADIUS
+    return np.where(discs[:, :, 2] > 0.0, gaps, np.inf)
 
 
 def _mean_jerk(times: np.ndarray, xy: np.ndarray) -> float:
@@ -95,8 +100,9 @@ def _min_time_to_collision(times: np.ndarray, xy: np.ndarray, discs: np.ndarray)
     c = (rel_p ** 2).sum(axis=-1) - reach ** 2
     disc = b * b - 4.0 * a * c
     ttc = np.full(a.shape, np.inf)
-    ttc[c <= 0.0] = 0.0
-    course = (c > 0.0) & (a > 0.0) & (b < 0.0) & (disc >= 0.0)
+    there = discs[:-1][keep, :, 2] > 0.0
+    ttc[(c <= 0.0) & there] = 0.0
+    course = (c > 0.0) & (a > 0.0) & (b < 0.0) & (disc >= 0.0) & there
     ttc[course] = (-b[course] - np.sqrt(disc[course])) / (2.0 * a[course])
     best = float(ttc.min())
     return best if math.isfinite(best) else None
@@ -110,8 +116,9 @@ def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | 
     on success the first sample within the goal tolerance (the time to goal); ``min_*_distance``
     is None when there is nothing of that kind. ``spl`` uses the first sample as the start (see
     :func:`_spl`); ``mean_pedestrian_distance`` is the mean over samples of the nearest
-    pedestrian's gap (None without pedestrians); ``min_time_to_collision`` covers pedestrians and
-    obstacles that move at some sample (see :func:`_min_time_to_collision`).
+    pedestrian's gap over the samples with one in the scene (None without pedestrians; a row of
+    radius 0 is one not in the scene and counts nowhere); ``min_time_to_collision`` covers
+    pedestrians and obstacles that move at some sample (see :func:`_min_time_to_collision`).
     """
     times = np.asarray(times, dtype=float).reshape(-1)
     steps = len(times)
@@ -124,10 +131,12 @@ def episode_metrics(times, robot_xy, pedestrians, obstacles, outcome: Outcome | 
 
     min_ped = min_obs = mean_ped = None
     personal = 0.0
-    if peds.shape[1]:
+    if peds.shape[1] and (peds[..., 2] > 0.0).any():
         gaps = _edge_gaps(xy, peds)
-        min_ped = max(0.0, float(gaps.min()))
-        mean_ped = float(np.maximum(gaps.min(axis=1), 0.0).mean())
+        nearest = gaps.min(axis=1)
+        seen = np.isfinite(nearest)
+        min_ped = max(0.0, float(nearest[seen].min()))
+        mean_ped = float(np.maximum(nearest[seen], 0.0).mean())
         inside = (gaps < PERSONAL_SPACE).any(axis=1)
         personal = float(intervals[inside].sum())
     if obs.shape[1]:
@@ -184,4 +193,49 @@ def summarize(episodes: list[dict], planner: str) -> dict[str, dict[str, Any]]:
     }
     for key in _MEAN_KEYS:
         summary[f"mean_{key}"] = _mean(e.get(key) for e in mine)
+    if any("displacement_mean" in e for e in mine):
+        for key in HUMAN_KEYS:
+            summary[f"mean_{key}"] = _mean(e.get(key) for e in mine)
+        for who in ("robot", "pedestrian"):
+            summary[f"collision_by_{who}_rate"] = sum(e.get("collision_by") == who for e in mine) / count
     return {planner: summary}
+
+
+STANDING_SPEED = 0.05
+"""m/s: a robot slower than this at a collision was standing."""
+
+
+def collision_by(robot: np.ndarray, pedestrian: np.ndarray) -> str:
+    """Who walked into whom at a collision with a pedestrian: ``pedestrian`` when the robot
+    (x, y, theta, vx, vy, ...) was standing or moving away from the pedestrian (x, y, ...), so a
+    replayed person who cannot react walked into it; ``robot`` otherwise."""
+    velocity = np.asarray(robot[3:5], dtype=float)
+    towards = np.asarray(pedestrian[:2], dtype=float) - np.asarray(robot[:2], dtype=float)
+    if np.hypot(*velocity) < STANDING_SPEED or float(velocity @ towards) <= 0.0:
+        return "pedestrian"
+    return "robot"
+
+
+def human_metrics(times, robot_xy, reference, outcome: Outcome | str, time: float, path_length: float
+                  ) -> dict[str, float | None]:
+    """The episode against the person whose place the robot took (``reference`` (K, 3) t, x, y):
+    ``displacement_mean`` the mean distance (m) from the person at the same time over the samples
+    up to the person's end (after its end, from its last point), ``displacement_final`` the
+    distance at the person's end (the robot's last sample if the episode ended earlier),
+    ``human_path_ratio`` the path length over the person's, ``human_time_ratio`` the time to goal
+    over the person's (None unless the robot reached the goal)."""
+    times = np.asarray(times, dtype=float).reshape(-1)
+    xy = np.asarray(robot_xy, dtype=float).reshape(len(times), -1)[:, :2]
+    reference = np.asarray(reference, dtype=float).reshape(-1, 3)
+    start, end = reference[0, 0], reference[-1, 0]
+    person = np.stack([np.interp(times, reference[:, 0], reference[:, 1]),
+                       np.interp(times, reference[:, 0], reference[:, 2])], axis=1)
+    distance = np.hypot(*(xy - person).T)
+    within = times <= end + 1e-9
+    final = int(np.flatnonzero(within)[-1]) if within.any() else 0
+    human_length = float(np.hypot(*np.diff(reference[:, 1:], axis=0).T).sum())
+    return {"displacement_mean": float(distance[within].mean()) if within.any() else float(distance[0]),
+            "displacement_final": float(np.hypot(*(xy[final] - reference[-1, 1:]))),
+            "human_path_ratio": path_length / human_length if human_length > 0 else None,
+            "human_time_ratio": float(time / (end - start)) if Outcome(outcome) is Outcome.SUCCESS and end > start
+            else None}

@@ -43,10 +43,16 @@ DEFAULT_PEDESTRIAN_RADIUS = 0.3
 DEFAULT_PEDESTRIAN_SPEED = 1.2
 DEFAULT_TIME_LIMIT = 40.0
 PEDESTRIAN_MODELS = ("sfm", "orca")
-"""How pedestrians move: the Social Force Model or ORCA (optimal reciprocal collision avoidance)."""
+"""How generated pedestrians move: the Social Force Model or ORCA (optimal reciprocal collision avoidance)."""
+REPLAY = "replay"
+"""The pedestrian model of recorded people: each follows its ``track`` and reacts to nothing."""
 GOAL_TOLERANCE = 0.2
 MAX_SCENARIOS = 100_000
 MAX_ITEMS = 64
+MAX_PEDESTRIANS = 256
+"""A scene of real people can hold more than MAX_ITEMS; the pedestrians message holds this many."""
+MAX_TRACK = 8192
+"""Samples of one replayed pedestrian's track."""
 
 _CONFIG = ConfigDict(strict=True, extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -109,7 +115,10 @@ class PedestrianSpec(BaseModel):
     """A pedestrian walking start -> waypoints -> goal by the scenario's pedestrian model.
 
     ``sees_robot`` false makes the robot invisible to this pedestrian: it avoids the others and
-    the obstacles but not the robot (CrowdNav's invisible setting).
+    the obstacles but not the robot (CrowdNav's invisible setting). ``track`` (the ``replay``
+    model's, and only its): samples (t, x, y), t in s from the episode's start and strictly
+    increasing; the pedestrian is in the scene from the first sample's time to the last one's,
+    ``start`` and ``goal`` are the track's ends.
     """
 
     model_config = _CONFIG
@@ -120,6 +129,8 @@ class PedestrianSpec(BaseModel):
     waypoints: list[Vec2] = Field(default_factory=list, max_length=MAX_ITEMS)
     loop: bool = False
     sees_robot: bool = True
+    track: list[tuple[Annotated[float, Field(ge=-3600.0, le=3600.0)], Coord, Coord]] = Field(
+        default_factory=list, max_length=MAX_TRACK)
 
 
 class Scenario(BaseModel):
@@ -132,8 +143,12 @@ class Scenario(BaseModel):
     room: RoomSpec = RoomSpec()
     robot: RobotSpec
     obstacles: list[ObstacleSpec] = Field(default_factory=list, max_length=MAX_ITEMS)
-    pedestrians: list[PedestrianSpec] = Field(default_factory=list, max_length=MAX_ITEMS)
-    pedestrian_model: Literal["sfm", "orca"] = "sfm"
+    pedestrians: list[PedestrianSpec] = Field(default_factory=list, max_length=MAX_PEDESTRIANS)
+    pedestrian_model: Literal["sfm", "orca", "replay"] = "sfm"
+    reference: list[tuple[Annotated[float, Field(ge=-3600.0, le=3600.0)], Coord, Coord]] = Field(
+        default_factory=list, max_length=MAX_TRACK)
+    """Samples (t, x, y) of the person whose place the robot takes (``socnav scenarios
+    from-dataset``): what the episode's ``displacement_*`` and ``human_*`` metrics compare with."""
 
     @model_validator(mode="after")
     def _geometry(self) -> "Scenario":
@@ -150,7 +165,19 @@ class Scenario(BaseModel):
                 raise _field_error(f"obstacles[{i}].center", "overlaps the robot's start")
             if not obstacle.moving and _dist(obstacle.center, self.robot.goal) < obstacle.radius + ROBOT_RADIUS:
                 raise _field_error(f"obstacles[{i}].center", "overlaps the robot's goal")
+        for j in range(1, len(self.reference)):
+            if not self.reference[j][0] > self.reference[j - 1][0]:
+                raise _field_error(f"reference[{j}]", f"t {self.reference[j][0]} does not follow {self.reference[j - 1][0]}")
+        if self.pedestrian_model != REPLAY and len(self.pedestrians) > MAX_ITEMS:
+            raise _field_error("pedestrians", f"{len(self.pedestrians)} pedestrians: at most {MAX_ITEMS} "
+                                              f"walk by {self.pedestrian_model} (more only replayed)")
         for i, pedestrian in enumerate(self.pedestrians):
+            if self.pedestrian_model == REPLAY:
+                _check_track(i, pedestrian, room, self.robot.start)
+                continue
+            if pedestrian.track:
+                raise _field_error(f"pedestrians[{i}].track", f"only replayed pedestrians have a track "
+                                                              f"(pedestrian_model is {self.pedestrian_model!r})")
             points = [("start", pedestrian.start), ("goal", pedestrian.goal)]
             points += [(f"waypoints[{j}]", w) for j, w in enumerate(pedestrian.waypoints)]
             for label, point in points:
@@ -159,6 +186,29 @@ class Scenario(BaseModel):
             if _dist(pedestrian.start, self.robot.start) < pedestrian.radius + ROBOT_RADIUS:
                 raise _field_error(f"pedestrians[{i}].start", "overlaps the robot's start")
         return self
+
+
+def _check_track(i: int, pedestrian: PedestrianSpec, room: RoomSpec, robot_start: Vec2) -> None:
+    """A replayed pedestrian's track: two samples or more, in time order, inside the room, its
+    ends the pedestrian's start and goal, and clear of the robot's start if there at time 0."""
+    track = pedestrian.track
+    if len(track) < 2:
+        raise _field_error(f"pedestrians[{i}].track", "a replayed pedestrian needs two samples (t, x, y) or more")
+    for j in range(1, len(track)):
+        if not track[j][0] > track[j - 1][0]:
+            raise _field_error(f"pedestrians[{i}].track[{j}]", f"t {track[j][0]} does not follow {track[j - 1][0]}")
+    for j, (_, x, y) in enumerate(track):
+        if not room.contains((x, y)):
+            raise _field_error(f"pedestrians[{i}].track[{j}]", f"{[x, y]} is not inside the room")
+    for label, point, sample in (("start", pedestrian.start, track[0]), ("goal", pedestrian.goal, track[-1])):
+        if _dist(point, sample[1:]) > 1e-6:
+            raise _field_error(f"pedestrians[{i}].{label}", f"{list(point)} is not the track's "
+                                                           f"{'first' if label == 'start' else 'last'} point")
+    if track[0][0] <= 0.0 <= track[-1][0]:
+        times, xs, ys = zip(*track)
+        at = (float(np.interp(0.0, times, xs)), float(np.interp(0.0, times, ys)))
+        if _dist(at, robot_start) < pedestrian.radius + ROBOT_RADIUS:
+            raise _field_error(f"pedestrians[{i}].track", "overlaps the robot's start at time 0")
 
 
 class Suite(BaseModel):
@@ -251,13 +301,13 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not allowed")
 
 
-_OMITTED_AT_DEFAULT = {"pedestrian_model": "sfm"}
-_PEDESTRIAN_OMITTED_AT_DEFAULT = {"sees_robot": True}
+_OMITTED_AT_DEFAULT = {"pedestrian_model": "sfm", "reference": []}
+_PEDESTRIAN_OMITTED_AT_DEFAULT = {"sees_robot": True, "track": []}
 
 
 def scenario_dict(scenario: Scenario) -> dict:
     """One scenario as JSON data. Fields added after the first files (``pedestrian_model``,
-    ``sees_robot``) are left out at their defaults, so older files and goldens keep their bytes."""
+    ``reference``, ``sees_robot``, ``track``) are left out at their defaults, so older files and goldens keep their bytes."""
     data = scenario.model_dump(mode="json")
     for key, default in _OMITTED_AT_DEFAULT.items():
         if data.get(key) == default:

@@ -41,7 +41,8 @@ class Crowd(Protocol):
 
 
 def make_crowd(scenario) -> Crowd:
-    """The crowd of ``scenario.pedestrian_model``: PedestrianCrowd (``sfm``) or OrcaCrowd (``orca``).
+    """The crowd of ``scenario.pedestrian_model``: PedestrianCrowd (``sfm``), OrcaCrowd (``orca``)
+    or ReplayCrowd (``replay``, recorded people on their tracks).
 
     The one place both the in-process runner and the pedestrians node build their crowd, so the
     two agree; the ORCA module (and rvo2) is imported only for ORCA scenarios.
@@ -49,5 +50,8 @@ def make_crowd(scenario) -> Crowd:
     if scenario.pedestrian_model == "orca":
         from services.pedestrians.orca import OrcaCrowd
         return OrcaCrowd(scenario)
+    if scenario.pedestrian_model == "replay":
+        from services.pedestrians.replay import ReplayCrowd
+        return ReplayCrowd(scenario)
     from services.pedestrians.core import PedestrianCrowd
     return PedestrianCrowd(scenario)

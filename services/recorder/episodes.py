@@ -47,6 +47,7 @@ from shared.planning import (
     twist_to_command,
     view_from_messages,
 )
+from shared.wire import pedestrian_slots
 
 
 class RecordingError(SocnavError):
@@ -172,13 +173,22 @@ def episode_result(episode: RecordedEpisode, scenario, outcome: Outcome, collide
     drove each tick (the commands' ``source``) and each new path from the tick it came with.
     ``scenario`` (shared.scenarios.Scenario) fixes the obstacle and pedestrian layout."""
     recorder = EpisodeRecorder(scenario, len(episode.seqs))
+    replayed = scenario.pedestrian_model == "replay"
+    rows = np.array([(p.start[0], p.start[1], 0.0, 0.0, 0.0) for p in scenario.pedestrians], dtype=float).reshape(-1, 5)
     for k in episode.seqs:
         view = episode.view(k)
-        if view.obstacles.shape[0] != len(scenario.obstacles) or view.pedestrians.shape[0] != len(scenario.pedestrians):
+        if replayed:
+            message = episode.pedestrians_at(k)
+            try:
+                rows = rows if message is None else pedestrian_slots(message, rows)
+            except ValueError as exc:
+                raise RecordingError(f"episode {episode.scenario!r}: tick {k}: {exc}") from None
+        if view.obstacles.shape[0] != len(scenario.obstacles) or (
+                not replayed and view.pedestrians.shape[0] != len(scenario.pedestrians)):
             raise RecordingError(f"episode {episode.scenario!r}: tick {k} has {view.obstacles.shape[0]} obstacles and "
                                  f"{view.pedestrians.shape[0]} pedestrians; scenario {scenario.name!r} has "
                                  f"{len(scenario.obstacles)} and {len(scenario.pedestrians)}")
-        row = recorder.add(view)
+        row = recorder.add(view, rows if replayed else None)
         path = episode.paths.get(k)
         if path is not None and path.points:
             recorder.path(row, np.array(path.points, dtype=float), np.array(path.sigmas, dtype=float))

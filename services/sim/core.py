@@ -14,7 +14,9 @@ heading and sets it as the robot body's velocity; pymunk then integrates and res
 Pedestrians: :meth:`set_pedestrians` gives their states at the END of the next tick. Over the
 tick each pedestrian body moves in a straight line from its current position to that target (its
 body velocity is the displacement over ``dt``); afterwards :meth:`pedestrians` returns the target
-exactly. Without a new target a pedestrian keeps its last velocity (dead reckoning).
+exactly. Without a new target a pedestrian keeps its last velocity (dead reckoning). A state
+of radius 0 is a pedestrian not in the scene (a replayed person before it appears or after it
+left; other crowds' radii must be positive): it touches nothing, and :meth:`view` leaves it out, so planners see only who is there.
 
 Outcomes (the contract in ARCHITECTURE.md), checked after every substep:
 
@@ -55,6 +57,9 @@ DEFAULT_SUBSTEPS = 2
 
 _ROBOT, _WALL, _OBSTACLE, _PEDESTRIAN = 1, 2, 3, 4
 _BATCH_FIELDS = pmbatch.BodyFields.POSITION | pmbatch.BodyFields.VELOCITY
+_PRESENT = pymunk.ShapeFilter()
+_ABSENT = pymunk.ShapeFilter(categories=0, mask=0)
+"""Shape filters of a pedestrian in the scene and of one not in it (radius 0: touches nothing)."""
 REACH_MARGIN = 0.05
 """m: slack on the distance a tick's motion can cover, for the nearby-disc bound."""
 
@@ -115,6 +120,7 @@ class Simulator:
         self._pedestrians = np.array([(p.start[0], p.start[1], p.radius, 0.0, 0.0)
                                       for p in scenario.pedestrians], dtype=float).reshape(-1, 5)
         self._ped_target: np.ndarray | None = None
+        self._replayed = scenario.pedestrian_model == "replay"
         self._build_space(scenario)
         self._static_obstacles = [(i, x, y, r) for i, (x, y, r, _, _) in enumerate(self._obstacles.tolist())
                                   if i not in self._moving]
@@ -230,9 +236,12 @@ class Simulator:
         return np.array(self._room)
 
     def view(self, path: np.ndarray | None = None, path_sigma: np.ndarray | None = None) -> WorldView:
-        """The planners' view of the current state."""
+        """The planners' view of the current state: the pedestrians in the scene (radius > 0), in
+        order; :meth:`pedestrians` has every row."""
+        pedestrians = self._pedestrians
+        pedestrians = pedestrians.copy() if pedestrians[:, 2].all() else pedestrians[pedestrians[:, 2] > 0.0]
         return WorldView(time=self.time, robot=self.robot_state(), goal=self._goal_array.copy(),
-                         obstacles=self._obstacles.copy(), pedestrians=self._pedestrians.copy(),
+                         obstacles=self._obstacles.copy(), pedestrians=pedestrians,
                          room=self._room_array.copy(), path=path, path_sigma=path_sigma)
 
     # ------------------------------------------------------------------------------------------
@@ -247,8 +256,9 @@ class Simulator:
                              f"got shape {states.shape}")
         if not np.isfinite(states).all():
             raise ValueError("pedestrian states must be finite")
-        if states[:, 2].min() <= 0.0:
-            raise ValueError("pedestrian radii must be positive")
+        lowest = states[:, 2].min()
+        if lowest < 0.0 or (lowest == 0.0 and not self._replayed):
+            raise ValueError("pedestrian radii must be positive (0, not in the scene, only for replayed people)")
         return states
 
     def set_pedestrians(self, states) -> None:
@@ -268,6 +278,11 @@ class Simulator:
     def _update_ped_radii(self, states: np.ndarray) -> None:
         if len(states) and (states[:, 2] != self._pedestrians[:, 2]).any():
             for shape, radius in zip(self._ped_shapes, states[:, 2].tolist()):
+                if radius <= 0.0:
+                    shape.filter = _ABSENT
+                    continue
+                if shape.filter != _PRESENT:
+                    shape.filter = _PRESENT
                 if shape.radius != radius:
                     shape.unsafe_set_radius(radius)
 
@@ -411,7 +426,7 @@ class Simulator:
         near_peds = []
         if len(peds):
             for j, ((qx, qy, r, _, _), (dx, dy)) in enumerate(zip(peds.tolist(), ped_disp.tolist())):
-                if hypot(qx - x, qy - y) - r <= reach + hypot(dx, dy):
+                if r > 0.0 and hypot(qx - x, qy - y) - r <= reach + hypot(dx, dy):
                     near_peds.append((j, qx, qy, r, dx, dy))
         return near_static, near_moving, near_peds
 

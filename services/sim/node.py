@@ -61,7 +61,7 @@ from shared.outcomes import STOPPED, Outcome
 from shared.planning import base_to_world
 from shared.status import StatusReporter
 from shared.topics import TOPICS
-from shared.wire import obstacles_message, pedestrians_array, robot_message
+from shared.wire import obstacles_message, pedestrian_slots, pedestrians_array, robot_message
 
 log = logging.getLogger("socnav.sim")
 
@@ -211,7 +211,7 @@ class SimNode:
 
     def write(self, out_dir) -> dict:
         if self.recorder.count == 0:
-            self.recorder.add(self.sim.view())
+            self.recorder.add(self.sim.view(), self.sim.pedestrians())
         wall = getattr(self, "_wall_time", 0.0)
         extra = {"outcome": self.outcome_kind, "timing": self.timing, "dt": self.dt,
                  "wall_time": wall, "ticks_per_s": self.stats["ticks"] / wall if wall > 0 else None,
@@ -229,6 +229,13 @@ class SimNode:
         limit = tick_limit(self.scenario, self.dt)
         return limit if self.max_ticks is None else min(limit, self.max_ticks)
 
+    def _pedestrian_rows(self, message):
+        """The crowd's message as the sim's rows: in order for a generated crowd (the sim checks
+        the count), by id for replayed people, who come and go."""
+        if self.scenario.pedestrian_model == "replay":
+            return pedestrian_slots(message, self.sim.pedestrians())
+        return pedestrians_array(message)
+
     def _run_lockstep(self) -> None:
         sim, limit = self.sim, self._limit()
         k = 0
@@ -239,20 +246,20 @@ class SimNode:
                 break
             command_msg, peds_now, peds_next = answers
             if k == 0 and self.has_crowd:
-                sim.place_pedestrians(pedestrians_array(peds_now))
+                sim.place_pedestrians(self._pedestrian_rows(peds_now))
             view = sim.view()
-            self.recorder.add(view)
+            self.recorder.add(view, sim.pedestrians())
             command = None
             if command_msg is not None:
                 command = (command_msg.vx, command_msg.vy, command_msg.omega)
                 self.planner_name = command_msg.source or self.planner_name
             self._record_command(k, command, float(view.robot[2]))
             if self.has_crowd:
-                sim.set_pedestrians(pedestrians_array(peds_next))
+                sim.set_pedestrians(self._pedestrian_rows(peds_next))
             sim.step(command)
             k += 1
             self.stats["ticks"] = k
-        self.recorder.add(sim.view())
+        self.recorder.add(sim.view(), sim.pedestrians())
 
     def _wanted(self, k: int) -> list[tuple[str, int]]:
         return [(name, seq) for name in self.answers for seq in ANSWER_SEQS[name](k)]
@@ -281,8 +288,16 @@ class SimNode:
         peds_now, peds_next = self.store.get("world/pedestrians", k), self.store.get("world/pedestrians", k + 1)
         if self.has_crowd:
             count = len(self.scenario.pedestrians)
+            replayed = self.scenario.pedestrian_model == "replay"
             for message in (peds_now, peds_next):
-                if message is not None and len(message.pedestrians) != count:
+                if message is None:
+                    continue
+                if replayed:
+                    unknown = [p.id for p in message.pedestrians if p.id >= count]
+                    if unknown:
+                        raise LockstepAborted(f"tick {k}: pedestrians carries id {unknown[0]}, the scenario has "
+                                              f"{count} (different scenario?)")
+                elif len(message.pedestrians) != count:
                     raise LockstepAborted(f"tick {k}: pedestrians carries {len(message.pedestrians)} states, "
                                           f"the scenario has {count} (different scenario?)")
         return self.store.get("cmd_vel", k), peds_now, peds_next
@@ -292,7 +307,7 @@ class SimNode:
         applied_peds = -1
         stale = True
         k = 0
-        self.recorder.add(sim.view())
+        self.recorder.add(sim.view(), sim.pedestrians())
         self._publish_world(0)
         base = time.monotonic()
         while not (sim.done or k >= limit):
@@ -324,7 +339,7 @@ class SimNode:
             peds, _ = self.store.newest("world/pedestrians")
             if peds is not None and self.has_crowd and peds.seq > applied_peds:
                 try:
-                    sim.set_pedestrians(pedestrians_array(peds))
+                    sim.set_pedestrians(self._pedestrian_rows(peds))
                     applied_peds = peds.seq
                 except ValueError as exc:
                     self.stats["bad_pedestrians"] += 1
@@ -332,7 +347,7 @@ class SimNode:
             sim.step(command)
             k += 1
             self.stats["ticks"] = k
-            self.recorder.add(sim.view())
+            self.recorder.add(sim.view(), sim.pedestrians())
             if not sim.done:
                 self._publish_world(k)
 

@@ -65,7 +65,7 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
     k = 0
     while True:
         view = sim.view()
-        recorder.add(view)
+        recorder.add(view, sim.pedestrians())
         if sim.done or k >= limit:
             break
         if global_planner is not None:

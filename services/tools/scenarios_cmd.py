@@ -1,10 +1,11 @@
-"""``socnav scenarios generate|validate``: seeded scenario suites and file checks."""
+"""``socnav scenarios generate|from-dataset|validate``: seeded scenario suites, episodes from real
+people (the robot in one person's place, the others replayed) and file checks."""
 
 from __future__ import annotations
 
 import argparse
 
-from shared import scenarios
+from shared import people, scenarios
 from shared.cli import command_parser
 
 
@@ -17,6 +18,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, required=True)
     add_family_options(gen)
     gen.add_argument("--out", required=True, help="output suite JSON file")
+    real = sub.add_parser("from-dataset", help="episodes from real people: the robot takes one person's place, "
+                                               "the others replayed (recordings/human-trajectories)")
+    real.add_argument("--dataset", required=True, choices=people.SCENES)
+    real.add_argument("--count", type=int, required=True, help="episodes, each a different person's place")
+    real.add_argument("--seed", type=int, required=True, help="draws the people")
+    real.add_argument("--data", default=str(people.DATA), help="the scenes' folder (default: %(default)s)")
+    real.add_argument("--out", required=True, help="output suite JSON file")
     val = sub.add_parser("validate", help="check a scenario or suite file")
     val.add_argument("file")
     return parser
@@ -44,6 +52,12 @@ def run(args: argparse.Namespace) -> int:
         suite = scenarios.generate(args.family, args.count, args.seed, family_options(args))
         scenarios.save(suite, args.out)
         print(f"wrote {len(suite)} {args.family} scenarios (seed {args.seed}) to {args.out}")
+        return 0
+    if args.action == "from-dataset":
+        suite = people.scenarios_from_dataset(args.dataset, args.count, args.seed, args.data)
+        scenarios.save(suite, args.out)
+        print(f"wrote {len(suite)} {args.dataset} scenarios (seed {args.seed}; "
+              f"{sum(len(s.pedestrians) for s in suite) / len(suite):.0f} replayed people an episode) to {args.out}")
         return 0
     loaded = scenarios.load(args.file)
     print(f"{args.file}: valid, {len(loaded)} scenario{'s' if len(loaded) != 1 else ''}")
