@@ -40,7 +40,8 @@ def _positive(figures: dict, *names: str) -> None:
 def test_bench_sim(tmp_path):
     figures = _bench(tmp_path, "sim")
     assert figures["sim_realtime_factor_10ped"]["floor"] == 200.0
-    _positive(figures, "sim_realtime_factor_10ped")
+    _positive(figures, "sim_realtime_factor_10ped", "replay_crowd_step_us", "sim_tick_replay_us")
+    assert figures["replay_crowd_step_us"]["floor"] == pytest.approx(0.1 * figures["sim_tick_replay_us"]["value"])
 
 
 def test_bench_planners(tmp_path):

@@ -240,3 +240,17 @@ def test_a_replayed_episode_reports_the_human_metrics():
         assert key in metrics
     assert metrics["displacement_mean"] >= 0.0 and metrics["human_path_ratio"] > 0.0
     assert (metrics["collision_by"] is None) == (metrics["outcome"] != "collision")
+
+
+def test_the_table_of_a_steady_period_is_the_tick_by_tick_replay():
+    scenario = people.scenarios_from_dataset("univ", 1, 3)[0]
+    table, direct = ReplayCrowd(scenario), ReplayCrowd(scenario)
+    for k in range(int(scenario.time_limit / 0.05) + 20):
+        dt = 0.05 if k != 300 else 0.1   # one odd period: a new table from there
+        a = table.step(dt, None, None)
+        direct.time += dt
+        direct._states = direct._at(direct.time)
+        b = direct._states
+        assert np.array_equal(a[:, 2] > 0, b[:, 2] > 0), k
+        assert np.allclose(a, b, rtol=0, atol=1e-12), k
+    assert table.arrived.all()

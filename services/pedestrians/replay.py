@@ -46,6 +46,10 @@ class ReplayCrowd:
         self._states = np.zeros((m, 5))
         self._states[:, :2] = self._points[:, 0]
         self._states = self._at(self.time)
+        self._table: np.ndarray | None = None
+        self._table_dt = 0.0
+        self._table_times = np.zeros(1)
+        self._row = 0
 
     @property
     def count(self) -> int:
@@ -72,14 +76,55 @@ class ReplayCrowd:
 
     def step(self, dt: float, robot: np.ndarray | None, obstacles: np.ndarray | None) -> np.ndarray:
         """Advance the clock by ``dt`` s and return the states then; the robot and the obstacles
-        change nothing (recorded people do not react)."""
-        self.time += float(dt)
-        self._states = self._at(self.time)
+        change nothing (recorded people do not react). At a steady ``dt`` the states of every
+        tick to the last person's leaving are computed once, on the first step (:meth:`_table_from`);
+        another ``dt`` computes the tick alone."""
+        dt = float(dt)
+        if self._table is None or dt != self._table_dt or self._row + 1 >= len(self._table):
+            self._table, self._table_dt, self._row = self._table_from(self.time, dt), dt, 0
+        self._row += 1
+        self.time = float(self._table_times[self._row])
+        self._states = self._table[self._row]
         return self._states.copy()
 
-    def _at(self, t: float) -> np.ndarray:
-        """The states at time ``t`` (the segment indices only move forwards)."""
+    def _table_from(self, now: float, dt: float) -> np.ndarray:
+        """(K, M, 5) the states at now, now + dt, ... (the clock added up as :meth:`step` does)
+        until everyone has left, one tick past it, at least two ticks: per pedestrian, its track
+        interpolated at every tick at once, as :meth:`_at` does one tick."""
+        times = [now]
+        horizon = float(self._last_time.max(initial=now)) + dt
+        while times[-1] < horizon or len(times) < 2:
+            times.append(times[-1] + dt)
+        ticks = self._table_times = np.array(times)
+        by_person = np.zeros((self._m, len(ticks) - 1, 5))
+        later = ticks[1:]
+        for j in range(self._m):
+            n = self._last[j] + 1
+            t, points = self._times[j, :n], self._points[j, :n]
+            first = int(np.searchsorted(later, t[0] - PRESENT_TOLERANCE, side="left"))
+            last = int(np.searchsorted(later, t[-1] + PRESENT_TOLERANCE, side="right"))
+            rows = by_person[j]
+            if last <= first:   # gone before this table: it stays where it was
+                rows[:, :2] = self._states[j, :2]
+                continue
+            span = later[first:last]
+            segment = np.clip(np.searchsorted(t, span, side="right") - 1, 0, n - 2)
+            rows[:first, :2] = points[0]
+            rows[first:last, 0] = np.interp(span, t, points[:, 0])
+            rows[first:last, 1] = np.interp(span, t, points[:, 1])
+            rows[first:last, 2] = self._radius[j]
+            rows[first:last, 3:5] = (points[1:] - points[:-1])[segment] / (t[1:] - t[:-1])[segment, None]
+            rows[last:, :2] = rows[last - 1, :2]
+        table = np.empty((len(ticks), self._m, 5))
+        table[0] = self._states
+        table[1:] = by_person.transpose(1, 0, 2)
+        return table
+
+    def _at(self, t: float, previous: np.ndarray | None = None) -> np.ndarray:
+        """The states at time ``t`` after ``previous`` (default: the current states; the segment
+        indices only move forwards)."""
         m = self._m
+        previous = self._states if previous is None else previous
         states = np.zeros((m, 5))
         if not m:
             return states
@@ -94,7 +139,7 @@ class ReplayCrowd:
         span = b - a
         fraction = np.clip((t - a) / span, 0.0, 1.0)
         present = (t >= self._first_time - PRESENT_TOLERANCE) & (t <= self._last_time + PRESENT_TOLERANCE)
-        states[:, :2] = np.where(present[:, None], p + fraction[:, None] * (q - p), self._states[:, :2])
+        states[:, :2] = np.where(present[:, None], p + fraction[:, None] * (q - p), previous[:, :2])
         states[:, 2] = np.where(present, self._radius, 0.0)
         states[:, 3:5] = np.where(present[:, None], (q - p) / span[:, None], 0.0)
         return states

@@ -102,7 +102,43 @@ def bench_sim(repeat: int) -> Figures:
         figures[f"sim_realtime_factor_{count}ped"] = figure(
             sim_time / wall, "x real time", 200.0 if count == 10 else None)
         figures[f"sim_tick_{count}ped_us"] = figure(wall / ticks * 1e6, "us per tick")
+    figures.update(_replay_cost(repeat))
     return figures
+
+
+def _replay_cost(repeat: int) -> Figures:
+    """Replayed real people against the simulator's tick: the busiest of a few UNIV episodes (the
+    densest scene). The crowd is timed over every tick to its time limit (its first step computes
+    the table of all of them, :class:`services.pedestrians.replay.ReplayCrowd`), the sim's tick on
+    the same states with the robot standing, until the episode ends (someone may walk into it)."""
+    from services.pedestrians import make_crowd
+    from services.sim.core import Simulator
+    from shared import people
+    from shared.episode import DEFAULT_DT
+
+    scenario = max(people.scenarios_from_dataset("univ", 3, 0), key=lambda s: len(s.pedestrians))
+    ticks = int(round(scenario.time_limit / DEFAULT_DT))
+    crowd_time = sim_time = 0.0
+    sim_ticks = 0
+    for _ in range(max(1, repeat)):
+        crowd = make_crowd(scenario)
+        start = time.perf_counter()
+        states = [crowd.step(DEFAULT_DT, None, None) for _ in range(ticks)]
+        crowd_time += time.perf_counter() - start
+        sim = Simulator(scenario)
+        sim.place_pedestrians(make_crowd(scenario).states())
+        start = time.perf_counter()
+        for row in states:
+            if sim.done:
+                break
+            sim.set_pedestrians(row)
+            sim.step((0.0, 0.0, 0.0))
+            sim_ticks += 1
+        sim_time += time.perf_counter() - start
+    sim_us = sim_time / sim_ticks * 1e6
+    return {"replay_crowd_step_us": figure(crowd_time / (ticks * max(1, repeat)) * 1e6,
+                                           f"us per tick ({len(scenario.pedestrians)} replayed)", 0.1 * sim_us),
+            "sim_tick_replay_us": figure(sim_us, "us per tick (the same episode)")}
 
 
 def _recorded_payloads() -> list[tuple[str, bytes]]:
