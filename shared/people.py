@@ -211,16 +211,16 @@ def crowd_around(scene: Scene, track: Track) -> tuple[int, float]:
     return near, start_gap
 
 
-def eligible(scene: Scene) -> list[int]:
+def eligible(scene: Scene, crowd: int = MIN_CROWD) -> list[int]:
     """Ids of the people a robot can take the place of (in id order): tracked MIN_DURATION s,
-    MIN_TRAVEL m from start to end, MIN_CROWD others within CROWD_RADIUS on the way, nobody
+    MIN_TRAVEL m from start to end, ``crowd`` others within CROWD_RADIUS on the way, nobody
     within START_CLEARANCE of the start."""
     chosen = []
     for person, track in sorted(scene.tracks.items()):
         if track.duration < MIN_DURATION or np.hypot(*(track.positions[-1] - track.positions[0])) < MIN_TRAVEL:
             continue
         near, start_gap = crowd_around(scene, track)
-        if near >= MIN_CROWD and start_gap > START_CLEARANCE:
+        if near >= crowd and start_gap > START_CLEARANCE:
             chosen.append(person)
     return chosen
 

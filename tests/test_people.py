@@ -254,3 +254,38 @@ def test_the_table_of_a_steady_period_is_the_tick_by_tick_replay():
         assert np.array_equal(a[:, 2] > 0, b[:, 2] > 0), k
         assert np.allclose(a, b, rtol=0, atol=1e-12), k
     assert table.arrived.all()
+
+
+def test_people_become_demonstrations_of_what_they_did(tmp_path):
+    from services.learning.from_people import collect_people
+
+    root = tmp_path / "data"
+    (root / "eth").mkdir(parents=True)
+    # person 1 walks 4.8 m along x in 4.8 s; person 2 stands 1 m beside its path; person 3 comes late
+    rows = [(6 * k, 1, 0.4 * k, 0.0) for k in range(13)] + [(6 * k, 2, 2.0, 1.0 + 0.001 * k) for k in range(13)]
+    rows += [(6 * k, 3, -3.0, 3.0 + 0.01 * k) for k in range(6, 13)]
+    (root / "eth" / "obsmat.txt").write_text(obsmat(rows))
+    data = collect_people(["eth"], dt=0.1, root=root)
+    assert len(data) == 1 and data.scenario[0] == "eth-1", "only person 1 walked 3 m in 4 s"
+    assert data.samples == 49 and np.allclose(data.times[:3], [0.0, 0.1, 0.2])
+    assert np.allclose(data.robot[:, :2], np.c_[np.arange(49) * 0.1, np.zeros(49)], atol=1e-9)
+    assert np.allclose(data.commands[:, :2], [1.0, 0.0]) and np.all(data.commands[:, 2] == 0.0)
+    present = data.pedestrians[..., 2] > 0
+    assert present[:, 0].all() and np.allclose(data.pedestrians[0, 0, :2], [2.0, 1.0])
+    late = present.sum(axis=1)
+    assert late[0] == 1 and late[-1] == 2, "the third person is there from 2.4 s"
+    assert np.allclose(data.start, [[0.0, 0.0]]) and np.allclose(data.goal, [[4.8, 0.0]])
+
+
+def test_collect_from_dataset_writes_every_person_of_the_scene(tmp_path):
+    from shared.dataset import Demonstrations
+
+    out = tmp_path / "zara01.npz"
+    done = socnav("collect", "--from-dataset", "zara01", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    data = Demonstrations.load(out)
+    assert len(data) == len(people.eligible(people.load_scene("zara01"), crowd=0))
+    assert data.meta["source"] == "people" and data.meta["scenes"] == ["zara01"]
+    refused = socnav("collect", "--from-dataset", "zara01", "--family", "paper", "--out", str(tmp_path / "x.npz"))
+    assert refused.returncode == 2 and "--family: not with --from-dataset" in refused.stderr
+    assert not (tmp_path / "x.npz").exists()

@@ -1,5 +1,7 @@
 """``socnav collect``: SFM expert demonstrations for a scenario family, as a dataset file.
 
+With ``--from-dataset SCENE...`` the demonstrators are real people (``services.learning.from_people``).
+
 The expert's desired direction gets small seeded noise (``--noise-std``, rad); only successful
 episodes are kept unless ``--keep-failures``. Engines and output: ``services.learning.collect``.
 
@@ -21,7 +23,7 @@ from services.learning.collect import DEFAULT_NOISE_STD, ENGINES, EXPERTS, colle
 from services.stack.jobs import check_jobs, check_ray_address
 from services.tools.evaluate_cmd import MAX_DT, control_period
 from services.tools.scenarios_cmd import add_family_options, family_options
-from shared import scenarios
+from shared import people, scenarios
 from shared.cli import command_parser, known_names
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
@@ -33,6 +35,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--count", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--scenarios", default=None, help="a suite file instead of --family/--count/--seed")
+    parser.add_argument("--from-dataset", nargs="+", default=None, choices=people.SCENES, metavar="SCENE",
+                        help="real people instead of an expert: each person's walk in these scenes "
+                             f"({', '.join(people.SCENES)}), seen from its place, its velocity the label")
     add_family_options(parser)
     parser.add_argument("--out", required=True, help="output dataset (.npz)")
     parser.add_argument("--noise-std", type=float, default=DEFAULT_NOISE_STD,
@@ -67,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
         check_ray_address(args.ray)
         if args.jobs is not None:
             raise ConfigError("--jobs/--ray: give one of them (on a Ray cluster its CPUs set the parallelism)")
+    if args.from_dataset:
+        return run_people(args)
     if args.scenarios:
         suite = scenarios.load(args.scenarios)
         meta = {"scenarios": args.scenarios}
@@ -88,6 +95,21 @@ def run(args: argparse.Namespace) -> int:
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations ({data.samples} samples; "
           f"{data.meta['episodes_run'] - len(data)} failures dropped; engine {engine}) to {args.out}")
+    return 0
+
+
+def run_people(args: argparse.Namespace) -> int:
+    from services.learning.from_people import collect_people
+
+    given = [flag for flag, value in (("--family", args.family), ("--scenarios", args.scenarios),
+                                      ("--driver", args.driver), ("--count", args.count), ("--seed", args.seed))
+             if value is not None]
+    if given:
+        raise ConfigError(f"{', '.join(given)}: not with --from-dataset (every person of the scenes is a demonstration)")
+    data = collect_people(list(dict.fromkeys(args.from_dataset)), dt=args.dt)
+    data.save(args.out)
+    print(f"wrote {len(data)} demonstrations of people ({data.samples} samples; scenes "
+          f"{', '.join(data.meta['scenes'])}) to {args.out}")
     return 0
 
 

@@ -1,0 +1,65 @@
+"""Demonstrations from real people: each person's own walk, seen from where the robot would be.
+
+For a person of an ETH/UCY scene (:mod:`shared.people`) the episode is the one in which the robot
+takes its place (:func:`shared.people.replacement_scenario`), sampled every control period from
+the person's start to its end: the robot's state is the person's position and velocity, the other
+people are the replayed crowd of that episode, the nearest ``MAX_AGENTS`` in the scene at each
+sample (all a local planner reads; rows of radius 0 pad), and the label is the person's velocity over the next period (a world-frame
+twist, omega 0) - what the person did, in the dataset format the local planners train on
+(:mod:`shared.dataset`). People walk faster than the Robotino may drive; labels are kept as
+walked, and the planners' speed limit applies when they drive.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from services.learning.collect import room_of
+from services.local_planner.inputs import MAX_AGENTS
+from services.pedestrians.replay import ReplayCrowd
+from shared import people
+from shared.dataset import Demonstrations, from_episode
+from shared.episode import DEFAULT_DT
+
+
+def demonstration(scene: people.Scene, person: int, dt: float = DEFAULT_DT) -> Demonstrations:
+    """``person``'s walk in ``scene`` as one demonstration episode at control period ``dt``."""
+    scenario = people.replacement_scenario(scene, person)
+    track = scene.tracks[person]
+    duration = track.duration
+    ticks = int(np.floor(duration / dt + 1e-9))
+    times = np.arange(ticks + 1) * dt
+    position = track.position_at(track.start + times)
+    ahead = track.position_at(track.start + np.minimum(times + dt, duration))
+    label = (ahead - position) / dt
+    label[-1] = label[-2] if ticks >= 1 else label[-1]
+    robot = np.zeros((len(times), 6))
+    robot[:, :2] = position
+    robot[:, 2] = scenario.robot.start_theta
+    robot[1:, 3:5] = label[:-1]
+    robot[0, 3:5] = label[0]
+    commands = np.zeros((len(times), 3))
+    commands[:, :2] = label
+    crowd = ReplayCrowd(scenario)
+    pedestrians = np.zeros((len(times), MAX_AGENTS, 5))
+    for k in range(len(times)):
+        states = crowd.states() if k == 0 else crowd.step(dt, None, None)
+        there = states[states[:, 2] > 0.0]
+        nearest = there[np.argsort(np.hypot(*(there[:, :2] - position[k]).T), kind="stable")[:MAX_AGENTS]]
+        pedestrians[k, :len(nearest)] = nearest
+    return from_episode(times, robot, commands, np.zeros((len(times), 0, 5)), pedestrians,
+                        scenario.robot.start, scenario.robot.goal, "success", scenario.name,
+                        room=room_of(scenario))
+
+
+def collect_people(scenes: list[str], dt: float = DEFAULT_DT, root: Path | str = people.DATA) -> Demonstrations:
+    """Every person of ``scenes`` a robot can take the place of (:func:`shared.people.eligible` with
+    no crowd asked for) as demonstrations, scene by scene in person order."""
+    parts = []
+    for name in scenes:
+        scene = people.load_scene(name, root)
+        parts += [demonstration(scene, person, dt) for person in people.eligible(scene, crowd=0)]
+    return Demonstrations.concatenate(parts, meta={"source": "people", "scenes": list(scenes), "dt": dt,
+                                                  "episodes_run": len(parts), "episodes_kept": len(parts)})
