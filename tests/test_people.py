@@ -175,12 +175,11 @@ def test_metrics_count_only_who_is_in_the_scene():
 
 
 def test_the_scenario_maker_is_seeded_and_puts_the_robot_in_a_persons_place(tmp_path):
-    a, b, c = (tmp_path / f"{n}.json" for n in "abc")
-    for out, seed in ((a, 3), (b, 3), (c, 4)):
-        done = socnav("scenarios", "from-dataset", "--dataset", "zara01", "--count", "3", "--seed", str(seed),
-                      "--out", str(out))
-        assert done.returncode == 0, done.stderr
-    assert a.read_bytes() == b.read_bytes() and a.read_bytes() != c.read_bytes()
+    a = tmp_path / "a.json"
+    done = socnav("scenarios", "from-dataset", "--dataset", "zara01", "--count", "3", "--seed", "3", "--out", str(a))
+    assert done.returncode == 0, done.stderr
+    again, other = (scenarios.to_json(people.scenarios_from_dataset("zara01", 3, seed)) for seed in (3, 4))
+    assert a.read_text() == again and again != other
     scene = people.load_scene("zara01")
     for scenario in scenarios.load(a):
         person = int(scenario.name.split("-")[1])
@@ -289,3 +288,23 @@ def test_collect_from_dataset_writes_every_person_of_the_scene(tmp_path):
     refused = socnav("collect", "--from-dataset", "zara01", "--family", "paper", "--out", str(tmp_path / "x.npz"))
     assert refused.returncode == 2 and "--family: not with --from-dataset" in refused.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_cnp_human_is_rebuilt_from_the_other_scenes_and_drives(tmp_path):
+    from services.learning.from_people import rebuild_human
+    from shared.checkpoint_file import read_checkpoint
+
+    root = tmp_path / "data"
+    for i, name in enumerate(people.SCENES):
+        (root / name).mkdir(parents=True)
+        rows = [(10 * k, 1, 0.5 * k, float(i)) for k in range(12)] + [(10 * k, 2, 2.0, i + 1.0) for k in range(12)]
+        (root / name / "obsmat.txt").write_text(obsmat(rows))
+    out = tmp_path / "cnp_human.pt"
+    summary = rebuild_human(tmp_path / "work", out, "zara02", progress=False, root=root, steps=20)
+    assert summary["scenes"] == ["eth", "hotel", "zara01", "univ"]
+    meta = read_checkpoint(out).meta
+    assert [d["meta"]["scenes"] for d in meta["data"]["datasets"]] == [["eth", "hotel", "zara01", "univ"]]
+    scenario = people.scenarios_from_dataset("zara02", 1, 0)[0].model_copy(update={"time_limit": 2.0})
+    for name in ("cnp-human", "cnp-human-fallback"):
+        result = run_episode(scenario, make(name, checkpoint=str(out)))
+        assert np.all(np.isfinite(result.commands[:-1])), name

@@ -63,3 +63,34 @@ def collect_people(scenes: list[str], dt: float = DEFAULT_DT, root: Path | str =
         parts += [demonstration(scene, person, dt) for person in people.eligible(scene, crowd=0)]
     return Demonstrations.concatenate(parts, meta={"source": "people", "scenes": list(scenes), "dt": dt,
                                                   "episodes_run": len(parts), "episodes_kept": len(parts)})
+
+
+HELD_OUT = "zara02"
+"""The scene the shipped ``cnp-human`` weights never saw (the trajectory-prediction protocol:
+leave one scene out, train on the other four)."""
+HUMAN_TRAINING = {"agent_token": "approach", "components": 3, "steps": 4000, "threads": 1}
+"""``crowd-local``'s options for ``cnp-human``: the crowd model's network (:data:`services.learning.
+crowd_recipe.GAUSSIAN_RECIPE`), 4000 steps, one thread (the same weights on any machine with the
+same torch build), seed 0."""
+
+
+def rebuild_human(work: str | Path, out: str | Path, held_out: str = HELD_OUT, progress: bool = True,
+                  seed: int = 0, root: Path | str = people.DATA, **overrides) -> dict:
+    """``cnp-human`` of the fold without ``held_out``: the other four scenes' people (of ``root``)
+    collected into ``work`` (reused when there), a ``crowd-local`` model trained on them written to ``out``."""
+    import time
+
+    from services.learning.train import train
+
+    if held_out not in people.SCENES:
+        raise ValueError(f"held_out: {held_out!r} is not one of {', '.join(people.SCENES)}")
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    scenes = [name for name in people.SCENES if name != held_out]
+    data = work / f"people-without-{held_out}.npz"
+    if not data.exists():
+        collect_people(scenes, root=root).save(data)
+    began = time.perf_counter()
+    meta = train("crowd-local", str(data), str(out), seed=seed, progress=progress, **{**HUMAN_TRAINING, **overrides})
+    return {"out": str(out), "held_out": held_out, "scenes": scenes, "seconds": round(time.perf_counter() - began, 1),
+            "metrics": meta["metrics"]}

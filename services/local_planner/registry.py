@@ -73,6 +73,13 @@ def _cnp_crowd(**options: Any) -> LocalPlanner:
     return CrowdCNPLocalPlanner(**options)
 
 
+def _cnp_human(**options: Any) -> LocalPlanner:
+    """The crowd CNP learned from real people (``cnp_human.pt``; services.learning.from_people)."""
+    from services.local_planner.learned import WEIGHTS
+
+    return _cnp_crowd(**{**options, "checkpoint": options.get("checkpoint") or WEIGHTS / "cnp_human.pt"})
+
+
 def _cnp_switch(path_checkpoint: str | None = None, crowd_checkpoint: str | None = None,
                 **options: Any) -> LocalPlanner:
     from services.local_planner.switch import SceneSwitch
@@ -162,6 +169,10 @@ register("cnp-crowd", _cnp_crowd,
          "cnp-path that also sees every agent near it with its velocity, learned from vo")
 register("cnp-crowd-fallback", _guarded(_cnp_crowd, _vo, **CROWD_FALLBACK),
          "cnp-crowd guarded by vo")
+register("cnp-human", _cnp_human,
+         "cnp-crowd learned from real people's walks (ETH/UCY without ZARA02), not from an expert")
+register("cnp-human-fallback", _guarded(_cnp_human, _vo, **CROWD_FALLBACK),
+         "cnp-human guarded by vo")
 register("cnp-switch", _cnp_switch,
          "cnp-path where only obstacles are in view, cnp-crowd where people are")
 register("cnp-switch-fallback", _guarded(_cnp_switch, _vo, **CROWD_FALLBACK),
