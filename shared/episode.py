@@ -286,9 +286,10 @@ def _fallback_label(result: EpisodeResult, count: int) -> str:
 
 def draw_episode(ax, result: EpisodeResult, scenario: Scenario) -> dict[str, Any]:
     """Draw an episode on ``ax``: room, obstacles (with moving ones' tracks), pedestrians' tracks,
-    the global paths (earlier ones faint, the last with its 2-sigma band), the robot's track
-    coloured by time, the ticks the fallback drove (dots), start and goal. Returns the artists
-    by role (``track``, ``fallback``, ``path``, ``band``) for a colour bar or a check."""
+    the global paths (earlier ones faint, the last with its 2-sigma band), the track of the person
+    whose place the robot took (a scenario's ``reference``, dashed), the robot's track coloured by
+    time, the ticks the fallback drove (dots), start and goal. Returns the artists by role
+    (``track``, ``fallback``, ``path``, ``band``, ``reference``) for a colour bar or a check."""
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle, Polygon
 
@@ -318,6 +319,10 @@ def draw_episode(ax, result: EpisodeResult, scenario: Scenario) -> dict[str, Any
         ax.plot(track[:, 0], track[:, 1], lw=1.0, alpha=0.8, c=color)
         ax.plot(*track[0], marker="x", ms=5, c=color, ls="none")
         ax.add_patch(Circle(tuple(track[-1]), result.pedestrians[there, j, 2][-1], fc=color, alpha=0.4))
+    if scenario.reference:
+        person = np.asarray(scenario.reference, dtype=float)
+        artists["reference"], = ax.plot(person[:, 1], person[:, 2], c="black", lw=1.5, ls="--",
+                                        label="the person it replaced")
     xy = result.robot[:, :2]
     if len(xy) > 1:
         segments = np.stack([xy[:-1], xy[1:]], axis=1)
