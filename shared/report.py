@@ -44,6 +44,14 @@ MEAN_METRICS = (
     ("jerk", "jerk", False),
 )
 """(column, episode field, over successes only) of every averaged metric."""
+HUMAN_METRICS = (
+    ("displacement_mean", "displacement_mean", False),
+    ("displacement_final", "displacement_final", False),
+    ("human_path_ratio", "human_path_ratio", False),
+    ("human_time_ratio", "human_time_ratio", True),
+)
+"""The same for episodes in a real person's place (``socnav scenarios from-dataset``), beside the
+collision rate split by ``collision_by`` (``robot_collision_rate``, ``pedestrian_collision_rate``)."""
 
 
 class ResultsError(SocnavError, ValueError):
@@ -182,6 +190,12 @@ def planner_row(name: str, episodes_by_scene: dict[str, dict], expert: dict[str,
     for column, field, successes_only in MEAN_METRICS:
         row[column] = mean_interval(e.get(field) for e, o in zip(episodes, outcomes)
                                     if o is Outcome.SUCCESS or not successes_only)
+    if any("displacement_mean" in e for e in episodes):
+        for column, field, successes_only in HUMAN_METRICS:
+            row[column] = mean_interval(e.get(field) for e, o in zip(episodes, outcomes)
+                                        if o is Outcome.SUCCESS or not successes_only)
+        for who in ("robot", "pedestrian"):
+            row[f"{who}_collision_rate"] = wilson(sum(e.get("collision_by") == who for e in episodes), len(episodes))
     drivers = _drivers(episodes)
     row["drivers"] = drivers
     total = sum(drivers.values())

@@ -206,3 +206,26 @@ def test_an_evaluated_fallback_planner_names_its_expert(tmp_path):
     results = evaluate(suite, ["cnp-crowd-fallback"], progress=False)
     assert {e["fallback"] for e in results["episodes"]} == {"vo"}
     assert all(set(e["drivers"]) <= {"cnp-crowd", "vo"} for e in results["episodes"])
+
+
+def test_episodes_in_a_persons_place_get_the_human_columns():
+    from services.tools.report_cmd import HUMAN_COLUMNS, markdown
+
+    def episode(i, outcome, by, displacement):
+        return {"scenario": f"s{i}", "planner": "vo", "outcome": outcome, "time": 10.0, "path_length": 8.0,
+                "min_pedestrian_distance": 0.1, "min_obstacle_distance": None, "personal_space_time": 1.0,
+                "jerk": 1.0, "displacement_mean": displacement, "displacement_final": 2 * displacement,
+                "human_path_ratio": 1.1, "human_time_ratio": 1.5 if outcome == "success" else None,
+                "collision_by": by}
+    episodes = {e["scenario"]: e for e in (episode(0, "success", None, 1.0), episode(1, "collision", "robot", 2.0),
+                                           episode(2, "collision", "pedestrian", 3.0), episode(3, "success", None, 2.0))}
+    row = report.planner_row("vo", episodes, None)
+    assert row["robot_collision_rate"].value == pytest.approx(0.25)
+    assert row["pedestrian_collision_rate"].value == pytest.approx(0.25)
+    assert row["displacement_mean"].value == pytest.approx(2.0) and row["displacement_final"].value == pytest.approx(4.0)
+    assert row["human_time_ratio"].value == pytest.approx(1.5) and row["human_time_ratio"].n == 2, "successes only"
+    table = markdown([row])
+    assert all(title in table for _, title in HUMAN_COLUMNS)
+    plain = report.planner_row("vo", {k: {f: v for f, v in e.items() if f not in ("displacement_mean", "collision_by")}
+                                      for k, e in episodes.items()}, None)
+    assert "robot_collision_rate" not in plain and HUMAN_COLUMNS[0][1] not in markdown([plain])

@@ -33,6 +33,19 @@ COLUMNS = (
     ("jerk", "jerk (m/s³)"),
 )
 """(row key, Markdown header) of every estimate column, in table order."""
+HUMAN_COLUMNS = (
+    ("robot_collision_rate", "collisions, the robot's"),
+    ("pedestrian_collision_rate", "collisions, a person's"),
+    ("displacement_mean", "displacement from the person (m)"),
+    ("displacement_final", "final displacement (m)"),
+    ("human_path_ratio", "path / the person's"),
+    ("human_time_ratio", "time / the person's"),
+)
+"""The columns added where the episodes took a real person's place (shared.report.HUMAN_METRICS)."""
+
+
+def columns_of(rows: list[dict[str, Any]]) -> tuple[tuple[str, str], ...]:
+    return COLUMNS + HUMAN_COLUMNS if any("displacement_mean" in row for row in rows) else COLUMNS
 PLOTS = ("outcomes.png", "time_and_path.png", "distances.png", "personal_space.png", "drivers.png")
 
 
@@ -58,12 +71,13 @@ def _cell(estimate: report.Estimate, digits: int = 2) -> str:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The comparison table in Markdown, with a line on how to read it."""
     with_gap = any(row["gap"] is not None for row in rows)
-    header = ["planner", "episodes", *(title for _, title in COLUMNS), "expert share of ticks"]
+    columns = columns_of(rows)
+    header = ["planner", "episodes", *(title for _, title in columns), "expert share of ticks"]
     if with_gap:
         header += [f"Δ success vs {report.EXPERT}", f"Δ time to goal vs {report.EXPERT} (s)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
-        cells = [row["planner"], str(row["episodes"]), *(_cell(row[key]) for key, _ in COLUMNS),
+        cells = [row["planner"], str(row["episodes"]), *(_cell(row[key]) for key, _ in columns),
                  _fmt(row["expert_share"])]
         if with_gap:
             gap = row["gap"]
@@ -79,13 +93,18 @@ def markdown(rows: list[dict[str, Any]]) -> str:
              "min TTC (constant velocity) over episodes ever on a collision course. Expert share: ticks the "
              f"fallback expert drove. Δ vs {report.EXPERT}: paired on the scenes both ran; time over scenes "
              "both succeeded.")
+    if columns is not COLUMNS:
+        notes += (" In a real person's place: a collision is the robot's unless it stood or backed away; "
+                  "displacement (mean, final) from the person at the same time; path and time (successes) "
+                  "over the person's.")
     return "\n".join(lines) + "\n\n" + notes + "\n"
 
 
 def csv_rows(rows: list[dict[str, Any]]) -> tuple[list[str], list[dict[str, Any]]]:
     """Columns and one flat dict per planner: value, _low, _high (and _n for means) per estimate."""
     columns = ["planner", "episodes"]
-    for key, _ in COLUMNS:
+    estimates = columns_of(rows)
+    for key, _ in estimates:
         columns += [key, f"{key}_low", f"{key}_high", f"{key}_n"]
     columns += ["expert_share", "drivers", "paired_scenes", "success_rate_difference", "time_difference",
                 "time_difference_low", "time_difference_high", "time_difference_n"]
@@ -93,7 +112,7 @@ def csv_rows(rows: list[dict[str, Any]]) -> tuple[list[str], list[dict[str, Any]
     for row in rows:
         out: dict[str, Any] = {"planner": row["planner"], "episodes": row["episodes"],
                                "expert_share": row["expert_share"], "drivers": json.dumps(row["drivers"])}
-        for key, _ in COLUMNS:
+        for key, _ in estimates:
             estimate = row[key]
             out.update({key: estimate.value, f"{key}_low": estimate.low, f"{key}_high": estimate.high,
                         f"{key}_n": estimate.n})
