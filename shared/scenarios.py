@@ -211,6 +211,23 @@ def _check_track(i: int, pedestrian: PedestrianSpec, room: RoomSpec, robot_start
             raise _field_error(f"pedestrians[{i}].track", "overlaps the robot's start at time 0")
 
 
+def initial_pedestrian_states(scenario: Scenario) -> np.ndarray:
+    """(M, 5) x, y, radius, vx, vy at time 0 before any crowd model has stepped: everyone standing
+    at its start; a replayed pedestrian at its track's point at time 0, or at its first one with
+    radius 0 (not in the scene) if it comes later or has left (what the sim shows until the crowd
+    speaks)."""
+    rows = np.array([(p.start[0], p.start[1], p.radius, 0.0, 0.0) for p in scenario.pedestrians],
+                    dtype=float).reshape(-1, 5)
+    if scenario.pedestrian_model == REPLAY:
+        for j, p in enumerate(scenario.pedestrians):
+            times, xs, ys = (np.array(column) for column in zip(*p.track))
+            if times[0] <= 0.0 <= times[-1]:
+                rows[j, :2] = (np.interp(0.0, times, xs), np.interp(0.0, times, ys))
+            else:
+                rows[j, 2] = 0.0
+    return rows
+
+
 class Suite(BaseModel):
     model_config = _CONFIG
     scenarios: list[Scenario] = Field(min_length=1, max_length=MAX_SCENARIOS)

@@ -308,3 +308,18 @@ def test_cnp_human_is_rebuilt_from_the_other_scenes_and_drives(tmp_path):
     for name in ("cnp-human", "cnp-human-fallback"):
         result = run_episode(scenario, make(name, checkpoint=str(out)))
         assert np.all(np.isfinite(result.commands[:-1])), name
+
+
+def test_before_the_crowd_speaks_the_sim_shows_only_who_is_there_at_time_0():
+    # realtime: the sim steps on its own rows until the first pedestrians message arrives
+    late = [(1.0, -3.0, -3.0), (1.4, -3.0, -2.0)]   # comes at 1 s, at the robot's start
+    scenario = replay_scenario([TRACKS[0], [(1.0, 4.0, 4.0), (1.4, 4.0, 3.6)]])
+    scenario = scenario.model_copy(update={"pedestrians": [
+        scenarios.PedestrianSpec(start=t[0][1:], goal=t[-1][1:], track=t) for t in (TRACKS[0], late)]})
+    initial = scenarios.initial_pedestrian_states(scenario)
+    assert np.array_equal(initial[:, 2], [0.3, 0.0]) and np.allclose(initial[1, :2], [-3.0, -3.0])
+    sim = Simulator(scenario)
+    assert len(sim.view().pedestrians) == 1
+    for _ in range(10):
+        sim.step((0.0, 0.0, 0.0))
+    assert sim.outcome is None, "the one still to come touched nothing"

@@ -50,7 +50,7 @@ from services.sim.kinematics import RobotinoKinematics
 from shared.episode import DEFAULT_DT
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
-from shared.scenarios import GOAL_TOLERANCE, Scenario
+from shared.scenarios import GOAL_TOLERANCE, Scenario, initial_pedestrian_states
 
 ROBOT_MASS = 20.0
 DEFAULT_SUBSTEPS = 2
@@ -117,8 +117,7 @@ class Simulator:
         self._obstacles = np.array([(o.center[0], o.center[1], o.radius, o.velocity[0], o.velocity[1])
                                     for o in scenario.obstacles], dtype=float).reshape(-1, 5)
         self._moving = [i for i, o in enumerate(scenario.obstacles) if o.moving]
-        self._pedestrians = np.array([(p.start[0], p.start[1], p.radius, 0.0, 0.0)
-                                      for p in scenario.pedestrians], dtype=float).reshape(-1, 5)
+        self._pedestrians = initial_pedestrian_states(scenario)
         self._ped_target: np.ndarray | None = None
         self._replayed = scenario.pedestrian_model == "replay"
         self._build_space(scenario)
@@ -179,6 +178,8 @@ class Simulator:
             body.position = (x, y)
             shape = pymunk.Circle(body, r)
             shape.collision_type = _PEDESTRIAN
+            if r <= 0.0:
+                shape.filter = _ABSENT
             space.add(body, shape)
             self._ped_shapes.append(shape)
             self._labels[shape] = f"pedestrian:{j}"
