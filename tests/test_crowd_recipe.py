@@ -116,3 +116,17 @@ def test_the_shipped_crowd_model_is_the_recipes_last_stage():
         assert name.endswith(f"{stage}-{spec.name}.npz"), (name, stage, spec.name)
     assert shipped.meta["init"]["path"].endswith(f"-round{RECIPE.rounds - 1}.pt")
     assert weights_digest(shipped.arrays) == SHIPPED_DIGEST
+
+
+def test_a_recipe_with_a_final_stage_trains_a_fresh_model_on_everything_collected(tmp_path):
+    recipe = Recipe(**{**TINY.__dict__, "rounds": 1, "final": {"steps": 5}})
+    lines: list[str] = []
+    stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", recipe, progress=False, jobs=1,
+                           report=lines.append, **SMALL)
+    assert list(stages) == ["base", "round1", "final", "out"] and any(line.startswith("final validation") for line in lines)
+    final = read_checkpoint(tmp_path / "cnp_crowd.pt")
+    assert final.meta.get("init") is None and final.meta["train"]["steps"] == 5, "from scratch, with the final options"
+    assert final.meta["train"]["seed"] == recipe.seed
+    names = [d["path"].rsplit("/", 1)[1] for d in final.meta["data"]["datasets"]]
+    assert names == recipe.final_datasets()
+    assert weights_digest(final.arrays) == weights_digest(read_checkpoint(stages["final"]["model"]).arrays)

@@ -9,6 +9,10 @@
    ``vo`` labels every state it visits, and the model is fine-tuned (``init``) on everything
    collected so far (:attr:`Recipe.tune`). Its own mistakes are what it learns from: the states
    just before a collision are ones the expert never visited.
+4. **Final model** (when the recipe has :attr:`Recipe.final`): a fresh model trained from scratch on
+   everything collected (the demonstrations and every round's states), which DAgger's analysis
+   allows (any policy trained on the aggregate) and which learns the aggregate better than the
+   last round's short fine-tuning; it is the recipe's output, validated like every stage.
 
 After each stage the model drives ``cnp-nofallback`` on the validation scenes (:attr:`Recipe.validation`,
 seeds disjoint from training and from the reported suites) and its success and collision rates are
@@ -28,7 +32,7 @@ import hashlib
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +100,8 @@ class Recipe:
     seed: int = 0
     validation: tuple[CrowdData, ...] = (CrowdData("circle-crossing", 100, 3030),
                                          CrowdData("circle-crossing", 50, 3030, humans=20))
+    final: dict[str, Any] | None = None
+    """Training options of a final model from scratch on the aggregate (None: the last round's model is the output)."""
 
     def demonstration_file(self, spec: CrowdData) -> str:
         """The file name of ``vo``'s demonstrations of ``spec``."""
@@ -119,6 +125,10 @@ CANDIDATE_RECIPE = Recipe(kind="crowd-candidates", demonstrations=DEMONSTRATIONS
                           tune={"steps": 2000, "lr": 3e-4, "warmup": 100, "threads": 2})
 """The candidate scorer's recipe: ``vo``'s demonstrations of the families with people (the crowd
 model drives only where people are in view), then two DAgger rounds."""
+
+CANDIDATE_FINAL_RECIPE = replace(CANDIDATE_RECIPE, final={"steps": 12000, "threads": 2})
+"""The candidate scorer's recipe with a final model of 12000 steps from scratch on the aggregate
+(seed 0, two threads), chosen on the validation suites (docs/crowds.md)."""
 
 RECIPE = GAUSSIAN_RECIPE
 """The shipped model's recipe. The candidate scorer's drives better alone but not behind the guard,
@@ -182,6 +192,14 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
                                          "driver_success_rate": driven, "metrics": meta["metrics"],
                                          "validation": validate(model, recipe.validation, jobs, progress, report,
                                                                 f"round {round_index}")}
+    if recipe.final is not None:
+        began = time.perf_counter()
+        model = work / f"{recipe.kind}-final.pt"
+        meta = trained(model, data, recipe.seed, progress, report, recipe.kind,
+                       **{**recipe.model, **recipe.final, **overrides})
+        stages["final"] = {"model": str(model), "seconds": round(time.perf_counter() - began, 1),
+                           "metrics": meta["metrics"],
+                           "validation": validate(model, recipe.validation, jobs, progress, report, "final")}
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     partial.write_bytes(model.read_bytes())
