@@ -119,11 +119,11 @@ def test_the_shipped_crowd_model_is_the_recipes_last_stage():
 
 
 def test_a_recipe_with_a_final_stage_trains_a_fresh_model_on_everything_collected(tmp_path):
-    recipe = Recipe(**{**TINY.__dict__, "rounds": 1, "final": {"steps": 5}})
+    recipe = Recipe(**{**TINY.__dict__, "rounds": 0, "final": {"steps": 5}})
     lines: list[str] = []
     stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", recipe, progress=False, jobs=1,
                            report=lines.append, **SMALL)
-    assert list(stages) == ["base", "round1", "final", "out"] and any(line.startswith("final validation") for line in lines)
+    assert list(stages) == ["base", "final", "out"] and any(line.startswith("final validation") for line in lines)
     final = read_checkpoint(tmp_path / "cnp_crowd.pt")
     assert final.meta.get("init") is None and final.meta["train"]["steps"] == 5, "from scratch, with the final options"
     assert final.meta["train"]["seed"] == recipe.seed

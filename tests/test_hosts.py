@@ -186,6 +186,7 @@ def test_cutting_the_link_stops_the_robot_and_restoring_it_resumes_without_resta
     assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] >= 1
 
 
+@pytest.mark.slow  # 10 s; tests/test_launch.py's killed node restarted by its policy is the default tier's
 def test_a_planner_on_the_other_host_takes_over_when_the_first_is_killed(namespaces, tmp_path, processes):
     """Planner 1 (sfm) next to the sim on the laptop drives; planner 2 (vo) starts on the robot
     host; planner 1 is SIGKILLed; planner 2's commands carry on and the robot never stops."""

@@ -276,6 +276,7 @@ def test_people_become_demonstrations_of_what_they_did(tmp_path):
     assert np.allclose(data.start, [[0.0, 0.0]]) and np.allclose(data.goal, [[4.8, 0.0]])
 
 
+@pytest.mark.slow  # a whole scene; collection from a tiny track set is the default tier's
 def test_collect_from_dataset_writes_every_person_of_the_scene(tmp_path):
     from shared.dataset import Demonstrations
 
@@ -285,11 +286,15 @@ def test_collect_from_dataset_writes_every_person_of_the_scene(tmp_path):
     data = Demonstrations.load(out)
     assert len(data) == len(people.eligible(people.load_scene("zara01"), crowd=0))
     assert data.meta["source"] == "people" and data.meta["scenes"] == ["zara01"]
+
+
+def test_collect_from_dataset_refuses_an_expert_s_options(tmp_path):
     refused = socnav("collect", "--from-dataset", "zara01", "--family", "paper", "--out", str(tmp_path / "x.npz"))
     assert refused.returncode == 2 and "--family: not with --from-dataset" in refused.stderr
     assert not (tmp_path / "x.npz").exists()
 
 
+@pytest.mark.slow  # trains (tiny); the shipped cnp_human.pt is held to the planner contract in the default tier
 def test_cnp_human_is_rebuilt_from_the_other_scenes_and_drives(tmp_path):
     from services.learning.from_people import rebuild_human
     from shared.checkpoint_file import read_checkpoint
