@@ -89,35 +89,42 @@ class ReplayCrowd:
 
     def _table_from(self, now: float, dt: float) -> np.ndarray:
         """(K, M, 5) the states at now, now + dt, ... (the clock added up as :meth:`step` does)
-        until everyone has left, one tick past it, at least two ticks: per pedestrian, its track
-        interpolated at every tick at once, as :meth:`_at` does one tick."""
-        times = [now]
+        until everyone has left, one tick past it, at least two ticks: every pedestrian's track
+        interpolated at every tick it is in the scene at once, as :meth:`_at` does one tick."""
         horizon = float(self._last_time.max(initial=now)) + dt
-        while times[-1] < horizon or len(times) < 2:
-            times.append(times[-1] + dt)
-        ticks = self._table_times = np.array(times)
-        by_person = np.zeros((self._m, len(ticks) - 1, 5))
+        steps = max(1, int(np.ceil((horizon - now) / dt)) + 1)
+        ticks = np.add.accumulate(np.r_[now, np.full(steps, dt)])   # in order, as step() adds them up
+        ticks = self._table_times = ticks[:max(2, int(np.searchsorted(ticks, horizon, side="left")) + 1)]
         later = ticks[1:]
-        for j in range(self._m):
-            n = self._last[j] + 1
-            t, points = self._times[j, :n], self._points[j, :n]
-            first = int(np.searchsorted(later, t[0] - PRESENT_TOLERANCE, side="left"))
-            last = int(np.searchsorted(later, t[-1] + PRESENT_TOLERANCE, side="right"))
-            rows = by_person[j]
-            if last <= first:   # gone before this table: it stays where it was
-                rows[:, :2] = self._states[j, :2]
-                continue
-            span = later[first:last]
-            segment = np.clip(np.searchsorted(t, span, side="right") - 1, 0, n - 2)
-            rows[:first, :2] = points[0]
-            rows[first:last, 0] = np.interp(span, t, points[:, 0])
-            rows[first:last, 1] = np.interp(span, t, points[:, 1])
-            rows[first:last, 2] = self._radius[j]
-            rows[first:last, 3:5] = (points[1:] - points[:-1])[segment] / (t[1:] - t[:-1])[segment, None]
-            rows[last:, :2] = rows[last - 1, :2]
-        table = np.empty((len(ticks), self._m, 5))
+        m, count = self._m, len(later)
+        table = np.zeros((len(ticks), m, 5))
         table[0] = self._states
-        table[1:] = by_person.transpose(1, 0, 2)
+        rows = table[1:]
+        first = np.searchsorted(later, self._first_time - PRESENT_TOLERANCE, side="left")
+        last = np.searchsorted(later, self._last_time + PRESENT_TOLERANCE, side="right")
+        lengths = np.maximum(last - first, 0)
+        owner, index = _spans(first, lengths)
+        at = later[index]
+        segment = np.empty(len(at), dtype=np.int64)
+        offsets = np.cumsum(lengths) - lengths
+        for j in np.flatnonzero(lengths):   # each track's own samples: the one search per person
+            chunk = slice(offsets[j], offsets[j] + lengths[j])
+            segment[chunk] = np.searchsorted(self._times[j, :self._last[j] + 1], at[chunk], side="right") - 1
+        segment = np.clip(segment, 0, self._last[owner] - 1)
+        a, b = self._times[owner, segment], self._times[owner, segment + 1]
+        p, q = self._points[owner, segment], self._points[owner, segment + 1]
+        fraction = np.clip((at - a) / (b - a), 0.0, 1.0)
+        rows[index, owner, :2] = p + fraction[:, None] * (q - p)
+        rows[index, owner, 2] = self._radius[owner]
+        rows[index, owner, 3:5] = (q - p) / (b - a)[:, None]
+        there = lengths > 0
+        waiting = np.where(there, first, 0)   # ticks before it appears: at its first sample
+        owner, index = _spans(np.zeros(m, dtype=np.int64), waiting)
+        rows[index, owner, :2] = self._points[owner, 0]
+        gone = np.where(there, last, 0)       # ticks after it left (all, if it had left): where it was last
+        held = np.where(there[:, None], rows[np.maximum(last - 1, 0), np.arange(m), :2], self._states[:, :2])
+        owner, index = _spans(gone, count - gone)
+        rows[index, owner, :2] = held[owner]
         return table
 
     def _at(self, t: float, previous: np.ndarray | None = None) -> np.ndarray:
@@ -143,3 +150,10 @@ class ReplayCrowd:
         states[:, 2] = np.where(present, self._radius, 0.0)
         states[:, 3:5] = np.where(present[:, None], (q - p) / span[:, None], 0.0)
         return states
+
+
+def _spans(starts: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(owner, index) of every tick index ``starts[j] .. starts[j] + lengths[j] - 1`` of each j."""
+    owner = np.repeat(np.arange(len(lengths)), lengths)
+    offsets = np.cumsum(lengths) - lengths
+    return owner, np.arange(int(lengths.sum())) - np.repeat(offsets, lengths) + np.repeat(starts, lengths)
