@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from shared.errors import ConfigError
-from shared.metrics import collision_by, episode_metrics, human_metrics
+from shared.metrics import collision_cause, episode_metrics, human_metrics
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import Scenario
@@ -183,10 +183,8 @@ class EpisodeRecorder:
         if self.scenario.reference:
             metrics |= human_metrics(columns["times"], columns["robot"], self.scenario.reference, outcome,
                                      metrics["time"], metrics["path_length"])
-            hit = collided_with.split(":") if outcome is Outcome.COLLISION and collided_with else None
-            metrics["collision_by"] = None if hit is None else (
-                collision_by(columns["robot"][-1], columns["peds"][-1, int(hit[1])]) if hit[0] == "pedestrian"
-                else "robot")
+            metrics["collision_by"] = collision_cause(collided_with if outcome is Outcome.COLLISION else None,
+                                                      columns["robot"][-1], columns["peds"][-1])
         return EpisodeResult(scenario=self.scenario.name, outcome=outcome, metrics=metrics,
                              times=columns["times"], robot=columns["robot"], pedestrians=columns["peds"],
                              obstacles=columns["obs"], commands=columns["commands"], twists=columns["twists"],

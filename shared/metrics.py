@@ -216,6 +216,16 @@ def collision_by(robot: np.ndarray, pedestrian: np.ndarray) -> str:
     return "robot"
 
 
+def collision_cause(collided_with: str | None, robot: np.ndarray, pedestrians: np.ndarray) -> str | None:
+    """:func:`collision_by` for the sim's ``collided_with`` label (``pedestrian:j``, ``obstacle:i``,
+    ``wall``) at the episode's last state (robot (6,), pedestrians (M, 5)); ``robot`` for anything
+    but a pedestrian, None without a collision."""
+    if not collided_with:
+        return None
+    kind, _, index = collided_with.partition(":")
+    return collision_by(robot, pedestrians[int(index)]) if kind == "pedestrian" else "robot"
+
+
 def human_metrics(times, robot_xy, reference, outcome: Outcome | str, time: float, path_length: float
                   ) -> dict[str, float | None]:
     """The episode against the person whose place the robot took (``reference`` (K, 3) t, x, y):

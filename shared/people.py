@@ -194,6 +194,15 @@ DECIMALS = 6
 """Times and positions in the scenario files are rounded to this many decimals."""
 
 
+def closest_approach(track: Track, other: Track) -> float:
+    """m, centre to centre: how close ``other`` came to ``track`` at ``track``'s samples while both
+    were there (inf if they never were)."""
+    shared = track.times[(track.times >= other.start) & (track.times <= other.end)]
+    if not len(shared):
+        return math.inf
+    return float(np.hypot(*(other.position_at(shared) - track.position_at(shared)).T).min())
+
+
 def crowd_around(scene: Scene, track: Track) -> tuple[int, float]:
     """How many others came within CROWD_RADIUS of ``track`` while it walked, and the clearance
     (m, centre to centre) of the nearest other at its start (inf for none)."""
@@ -201,11 +210,7 @@ def crowd_around(scene: Scene, track: Track) -> tuple[int, float]:
     for other in scene.tracks.values():
         if other.person == track.person or other.end < track.start or other.start > track.end:
             continue
-        shared = track.times[(track.times >= other.start) & (track.times <= other.end)]
-        if not len(shared):
-            continue
-        gaps = np.hypot(*(other.position_at(shared) - track.position_at(shared)).T)
-        near += int(gaps.min() <= CROWD_RADIUS)
+        near += int(closest_approach(track, other) <= CROWD_RADIUS)
         if other.start <= track.start <= other.end:
             start_gap = min(start_gap, float(np.hypot(*(other.position_at(track.start) - track.positions[0]))))
     return near, start_gap
@@ -251,10 +256,8 @@ def replacement_scenario(scene: Scene, person: int, seed: int = 0) -> Scenario:
         if last - first < 2:
             continue
         samples = _samples(other.times[first:last] - begin, other.positions[first:last])
-        shared = track.times[(track.times >= other.start) & (track.times <= other.end)]
-        closest = float(np.hypot(*(other.position_at(shared) - track.position_at(shared)).T).min()) \
-            if len(shared) else math.inf
-        people.append((closest, PedestrianSpec(start=samples[0][1:], goal=samples[-1][1:], track=samples)))
+        spec = PedestrianSpec(start=samples[0][1:], goal=samples[-1][1:], track=samples)
+        people.append((closest_approach(track, other), spec))
     if len(people) > MAX_PEDESTRIANS:
         people = sorted(people, key=lambda item: item[0])[:MAX_PEDESTRIANS]
     reference = _samples(track.times - begin, track.positions)

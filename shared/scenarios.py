@@ -167,7 +167,8 @@ class Scenario(BaseModel):
                 raise _field_error(f"obstacles[{i}].center", "overlaps the robot's goal")
         for j in range(1, len(self.reference)):
             if not self.reference[j][0] > self.reference[j - 1][0]:
-                raise _field_error(f"reference[{j}]", f"t {self.reference[j][0]} does not follow {self.reference[j - 1][0]}")
+                raise _field_error(f"reference[{j}]",
+                                   f"t {self.reference[j][0]} does not follow {self.reference[j - 1][0]}")
         if self.pedestrian_model != REPLAY and len(self.pedestrians) > MAX_ITEMS:
             raise _field_error("pedestrians", f"{len(self.pedestrians)} pedestrians: at most {MAX_ITEMS} "
                                               f"walk by {self.pedestrian_model} (more only replayed)")
@@ -324,7 +325,8 @@ _PEDESTRIAN_OMITTED_AT_DEFAULT = {"sees_robot": True, "track": []}
 
 def scenario_dict(scenario: Scenario) -> dict:
     """One scenario as JSON data. Fields added after the first files (``pedestrian_model``,
-    ``reference``, ``sees_robot``, ``track``) are left out at their defaults, so older files and goldens keep their bytes."""
+    ``reference``, ``sees_robot``, ``track``) are left out at their defaults, so older files and
+    goldens keep their bytes."""
     data = scenario.model_dump(mode="json")
     for key, default in _OMITTED_AT_DEFAULT.items():
         if data.get(key) == default:

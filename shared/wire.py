@@ -44,7 +44,6 @@ def pedestrians_array(message: Pedestrians) -> np.ndarray:
     return np.array([(p.x, p.y, p.radius, p.vx, p.vy) for p in message.pedestrians], dtype=float).reshape(-1, 5)
 
 
-
 def pedestrian_slots(message: Pedestrians, previous: np.ndarray) -> np.ndarray:
     """(M, 5) every pedestrian's row by ``id``, as the crowd's states, for a crowd whose people come
     and go (replayed): one the message leaves out (not in the scene) keeps its row of ``previous``

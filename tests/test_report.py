@@ -218,11 +218,13 @@ def test_episodes_in_a_persons_place_get_the_human_columns():
                 "human_path_ratio": 1.1, "human_time_ratio": 1.5 if outcome == "success" else None,
                 "collision_by": by}
     episodes = {e["scenario"]: e for e in (episode(0, "success", None, 1.0), episode(1, "collision", "robot", 2.0),
-                                           episode(2, "collision", "pedestrian", 3.0), episode(3, "success", None, 2.0))}
+                                           episode(2, "collision", "pedestrian", 3.0),
+                                           episode(3, "success", None, 2.0))}
     row = report.planner_row("vo", episodes, None)
     assert row["robot_collision_rate"].value == pytest.approx(0.25)
     assert row["pedestrian_collision_rate"].value == pytest.approx(0.25)
-    assert row["displacement_mean"].value == pytest.approx(2.0) and row["displacement_final"].value == pytest.approx(4.0)
+    assert row["displacement_mean"].value == pytest.approx(2.0)
+    assert row["displacement_final"].value == pytest.approx(4.0)
     assert row["human_time_ratio"].value == pytest.approx(1.5) and row["human_time_ratio"].n == 2, "successes only"
     table = markdown([row])
     assert all(title in table for _, title in HUMAN_COLUMNS)

@@ -4,14 +4,16 @@ For a person of an ETH/UCY scene (:mod:`shared.people`) the episode is the one i
 takes its place (:func:`shared.people.replacement_scenario`), sampled every control period from
 the person's start to its end: the robot's state is the person's position and velocity, the other
 people are the replayed crowd of that episode, the nearest ``MAX_AGENTS`` in the scene at each
-sample (all a local planner reads; rows of radius 0 pad), and the label is the person's velocity over the next period (a world-frame
-twist, omega 0) - what the person did, in the dataset format the local planners train on
+sample (all a local planner reads; rows of radius 0 pad), and the label is the person's velocity
+over the next period (a world-frame twist, omega 0) - what the person did, in the dataset format
+the local planners train on
 (:mod:`shared.dataset`). People walk faster than the Robotino may drive; labels are kept as
 walked, and the planners' speed limit applies when they drive.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +36,8 @@ def demonstration(scene: people.Scene, person: int, dt: float = DEFAULT_DT) -> D
     position = track.position_at(track.start + times)
     ahead = track.position_at(track.start + np.minimum(times + dt, duration))
     label = (ahead - position) / dt
-    label[-1] = label[-2] if ticks >= 1 else label[-1]
+    if ticks >= 1:   # nothing ahead of the last sample: it keeps the velocity it came with
+        label[-1] = label[-2]
     robot = np.zeros((len(times), 6))
     robot[:, :2] = position
     robot[:, 2] = scenario.robot.start_theta
@@ -78,8 +81,6 @@ def rebuild_human(work: str | Path, out: str | Path, held_out: str = HELD_OUT, p
                   seed: int = 0, root: Path | str = people.DATA, **overrides) -> dict:
     """``cnp-human`` of the fold without ``held_out``: the other four scenes' people (of ``root``)
     collected into ``work`` (reused when there), a ``crowd-local`` model trained on them written to ``out``."""
-    import time
-
     from services.learning.train import train
 
     if held_out not in people.SCENES:

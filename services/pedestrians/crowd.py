@@ -12,6 +12,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from shared.scenarios import REPLAY
+
 
 @runtime_checkable
 class Crowd(Protocol):
@@ -50,7 +52,7 @@ def make_crowd(scenario) -> Crowd:
     if scenario.pedestrian_model == "orca":
         from services.pedestrians.orca import OrcaCrowd
         return OrcaCrowd(scenario)
-    if scenario.pedestrian_model == "replay":
+    if scenario.pedestrian_model == REPLAY:
         from services.pedestrians.replay import ReplayCrowd
         return ReplayCrowd(scenario)
     from services.pedestrians.core import PedestrianCrowd

@@ -5,8 +5,9 @@ At time t a pedestrian is in the scene from its first sample's time to its last 
 linear interpolation of its track, moving at the velocity of the segment it is on; outside that
 span it is not in the scene: its row has radius 0 and stands where it was last (at the track's
 first sample before it appears; where the last tick in the scene left it after), as the sim
-keeps a row the pedestrians service leaves out of its message (:func:`shared.wire.pedestrian_slots`). The sim
-keeps such a row out of every view, contact and metric, so people appear and leave when they did.
+keeps a row the pedestrians service leaves out of its message (:func:`shared.wire.pedestrian_slots`).
+The sim keeps such a row out of every view, contact and metric, so people appear and leave when
+they did.
 Replayed people react to nothing (neither the robot nor each other): what they do is what was
 recorded, so the same scenario gives the same states bit for bit, in process or as a service.
 """
@@ -63,12 +64,8 @@ class ReplayCrowd:
     @property
     def targets(self) -> np.ndarray:
         """(M, 2) the next sample each pedestrian walks towards (the last one once it has left)."""
-        ahead = np.minimum(self._segment + 1, self._last)
+        ahead = np.minimum((self._times <= self.time + PRESENT_TOLERANCE).sum(axis=1), self._last)
         return self._points[self._rows, ahead].copy()
-
-    def present(self) -> np.ndarray:
-        """(M,) bool: who is in the scene now."""
-        return self._states[:, 2] > 0.0
 
     def states(self) -> np.ndarray:
         """(M, 5) float64: x, y, radius (0 for one not in the scene), vx, vy."""

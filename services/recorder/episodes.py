@@ -47,6 +47,7 @@ from shared.planning import (
     twist_to_command,
     view_from_messages,
 )
+from shared.scenarios import REPLAY, initial_pedestrian_states
 from shared.wire import pedestrian_slots
 
 
@@ -173,8 +174,8 @@ def episode_result(episode: RecordedEpisode, scenario, outcome: Outcome, collide
     drove each tick (the commands' ``source``) and each new path from the tick it came with.
     ``scenario`` (shared.scenarios.Scenario) fixes the obstacle and pedestrian layout."""
     recorder = EpisodeRecorder(scenario, len(episode.seqs))
-    replayed = scenario.pedestrian_model == "replay"
-    rows = np.array([(p.start[0], p.start[1], 0.0, 0.0, 0.0) for p in scenario.pedestrians], dtype=float).reshape(-1, 5)
+    replayed = scenario.pedestrian_model == REPLAY
+    rows = initial_pedestrian_states(scenario)
     for k in episode.seqs:
         view = episode.view(k)
         if replayed:

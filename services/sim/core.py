@@ -16,7 +16,8 @@ tick each pedestrian body moves in a straight line from its current position to 
 body velocity is the displacement over ``dt``); afterwards :meth:`pedestrians` returns the target
 exactly. Without a new target a pedestrian keeps its last velocity (dead reckoning). A state
 of radius 0 is a pedestrian not in the scene (a replayed person before it appears or after it
-left; other crowds' radii must be positive): it touches nothing, and :meth:`view` leaves it out, so planners see only who is there.
+left; other crowds' radii must be positive): it touches nothing, and :meth:`view` leaves it out,
+so planners see only who is there.
 
 Outcomes (the contract in ARCHITECTURE.md), checked after every substep:
 
@@ -50,7 +51,7 @@ from services.sim.kinematics import RobotinoKinematics
 from shared.episode import DEFAULT_DT
 from shared.outcomes import Outcome
 from shared.planning import ROBOT_RADIUS, WorldView
-from shared.scenarios import GOAL_TOLERANCE, Scenario, initial_pedestrian_states
+from shared.scenarios import GOAL_TOLERANCE, REPLAY, Scenario, initial_pedestrian_states
 
 ROBOT_MASS = 20.0
 DEFAULT_SUBSTEPS = 2
@@ -119,7 +120,7 @@ class Simulator:
         self._moving = [i for i, o in enumerate(scenario.obstacles) if o.moving]
         self._pedestrians = initial_pedestrian_states(scenario)
         self._ped_target: np.ndarray | None = None
-        self._replayed = scenario.pedestrian_model == "replay"
+        self._replayed = scenario.pedestrian_model == REPLAY
         self._build_space(scenario)
         self._static_obstacles = [(i, x, y, r) for i, (x, y, r, _, _) in enumerate(self._obstacles.tolist())
                                   if i not in self._moving]

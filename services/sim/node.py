@@ -59,6 +59,7 @@ from shared.node import (
 )
 from shared.outcomes import STOPPED, Outcome
 from shared.planning import base_to_world
+from shared.scenarios import REPLAY
 from shared.status import StatusReporter
 from shared.topics import TOPICS
 from shared.wire import obstacles_message, pedestrian_slots, pedestrians_array, robot_message
@@ -232,7 +233,7 @@ class SimNode:
     def _pedestrian_rows(self, message):
         """The crowd's message as the sim's rows: in order for a generated crowd (the sim checks
         the count), by id for replayed people, who come and go."""
-        if self.scenario.pedestrian_model == "replay":
+        if self.scenario.pedestrian_model == REPLAY:
             return pedestrian_slots(message, self.sim.pedestrians())
         return pedestrians_array(message)
 
@@ -288,7 +289,7 @@ class SimNode:
         peds_now, peds_next = self.store.get("world/pedestrians", k), self.store.get("world/pedestrians", k + 1)
         if self.has_crowd:
             count = len(self.scenario.pedestrians)
-            replayed = self.scenario.pedestrian_model == "replay"
+            replayed = self.scenario.pedestrian_model == REPLAY
             for message in (peds_now, peds_next):
                 if message is None:
                     continue

@@ -105,7 +105,8 @@ def run_people(args: argparse.Namespace) -> int:
                                       ("--driver", args.driver), ("--count", args.count), ("--seed", args.seed))
              if value is not None]
     if given:
-        raise ConfigError(f"{', '.join(given)}: not with --from-dataset (every person of the scenes is a demonstration)")
+        raise ConfigError(f"{', '.join(given)}: not with --from-dataset "
+                          "(every person of the scenes is a demonstration)")
     data = collect_people(list(dict.fromkeys(args.from_dataset)), dt=args.dt)
     data.save(args.out)
     print(f"wrote {len(data)} demonstrations of people ({data.samples} samples; scenes "
