@@ -100,26 +100,32 @@ def test_the_candidate_scorers_recipe_runs_small_and_names_its_stages_by_kind(tm
 
 
 def test_the_shipped_crowd_model_is_the_recipes_last_stage():
-    """The shipped ``cnp_crowd.pt`` was made by :data:`RECIPE`: its kind, its last round's seed and
-    training options, the recipe's datasets in the recipe's order, fine-tuned from the round before,
-    and the weights whose digest the recipe records."""
+    """The shipped ``cnp_crowd.pt`` was made by :data:`RECIPE`: its kind, its last stage's seed and
+    training options, the recipe's datasets in the recipe's order, fine-tuned from the round before
+    (or, with a final stage, from scratch), and the weights whose digest the recipe records."""
     shipped = read_checkpoint(REPO / models_cmd.CROWD)
     train = shipped.meta["train"]
     assert shipped.meta["kind"] == train["kind"] == RECIPE.kind
-    assert train["seed"] == RECIPE.seed + RECIPE.rounds
-    assert {k: train[k] for k in RECIPE.tune} == RECIPE.tune
+    if RECIPE.final is None:
+        assert train["seed"] == RECIPE.seed + RECIPE.rounds
+        assert {k: train[k] for k in RECIPE.tune} == RECIPE.tune
+        assert shipped.meta["init"]["path"].endswith(f"-round{RECIPE.rounds - 1}.pt")
+    else:
+        assert train["seed"] == RECIPE.seed and {k: train[k] for k in RECIPE.final} == RECIPE.final
+        assert shipped.meta.get("init") is None
     names = [d["path"].rsplit("/", 1)[1] for d in shipped.meta["data"]["datasets"]]
-    stages = [("vo", spec) for spec in RECIPE.demonstrations] + [
-        (f"dagger{r}", spec) for r in range(1, RECIPE.rounds + 1) for spec in RECIPE.dagger]
+    stages = ([("vo", spec) for spec in RECIPE.demonstrations]
+              + [(f"dagger{r}", spec) for r in range(1, RECIPE.rounds + 1) for spec in RECIPE.dagger]
+              + [("vo", spec) for spec in (RECIPE.final_demonstrations if RECIPE.final else ())])
     assert len(names) == len(stages) == len(RECIPE.final_datasets())
     for name, (stage, spec) in zip(names, stages):  # each stage's file, by scene set and round
         assert name.endswith(f"{stage}-{spec.name}.npz"), (name, stage, spec.name)
-    assert shipped.meta["init"]["path"].endswith(f"-round{RECIPE.rounds - 1}.pt")
     assert weights_digest(shipped.arrays) == SHIPPED_DIGEST
 
 
 def test_a_recipe_with_a_final_stage_trains_a_fresh_model_on_everything_collected(tmp_path):
-    recipe = Recipe(**{**TINY.__dict__, "rounds": 0, "final": {"steps": 5}})
+    recipe = Recipe(**{**TINY.__dict__, "rounds": 0, "final": {"steps": 5},
+                       "final_demonstrations": (CrowdData("paper", 1, 14),)})
     lines: list[str] = []
     stages = rebuild_crowd(tmp_path / "work", tmp_path / "cnp_crowd.pt", recipe, progress=False, jobs=1,
                            report=lines.append, **SMALL)
@@ -128,5 +134,7 @@ def test_a_recipe_with_a_final_stage_trains_a_fresh_model_on_everything_collecte
     assert final.meta.get("init") is None and final.meta["train"]["steps"] == 5, "from scratch, with the final options"
     assert final.meta["train"]["seed"] == recipe.seed
     names = [d["path"].rsplit("/", 1)[1] for d in final.meta["data"]["datasets"]]
-    assert names == recipe.final_datasets()
+    assert names == recipe.final_datasets() and names[-1] == "vo-paper-1-s14.npz", "the final stage's own demonstrations last"
+    base = [d["path"].rsplit("/", 1)[1] for d in read_checkpoint(stages["base"]["model"]).meta["data"]["datasets"]]
+    assert "vo-paper-1-s14.npz" not in base, "only the final stage learns them"
     assert weights_digest(final.arrays) == weights_digest(read_checkpoint(stages["final"]["model"]).arrays)

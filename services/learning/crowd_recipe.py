@@ -102,6 +102,9 @@ class Recipe:
                                          CrowdData("circle-crossing", 50, 3030, humans=20))
     final: dict[str, Any] | None = None
     """Training options of a final model from scratch on the aggregate (None: the last round's model is the output)."""
+    final_demonstrations: tuple[CrowdData, ...] = ()
+    """``vo``'s demonstrations that only the final stage adds (families the rounds do not drive,
+    e.g. the obstacle rooms, so that the model knows obstacles and people in view at once)."""
 
     def demonstration_file(self, spec: CrowdData) -> str:
         """The file name of ``vo``'s demonstrations of ``spec``."""
@@ -112,9 +115,11 @@ class Recipe:
         return spec.file_name(f"{self.kind}-dagger{round_index}")
 
     def final_datasets(self) -> list[str]:
-        """The file names the last stage trains on, in order: the demonstrations, then every round's."""
-        return [self.demonstration_file(spec) for spec in self.demonstrations] + [
-            self.dagger_file(spec, r) for r in range(1, self.rounds + 1) for spec in self.dagger]
+        """The file names the last stage trains on, in order: the demonstrations, every round's
+        states, then the final stage's own demonstrations."""
+        return ([self.demonstration_file(spec) for spec in self.demonstrations]
+                + [self.dagger_file(spec, r) for r in range(1, self.rounds + 1) for spec in self.dagger]
+                + ([self.demonstration_file(spec) for spec in self.final_demonstrations] if self.final else []))
 
 
 GAUSSIAN_RECIPE = Recipe()
@@ -129,6 +134,11 @@ model drives only where people are in view), then two DAgger rounds."""
 CANDIDATE_FINAL_RECIPE = replace(CANDIDATE_RECIPE, final={"steps": 12000, "threads": 2})
 """The candidate scorer's recipe with a final model of 12000 steps from scratch on the aggregate
 (seed 0, two threads), chosen on the validation suites (docs/crowds.md)."""
+
+CANDIDATE_ROOMS_RECIPE = replace(CANDIDATE_FINAL_RECIPE, final_demonstrations=DEMONSTRATIONS[:3])
+""":data:`CANDIDATE_FINAL_RECIPE` whose final model also learns ``vo``'s demonstrations in the
+obstacle rooms (``paper``, ``multi``, ``multi-static``), where the crowd model meets an obstacle
+and a person at once."""
 
 RECIPE = GAUSSIAN_RECIPE
 """The shipped model's recipe. The candidate scorer's drives better alone but not behind the guard,
@@ -154,14 +164,19 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
     recipe = recipe or RECIPE
     work, out = Path(work), Path(out)
     work.mkdir(parents=True, exist_ok=True)
-    data: list[str] = []
-    for spec in recipe.demonstrations:
-        path = work / recipe.demonstration_file(spec)
-        if not path.exists():
-            report(f"collecting {path.name}")
-            collect(spec.suite(), workers=jobs, progress=progress, expert="vo", dt=spec.dt,
-                    meta={"family": spec.family, "count": spec.count, "seed": spec.seed}).save(path)
-        data.append(str(path))
+
+    def demonstrations(specs: tuple[CrowdData, ...]) -> list[str]:
+        paths = []
+        for spec in specs:
+            path = work / recipe.demonstration_file(spec)
+            if not path.exists():
+                report(f"collecting {path.name}")
+                collect(spec.suite(), workers=jobs, progress=progress, expert="vo", dt=spec.dt,
+                        meta={"family": spec.family, "count": spec.count, "seed": spec.seed}).save(path)
+            paths.append(str(path))
+        return paths
+
+    data = demonstrations(recipe.demonstrations)
     stages: dict[str, dict] = {}
     model = work / f"{recipe.kind}-base.pt"
     began = time.perf_counter()
@@ -194,6 +209,7 @@ def rebuild_crowd(work: str | Path, out: str | Path, recipe: Recipe | None = Non
                                                                 f"round {round_index}")}
     if recipe.final is not None:
         began = time.perf_counter()
+        data += demonstrations(recipe.final_demonstrations)
         model = work / f"{recipe.kind}-final.pt"
         meta = trained(model, data, recipe.seed, progress, report, recipe.kind,
                        **{**recipe.model, **recipe.final, **overrides})
