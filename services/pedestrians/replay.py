@@ -38,6 +38,8 @@ class ReplayCrowd:
             self._points[j, :len(samples)] = samples[:, 1:]
             self._points[j, len(samples):] = samples[-1, 1:]
         self._last = lengths - 1
+        self._flat_times = self._times.reshape(-1)
+        self._flat_x, self._flat_y = self._points[:, :, 0].ravel(), self._points[:, :, 1].ravel()
         self._first_time = self._times[:, 0].copy()
         self._last_time = self._times[np.arange(m), self._last] if m else np.zeros(0)
         self._radius = np.array([p.radius for p in peds], dtype=float)
@@ -94,9 +96,6 @@ class ReplayCrowd:
         ticks = self._table_times = ticks[:max(2, int(np.searchsorted(ticks, horizon, side="left")) + 1)]
         later = ticks[1:]
         m, count = self._m, len(later)
-        table = np.zeros((len(ticks), m, 5))
-        table[0] = self._states
-        rows = table[1:]
         first = np.searchsorted(later, self._first_time - PRESENT_TOLERANCE, side="left")
         last = np.searchsorted(later, self._last_time + PRESENT_TOLERANCE, side="right")
         lengths = np.maximum(last - first, 0)
@@ -107,21 +106,27 @@ class ReplayCrowd:
         for j in np.flatnonzero(lengths):   # each track's own samples: the one search per person
             chunk = slice(offsets[j], offsets[j] + lengths[j])
             segment[chunk] = np.searchsorted(self._times[j, :self._last[j] + 1], at[chunk], side="right") - 1
-        segment = np.clip(segment, 0, self._last[owner] - 1)
-        a, b = self._times[owner, segment], self._times[owner, segment + 1]
-        p, q = self._points[owner, segment], self._points[owner, segment + 1]
+        sample = owner * self._times.shape[1] + np.clip(segment, 0, self._last[owner] - 1)   # flat: 1-d takes
+        a, b = self._flat_times[sample], self._flat_times[sample + 1]
         fraction = np.clip((at - a) / (b - a), 0.0, 1.0)
-        rows[index, owner, :2] = p + fraction[:, None] * (q - p)
-        rows[index, owner, 2] = self._radius[owner]
-        rows[index, owner, 3:5] = (q - p) / (b - a)[:, None]
-        there = lengths > 0
-        waiting = np.where(there, first, 0)   # ticks before it appears: at its first sample
-        owner, index = _spans(np.zeros(m, dtype=np.int64), waiting)
-        rows[index, owner, :2] = self._points[owner, 0]
-        gone = np.where(there, last, 0)       # ticks after it left (all, if it had left): where it was last
-        held = np.where(there[:, None], rows[np.maximum(last - 1, 0), np.arange(m), :2], self._states[:, :2])
-        owner, index = _spans(gone, count - gone)
-        rows[index, owner, :2] = held[owner]
+        x0, y0 = self._flat_x[sample], self._flat_y[sample]
+        dx, dy = self._flat_x[sample + 1] - x0, self._flat_y[sample + 1] - y0
+        x, y = x0 + fraction * dx, y0 + fraction * dy
+        there = lengths > 0   # the rest stand still: at the first sample before appearing, where last seen after
+        held = self._states[:, :2].copy()
+        last_seen = (offsets + lengths - 1)[there]
+        held[there, 0], held[there, 1] = x[last_seen], y[last_seen]
+        before = np.arange(count)[:, None] < np.where(there, first, 0)[None, :]
+        table = np.zeros((len(ticks), m, 5))
+        table[0] = self._states
+        rows = table[1:]
+        rows[:, :, 0] = np.where(before, self._points[:, 0, 0], held[:, 0])
+        rows[:, :, 1] = np.where(before, self._points[:, 0, 1], held[:, 1])
+        flat = rows.reshape(-1)   # the present cells by flat index: a 1-d scatter is the fast one
+        cell = (index * m + owner) * 5
+        span = b - a
+        flat[cell], flat[cell + 1], flat[cell + 2] = x, y, self._radius[owner]
+        flat[cell + 3], flat[cell + 4] = dx / span, dy / span
         return table
 
     def _at(self, t: float, previous: np.ndarray | None = None) -> np.ndarray:

@@ -110,7 +110,9 @@ def _replay_cost(repeat: int) -> Figures:
     """Replayed real people against the simulator's tick: the busiest of a few UNIV episodes (the
     densest scene). The crowd is timed over every tick to its time limit (its first step computes
     the table of all of them, :class:`services.pedestrians.replay.ReplayCrowd`), the sim's tick on
-    the same states with the robot standing, until the episode ends (someone may walk into it)."""
+    the same states with the robot standing, until the episode ends (someone may walk into it).
+    One untimed table first: the process's first table of this size is several times slower
+    (fresh pages for its megabytes), a cost once per process, not per episode."""
     from services.pedestrians import make_crowd
     from services.sim.core import Simulator
     from shared import people
@@ -120,6 +122,7 @@ def _replay_cost(repeat: int) -> Figures:
     ticks = int(round(scenario.time_limit / DEFAULT_DT))
     crowd_time = sim_time = 0.0
     sim_ticks = 0
+    make_crowd(scenario).step(DEFAULT_DT, None, None)
     for _ in range(max(1, repeat)):
         crowd = make_crowd(scenario)
         start = time.perf_counter()
