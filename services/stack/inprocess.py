@@ -28,7 +28,7 @@ from services.pedestrians.crowd import Crowd, make_crowd
 from services.sim.core import Simulator
 from shared.episode import DEFAULT_DT, EpisodeRecorder, EpisodeResult, tick_limit
 from shared.outcomes import Outcome
-from shared.planning import LocalPlanner, world_to_base
+from shared.planning import LocalPlanner, Twist, WorldView, world_to_base
 from shared.scenarios import Scenario
 
 CrowdFactory = Callable[[Scenario], Crowd]
@@ -41,6 +41,69 @@ def default_crowd(scenario: Scenario) -> Crowd:
     return make_crowd(scenario)
 
 
+class Episode:
+    """One episode stepped from outside, in the tick order above: read :attr:`view` (with the global
+    path when there is a ``global_planner``), :meth:`advance` with a world-frame twist, until
+    :attr:`done`; then :meth:`result`. :func:`run_episode` is this loop with a planner; the
+    Gymnasium environment (:mod:`services.gym`) is it with an agent's actions."""
+
+    def __init__(self, scenario: Scenario, crowd_factory: CrowdFactory | None = None, dt: float = DEFAULT_DT,
+                 substeps: int | None = None, global_planner=None):
+        self.scenario, self.dt, self.global_planner = scenario, dt, global_planner
+        self.sim = sim = Simulator(scenario, dt=dt) if substeps is None else Simulator(scenario, dt=dt,
+                                                                                        substeps=substeps)
+        self.crowd = None
+        if scenario.pedestrians or crowd_factory is not None:
+            self.crowd = (crowd_factory or default_crowd)(scenario)
+            sim.place_pedestrians(self.crowd.states())
+        if global_planner is not None:
+            global_planner.reset()
+        self.limit = tick_limit(scenario, dt)
+        self.recorder = EpisodeRecorder(scenario, self.limit + 1)
+        self.tick = 0
+        self.view = self._observe()
+
+    @property
+    def done(self) -> bool:
+        """Whether the simulator reported an outcome or the tick limit is reached."""
+        return self.sim.done or self.tick >= self.limit
+
+    def _observe(self) -> WorldView:
+        view = self.sim.view()
+        self.recorder.add(view, self.sim.pedestrians())
+        if self.global_planner is not None and not self.done:
+            if self.global_planner.update(view):
+                self.recorder.path(self.tick, self.global_planner.points, self.global_planner.sigmas)
+            view = self.global_planner.with_path(view)
+        return view
+
+    def advance(self, twist: Twist, source: str | None = None) -> WorldView:
+        """Send ``twist`` (world frame, turned into the base-frame command at the robot's heading),
+        step the crowd and the simulator one tick, and return the next view. ``source``: who drove."""
+        if source is not None:
+            self.recorder.source(self.tick, source)
+        view = self.view
+        vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
+        command = (vx, vy, float(twist.omega))
+        self.recorder.command(self.tick, command, (twist.vx, twist.vy, twist.omega))
+        if self.crowd is not None:
+            self.sim.set_pedestrians(self.crowd.step(self.dt, view.robot, view.obstacles))
+        self.sim.step(command)
+        self.tick += 1
+        self.view = self._observe()
+        return self.view
+
+    @property
+    def outcome(self) -> Outcome:
+        """The simulator's outcome, or a timeout once the tick limit is reached first."""
+        return self.sim.outcome if self.sim.outcome is not None else Outcome.TIMEOUT
+
+    def result(self, info: dict | None = None, fallback_source: str | None = None) -> EpisodeResult:
+        """The record so far with its metrics."""
+        return self.recorder.result(self.outcome, self.sim.collided_with, self.sim.rejected_commands,
+                                    info=info or {}, fallback_source=fallback_source)
+
+
 def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdFactory | None = None,
                 dt: float = DEFAULT_DT, substeps: int | None = None, global_planner=None) -> EpisodeResult:
     """Run one episode to its outcome and return the record with its metrics.
@@ -48,44 +111,16 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
     ``global_planner`` (a services.global_planner.node.Replanner) gives the local planner a path,
     planned from view_k exactly as the lockstep global-planner service does.
     """
-    sim = Simulator(scenario, dt=dt) if substeps is None else Simulator(scenario, dt=dt, substeps=substeps)
-    crowd = None
-    if scenario.pedestrians or crowd_factory is not None:
-        crowd = (crowd_factory or default_crowd)(scenario)
-        sim.place_pedestrians(crowd.states())
     planner.reset()
-    if global_planner is not None:
-        global_planner.reset()
-
-    limit = tick_limit(scenario, dt)
-    recorder = EpisodeRecorder(scenario, limit + 1)
+    episode = Episode(scenario, crowd_factory, dt, substeps, global_planner)
     drivers: Counter[str] = Counter()
     reports_source = hasattr(planner, "last_source")
     expert = getattr(planner, "expert", None) if reports_source else None
-    k = 0
-    while True:
-        view = sim.view()
-        recorder.add(view, sim.pedestrians())
-        if sim.done or k >= limit:
-            break
-        if global_planner is not None:
-            if global_planner.update(view):
-                recorder.path(k, global_planner.points, global_planner.sigmas)
-            view = global_planner.with_path(view)
-        twist = planner.step(view)
-        if reports_source:
-            drivers[str(planner.last_source)] += 1
-            recorder.source(k, str(planner.last_source))
-        vx, vy = world_to_base(twist.vx, twist.vy, float(view.robot[2]))
-        command = (vx, vy, float(twist.omega))
-        recorder.command(k, command, (twist.vx, twist.vy, twist.omega))
-        if crowd is not None:
-            sim.set_pedestrians(crowd.step(dt, view.robot, view.obstacles))
-        sim.step(command)
-        k += 1
-    outcome = sim.outcome if sim.outcome is not None else Outcome.TIMEOUT
-    info = {"drivers": dict(drivers)} if reports_source else {}
-    return recorder.result(outcome, sim.collided_with, sim.rejected_commands, info=info,
-                           fallback_source=None if expert is None else str(expert.name))
-
-
+    while not episode.done:
+        twist = planner.step(episode.view)
+        source = str(planner.last_source) if reports_source else None
+        if source is not None:
+            drivers[source] += 1
+        episode.advance(twist, source)
+    return episode.result({"drivers": dict(drivers)} if reports_source else {},
+                          None if expert is None else str(expert.name))
