@@ -25,6 +25,8 @@ run (default: all).
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
+- ``gym``: the Gymnasium environment's steps per second, single and vectorised, against the
+  in-process episode loop on the same scenes (:mod:`services.tools.bench_gym`).
 - ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, ``sfm``,
   then the ``cnp`` navigator, whose global planner is one more process) as processes: the state -> command latency (median, p99) seen by an observer, and the
   Zenoh round trip to a ``socnav bus pong`` process, back to back and paced at the control rate
@@ -50,7 +52,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.tools import bench_control, bench_growth
+from services.tools import bench_control, bench_growth, bench_gym
 from shared import scenarios
 from shared.cli import command_parser, known_names
 from shared.errors import SocnavError
@@ -466,7 +468,7 @@ def percentile(values: list[float], q: float) -> float:
 
 GROUPS: dict[str, Callable[[int], Figures]] = {
     "sim": bench_sim, "lockstep": bench_lockstep, "collect": bench_collect, "planners": bench_planners,
-    "recorder": bench_recorder, **bench_control.GROUPS, **bench_growth.GROUPS,
+    "recorder": bench_recorder, **bench_control.GROUPS, **bench_growth.GROUPS, **bench_gym.GROUPS,
 }
 
 
