@@ -1,4 +1,5 @@
-"""``socnav export --foxglove IN OUT``: a copy of a recording with Foxglove channels added.
+"""``socnav export --foxglove IN OUT``: a copy of a recording with Foxglove channels added;
+``socnav export --ros2 IN OUT``: the recording as a ROS 2 bag (:mod:`services.tools.ros2_export`).
 
 Every original channel, schema and message is copied unchanged (same log and publish times).
 Added JSON channels (message encoding ``json``, ``jsonschema`` schemas from
@@ -22,6 +23,7 @@ Open OUT in Foxglove, add a 3D panel with display frame ``world`` and enable the
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -122,8 +124,12 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
-    parser.add_argument("--foxglove", action="store_true", required=True,
-                        help="add Foxglove well-known-schema JSON channels (the only export so far)")
+    kind = parser.add_mutually_exclusive_group(required=True)
+    kind.add_argument("--foxglove", action="store_true",
+                      help="a copy with Foxglove well-known-schema JSON channels added")
+    kind.add_argument("--ros2", action="store_true",
+                      help="a ROS 2 bag (rosbag2 MCAP: ros2msg schemas, CDR): /cmd_vel, /odom, /tf, /plan, "
+                           "/people, /obstacles, /clock")
     parser.add_argument("input", metavar="IN", help="MCAP recording")
     parser.add_argument("output", metavar="OUT", help="MCAP file to write")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=f"robot id (default {keys.DEFAULT_ROBOT})")
@@ -131,6 +137,12 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    export = export_foxglove
+    if args.ros2:
+        missing = [name for name in ("mcap_ros2", "rosbags") if importlib.util.find_spec(name) is None]
+        if missing:
+            raise ConfigError(f"--ros2: needs the ros2 extra (pip install -e '.[ros2]'); missing: {', '.join(missing)}")
+        from services.tools.ros2_export import export_ros2 as export
     source, target = Path(args.input), output_file(args.output, "OUT")
     if source.resolve() == target.resolve():
         raise ConfigError("OUT: must differ from IN")
@@ -142,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     with src:
         try:
             with atomic_output(target) as tmp, open(tmp, "wb") as dst:
-                counts = export_foxglove(src, dst, args.robot)
+                counts = export(src, dst, args.robot)
         except UNREADABLE as exc:
             raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
     sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")
