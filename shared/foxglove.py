@@ -34,6 +34,7 @@ PEDESTRIAN = (0.95, 0.55, 0.1, 0.8)
 ROBOT = (0.1, 0.4, 0.9, 0.9)
 GOAL = (0.9, 0.1, 0.1, 0.8)
 PATH = (0.1, 0.7, 0.2, 1.0)
+PATH_BAND = (0.1, 0.7, 0.2, 0.45)
 
 
 @cache
@@ -173,6 +174,18 @@ def path_poses(message: PlannedPath) -> dict[str, Any]:
 
 
 def path_scene(message: PlannedPath) -> dict[str, Any]:
-    """The planned path as a line strip."""
-    return scene_update([entity("path", message.stamp, lines=[line_strip(list(message.points), PATH)])],
-                        message.stamp)
+    """The planned path as a line strip, and its 2-sigma band: a thinner strip each side, at each
+    point twice the path's sigma across the path (its x and y sigmas projected on the normal)."""
+    points = list(message.points)
+    lines = [line_strip(points, PATH)]
+    if len(points) > 1 and len(message.sigmas) == len(points):
+        left, right = [], []
+        for i, ((x, y), (sx, sy)) in enumerate(zip(points, message.sigmas)):
+            (ax, ay), (bx, by) = points[max(i - 1, 0)], points[min(i + 1, len(points) - 1)]
+            length = math.hypot(bx - ax, by - ay) or 1.0
+            nx, ny = -(by - ay) / length, (bx - ax) / length
+            half = 2.0 * math.hypot(nx * sx, ny * sy)
+            left.append((x + half * nx, y + half * ny))
+            right.append((x - half * nx, y - half * ny))
+        lines += [line_strip(left, PATH_BAND, thickness=0.02), line_strip(right, PATH_BAND, thickness=0.02)]
+    return scene_update([entity("path", message.stamp, lines=lines)], message.stamp)

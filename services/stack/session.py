@@ -8,8 +8,11 @@ recorder is stopped after the other nodes and its final report is returned. Used
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +30,12 @@ def session_params(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, t
 
 def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, scenario_name: str | None = None,
                    metadata: dict[str, str] | None = None, timeout: float = 120.0,
-                   log_level: str = "WARNING", global_planner: str | None = None) -> dict[str, Any]:
+                   log_level: str = "WARNING", global_planner: str | None = None,
+                   watch: Callable[[str], AbstractContextManager] | None = None) -> dict[str, Any]:
     """Run one lockstep episode with the recorder; returns {"metrics": sim metrics, "recorder": report}.
 
+    ``watch``, given the router's endpoint once it listens, opens what watches the run (``socnav
+    demo --view``'s live view); it is entered before the other nodes start and left after the run.
     No child outlives the call; a failure raises DistributedRunError with the log's tail.
     """
     out = Path(out_dir)
@@ -37,7 +43,9 @@ def record_session(scenario_file, out_dir, mcap_path, planner: str = "sfm", *, s
                             metadata=metadata, global_planner=global_planner)
     deadline = time.monotonic() + timeout
     with program_launch(load_stack("episode"), params, out, log_level) as run:
-        run.start(deadline)
-        reports = run.finish(deadline)
+        run.start(deadline, nodes=[])   # the router alone, so that a watcher is there from the first tick
+        with watch(run.connect) if watch is not None else contextlib.nullcontext():
+            run.start(deadline)
+            reports = run.finish(deadline)
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     return {"metrics": metrics, "recorder": reports["recorder"]}

@@ -13,11 +13,16 @@ of ``deploy/stacks/episode.yaml`` with its recorder. Writes to ``--out``:
 - ``summary.json``: outcome, metrics, message counts, who drove how many ticks (the ``source``
   of each recorded velocity command: the learned planner or its fallback expert) and the GIF's name;
 - one ``<service>.log`` per process.
+
+``--view`` serves the run live to Foxglove while it runs (``socnav view``'s server, on
+``--view-port``; open ``ws://127.0.0.1:PORT`` in Foxglove).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
 import json
 import os
 from collections import Counter
@@ -52,6 +57,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", default="out/demo", help="output directory (default %(default)s)")
     parser.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help=argparse.SUPPRESS)
+    parser.add_argument("--view", action="store_true",
+                        help="serve the run live to Foxglove while it runs (socnav view; the view extra)")
+    parser.add_argument("--view-port", type=int, default=8765, help="--view: the WebSocket port (default 8765; 0: any)")
     return parser
 
 
@@ -80,6 +88,27 @@ def draw_recording(records, scenario: scenarios.Scenario, metrics: dict, local_p
     animate_episode(result, scenario, out / "trajectory.gif")
 
 
+def live_view(port: int, robot: str):
+    """``record_session``'s watcher: the Foxglove live view on the stack's router while the run lasts."""
+    if importlib.util.find_spec("foxglove") is None:
+        raise ConfigError("--view: needs the view extra (pip install -e '.[view]'): foxglove-sdk is missing")
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"--view-port: must be in 0..65535, got {port}")
+
+    @contextlib.contextmanager
+    def watch(endpoint: str):
+        from services.tools.view_cmd import ViewServer
+        from shared.bus import Bus, ZenohOptions
+
+        with Bus.open(ZenohOptions(mode="client", connect=[endpoint], multicast=False)) as bus:
+            with ViewServer(bus, port=port, robot=robot) as server:
+                print(f"live view: open {server.url} in Foxglove", flush=True)
+                yield server
+                print(f"live view: {server.view.logged} messages served, {server.dropped} dropped", flush=True)
+
+    return watch
+
+
 def run(args: argparse.Namespace) -> int:
     if args.scenario is None:
         if not DEFAULT_SCENARIO.is_file():
@@ -95,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     mcap = out / "session.mcap"
     spec = navigator(args.planner, args.global_planner)
     session = record_session(args.scenario, out, mcap, spec.name, scenario_name=name, timeout=args.timeout,
+                             watch=live_view(args.view_port, args.robot) if args.view else None,
                              global_planner=args.global_planner,
                              metadata={"scenario": name, "planner": spec.name, "local_planner": spec.local_planner,
                                        "global_planner": str(spec.global_planner)})
