@@ -20,7 +20,7 @@ timed = (echo "$(2)"; start=$$(date +%s); $(2); rc=$$?; t=$$(( $$(date +%s) - st
 install:
 	$(PYTHON) -m pip install Cython setuptools wheel numpy
 	$(PYTHON) -m pip install --no-build-isolation pyrvo2-danieldugas==0.0.2
-	$(PYTHON) -m pip install -e '.[test,ray,gym,ros2,view]'
+	$(PYTHON) -m pip install -e '.[test,ray,gym,rl,ros2,view]'
 
 # The whole stack as processes on deploy/scenarios/one-obstacle.json, recorded into DEMO_OUT.
 demo: install

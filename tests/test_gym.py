@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import warnings
 
 import gymnasium
@@ -173,3 +174,15 @@ def test_the_bench_group_measures_the_environment(monkeypatch):
                             "gym_vector_sync_steps_per_s", "gym_vector_async_steps_per_s"}
     assert all(entry["value"] > 0 for entry in figures.values())
     assert figures["gym_env_steps_per_s"]["floor"] == pytest.approx(0.8 * figures["gym_inprocess_ticks_per_s"]["value"])
+
+
+@pytest.mark.slow  # 10 s of PPO; the documented run (docs/gym.md) is the long one
+def test_a_short_ppo_run_writes_its_learning_curve(tmp_path):
+    from services.gym import ppo
+
+    evaluation = ppo.main(["--steps", "2048", "--envs", "2", "--eval", "3", "--out", str(tmp_path)])
+    curve = json.loads((tmp_path / "curve.json").read_text())
+    assert curve["episodes"] and all(e["outcome"] in {"success", "collision", "timeout"} for e in curve["episodes"])
+    assert [e["step"] for e in curve["episodes"]] == sorted(e["step"] for e in curve["episodes"])
+    assert evaluation["scenes"] == 3 and sum(evaluation[f"{k}_rate"] for k in ("success", "collision", "timeout")) == 1
+    assert (tmp_path / "curve.png").stat().st_size > 10_000 and (tmp_path / "ppo.zip").exists()
