@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bus": ("services.tools.bus_cmd", "inspect the Zenoh bus: echo decoded messages, list live services"),
     "recorder": ("services.recorder.node", "record the bus (socnav/**) into an MCAP file"),
     "replay": ("services.recorder.replay", "republish an MCAP recording on the bus with its original timing"),
+    "recover": ("services.recorder.recover", "rewrite a recording cut short (power loss, full disk) as a complete MCAP file"),
     "export": ("services.tools.export_cmd", "export a recording: with Foxglove channels (--foxglove), as a ROS 2 bag (--ros2)"),
     "view": ("services.tools.view_cmd", "the running bus live in Foxglove (its WebSocket protocol)"),
     "demos-from-recordings": ("services.tools.demos_cmd", "turn recordings into a demonstration dataset (.npz)"),

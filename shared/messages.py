@@ -337,6 +337,8 @@ class ServiceStatus(Message):
 
     service: Text
     inputs: tuple[InputStatus, ...] = Field(max_length=MAX_AGENTS)
+    error: Text = Field(default="", description="What stopped the service's work (the recorder's full disk); "
+                                                "empty while it works.")
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (

@@ -13,7 +13,7 @@ from typing import Callable
 
 from shared import keys
 from shared.bus import STREAM, Bus
-from shared.messages import REJECTION_KINDS, InputStatus, Rejections, ServiceStatus
+from shared.messages import MAX_TEXT, REJECTION_KINDS, InputStatus, Rejections, ServiceStatus
 
 log = logging.getLogger("socnav.status")
 
@@ -40,14 +40,17 @@ def rejections(counts: dict[str, int]) -> tuple[Rejections, ...]:
 
 class StatusReporter:
     """Publishes one service's counters every ``period`` s from a thread of its own, and once more
-    on :meth:`close`. ``extra`` adds inputs that are not typed subscribers (the recorder's)."""
+    on :meth:`close`. ``extra`` adds inputs that are not typed subscribers (the recorder's);
+    ``error`` says what stopped the service's work, if anything."""
 
     def __init__(self, bus: Bus, service: str, robot: str = keys.DEFAULT_ROBOT, *,
-                 period: float = STATUS_PERIOD, extra: Extra | None = None, stamp: Callable[[], float] | None = None):
+                 period: float = STATUS_PERIOD, extra: Extra | None = None, stamp: Callable[[], float] | None = None,
+                 error: Callable[[], str] | None = None):
         self.service = service
         self.key = keys.RobotKeys(robot).status(service)
         self._bus, self._period, self._extra = bus, period, extra
         self._stamp = stamp or (lambda: 0.0)
+        self._error = error or (lambda: "")
         self._publisher = bus.publisher(self.key, ServiceStatus, STREAM)
         self._logged: dict[str, tuple] = {}
         self._stop = threading.Event()
@@ -57,7 +60,7 @@ class StatusReporter:
     def snapshot(self) -> ServiceStatus:
         inputs = subscriber_inputs(self._bus) + (self._extra() if self._extra else [])
         return ServiceStatus(stamp=max(0.0, float(self._stamp())), seq=self._publisher.next_seq(),
-                             service=self.service, inputs=tuple(inputs))
+                             service=self.service, inputs=tuple(inputs), error=self._error()[:MAX_TEXT])
 
     def publish(self) -> ServiceStatus:
         status = self.snapshot()

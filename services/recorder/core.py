@@ -22,6 +22,7 @@ import json
 import math
 import struct
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import IO, Iterator, NamedTuple
 
 import msgpack
@@ -29,9 +30,15 @@ import zstandard
 from mcap._chunk_builder import ChunkBuilder
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
+from mcap.exceptions import InvalidMagic
 from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.records import Channel as McapChannel
+from mcap.records import Chunk
 from mcap.records import Message as McapMessage
+from mcap.records import Metadata as McapMetadata
 from mcap.records import MessageIndex
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import DecodeError
@@ -383,6 +390,139 @@ def read_recording(path, **options) -> list[Recorded]:
     """All messages of a recording file (see :func:`iter_recording` for the options)."""
     with open(path, "rb") as stream:
         return list(iter_recording(stream, **options))
+
+
+@dataclass
+class Salvage:
+    """What reading a recording cut short kept: the bytes up to the end of its last complete
+    record (a chunk, or a record between chunks) of the file's ``size``, and the messages there."""
+
+    size: int
+    kept_bytes: int = 0
+    chunks: int = 0
+    messages: int = 0
+    error: str = ""
+    metadata: list = field(default_factory=list)
+    """The metadata records (``mcap.records.Metadata``) read before the cut."""
+
+    @property
+    def lost_bytes(self) -> int:
+        return self.size - self.kept_bytes
+
+    def describe(self, name: str) -> str:
+        return (f"{name}: cut short ({self.error}): read {self.messages} messages in {self.chunks} complete "
+                f"chunks, the first {self.kept_bytes} of {self.size} bytes; the last {self.lost_bytes} bytes "
+                f"({100.0 * self.lost_bytes / max(1, self.size):.1f} %, from the record cut short on) are lost")
+
+
+def is_complete(stream: IO[bytes]) -> bool:
+    """Whether an MCAP stream ends with its footer and a summary the seeking reader can use."""
+    start = stream.tell()
+    try:
+        return SeekingReader(stream, validate_crcs=True).get_summary() is not None
+    except (*UNREADABLE, EndOfFile):
+        return False
+    finally:
+        stream.seek(start)
+
+
+def salvaged_messages(stream: IO[bytes], salvage: Salvage) -> Iterator[tuple[McapSchema | None, McapChannel,
+                                                                                  McapMessage]]:
+    """(schema, channel, message) of every complete chunk of a stream read from its start, in
+    file order, up to where it was cut; ``salvage`` says what was kept. The file's head must be
+    an MCAP file's (its magic); a CRC error inside a complete chunk is raised, not skipped."""
+    reader = StreamReader(stream, emit_chunks=True, validate_crcs=True)
+    schemas: dict[int, McapSchema] = {}
+    channels: dict[int, McapChannel] = {}
+
+    def filed(records) -> Iterator[tuple[McapSchema | None, McapChannel, McapMessage]]:
+        for record in records:
+            if isinstance(record, McapSchema):
+                schemas[record.id] = record
+            elif isinstance(record, McapChannel):
+                channels[record.id] = record
+            elif isinstance(record, McapMetadata):
+                salvage.metadata.append(record)
+            elif isinstance(record, McapMessage) and record.channel_id in channels:
+                channel = channels[record.channel_id]
+                salvage.messages += 1
+                yield schemas.get(channel.schema_id), channel, record
+
+    try:
+        for record in reader.records:
+            if isinstance(record, Chunk):
+                inner = breakup_chunk(record, validate_crc=True)
+                salvage.chunks += 1
+                salvage.kept_bytes = stream.tell()
+                yield from filed(inner)
+            else:
+                salvage.kept_bytes = stream.tell()
+                yield from filed([record])
+    except InvalidMagic:
+        raise McapError("not an MCAP file (its first bytes are not the MCAP magic)") from None
+    except CRCValidationError as exc:
+        raise McapError(f"corrupt MCAP chunk ({exc})") from None
+    except (EndOfFile, struct.error, McapError) as exc:
+        salvage.error = "the file ends inside a record" if isinstance(exc, (EndOfFile, struct.error)) else str(exc)
+    except zstandard.ZstdError as exc:   # a complete chunk that does not decompress: damage, not a cut
+        raise McapError(f"corrupt MCAP chunk ({exc})") from None
+
+
+class RecordingReader:
+    """A recording's header, messages and metadata; one cut short (no footer, as a power loss or a
+    full disk leaves it) is read up to its last complete chunk, in file order, and ``report(text)``
+    says how much was lost (:class:`Salvage`, ``salvage``; None for a complete file)."""
+
+    def __init__(self, stream: IO[bytes], report: Callable[[str], object] | None = None, name: str = "recording"):
+        self.stream, self.report, self.name = stream, report, name
+        self.start = stream.tell()
+        self.complete = is_complete(stream)
+        try:
+            self.header = make_reader(stream).get_header()
+        except (struct.error, EndOfFile):
+            raise McapError("not an MCAP file (shorter than the magic and header it starts with)") from None
+        stream.seek(self.start)
+        self.salvage: Salvage | None = None
+
+    def messages(self) -> Iterator[tuple[McapSchema | None, McapChannel, McapMessage]]:
+        """(schema, channel, message) of every message, in log-time order (a cut one: file order)."""
+        self.stream.seek(self.start)
+        if self.complete:
+            try:
+                yield from make_reader(self.stream, validate_crcs=True).iter_messages(log_time_order=True)
+            except zstandard.ZstdError as exc:
+                raise McapError(f"corrupt MCAP chunk ({exc})") from None
+            return
+        size = self.stream.seek(0, 2) - self.start
+        self.stream.seek(self.start)
+        self.salvage = Salvage(size)
+        yield from salvaged_messages(self.stream, self.salvage)
+        if self.salvage.messages == 0:
+            raise McapError(f"cut short before its first complete chunk: no message to read "
+                            f"({self.salvage.error}, {size} bytes)")
+        if self.report is not None:
+            self.report(self.salvage.describe(self.name))
+
+    def metadata(self) -> list:
+        """The metadata records (a cut one's: those read by :meth:`messages`, so call it after)."""
+        if not self.complete:
+            return list(self.salvage.metadata) if self.salvage is not None else []
+        self.stream.seek(self.start)
+        return list(make_reader(self.stream).iter_metadata())
+
+
+def recording_messages(stream: IO[bytes], report: Callable[[str], object] | None = None,
+                       name: str = "recording") -> Iterator[tuple[McapSchema | None, McapChannel, McapMessage]]:
+    """:meth:`RecordingReader.messages` of a stream."""
+    yield from RecordingReader(stream, report, name).messages()
+
+
+def read_salvaged(path, report: Callable[[str], object] | None = None) -> list[Recorded]:
+    """All messages of a recording file, a cut-short one read up to its last complete chunk
+    (:func:`recording_messages`; ``report`` says how much was lost)."""
+    with open(path, "rb") as stream:
+        return [Recorded(channel.topic, message.log_time, message.publish_time, message.data)
+                for _schema, channel, message in recording_messages(stream, report, str(path))]
 
 
 def recording_metadata(path) -> dict[str, str]:

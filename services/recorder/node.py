@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import errno
 import json
 import logging
 import os
@@ -46,6 +47,8 @@ log = logging.getLogger("socnav.recorder")
 SERVICE = "recorder"
 DEFAULT_QUEUE = 100_000
 IDLE_POLL = 0.002
+STOP_POLL = 0.1
+"""s: how often the main thread looks for a stop signal or a failed writer."""
 
 
 def key_expressions(text: str) -> list[str]:
@@ -93,10 +96,13 @@ class RecorderNode:
         self.core = RecorderCore(self._stream, chunk_seconds=chunk_seconds, chunk_bytes=chunk_bytes,
                                  validate=validate, metadata=metadata)
         self._logged_drops = 0
+        self.error = ""
+        """Set when the file cannot be written (a full disk): recording stopped, the file kept as it is."""
+        self.failed = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
         self._writer.start()
         self._subscribers = [bus.session.declare_subscriber(expr, self._on_sample) for expr in self.key_exprs]
-        self.status = StatusReporter(bus, SERVICE, robots[0], extra=self.inputs)
+        self.status = StatusReporter(bus, SERVICE, robots[0], extra=self.inputs, error=lambda: self.error)
         for robot in robots:  # a sim waits for the token in its robot's namespace
             bus.liveliness_token(keys.RobotKeys(robot).alive(SERVICE))
 
@@ -148,6 +154,8 @@ class RecorderNode:
                 by_kind = self.oversize.setdefault(key if len(self.oversize) < MAX_REJECTED_KEYS else OTHER_KEYS, {})
                 by_kind["oversize"] = by_kind.get("oversize", 0) + 1
             return
+        if self.failed.is_set():
+            return
         if len(self.queue) < self.queue_size:
             self.queue.append((key, sample.payload.to_bytes(), time.time_ns()))
         else:
@@ -158,7 +166,24 @@ class RecorderNode:
                 log.warning("queue full: dropped a sample on %s (%d so far)", sample.key_expr, count)
 
     def _write_loop(self) -> None:
-        """Writer thread: drain the deque; when it is empty, close an old chunk and poll again."""
+        """Writer thread: drain the deque; when it is empty, close an old chunk and poll again. A
+        write that fails (a full disk) stops recording: :attr:`error` says why, the file keeps the
+        chunks written before it (readable up to the last complete one)."""
+        try:
+            self._drain()
+        except OSError as exc:
+            self.error = (f"cannot write {self.out.name}: {exc.strerror or exc}"
+                          + (" (the disk is full)" if exc.errno == errno.ENOSPC else "") + "; recording stopped")
+            log.error("%s: %s", self.error, self.hint)
+            self.failed.set()
+            self.queue.clear()
+
+    @property
+    def hint(self) -> str:
+        return (f"{self.out} holds what was written up to its last complete chunk; "
+                f"socnav recover {self.out} FIXED.mcap makes it a complete file")
+
+    def _drain(self) -> None:
         core, pending = self.core, self.queue
         while True:
             try:
@@ -192,7 +217,7 @@ class RecorderNode:
         return {"out": str(self.out), "written": self.core.written, "dropped": self.dropped,
                 "undecodable": stats.dropped, "queue_overflow": self.overflow,
                 "oversize": self.oversized,
-                "chunks": stats.chunks, "keys": self.core.counts()}
+                "chunks": stats.chunks, "keys": self.core.counts(), **({"error": self.error} if self.error else {})}
 
     def close(self) -> dict:
         """Stop receiving, drain the queue, finish the file; returns the final report."""
@@ -204,10 +229,14 @@ class RecorderNode:
         self._stopping.set()
         self._writer.join()
         self.status.close()
-        self.core.finish()
-        self._stream.flush()
-        os.fsync(self._stream.fileno())
-        self._stream.close()
+        if not self.failed.is_set():
+            self.core.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+        try:
+            self._stream.close()
+        except OSError:   # what a full disk kept in the buffer is lost; the file is what was written
+            pass
         return self.report()
 
 
@@ -253,10 +282,18 @@ def run(args: argparse.Namespace) -> int:
                             chunk_bytes=args.chunk_bytes, validate=args.validate, metadata=metadata,
                             robots=tuple(args.robot or (keys.DEFAULT_ROBOT,)))
         log.info("recording %s into %s", args.keys, out)
-        while not stop.wait(args.report):
-            log.info("recorded %d, dropped %d", node.core.written, node.dropped)
+        next_report = time.monotonic() + args.report
+        while not stop.wait(STOP_POLL) and not node.failed.is_set():
+            if time.monotonic() >= next_report:
+                next_report += args.report
+                log.info("recorded %d, dropped %d", node.core.written, node.dropped)
+        if node.failed.is_set():
+            node.status.publish()   # the error, on the status key, before the service goes
         report = node.close()
-    log.info("finished %s: %d written, %d dropped", out, report["written"], report["dropped"])
     sys.stdout.write(json.dumps(report) + "\n")
     sys.stdout.flush()
+    if node.error:
+        print(f"socnav recorder: {node.error}: {node.hint}", file=sys.stderr, flush=True)
+        return 1
+    log.info("finished %s: %d written, %d dropped", out, report["written"], report["dropped"])
     return 0

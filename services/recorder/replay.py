@@ -28,7 +28,7 @@ from typing import Iterable
 import zenoh
 from mcap.exceptions import McapError
 
-from services.recorder.core import NS, Recorded, read_envelope, read_recording
+from services.recorder.core import NS, Recorded, read_envelope, read_salvaged
 from shared import keys
 from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args, zenoh_reason
 from shared.cli import command_parser
@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         if not seconds > 0:
             raise ConfigError(f"{flag}: must be a positive number of seconds, got {seconds}")
     try:
-        recorded = read_recording(args.file)
+        recorded = read_salvaged(args.file, report=lambda text: print(text, file=sys.stderr, flush=True))
     except OSError as exc:
         raise ConfigError(f"FILE: cannot read {args.file}: {exc.strerror or exc}") from None
     except (McapError, ValueError) as exc:

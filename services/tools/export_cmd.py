@@ -27,12 +27,12 @@ import importlib.util
 import json
 import sys
 from pathlib import Path
+from collections.abc import Callable
 from typing import IO, Iterator
 
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from services.recorder.core import UNREADABLE
+from services.recorder.core import UNREADABLE, RecordingReader
 from shared import foxglove, keys
 from shared.cli import atomic_output, command_parser, output_file
 from shared.errors import ConfigError, DecodeError
@@ -78,14 +78,13 @@ class FoxgloveConverter:
             yield "/foxglove/scene/path", foxglove.path_scene(message)
 
 
-def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_ROBOT) -> dict[str, int]:
-    """Copy ``source`` into ``target`` adding the Foxglove channels; returns message counts."""
-    reader = make_reader(source, validate_crcs=True)
+def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_ROBOT,
+                    report: Callable[[str], object] | None = None, name: str = "IN") -> dict[str, int]:
+    """Copy ``source`` into ``target`` adding the Foxglove channels; returns message counts. A
+    recording cut short is copied up to its last complete chunk (``report`` says what was lost)."""
+    reader = RecordingReader(source, report, name)
     writer = Writer(target, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True)
-    header = reader.get_header()
-    writer.start(profile=header.profile, library="socnav-export")
-    for record in reader.iter_metadata():
-        writer.add_metadata(record.name, dict(record.metadata))
+    writer.start(profile=reader.header.profile, library="socnav-export")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     fox_schemas = {name: writer.register_schema(name, "jsonschema", foxglove.schema_bytes(name))
@@ -93,7 +92,7 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
     fox_channels: dict[str, int] = {}
     converter = FoxgloveConverter(robot)
     counts = {"copied": 0, "foxglove": 0, "undecodable": 0}
-    for schema, channel, message in reader.iter_messages(log_time_order=True):
+    for schema, channel, message in reader.messages():
         if channel.id not in channel_ids:
             schema_id = 0
             if schema is not None:
@@ -118,8 +117,14 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
             writer.add_message(fox_channels[topic], message.log_time, json.dumps(body).encode(),
                                message.publish_time, message.sequence)
             counts["foxglove"] += 1
+    for record in reader.metadata():
+        writer.add_metadata(record.name, dict(record.metadata))
     writer.finish()
     return counts
+
+
+def _warn(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -154,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     with src:
         try:
             with atomic_output(target) as tmp, open(tmp, "wb") as dst:
-                counts = export(src, dst, args.robot)
+                counts = export(src, dst, args.robot, report=_warn, name=str(source))
         except UNREADABLE as exc:
             raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
     sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")

@@ -22,11 +22,10 @@ definitions are ROS 2 Humble's (the ``rosbags`` type store); the CDR writer is `
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import IO, Any
 
-from mcap.reader import make_reader
-
+from services.recorder.core import RecordingReader
 from shared import keys
 from shared.errors import DecodeError
 from shared.messages import Message, Obstacles, Pedestrians, PlannedPath, RobotState, VelocityCommand, decode_any
@@ -129,18 +128,20 @@ def message_definitions() -> dict[str, str]:
     return {name: store.generate_msgdef(name, ros_version=2)[0] for name in dict.fromkeys(TOPICS.values())}
 
 
-def export_ros2(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_ROBOT) -> dict[str, Any]:
+def export_ros2(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_ROBOT,
+                report: Callable[[str], object] | None = None, name: str = "IN") -> dict[str, Any]:
     """Write the ROS 2 bag of the recording ``source`` into ``target``; returns message counts
-    (per ROS topic, and recorded messages that were not msgpack or did not decode)."""
+    (per ROS topic, and recorded messages that were not msgpack or did not decode). A recording
+    cut short is read up to its last complete chunk (``report`` says what was lost)."""
     from mcap_ros2.writer import Writer
 
-    reader = make_reader(source, validate_crcs=True)
+    reader = RecordingReader(source, report, name)
     writer = Writer(target)
     definitions = message_definitions()
     schemas: dict[str, Any] = {}
     converter = Ros2Converter(robot)
     counts: dict[str, Any] = {"read": 0, "undecodable": 0, "topics": {}}
-    for _, channel, message in reader.iter_messages(log_time_order=True):
+    for _, channel, message in reader.messages():
         counts["read"] += 1
         if channel.message_encoding != "msgpack":
             continue
