@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 
 from helpers import QUIET, REPO, Collector, connect_flags, hub, skip_or_fail, socnav
 from services.recorder.core import RecorderCore, RecordingReader, is_complete, read_recording, read_salvaged
+from services.cli import main as cli
 from services.recorder.recover import recover
 from shared import keys
 from shared.messages import PedestrianState, Pedestrians, ServiceStatus
@@ -92,7 +93,7 @@ def test_recover_rewrites_a_cut_recording_as_a_complete_file():
     assert messages(RecordingReader(io.BytesIO(again.getvalue()))) == messages(RecordingReader(io.BytesIO(whole)))
 
 
-def test_the_commands_read_a_cut_recording_and_say_what_was_lost(tmp_path):
+def test_the_commands_read_a_cut_recording_and_say_what_was_lost(tmp_path, capsys):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(rechunked()[:2 * len(rechunked()) // 3])
     kept = len(read_salvaged(cut))
@@ -100,11 +101,12 @@ def test_the_commands_read_a_cut_recording_and_say_what_was_lost(tmp_path):
                  ["export", "--ros2", str(cut), str(tmp_path / "bag.mcap")],
                  ["demos-from-recordings", str(cut), "--outcome", "stopped", "--out", str(tmp_path / "demos.npz")],
                  ["recover", str(cut), str(tmp_path / "fixed.mcap")]):
-        done = socnav(*argv, timeout=120)
-        assert done.returncode == 0, (argv, done.stderr)
-        assert f"{cut}: cut short" in done.stderr and f"read {kept} messages" in done.stderr, (argv, done.stderr)
-    assert json.loads(socnav("export", "--foxglove", str(cut), str(tmp_path / "f2.mcap")).stdout)["copied"] == kept
-    with hub() as (_bus, endpoint):
+        assert cli(argv) == 0, argv
+        out, err = capsys.readouterr()
+        assert f"{cut}: cut short" in err and f"read {kept} messages" in err, (argv, err)
+    assert cli(["export", "--foxglove", str(cut), str(tmp_path / "f2.mcap")]) == 0
+    assert json.loads(capsys.readouterr().out)["copied"] == kept
+    with hub() as (_bus, endpoint):   # the replay command as a process, on a real bus
         done = socnav(*QUIET, "replay", str(cut), "--max-rate", *connect_flags(endpoint), timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.strip().splitlines()[-1])["published"] == kept and "cut short" in done.stderr
