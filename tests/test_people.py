@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers import socnav
+from helpers import REPO, socnav
 from services.local_planner.registry import make
 from services.pedestrians import make_crowd
 from services.pedestrians.replay import ReplayCrowd
@@ -328,3 +328,24 @@ def test_before_the_crowd_speaks_the_sim_shows_only_who_is_there_at_time_0():
     for _ in range(10):
         sim.step((0.0, 0.0, 0.0))
     assert sim.outcome is None, "the one still to come touched nothing"
+
+
+def test_evaluate_drives_a_planner_with_the_weights_it_is_given():
+    """``socnav evaluate --weights``: a fold's checkpoint in place of the shipped one (here the
+    shipped file named explicitly, then another model of the same kind), and bad pairs refused."""
+    from services.tools.evaluate_cmd import evaluate, planner_weights
+    from shared.errors import ConfigError
+
+    suite = scenarios.generate("circle-crossing", 1, 5)
+    shipped = str(REPO / "services/local_planner/weights/cnp_human.pt")
+    other = str(REPO / "services/local_planner/weights/cnp_crowd.pt")
+    runs = [evaluate(suite, ["cnp-human"], progress=False, weights=weights)["episodes"]
+            for weights in ({}, {"cnp-human": shipped}, {"cnp-human": other})]
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+    assert planner_weights([f"cnp-human={other}"], ["cnp-human"]) == {"cnp-human": other}
+    for pairs, names, message in ([["cnp-human"], ["cnp-human"], "PLANNER=CHECKPOINT"],
+                                  [[f"cnp={other}"], ["cnp-human"], "not one of the --planner names"],
+                                  [["cnp-human=/nowhere.pt"], ["cnp-human"], "no checkpoint file"],
+                                  [[f"sfm={other}"], ["sfm"], "no learned model"]):
+        with pytest.raises(ConfigError, match=message):
+            planner_weights(pairs, names)

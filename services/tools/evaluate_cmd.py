@@ -55,8 +55,41 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="run the episodes on the Ray cluster at ADDRESS (HOST:PORT, ray://HOST:PORT or auto; "
                              "needs the ray extra: pip install -e '.[ray]')")
+    parser.add_argument("--weights", action="append", default=[], metavar="PLANNER=CHECKPOINT",
+                        help="repeatable: drive PLANNER (one of --planner) with the learned model CHECKPOINT instead "
+                             "of its shipped weights (e.g. a fold of socnav models rebuild --only human)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
+
+
+def planner_weights(pairs: list[str], planner_names: list[str]) -> dict[str, str]:
+    """``--weights PLANNER=CHECKPOINT`` pairs: each planner one of ``planner_names``, with a learned
+    model, and a checkpoint file that exists; ConfigError naming the bad one."""
+    from services.local_planner.registry import weights_option
+
+    weights: dict[str, str] = {}
+    for pair in pairs:
+        name, _, path = pair.partition("=")
+        if not name or not path:
+            raise ConfigError(f"--weights: expected PLANNER=CHECKPOINT, got {pair!r}")
+        if name not in planner_names:
+            raise ConfigError(f"--weights: {name!r} is not one of the --planner names ({', '.join(planner_names)})")
+        if not Path(path).is_file():
+            raise ConfigError(f"--weights: {name}: no checkpoint file {path}")
+        spec = navigator(name)
+        try:
+            build_navigator(spec, **{weights_option(spec.local_planner): path})
+        except TypeError:
+            raise ConfigError(f"--weights: {name} has no learned model to replace") from None
+        weights[name] = path
+    return weights
+
+
+def navigator_options(name: str, weights: dict[str, str]) -> dict[str, str]:
+    """The local planner options that give navigator ``name`` its ``--weights`` checkpoint, if any."""
+    from services.local_planner.registry import weights_option
+
+    return {weights_option(navigator(name).local_planner): weights[name]} if name in weights else {}
 
 
 def control_period(dt: float) -> float:
@@ -68,14 +101,16 @@ def control_period(dt: float) -> float:
 
 def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
              progress: bool = True, global_planner: str | None = None, dt: float = DEFAULT_DT,
-             jobs: int = 1, ray: str | None = None) -> dict:
+             jobs: int = 1, ray: str | None = None, weights: dict[str, str] | None = None) -> dict:
     """Run every scenario with every planner, ticks of ``dt`` s; the results dictionary of
     ARCHITECTURE.md plus ``dt``.
 
     With ``global_planner`` each episode's local planner gets that planner's path (planned at the
     first tick, as the lockstep service does). ``jobs`` worker processes or the Ray cluster at
-    ``ray`` share the episodes; the results do not depend on either.
+    ``ray`` share the episodes; the results do not depend on either. ``weights`` gives planners
+    (by name) another checkpoint of their learned model.
     """
+    weights = dict(weights or {})
     for name in planner_names:
         navigator(name, global_planner)
     work = [(name, scenario) for name in planner_names for scenario in suite]
@@ -84,28 +119,30 @@ def evaluate(suite: list[scenarios.Scenario], planner_names: list[str],
             bar.update(1)
             bar.set_postfix_str(f"{row['planner']}: {row['outcome']}")
 
-        episodes = run_jobs(functools.partial(evaluate_chunk, global_planner=global_planner, dt=dt), work,
-                            jobs=jobs, ray=ray, done=done, warm=lambda: _warm(planner_names, global_planner))
+        episodes = run_jobs(functools.partial(evaluate_chunk, global_planner=global_planner, dt=dt, weights=weights),
+                            work, jobs=jobs, ray=ray, done=done,
+                            warm=lambda: _warm(planner_names, global_planner, weights))
     summary: dict = {}
     for name in planner_names:
         summary.update(summarize(episodes, name))
     return {"episodes": episodes, "summary": summary, "dt": dt}
 
 
-def _warm(planner_names: list[str], global_planner: str | None) -> None:
+def _warm(planner_names: list[str], global_planner: str | None, weights: dict[str, str] | None = None) -> None:
     """Build each navigator once (and the simulator's modules), so worker processes fork with their
     imports, compiled kernels and weights already loaded."""
     import services.sim.core  # noqa: F401
 
     for name in planner_names:
-        build_navigator(navigator(name, global_planner))
+        build_navigator(navigator(name, global_planner), **navigator_options(name, weights or {}))
 
 
 def evaluate_chunk(chunk: list[tuple[str, scenarios.Scenario]], global_planner: str | None = None,
-                   dt: float = DEFAULT_DT, done=None) -> list[dict]:
+                   dt: float = DEFAULT_DT, done=None, weights: dict[str, str] | None = None) -> list[dict]:
     """The results rows of (planner name, scenario) episodes, in order; every navigator of the chunk
     is built once, before the first episode, and reset for each (``done(row)`` after each)."""
-    planners = {name: build_navigator(navigator(name, global_planner)) for name in dict.fromkeys(n for n, _ in chunk)}
+    planners = {name: build_navigator(navigator(name, global_planner), **navigator_options(name, weights or {}))
+                for name in dict.fromkeys(n for n, _ in chunk)}
     rows = []
     for name, scenario in chunk:
         planner, replanner = planners[name]
@@ -198,13 +235,18 @@ def run(args: argparse.Namespace) -> int:
     if ray is not None and jobs != 1:
         raise ConfigError("--jobs/--ray: give one of them (on a Ray cluster its CPUs set the parallelism)")
     suite = scenarios.load(args.scenarios)
+    weights = planner_weights(args.weights, args.planner)
+    if weights and args.distributed:
+        raise ConfigError("--weights: not with --distributed (the services load their shipped weights)")
     out = Path(args.out)
     if args.distributed:
         results = evaluate_distributed(args.scenarios, suite, args.planner, out.with_name(out.stem + "-runs"),
                                        not args.no_progress, args.global_planner, dt)
     else:
         results = evaluate(suite, args.planner, progress=not args.no_progress, global_planner=args.global_planner,
-                           dt=dt, jobs=jobs, ray=ray)
+                           dt=dt, jobs=jobs, ray=ray, weights=weights)
+    if weights:
+        results["weights"] = weights
     write_results(results, out)
     for name, figures in results["summary"].items():
         mean_time = figures["mean_time"]
