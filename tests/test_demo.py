@@ -30,8 +30,8 @@ def test_demo_runs_the_stack_and_writes_the_recording_and_summary(tmp_path):
     assert summary["planner"] == metrics["planner"] == "cnp"
     assert summary["local_planner"] == "cnp-switch-fallback" and summary["global_planner"] == "cnp"
     assert summary["outcome"] == metrics["outcome"] == "success"
-    assert metrics["time"] == pytest.approx(13.95, abs=1e-9) and metrics["collided_with"] is None
-    assert summary["drivers"] == {"cnp-crowd": 279}  # trained on crowds, the people here are in its support
+    assert metrics["time"] == pytest.approx(14.0, abs=1e-9) and metrics["collided_with"] is None
+    assert summary["drivers"] == {"cnp-crowd": 280}  # trained among people and obstacles: all in its support
     assert sum(summary["drivers"].values()) == metrics["ticks"]
     topics = {record.topic for record in read_recording(out / "session.mcap")}
     assert {"socnav/robotino/path", "socnav/robotino/cmd_vel", "socnav/world/pedestrians"} <= topics

@@ -1,8 +1,9 @@
 """The recipe of the shipped crowd model ``cnp_crowd.pt``: ``vo``'s demonstrations, then DAgger.
 
-1. **Demonstrations**: the velocity-obstacle expert ``vo`` drives every family the crowd model
-   meets (:data:`DEMONSTRATIONS`); successful episodes are kept.
-2. **Base model**: ``crowd-local`` trained on them from scratch (:attr:`Recipe.base`).
+1. **Demonstrations**: the velocity-obstacle expert ``vo`` drives the families the crowd model
+   meets (:data:`DEMONSTRATIONS`: the shipped recipe's the crowd families, its final stage also
+   the obstacle rooms); successful episodes are kept.
+2. **Base model**: the recipe's model kind trained on them from scratch (:attr:`Recipe.base`).
 3. **DAgger rounds** (Ross, Gordon & Bagnell 2011; :mod:`services.learning.dagger`): each round the
    current model drives ``cnp-nofallback`` (the global CNP's path, the crowd model wherever people
    are in view) on fresh scenes of the crowd families (:data:`DAGGER`, each round its own seeds),
@@ -140,11 +141,11 @@ CANDIDATE_ROOMS_RECIPE = replace(CANDIDATE_FINAL_RECIPE, final_demonstrations=DE
 obstacle rooms (``paper``, ``multi``, ``multi-static``), where the crowd model meets an obstacle
 and a person at once."""
 
-RECIPE = GAUSSIAN_RECIPE
-"""The shipped model's recipe. The candidate scorer's drives better alone but not behind the guard,
-and its demonstrations hold no obstacles, so among obstacles and people ``vo`` drives (docs/crowds.md)."""
+RECIPE = CANDIDATE_ROOMS_RECIPE
+"""The shipped model's recipe: the candidate scorer, two DAgger rounds on the crowd families, and a
+final model from scratch on everything collected and ``vo``'s obstacle rooms (docs/crowds.md)."""
 
-SHIPPED_DIGEST = "7f637334d47099dde1274c78049e9cb19b8e93a9eecbbc5bc0b89dd5ab95f653"
+SHIPPED_DIGEST = "a0efe060f534202df6a98b6f0e20ae3c996dcccef31786e800d84841842bbf88"
 """:func:`shared.checkpoint_file.weights_digest` of the shipped ``cnp_crowd.pt``, the weights
 :data:`RECIPE` gave when the model was made (``socnav models rebuild --only crowd``, two x86-64
 cores, the CPU build of torch 2.13.0; docs/crowds.md). Another machine, torch build or thread count
