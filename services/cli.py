@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("services.tools.demo_cmd", "the whole stack as services (CNP planners, SFM fallback, recorder) on one scenario"),
     "planners": ("services.tools.planners_cmd", "every planner by name: the navigators first, then local and global planners"),
     "run": ("services.tools.run_cmd", "run one episode in one process or as services"),
+    "compare": ("services.tools.compare_cmd", "several planners on one scenario, drawn on one figure"),
     "evaluate": ("services.tools.evaluate_cmd", "run a scenario suite and write results.json"),
     "report": ("services.tools.report_cmd", "compare planners across results files: table (Markdown, CSV) with intervals, plots"),
     "bench": ("services.tools.bench_cmd", "benchmarks (sim speed, ...)"),

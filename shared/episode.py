@@ -335,6 +335,50 @@ def draw_episode(ax, result: EpisodeResult, scenario: Scenario) -> dict[str, Any
     return artists
 
 
+COMPARISON_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+                     "tab:olive", "tab:cyan")
+OUTCOME_MARKERS = {Outcome.SUCCESS: "o", Outcome.COLLISION: "X", Outcome.TIMEOUT: "s"}
+
+
+def plot_comparison(results: dict[str, EpisodeResult], scenario: Scenario, out_png) -> None:
+    """Several planners' episodes of one scenario on one figure: the room and obstacles, the
+    people's tracks (thin grey: a replayed crowd walks the same whoever drives; otherwise those of
+    the first episode), the person whose place the robot took (dashed, where there is one), and each
+    planner's track in its own colour, its end marked by the outcome (o success, X collision,
+    square timeout)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
+    if not results:
+        raise ConfigError("plot_comparison: no episode to draw")
+    fig, ax = plt.subplots(figsize=(6.5, 7.5))
+    _room(ax, scenario)
+    first = next(iter(results.values()))
+    for i, spec in enumerate(scenario.obstacles):
+        ax.add_patch(Circle(tuple(first.obstacles[-1, i, :2]), spec.radius, fc="gray", ec="black", alpha=0.8))
+    for j in range(first.pedestrians.shape[1]):
+        there = first.pedestrians[:, j, 2] > 0.0
+        if there.any():
+            track = first.pedestrians[there, j, :2]
+            ax.plot(track[:, 0], track[:, 1], lw=0.7, c="0.6", alpha=0.7,
+                    label="the other people" if j == 0 else None)
+    if scenario.reference:
+        person = np.asarray(scenario.reference, dtype=float)
+        ax.plot(person[:, 1], person[:, 2], c="black", lw=2.0, ls="--", label="the person it replaced")
+    for k, (name, result) in enumerate(results.items()):
+        color = COMPARISON_COLORS[k % len(COMPARISON_COLORS)]
+        xy = result.robot[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], c=color, lw=1.8, label=f"{name}: {result.outcome.value} at {result.metrics['time']:.1f} s")
+        ax.plot(*xy[-1], marker=OUTCOME_MARKERS.get(result.outcome, "o"), ms=9, c=color, mec="black", ls="none")
+    ax.set_title(scenario.name, fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
 def _title(result: EpisodeResult) -> str:
     detail = f" ({result.collided_with})" if result.collided_with else ""
     return f"{result.scenario}: {result.outcome.value}{detail} at {result.metrics['time']:.2f} s"

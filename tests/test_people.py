@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -349,3 +351,18 @@ def test_evaluate_drives_a_planner_with_the_weights_it_is_given():
                                   [[f"sfm={other}"], ["sfm"], "no learned model"]):
         with pytest.raises(ConfigError, match=message):
             planner_weights(pairs, names)
+
+
+def test_compare_draws_every_planner_on_one_figure(tmp_path, capsys):
+    from PIL import Image
+
+    from services.cli import main as cli
+
+    suite = tmp_path / "hotel.json"
+    scenarios.save(people.scenarios_from_dataset("hotel", 1, 3), suite)
+    out = tmp_path / "compare.png"
+    assert cli(["compare", "--scenario", str(suite), "--planner", "sfm", "--planner", "vo", "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [r["planner"] for r in rows] == ["sfm", "vo"] and all(r["displacement_mean"] >= 0 for r in rows)
+    with Image.open(out) as image:
+        assert image.size[0] > 500 and image.size[1] > 400
