@@ -72,6 +72,7 @@ def test_evaluate_writes_the_results_of_each_episode_and_their_summary(tmp_path)
     assert [(r["scenario"], r["outcome"]) for r in table] == [(e["scenario"], e["outcome"]) for e in episodes]
 
 
+@pytest.mark.slow  # 9 s; test_run_with_a_global_planner_in_process is the default tier's
 def test_evaluate_with_a_global_planner_gives_the_expert_its_path(tmp_path):
     suite = tmp_path / "suite.json"
     scenarios.save(scenarios.generate("paper", 3, 7), suite)
@@ -117,6 +118,7 @@ def test_evaluate_refuses_a_bad_dt_naming_the_flag(tmp_path, value):
     assert not (tmp_path / "r.json").exists()
 
 
+@pytest.mark.slow  # 8 s; test_run_distributed_matches_in_process and test_evaluate_runs_at_the_control_period_dt_and_records_it are the default tier's
 def test_evaluate_distributed_passes_dt_to_the_stack(tmp_path):
     """With ``--distributed`` every node runs at ``--dt``: the same episode as in process at that dt."""
     suite = tmp_path / "crowd.json"
@@ -156,7 +158,7 @@ def test_run_with_a_global_planner_in_process(tmp_path):
     runs = {}
     for extra in ([], ["--global-planner", "cnp"]):
         out = tmp_path / ("cnp" if extra else "alone")
-        result = socnav("run", "--scenario", str(suite), "--planner", "sfm", *extra, "--out", str(out))
+        result = socnav("run", "--scenario", str(suite), "--planner", "sfm", *extra, "--no-gif", "--out", str(out))
         assert result.returncode == 0, result.stderr
         runs[bool(extra)] = json.loads((out / "metrics.json").read_text())
         assert (out / "trajectory.png").stat().st_size > 5_000
@@ -179,7 +181,7 @@ def test_run_distributed_matches_in_process(tmp_path):
     suite = tmp_path / "crowd.json"
     scenario = scenarios.generate("crowd", 1, 77)[0].model_copy(update={"time_limit": 6.0})
     scenarios.save([scenario], suite)
-    local = socnav("run", "--scenario", str(suite), "--out", str(tmp_path / "local"))
+    local = socnav("run", "--scenario", str(suite), "--no-gif", "--out", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr
     distributed = socnav("run", "--scenario", str(suite), "--distributed", "--out", str(tmp_path / "dist"))
     assert distributed.returncode == 0, distributed.stderr

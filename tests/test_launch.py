@@ -189,6 +189,7 @@ def test_a_node_that_cannot_reach_the_router_exits_1_and_is_restarted(tmp_path):
     assert "cannot open Zenoh session" in done.stdout and len(_pids(done.stdout)["pong"]) == 2
 
 
+@pytest.mark.slow  # 10 s; test_a_node_that_cannot_reach_the_router_exits_1_and_is_restarted is the default tier's
 def test_a_killed_node_is_restarted_by_its_policy_and_the_episode_still_succeeds(tmp_path, processes):
     launch = processes.socnav("launch", EPISODE, "--param", f"scenario={_straight(tmp_path, 2.5)}",
                               "--param", "timing=realtime", "--param", f"out={tmp_path / 'out'}")
