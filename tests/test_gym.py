@@ -173,7 +173,8 @@ def test_the_bench_group_measures_the_environment(monkeypatch):
     assert set(figures) == {"gym_env_steps_per_s", "gym_inprocess_ticks_per_s", "gym_evaluate_episodes_per_s",
                             "gym_vector_sync_steps_per_s", "gym_vector_async_steps_per_s"}
     assert all(entry["value"] > 0 for entry in figures.values())
-    assert figures["gym_env_steps_per_s"]["floor"] == pytest.approx(0.8 * figures["gym_inprocess_ticks_per_s"]["value"])
+    assert figures["gym_env_steps_per_s"]["floor"] == pytest.approx(
+        bench_gym.ENV_FLOOR * figures["gym_inprocess_ticks_per_s"]["value"])
 
 
 @pytest.mark.slow  # 10 s of PPO; the documented run (docs/gym.md) is the long one

@@ -23,6 +23,7 @@ stepped by an agent's velocity commands.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -135,7 +136,8 @@ class NavigateEnv(gymnasium.Env):
                                "call reset() before step()")
         vx, vy, omega = (float(value) for value in np.asarray(action, dtype=np.float64).reshape(3))
         view = self.episode.advance(Twist(vx, vy, omega))
-        reward = self._reward(view)
+        people, distance = _present(view.pedestrians, view.robot)
+        reward = self._reward(view, people, distance)
         terminated = truncated = False
         info = self._info()
         if self.episode.done:
@@ -146,31 +148,33 @@ class NavigateEnv(gymnasium.Env):
                        Outcome.TIMEOUT: self.reward_terms.timeout}[outcome]
             info |= {"outcome": outcome.value, "collided_with": self.result.collided_with,
                      "metrics": self.result.metrics}
-        return self._observation(view), float(reward), terminated, truncated, info
+        return self._observation(view, people, distance), float(reward), terminated, truncated, info
 
-    def _reward(self, view: WorldView) -> float:
+    def _reward(self, view: WorldView, people: np.ndarray, distance: np.ndarray) -> float:
+        """The tick's discomfort and progress terms (the people present and their distances given)."""
         terms, reward = self.reward_terms, 0.0
-        people = np.asarray(view.pedestrians, dtype=np.float64).reshape(-1, 5)
-        people = people[people[:, 2] > 0.0]
         if len(people) and terms.discomfort:
-            gap = float(np.min(np.hypot(*(people[:, :2] - view.robot[:2]).T) - people[:, 2])) - ROBOT_RADIUS
+            gap = float(np.min(distance - people[:, 2])) - ROBOT_RADIUS
             if gap < terms.discomfort_distance:
                 reward += terms.discomfort * (gap - terms.discomfort_distance) * self.dt
-        distance = self._to_goal(view)
-        reward += terms.progress * (self._distance - distance)
-        self._distance = distance
+        to_goal = self._to_goal(view)
+        reward += terms.progress * (self._distance - to_goal)
+        self._distance = to_goal
         return reward
 
     @staticmethod
     def _to_goal(view: WorldView) -> float:
-        return float(np.hypot(*(np.asarray(view.goal[:2]) - view.robot[:2])))
+        return math.hypot(float(view.goal[0] - view.robot[0]), float(view.goal[1] - view.robot[1]))
 
     def _info(self) -> dict[str, Any]:
         return {"time": float(self.episode.view.time), "tick": self.episode.tick}
 
-    def _observation(self, view: WorldView) -> dict[str, np.ndarray]:
-        agents, agents_mask = _nearest(view.pedestrians, view.robot, self.max_agents)
-        obstacles, obstacles_mask = _nearest(view.obstacles, view.robot, self.max_obstacles)
+    def _observation(self, view: WorldView, people: np.ndarray | None = None,
+                     distance: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        if people is None:
+            people, distance = _present(view.pedestrians, view.robot)
+        agents, agents_mask = _nearest(people, distance, self.max_agents)
+        obstacles, obstacles_mask = _nearest(*_present(view.obstacles, view.robot), self.max_obstacles)
         observation = {"robot": np.asarray(view.robot, dtype=np.float32), "goal": np.asarray(view.goal, dtype=np.float32),
                        "room": np.asarray(view.room, dtype=np.float32), "agents": agents, "agents_mask": agents_mask,
                        "obstacles": obstacles, "obstacles_mask": obstacles_mask}
@@ -183,12 +187,21 @@ class NavigateEnv(gymnasium.Env):
         return observation
 
 
-def _nearest(discs: np.ndarray, robot: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``count`` nearest discs (radius > 0) to the robot, nearest first, zero-padded, and their mask."""
+def _present(discs: np.ndarray, robot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The discs with radius > 0 and their centres' distances to the robot."""
     discs = np.asarray(discs, dtype=np.float64).reshape(-1, 5)
+    if not len(discs):
+        return discs, np.zeros(0)
     discs = discs[discs[:, 2] > 0.0]
-    order = np.argsort(np.hypot(*(discs[:, :2] - robot[:2]).T), kind="stable")[:count]
+    return discs, np.hypot(discs[:, 0] - robot[0], discs[:, 1] - robot[1])
+
+
+def _nearest(discs: np.ndarray, distance: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` nearest of the present ``discs`` (their ``distance`` given), nearest first,
+    zero-padded, and their mask."""
     rows = np.zeros((count, 5), dtype=np.float32)
     mask = np.zeros(count, dtype=np.int8)
-    rows[:len(order)], mask[:len(order)] = discs[order], 1
+    if len(discs):
+        order = np.argsort(distance, kind="stable")[:count]
+        rows[:len(order)], mask[:len(order)] = discs[order], 1
     return rows, mask

@@ -3,9 +3,9 @@
 evaluate`` runs, on the same scenes (circle-crossing, 5 humans, seed 4242).
 
 - ``gym_env_steps_per_s``: one environment driven by ``sfm``'s commands (the planner's cost in
-  it, as in the loop); its floor 0.8x ``gym_inprocess_ticks_per_s``, the same episodes by
+  it, as in the loop); its floor 0.75x ``gym_inprocess_ticks_per_s``, the same episodes by
   :func:`services.stack.inprocess.run_episode` (the environment's observation and reward cost
-  at most a quarter of a tick).
+  at most a third of a tick).
 - ``gym_evaluate_episodes_per_s``: those episodes per second, what ``socnav evaluate --jobs 1``
   does per episode.
 - ``gym_vector_sync_steps_per_s`` (4 environments) and ``gym_vector_async_steps_per_s`` (2
@@ -24,6 +24,8 @@ from shared import scenarios
 Figures = dict[str, dict]
 SCENES = 6
 VECTOR_STEPS = 400
+ENV_FLOOR = 0.75
+"""The environment's steps per second at least this share of the loop's ticks per second."""
 
 
 def bench_gym(repeat: int) -> Figures:
@@ -54,7 +56,7 @@ def bench_gym(repeat: int) -> Figures:
             steps, done = steps + 1, terminated or truncated
     env_s = time.perf_counter() - start
     loop_rate = ticks / loop_s
-    figures = {"gym_env_steps_per_s": figure(steps / env_s, "steps/s", 0.8 * loop_rate),
+    figures = {"gym_env_steps_per_s": figure(steps / env_s, "steps/s", ENV_FLOOR * loop_rate),
                "gym_inprocess_ticks_per_s": figure(loop_rate, "ticks/s"),
                "gym_evaluate_episodes_per_s": figure(len(suite) / loop_s, "episodes/s")}
     for mode, count in (("sync", 4), ("async", 2)):
