@@ -200,6 +200,9 @@ class VelocityCommand(Message):
     vy: Speed
     omega: AngularSpeed
     source: Text = Field(default="", description="Planner that produced it, e.g. 'sfm', 'cnp'.")
+    reason: Text = Field(default="", description="Why a guard's expert drove this tick (the check that failed, "
+                                                 "e.g. 'sigma', 'input_support', or 'hold' while it keeps the wheel); "
+                                                 "empty when the learned planner drove or there is no guard.")
 
 
 class Goal(Message):

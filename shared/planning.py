@@ -133,10 +133,11 @@ def base_to_world(vx: float, vy: float, theta: float) -> tuple[float, float]:
     return c * vx - s * vy, s * vx + c * vy
 
 
-def twist_to_command(twist: Twist, theta: float, stamp: float, seq: int, source: str) -> VelocityCommand:
-    """A world-frame twist as a base-frame ``cmd_vel`` message."""
+def twist_to_command(twist: Twist, theta: float, stamp: float, seq: int, source: str,
+                     reason: str = "") -> VelocityCommand:
+    """A world-frame twist as a base-frame ``cmd_vel`` message (``reason``: why a guard's expert drove)."""
     vx, vy = world_to_base(twist.vx, twist.vy, theta)
-    return VelocityCommand(stamp=stamp, seq=seq, vx=vx, vy=vy, omega=twist.omega, source=source)
+    return VelocityCommand(stamp=stamp, seq=seq, vx=vx, vy=vy, omega=twist.omega, source=source, reason=reason)
 
 
 DEFAULT_MAX_SPEED = 1.2

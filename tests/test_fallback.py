@@ -421,3 +421,18 @@ def test_an_expert_that_only_observes_while_the_model_drives_gives_the_same_epis
     assert 0 < lazy.fallback_ticks < lazy.ticks  # both drove
     assert np.array_equal(a.robot, b.robot) and np.array_equal(a.commands, b.commands, equal_nan=True)
     assert lazy.fallback_ticks == eager.fallback_ticks
+
+
+def test_the_command_says_why_the_expert_drove():
+    """``fallback_reason`` (what the local planner node puts in each command's ``reason``): the
+    failed check's name, ``hold`` while the expert keeps the wheel, empty while the learned one drives."""
+    from services.local_planner.node import fallback_reason
+
+    planner = FallbackPlanner(registry.make("cnp-local"), registry.make("sfm"), FallbackConfig(hold=0.5))
+    planner.step(_view(time=1.0))
+    assert fallback_reason(planner) == ""
+    planner.step(_view(goal=(0.0, -1000.0), time=1.05))
+    assert fallback_reason(planner) == "input_support"
+    planner.step(_view(time=1.1))
+    assert planner.last_source == "sfm" and fallback_reason(planner) == "hold"
+    assert fallback_reason(registry.make("sfm")) == ""

@@ -79,8 +79,9 @@ def test_a_client_sees_the_channels_subscribes_and_gets_what_the_bus_carried(pro
     bus_commands = {m.stamp: m for m in commands.messages()}
     for body in received["/socnav/command"]:
         command = bus_commands[body["stamp"]]
-        assert (body["vx"], body["vy"], body["omega"], body["source"]) == (
-            command.vx, command.vy, command.omega, command.source) and body["source"] == "sfm"
+        assert (body["vx"], body["vy"], body["omega"], body["source"], body["reason"]) == (
+            command.vx, command.vy, command.omega, command.source, command.reason) and body["source"] == "sfm"
+        assert body["reason"] == "" and body["reason_index"] == 0, "no guard: nobody took the wheel"
     people = [entity for body in received["/foxglove/scene/pedestrians"] for entity in body["entities"]]
     assert people and all(entity["frame_id"] == "world" for entity in people)
     assert final["logged"] > 60 and final["dropped"] == 0

@@ -42,6 +42,17 @@ PEDESTRIANS_STALE = 0.5
 BLIND_SPEED = 0.3
 """m/s: the speed limit while the pedestrians are stale."""
 
+
+def fallback_reason(planner) -> str:
+    """Why a guarded planner's expert drove its last tick: the check that failed, ``hold`` while the
+    expert keeps the wheel after a doubt, empty when the learned planner drove (or no guard)."""
+    expert = getattr(planner, "expert", None)
+    if expert is None or getattr(planner, "last_source", None) != expert.name:
+        return ""
+    reason = getattr(planner, "last_reason", None)
+    return str(reason.value) if reason is not None else "hold"
+
+
 class LocalPlannerNode(Participant):
     """Runs one planner core; the world view is rebuilt from bus messages at every answer."""
 
@@ -121,7 +132,7 @@ class LocalPlannerNode(Participant):
         twist = safe_twist(self.planner.step(view), self.max_speed if max_speed is None else max_speed,
                            self.max_omega)
         source = getattr(self.planner, "last_source", self.planner.name)  # a guarded planner says who drove
-        return twist_to_command(twist, state.theta, state.stamp, seq, source)
+        return twist_to_command(twist, state.theta, state.stamp, seq, source, fallback_reason(self.planner))
 
     def _publisher(self):
         return self.publisher(self.keys.cmd_vel, VelocityCommand, CONTROL)

@@ -8,7 +8,9 @@ with their JSON schemas advertised):
   ``/foxglove/robot/pose``, ``/foxglove/path``; add a 3D panel with display frame ``world``;
 - the numbers, for Plot panels: ``/socnav/robot`` (pose, velocity, ``speed``), ``/socnav/command``
   (the command, its ``speed``, ``source``: who drove, and ``source_index``, that source's number
-  in order of first appearance, so a plot shows the hand-overs), ``/socnav/events`` (outcomes).
+  in order of first appearance, so a plot shows the hand-overs; ``reason``: why the guard's
+  expert drove, and ``reason_index``, 0 while the learned planner drives), ``/socnav/events``
+  (outcomes).
 
 Every subscription decodes and validates what it receives (a bad message is dropped and counted,
 ``dropped`` in the final JSON line). The server listens on ``--host`` (default 127.0.0.1, this
@@ -39,8 +41,8 @@ NUMBER_SCHEMAS: dict[str, dict] = {
     "/socnav/robot": {"type": "object", "title": "socnav.RobotNumbers", "properties": {
         name: {"type": "number"} for name in ("stamp", "x", "y", "theta", "vx", "vy", "omega", "speed")}},
     "/socnav/command": {"type": "object", "title": "socnav.CommandNumbers", "properties": {
-        **{name: {"type": "number"} for name in ("stamp", "vx", "vy", "omega", "speed", "source_index")},
-        "source": {"type": "string"}}},
+        **{name: {"type": "number"} for name in ("stamp", "vx", "vy", "omega", "speed", "source_index", "reason_index")},
+        "source": {"type": "string"}, "reason": {"type": "string"}}},
     "/socnav/events": {"type": "object", "title": "socnav.Event", "properties": {
         "stamp": {"type": "number"}, "kind": {"type": "string"}}},
 }
@@ -57,6 +59,7 @@ class LiveView:
         self.converter = FoxgloveConverter(robot)
         self.channels: dict[str, object] = {}
         self.sources: dict[str, int] = {}
+        self.reasons: dict[str, int] = {"": 0}
         self.logged = 0
         self._lock = threading.Lock()
 
@@ -88,9 +91,11 @@ class LiveView:
                                     "speed": math.hypot(message.vx, message.vy)}
         elif isinstance(message, VelocityCommand) and key == self.robot_keys.cmd_vel:
             index = self.sources.setdefault(message.source, len(self.sources))
+            why = self.reasons.setdefault(message.reason, len(self.reasons))
             yield "/socnav/command", {"stamp": message.stamp, "vx": message.vx, "vy": message.vy,
                                       "omega": message.omega, "speed": math.hypot(message.vx, message.vy),
-                                      "source": message.source, "source_index": index}
+                                      "source": message.source, "source_index": index,
+                                      "reason": message.reason, "reason_index": why}
         elif isinstance(message, EpisodeEvent) and key == self.robot_keys.events:
             yield "/socnav/events", {"stamp": message.stamp, "kind": message.kind}
 
