@@ -3,6 +3,8 @@ a base model, DAgger rounds each driven by the model before it, every step seede
 
 from __future__ import annotations
 
+import pytest
+
 from helpers import REPO
 from services.learning.crowd_recipe import CANDIDATE_RECIPE, RECIPE, SHIPPED_DIGEST, CrowdData, Recipe, rebuild_crowd
 from services.local_planner.candidates import HEAD
@@ -63,6 +65,7 @@ def test_models_rebuild_only_crowd_runs_the_recipe(tmp_path, monkeypatch):
     assert RECIPE.rounds >= 1 and RECIPE.demonstrations
 
 
+@pytest.mark.slow  # 9 s; test_the_recipe_runs_its_rounds_each_driven_by_the_model_before is the default tier's
 def test_a_recipe_given_another_round_trains_only_the_new_one(tmp_path):
     """Stage models made from the same datasets, seed and options are kept; anything else retrains,
     and a DAgger round's states are kept only while the model that drove them is the one before it."""

@@ -27,7 +27,7 @@ ENV_ID = "socnav/Navigate-v0"
 
 
 def test_gymnasiums_checker_passes():
-    for env in (NavigateEnv(family="circle-crossing", humans=5), NavigateEnv(family="multi", global_planner="cnp")):
+    for env in (NavigateEnv(family="circle-crossing", humans=5), NavigateEnv(family="paper", global_planner="astar")):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)   # its advice: normalised action and finite observation bounds
             check_env(env, skip_render_check=True)

@@ -187,6 +187,7 @@ def ray_head():
         assert stopped, f"the Ray head did not stop on SIGTERM (still running: {left}):\n{tail}"
 
 
+@pytest.mark.slow  # 14 s with the Ray head; test_evaluate_jobs_2_writes_the_results_of_jobs_1 is the default tier's
 def test_ray_run_gives_the_results_of_jobs_1(suites, baseline, ray_head, tmp_path):
     """A local Ray head: evaluate's results JSON byte-identical to ``--jobs 1`` on the 50 scenes,
     with the progress bar at 50/50, and collect's dataset identical too."""

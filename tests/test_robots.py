@@ -65,6 +65,7 @@ def _scenario(tmp_path, family: str, seed: int):
     return scenario, path
 
 
+@pytest.mark.slow  # 9 s; test_the_robot_stack_namespaces_every_node_and_meshes_its_router is the default tier's
 def test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_recorder_records_both(
         tmp_path, processes):
     netns.require()
