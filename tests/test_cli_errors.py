@@ -55,6 +55,9 @@ CERTS = [
      "--acl: {in}/syntax.yaml is not valid YAML: line 2, column 10: mapping values are not allowed here"),
     (["certs", "make", "--out", "{tmp}/certs", "--acl", "{tmp}/missing.yaml"], "--acl: cannot read {tmp}/missing.yaml"),
     (["certs", "renew", "--out", "{tmp}/certs"], "argument action: invalid choice: 'renew'"),
+    (["certs", "make"], "--out: socnav certs make needs the directory to write"),
+    (["certs", "check"], "DIR: socnav certs check needs the directory to check"),
+    (["certs", "check", "{tmp}/none"], "DIR: {tmp}/none is not a directory"),
 ]
 
 DEMOS = [

@@ -333,3 +333,24 @@ def test_tls_and_acl_options_are_errors_naming_the_flag(certs, tmp_path):
     (tmp_path / "bad.yaml").write_text("enabled: true\nrules: {}\n")
     with pytest.raises(ConfigError, match="--acl: .*bad.yaml: rules: expected a list"):
         load_acl(str(tmp_path / "bad.yaml"))
+
+
+def test_certs_check_says_what_expires_when_and_what_the_ca_did_not_sign(tmp_path):
+    import datetime
+
+    from services.tools.certs_cmd import check, make
+
+    make(tmp_path / "certs", ["sim"], days=10)
+    make(tmp_path / "other", ["intruder"], days=400)
+    (tmp_path / "certs" / "intruder.pem").write_bytes((tmp_path / "other" / "intruder.pem").read_bytes())
+    rows, fine = check(tmp_path / "certs", warn_days=30)
+    status = {row["name"]: row["status"] for row in rows}
+    assert status.pop("intruder") == "foreign" and {"router", "sim"} <= set(status)
+    assert set(status.values()) == {"expiring"}, "the CA, the router and the sim: ten days left, warned at thirty"
+    assert not fine and all(9.9 <= row["days_left"] <= 10.0 for row in rows if row["name"] != "intruder")
+    (tmp_path / "certs" / "intruder.pem").unlink()
+    assert check(tmp_path / "certs", warn_days=5)[1], "ten days left, warned at five: fine"
+    later = datetime.datetime.now(datetime.timezone.utc) + datetime.timedelta(days=11)
+    assert {row["status"] for row in check(tmp_path / "certs", 5, now=later)[0]} == {"expired"}
+    done = socnav("certs", "check", str(tmp_path / "certs"), "--warn-days", "30")
+    assert done.returncode == 1 and json.loads(done.stdout.splitlines()[-1])["expiring"] == len(rows) - 1

@@ -9,6 +9,10 @@ the router's ACL matches. The router's certificate is valid for ``localhost``, `
 ``router`` (the compose service) and every ``--host``. A CA already in DIR is reused, so
 ``--name intruder`` adds one more identity signed by it; an existing certificate is kept unless
 ``--force``. Nothing here is committed: keep DIR out of the repository (``/certs/`` is ignored).
+
+``socnav certs check DIR`` says what expires when: one JSON line per certificate in DIR (its file,
+common name, expiry, days left, whether DIR's CA signed it), then a summary; it exits 1 when one
+has expired, expires within ``--warn-days`` (default 30) or was not signed by the CA.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import sys
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -41,8 +46,12 @@ _DNS_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
-    parser.add_argument("action", choices=("make",))
-    parser.add_argument("--out", required=True, metavar="DIR", help="where the CA and the certificates go")
+    parser.add_argument("action", choices=("make", "check"))
+    parser.add_argument("directory", nargs="?", default=None, metavar="DIR",
+                        help="check: the directory of certificates to check")
+    parser.add_argument("--out", default=None, metavar="DIR", help="make: where the CA and the certificates go")
+    parser.add_argument("--warn-days", type=int, default=30,
+                        help="check: a certificate expiring within this many days fails the check (default 30)")
     parser.add_argument("--acl", default=str(ACL), metavar="FILE",
                         help="the ACL whose cert_common_names get a certificate (default deploy/secure/acl.yaml)")
     parser.add_argument("--name", action="append", default=[], metavar="NAME",
@@ -168,7 +177,51 @@ def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = 
     return written
 
 
+def check(directory: Path, warn_days: int = 30, now: datetime.datetime | None = None) -> tuple[list[dict], bool]:
+    """Each certificate of ``directory`` (its ``*.pem``): name, expiry, days left, signed by the CA
+    there; and whether all are fine (none expired, none within ``warn_days``, all signed by the CA)."""
+    if not directory.is_dir():
+        raise ConfigError(f"DIR: {directory} is not a directory")
+    if warn_days < 0:
+        raise ConfigError(f"--warn-days: must be >= 0, got {warn_days}")
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    ca_path = directory / "ca.pem"
+    if not ca_path.is_file():
+        raise ConfigError(f"DIR: {directory} has no ca.pem (make one with socnav certs make --out {directory})")
+    ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
+    rows, fine = [], True
+    for path in sorted(directory.glob("*.pem")):
+        try:
+            cert = x509.load_pem_x509_certificate(path.read_bytes())
+        except ValueError as exc:
+            raise ConfigError(f"DIR: {path} is not a PEM certificate: {exc}") from None
+        names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        left = (cert.not_valid_after_utc - now).total_seconds() / 86_400
+        try:
+            cert.verify_directly_issued_by(ca)
+            signed = True
+        except (ValueError, TypeError, InvalidSignature):
+            signed = False
+        status = ("expired" if left <= 0 else "expiring" if left <= warn_days else "valid") if signed else "foreign"
+        fine &= status == "valid"
+        rows.append({"file": path.name, "name": names[0].value if names else "", "not_after":
+                     cert.not_valid_after_utc.isoformat(), "days_left": round(left, 1), "signed_by_ca": signed,
+                     "status": status})
+    return rows, fine
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.action == "check":
+        if args.directory is None:
+            raise ConfigError("DIR: socnav certs check needs the directory to check")
+        rows, fine = check(Path(args.directory), args.warn_days)
+        for row in rows:
+            sys.stdout.write(json.dumps(row) + "\n")
+        sys.stdout.write(json.dumps({"checked": len(rows), "fine": fine, **{
+            status: sum(row["status"] == status for row in rows) for status in ("expired", "expiring", "foreign")}}) + "\n")
+        return 0 if fine else 1
+    if args.out is None:
+        raise ConfigError("--out: socnav certs make needs the directory to write")
     identities = acl_identities(Path(args.acl))
     for name in identities:
         check_segment(name, f"--acl: {args.acl}: cert_common_names")
