@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -97,3 +98,8 @@ def atomic_output(path: Path) -> Iterator[Path]:
             with contextlib.suppress(OSError):
                 directory.rmdir()
         raise
+
+
+def warn(text: str) -> None:
+    """A line on stderr, flushed: what a command says beside its output (data lost, a fallback taken)."""
+    print(text, file=sys.stderr, flush=True)

@@ -200,3 +200,19 @@ class Processes:
         for reader in self._files:
             reader.close()
         self._dir.cleanup()
+
+
+def examples_recording() -> bytes:
+    """An MCAP recording (the recorder core's) of :func:`shared.examples.example_messages`: every
+    message type once."""
+    import io
+
+    from services.recorder.core import NS, RecorderCore
+    from shared.examples import example_messages
+
+    buffer = io.BytesIO()
+    core = RecorderCore(buffer)
+    for i, (key, message) in enumerate(example_messages()):
+        core.add(key, message.to_msgpack(), 1_700_000_000 * NS + i)
+    core.finish()
+    return buffer.getvalue()

@@ -10,8 +10,7 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from helpers import REPO, socnav
-from services.recorder.core import NS, RecorderCore
+from helpers import REPO, examples_recording, socnav
 from services.tools.export_cmd import FOXGLOVE_TOPICS, export_foxglove
 from shared import foxglove
 from shared.examples import example_messages
@@ -29,18 +28,9 @@ def _export(source: bytes) -> bytes:
     return target.getvalue()
 
 
-def _examples_recording() -> bytes:
-    buffer = io.BytesIO()
-    core = RecorderCore(buffer)
-    for i, (key, message) in enumerate(example_messages()):
-        core.add(key, message.to_msgpack(), 1_700_000_000 * NS + i)
-    core.finish()
-    return buffer.getvalue()
-
-
 @pytest.mark.parametrize("source", ["golden", "examples"])
 def test_every_foxglove_message_validates_against_its_registered_schema(source):
-    original = GOLDEN.read_bytes() if source == "golden" else _examples_recording()
+    original = GOLDEN.read_bytes() if source == "golden" else examples_recording()
     exported = _read(_export(original))
     seen = set()
     validators = {}
@@ -63,7 +53,7 @@ def test_every_foxglove_message_validates_against_its_registered_schema(source):
 
 
 def test_scene_content_matches_the_world():
-    exported = _read(_export(_examples_recording()))
+    exported = _read(_export(examples_recording()))
     bodies = {c.topic: json.loads(m.data) for _, c, m in exported if c.message_encoding == "json"}
     peds = bodies["/foxglove/scene/pedestrians"]["entities"]
     assert [e["id"] for e in peds] == ["pedestrian/0", "pedestrian/1"]

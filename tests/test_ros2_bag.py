@@ -15,25 +15,14 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
-from helpers import REPO, socnav
-from services.recorder.core import NS, RecorderCore
+from helpers import REPO, examples_recording, socnav
 from services.tools.ros2_export import TOPICS, export_ros2
 from shared import keys
-from shared.examples import example_messages
 from shared.messages import Obstacles, Pedestrians, PlannedPath, RobotState, VelocityCommand, decode_any
 
 GOLDEN = REPO / "recordings" / "crowd-3.mcap"
 ROBOT = keys.RobotKeys(keys.DEFAULT_ROBOT)
 STORE = get_typestore(Stores.ROS2_HUMBLE)
-
-
-def examples_recording() -> bytes:
-    buffer = io.BytesIO()
-    core = RecorderCore(buffer)
-    for i, (key, message) in enumerate(example_messages()):
-        core.add(key, message.to_msgpack(), 1_700_000_000 * NS + i)
-    core.finish()
-    return buffer.getvalue()
 
 
 def expected(source: bytes) -> dict[str, list[tuple[int, dict]]]:

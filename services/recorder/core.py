@@ -511,6 +511,44 @@ class RecordingReader:
         return list(make_reader(self.stream).iter_metadata())
 
 
+class RecordCopier:
+    """Copies recorded messages into an mcap ``Writer`` as they were (times, sequence, channel
+    metadata), registering each schema and channel once under the ids the writer gives them."""
+
+    def __init__(self, writer: Writer):
+        self.writer = writer
+        self._schemas: dict[int, int] = {}
+        self._channels: dict[int, int] = {}
+
+    def add(self, schema: McapSchema | None, channel: McapChannel, message: McapMessage) -> None:
+        if channel.id not in self._channels:
+            schema_id = 0
+            if schema is not None:
+                if schema.id not in self._schemas:
+                    self._schemas[schema.id] = self.writer.register_schema(schema.name, schema.encoding, schema.data)
+                schema_id = self._schemas[schema.id]
+            self._channels[channel.id] = self.writer.register_channel(channel.topic, channel.message_encoding,
+                                                                      schema_id, dict(channel.metadata))
+        self.writer.add_message(self._channels[channel.id], message.log_time, message.data, message.publish_time,
+                                message.sequence)
+
+    def add_metadata(self, records) -> None:
+        for record in records:
+            self.writer.add_metadata(record.name, dict(record.metadata))
+
+
+def decode_recorded(channel: McapChannel, message: McapMessage, counts: dict) -> Message | None:
+    """The socnav message of a recorded one; None for a channel that is not msgpack, or a payload
+    that does not decode (counted in ``counts["undecodable"]``)."""
+    if channel.message_encoding != MESSAGE_ENCODING:
+        return None
+    try:
+        return decode_any(message.data)
+    except DecodeError:
+        counts["undecodable"] += 1
+        return None
+
+
 def recording_messages(stream: IO[bytes], report: Callable[[str], object] | None = None,
                        name: str = "recording") -> Iterator[tuple[McapSchema | None, McapChannel, McapMessage]]:
     """:meth:`RecordingReader.messages` of a stream."""

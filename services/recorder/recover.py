@@ -16,8 +16,8 @@ from typing import IO
 
 from mcap.writer import CompressionType, Writer
 
-from services.recorder.core import DEFAULT_CHUNK_BYTES, LIBRARY, UNREADABLE, RecordingReader
-from shared.cli import atomic_output, command_parser, output_file
+from services.recorder.core import DEFAULT_CHUNK_BYTES, LIBRARY, UNREADABLE, RecordCopier, RecordingReader
+from shared.cli import atomic_output, command_parser, output_file, warn
 from shared.errors import ConfigError
 
 
@@ -26,23 +26,12 @@ def recover(source: IO[bytes], target: IO[bytes], report=None, name: str = "IN")
     reader = RecordingReader(source, report, name)
     writer = Writer(target, chunk_size=DEFAULT_CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True)
     writer.start(profile=reader.header.profile, library=reader.header.library or LIBRARY)
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
+    copier = RecordCopier(writer)
     count = 0
     for schema, channel, message in reader.messages():
-        if channel.id not in channel_ids:
-            schema_id = 0
-            if schema is not None:
-                if schema.id not in schema_ids:
-                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                schema_id = schema_ids[schema.id]
-            channel_ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id,
-                                                              dict(channel.metadata))
-        writer.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
-                           message.sequence)
+        copier.add(schema, channel, message)
         count += 1
-    for record in reader.metadata():
-        writer.add_metadata(record.name, dict(record.metadata))
+    copier.add_metadata(reader.metadata())
     writer.finish()
     return {"messages": count, "complete": reader.complete,
             "lost_bytes": reader.salvage.lost_bytes if reader.salvage is not None else 0}
@@ -66,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     with src:
         try:
             with atomic_output(target) as tmp, open(tmp, "wb") as dst:
-                counts = recover(src, dst, lambda text: print(text, file=sys.stderr, flush=True), str(source))
+                counts = recover(src, dst, warn, str(source))
         except UNREADABLE as exc:
             raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
     sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")

@@ -31,7 +31,7 @@ from mcap.exceptions import McapError
 from services.recorder.core import NS, Recorded, read_envelope, read_salvaged
 from shared import keys
 from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args, zenoh_reason
-from shared.cli import command_parser
+from shared.cli import command_parser, warn
 from shared.errors import ConfigError, DecodeError, SocnavError
 from shared.messages import ClockTick, decode_any
 from shared.node import stop_event
@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         if not seconds > 0:
             raise ConfigError(f"{flag}: must be a positive number of seconds, got {seconds}")
     try:
-        recorded = read_salvaged(args.file, report=lambda text: print(text, file=sys.stderr, flush=True))
+        recorded = read_salvaged(args.file, report=warn)
     except OSError as exc:
         raise ConfigError(f"FILE: cannot read {args.file}: {exc.strerror or exc}") from None
     except (McapError, ValueError) as exc:

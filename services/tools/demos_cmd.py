@@ -18,14 +18,10 @@ from mcap.exceptions import McapError
 from services.recorder.core import read_salvaged
 from services.recorder.episodes import RecordingError, split_episodes, to_demonstrations
 from shared import keys
-from shared.cli import command_parser, output_file
+from shared.cli import command_parser, output_file, warn
 from shared.dataset import Demonstrations
 from shared.errors import ConfigError, DecodeError
 from shared.outcomes import ENDINGS, Outcome
-
-
-def _warn(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 def demonstrations_from_recordings(paths: list[str | Path], outcomes: tuple[str, ...] | None = (Outcome.SUCCESS.value,),
@@ -35,7 +31,7 @@ def demonstrations_from_recordings(paths: list[str | Path], outcomes: tuple[str,
     sources = []
     for path in paths:
         try:
-            found = split_episodes(read_salvaged(path, report=_warn), robot)
+            found = split_episodes(read_salvaged(path, report=warn), robot)
         except (OSError, McapError, ValueError, DecodeError) as exc:
             raise RecordingError(f"{path}: not a readable recording ({type(exc).__name__}: {exc})") from None
         episodes.extend(found)

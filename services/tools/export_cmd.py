@@ -32,11 +32,11 @@ from typing import IO, Iterator
 
 from mcap.writer import CompressionType, Writer
 
-from services.recorder.core import UNREADABLE, RecordingReader
+from services.recorder.core import UNREADABLE, RecordCopier, RecordingReader, decode_recorded
 from shared import foxglove, keys
-from shared.cli import atomic_output, command_parser, output_file
-from shared.errors import ConfigError, DecodeError
-from shared.messages import Goal, Message, Obstacles, Pedestrians, PlannedPath, RobotState, decode_any
+from shared.cli import atomic_output, command_parser, output_file, warn
+from shared.errors import ConfigError
+from shared.messages import Goal, Message, Obstacles, Pedestrians, PlannedPath, RobotState
 
 JSON_ENCODING = "json"
 CHUNK_BYTES = 1 << 20
@@ -85,31 +85,17 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
     reader = RecordingReader(source, report, name)
     writer = Writer(target, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, enable_crcs=True)
     writer.start(profile=reader.header.profile, library="socnav-export")
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
+    copier = RecordCopier(writer)
     fox_schemas = {name: writer.register_schema(name, "jsonschema", foxglove.schema_bytes(name))
                    for name in dict.fromkeys(s for s, _ in FOXGLOVE_TOPICS.values())}
     fox_channels: dict[str, int] = {}
     converter = FoxgloveConverter(robot)
     counts = {"copied": 0, "foxglove": 0, "undecodable": 0}
     for schema, channel, message in reader.messages():
-        if channel.id not in channel_ids:
-            schema_id = 0
-            if schema is not None:
-                if schema.id not in schema_ids:
-                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                schema_id = schema_ids[schema.id]
-            channel_ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
-                                                              schema_id, dict(channel.metadata))
-        writer.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
-                           message.sequence)
+        copier.add(schema, channel, message)
         counts["copied"] += 1
-        if channel.message_encoding != "msgpack":
-            continue
-        try:
-            decoded = decode_any(message.data)
-        except DecodeError:
-            counts["undecodable"] += 1
+        decoded = decode_recorded(channel, message, counts)
+        if decoded is None:
             continue
         for topic, body in converter.convert(channel.topic, decoded):
             if topic not in fox_channels:
@@ -117,14 +103,9 @@ def export_foxglove(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFA
             writer.add_message(fox_channels[topic], message.log_time, json.dumps(body).encode(),
                                message.publish_time, message.sequence)
             counts["foxglove"] += 1
-    for record in reader.metadata():
-        writer.add_metadata(record.name, dict(record.metadata))
+    copier.add_metadata(reader.metadata())
     writer.finish()
     return counts
-
-
-def _warn(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -159,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     with src:
         try:
             with atomic_output(target) as tmp, open(tmp, "wb") as dst:
-                counts = export(src, dst, args.robot, report=_warn, name=str(source))
+                counts = export(src, dst, args.robot, report=warn, name=str(source))
         except UNREADABLE as exc:
             raise ConfigError(f"IN: {source} is not a readable MCAP file: {exc}") from None
     sys.stdout.write(json.dumps({"out": str(target), **counts}) + "\n")

@@ -25,10 +25,9 @@ import math
 from collections.abc import Callable, Iterator
 from typing import IO, Any
 
-from services.recorder.core import RecordingReader
+from services.recorder.core import RecordingReader, decode_recorded
 from shared import keys
-from shared.errors import DecodeError
-from shared.messages import Message, Obstacles, Pedestrians, PlannedPath, RobotState, VelocityCommand, decode_any
+from shared.messages import Message, Obstacles, Pedestrians, PlannedPath, RobotState, VelocityCommand
 from shared.planning import world_to_base
 
 WORLD_FRAME = "odom"
@@ -143,12 +142,8 @@ def export_ros2(source: IO[bytes], target: IO[bytes], robot: str = keys.DEFAULT_
     counts: dict[str, Any] = {"read": 0, "undecodable": 0, "topics": {}}
     for _, channel, message in reader.messages():
         counts["read"] += 1
-        if channel.message_encoding != "msgpack":
-            continue
-        try:
-            decoded = decode_any(message.data)
-        except DecodeError:
-            counts["undecodable"] += 1
+        decoded = decode_recorded(channel, message, counts)
+        if decoded is None:
             continue
         for topic, body in converter.convert(channel.topic, decoded):
             kind = TOPICS[topic]
