@@ -64,7 +64,9 @@ COPY --from=project /wheel /tmp/wheel
 RUN pip install --no-deps --no-index /tmp/wheel/socnav-*.whl && rm -rf /tmp/wheel
 WORKDIR /opt/socnav
 COPY deploy ./deploy
-RUN mkdir numba-cache && chown socnav numba-cache
+# /certs: the secure stack's certificates (docker-compose.yml mounts the socnav-certs volume there; a new
+# named volume takes this directory's owner, so the router, as socnav, can make them on its first start).
+RUN mkdir numba-cache /certs && chown socnav numba-cache /certs
 USER socnav
 # Compile the numba kernels of the installed package into the cache the services read, as the
 # user they run as, so containers start without a compile pause (and build matplotlib's font

@@ -11,12 +11,20 @@ equivalents for containers::
     --tls-ca FILE                 SOCNAV_ZENOH_TLS_CA    (the CA every TLS peer's certificate must chain to)
     --tls-cert FILE               SOCNAV_ZENOH_TLS_CERT  (this node's certificate: mutual TLS)
     --tls-key FILE                SOCNAV_ZENOH_TLS_KEY   (its private key)
+    --insecure                    SOCNAV_ZENOH_INSECURE=1 (allow a plain listener beyond loopback)
+                                  SOCNAV_ZENOH_TLS_WAIT  (seconds to wait for the --tls-* files to appear)
 
 Flags win over environment variables, which win over the config file. The transport lease is
 lowered to 2 s so a dead peer is noticed quickly. With a certificate the session does mutual TLS
 on ``tls/`` endpoints, as client and as listener: the router of the secure profile
 (``deploy/secure/``) admits only peers whose certificate its CA signed, and its ACL
 (:func:`load_acl`, ``socnav router --acl``) decides by the certificate's common name what each may do.
+
+Secure by default: a plain (not ``tls/``) listener on an address other than loopback admits anyone
+who reaches the host, who could then publish ``cmd_vel`` and drive the robot, so a session refuses
+to open one (a :class:`ConfigError` that says how to make certificates) unless ``--insecure``
+says its owner accepts that. A peer given no listener listens on ``tcp/127.0.0.1:0`` rather than
+Zenoh's default of every interface. Loopback endpoints are unchanged, so one machine works as before.
 
 Subscribers decode and validate every sample; a bad payload is counted and logged (rate-limited)
 and never raised into the caller. Handler exceptions are caught, counted and logged too.
@@ -27,8 +35,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import ipaddress
+import math
 import os
 import re
+import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -80,6 +91,11 @@ class ZenohOptions:
     tls_key: str | None = None
     acl_file: str | None = None
     """A router's access control (``socnav router --acl``), see :func:`load_acl`."""
+    insecure: bool = False
+    """Allow plain listeners on addresses other than loopback (``--insecure``): see the module doc."""
+    tls_wait: float = 0.0
+    """Seconds to wait for the ``--tls-*`` files to appear (compose: the router makes them on its
+    first start, ``socnav router --make-certs``); 0: a missing file is an error at once."""
 
     def to_config(self) -> zenoh.Config:
         if self.mode is not None and self.mode not in MODES:
@@ -99,6 +115,7 @@ class ZenohOptions:
         if self.listen:
             _check_endpoints(self.listen, "--listen")
             _insert(config, "listen/endpoints", self.listen, "--listen")
+        self._check_listeners(config)
         if not self.multicast:
             _insert(config, "scouting/multicast/enabled", False, "--no-multicast")
         _insert(config, "transport/link/tx/lease", int(self.lease_ms), "lease")
@@ -107,11 +124,38 @@ class ZenohOptions:
             _insert(config, "access_control", load_acl(self.acl_file), "--acl")
         return config
 
+    def _wait_for_files(self, paths: list[str]) -> None:
+        """Up to ``tls_wait`` s for every path to exist (logged once when one is missing)."""
+        deadline = time.monotonic() + self.tls_wait
+        missing = [path for path in paths if not os.path.isfile(path)]
+        if missing and self.tls_wait > 0:
+            log.info("waiting up to %.0f s for %s (made by the router on its first start)", self.tls_wait,
+                     ", ".join(missing))
+        while missing and time.monotonic() < deadline:
+            time.sleep(0.2)
+            missing = [path for path in missing if not os.path.isfile(path)]
+
+    def _check_listeners(self, config: zenoh.Config) -> None:
+        """Refuse a plain listener beyond loopback unless ``insecure``; give a peer with no listener
+        a loopback one (Zenoh's default listens on every interface)."""
+        if self.listen:
+            listeners, flag = self.listen, "--listen"
+        else:
+            listeners, flag = _configured_listeners(config), "--config"
+        mode = _config_mode(config)
+        if not listeners and mode == "peer" and not self.insecure:
+            _insert(config, "listen/endpoints", [LOOPBACK_LISTENER], "--listen")
+        elif not listeners and mode == "router":
+            listeners, flag = _listeners(config, mode), "--listen"  # Zenoh's default: every interface
+        for endpoint in listeners:
+            check_listener(endpoint, flag, self.insecure)
+
     def _insert_tls(self, config: zenoh.Config) -> None:
         """Mutual TLS: the CA, and this node's certificate both to connect and to listen with."""
         given = {"--tls-ca": self.tls_ca, "--tls-cert": self.tls_cert, "--tls-key": self.tls_key}
         if not any(given.values()):
             return
+        self._wait_for_files([path for path in given.values() if path])
         for flag, path in given.items():
             if path and not os.path.isfile(path):
                 raise ConfigError(f"{flag}: {path}: no such file")
@@ -181,6 +225,71 @@ def _check_endpoints(endpoints: list[str], flag: str) -> None:
             raise ConfigError(f"{flag}: {endpoint}: the port must be a number in 0-65535, got {port!r}")
 
 
+LOOPBACK_LISTENER = "tcp/127.0.0.1:0"
+"""The listener of a peer given none (a port the OS picks, on loopback only)."""
+SECURE_PROTOCOLS = ("tls", "quic")
+"""Listener protocols that authenticate who connects (mutual TLS with a certificate)."""
+LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe")
+"""Listener protocols that only this machine can reach."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an IP address, ``[v6]`` or a name) is this machine's loopback only: a name
+    counts when every address it resolves to is loopback."""
+    host = host.strip("[]").split("%")[0]
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        addresses = {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except (OSError, UnicodeError):
+        return False
+    return bool(addresses) and all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in addresses)
+
+
+def check_listener(endpoint: str, flag: str, insecure: bool) -> None:
+    """A ConfigError for a plain listener on an address beyond loopback, unless ``insecure``."""
+    protocol, _, address = endpoint.partition("/")
+    if insecure or protocol in SECURE_PROTOCOLS or protocol in LOCAL_PROTOCOLS:
+        return
+    host = address.split("?")[0].split("#")[0].rpartition(":")[0] if protocol in PORTED_PROTOCOLS else ""
+    if host and is_loopback(host):
+        return
+    raise ConfigError(
+        f"{flag}: {endpoint}: a plain {protocol}/ listener beyond loopback admits anyone who can reach this "
+        "host, who could publish cmd_vel and drive the robot. Listen on tls/ with certificates (socnav certs "
+        "make --out certs, then --tls-ca/--tls-cert/--tls-key; docs/security.md), or on 127.0.0.1, or pass "
+        "--insecure (env SOCNAV_ZENOH_INSECURE=1) on a network you trust")
+
+
+def _config_json(config: zenoh.Config, key: str) -> object:
+    try:
+        return json.loads(config.get_json(key))
+    except Exception:  # noqa: BLE001 - an absent key reads as nothing
+        return None
+
+
+def _config_mode(config: zenoh.Config) -> str:
+    mode = _config_json(config, "mode")
+    return mode if isinstance(mode, str) else "peer"
+
+
+def _listeners(config: zenoh.Config, mode: str) -> list[str]:
+    endpoints = _config_json(config, "listen/endpoints")
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(mode, [])
+    return [str(e) for e in endpoints] if isinstance(endpoints, list) else []
+
+
+def _configured_listeners(config: zenoh.Config) -> list[str]:
+    """The listen endpoints a config file gave for its mode (a list, or one list per mode); Zenoh's
+    own defaults (every interface) read as none given."""
+    mode = _config_mode(config)
+    given = _listeners(config, mode)
+    return [] if given == _listeners(zenoh.Config(), mode) else given
+
+
 _RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
 
 
@@ -248,6 +357,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, timing_aliases: tuple[s
                        help="this node's certificate, for mutual TLS (env SOCNAV_ZENOH_TLS_CERT)")
     group.add_argument("--tls-key", default=None, metavar="FILE",
                        help="the certificate's private key (env SOCNAV_ZENOH_TLS_KEY)")
+    group.add_argument("--insecure", action="store_true", default=None,
+                       help="allow a plain (not tls/) listener on an address beyond loopback, which admits anyone "
+                            "who reaches this host (env SOCNAV_ZENOH_INSECURE=1)")
 
 
 def resolve_timing_alias(args: argparse.Namespace) -> None:
@@ -264,7 +376,7 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         raise ConfigError(f"SOCNAV_ZENOH_MODE: {mode!r} is not one of {', '.join(MODES)}")
     no_multicast = args.no_multicast
     if no_multicast is None:
-        no_multicast = os.environ.get("SOCNAV_ZENOH_NO_MULTICAST", "").lower() in ("1", "true", "yes")
+        no_multicast = env_flag("SOCNAV_ZENOH_NO_MULTICAST")
     return ZenohOptions(
         mode=mode,
         connect=args.connect if args.connect else _env_list("SOCNAV_ZENOH_CONNECT"),
@@ -274,7 +386,28 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         tls_ca=getattr(args, "tls_ca", None) or os.environ.get("SOCNAV_ZENOH_TLS_CA") or None,
         tls_cert=getattr(args, "tls_cert", None) or os.environ.get("SOCNAV_ZENOH_TLS_CERT") or None,
         tls_key=getattr(args, "tls_key", None) or os.environ.get("SOCNAV_ZENOH_TLS_KEY") or None,
+        insecure=bool(getattr(args, "insecure", None)) or env_flag("SOCNAV_ZENOH_INSECURE"),
+        tls_wait=_env_seconds("SOCNAV_ZENOH_TLS_WAIT"),
     )
+
+
+def _env_seconds(name: str) -> float:
+    """Environment variable ``name`` as seconds >= 0 (unset: 0); ConfigError naming it otherwise."""
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return 0.0
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name}: expected seconds >= 0, got {text!r}")
+    return value
+
+
+def env_flag(name: str) -> bool:
+    """Whether environment variable ``name`` is set to 1, true or yes."""
+    return os.environ.get(name, "").lower() in ("1", "true", "yes")
 
 
 def open_session(options: ZenohOptions) -> zenoh.Session:

@@ -1,7 +1,10 @@
 """docker-compose.yml brought up for real: the image built with the engine that
 ``deploy/container-engine.sh`` finds (docker, else podman; ``.ci/run`` prepares podman on a fresh
 machine), ``compose up`` on deploy/scenarios/one-obstacle.json with the recorder until the sim
-reports the outcome, the health checks run, the recording it left read back, and ``down``.
+reports the outcome, the health checks run, the recording it left read back, and ``down``. The
+stack is the secure one with no set-up step (the router makes the certificates in a new volume);
+outsiders try it from the host meanwhile. The open profile, docker-compose.open.yml, answers on
+the host's loopback only.
 
 Skipped with the reason where no engine can be had, except under CI (the CI variable set and not
 0/false), where a skip would hide a broken deployment and is a failure instead. The measured
@@ -18,17 +21,22 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from helpers import REPO, in_ci, skip_or_fail, wait_until
+from helpers import REPO, in_ci, skip_or_fail, socnav, wait_until
+from outsiders import ROBOT, SOURCE, WRONG_NAMES, attack, state_is_published
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
+from services.tools.router_cmd import GUARD_KEY
+from shared.bus import Bus, ZenohOptions
+from shared.errors import UnavailableError
 
 ENGINE = REPO / "deploy" / "container-engine.sh"
 COMPOSE_FILE = REPO / "docker-compose.yml"
-SECURE_COMPOSE_FILE = REPO / "docker-compose.secure.yml"
+OPEN_COMPOSE_FILE = REPO / "docker-compose.open.yml"
 UP_TIMEOUT = 300.0
 OUTCOME = re.compile(r"socnav\.sim: episode (\S+): (\w+) after (\d+) ticks in ([0-9.]+) s")
 
@@ -128,8 +136,10 @@ class Stack:
         return done.stdout.strip()
 
     def down(self) -> float:
+        """``down``, the project's volumes too (the certificates' volume is the test's own)."""
         start = time.monotonic()
-        subprocess.run([*self.base, "down", "-t", "10"], cwd=REPO, env=self.env, capture_output=True, timeout=300)
+        subprocess.run([*self.base, "down", "-v", "-t", "10"], cwd=REPO, env=self.env, capture_output=True,
+                       timeout=300)
         return time.monotonic() - start
 
     def log(self, tail: int | None = 8000) -> str:
@@ -139,13 +149,16 @@ class Stack:
 
 
 def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool = False,
-             compose_file: Path = COMPOSE_FILE, env_extra: dict[str, str] | None = None) -> dict:
+             compose_file: Path = COMPOSE_FILE, env_extra: dict[str, str] | None = None,
+             during: Callable[["Stack", int], object] | None = None) -> dict:
     """One ``compose up`` until the sim's outcome and compose's own exit, then ``down``; the
-    figures, the log, and the recordings folder."""
+    figures, the log, the recordings folder, and what ``during(stack, port)`` returned (called
+    once the first command reached the sim)."""
     recordings = tmp_path / "recordings"
     recordings.mkdir()
     recordings.chmod(0o777)  # the services run as uid 1000 in the image
-    env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(_free_port()),
+    port = _free_port()
+    env = dict(os.environ, SOCNAV_RECORDINGS=str(recordings), SOCNAV_PORT=str(port),
                SOCNAV_SCENARIO="one-obstacle.json", **(env_extra or {}))
     name = f"socnav-test-{os.getpid()}-{compose_file.stem.replace('.', '-')}-{'-'.join(profiles) or 'default'}"
     stack = Stack(engine, name, env, profiles, compose_file)
@@ -157,6 +170,8 @@ def _episode(engine, tmp_path: Path, profiles: list[str], *up: str, health: bool
         if health:
             for service, container in sorted(stack.containers().items()):
                 result["health"][service] = stack.health(container)
+        if during is not None:
+            result["during"] = during(stack, port)
         outcome = stack.wait_for(OUTCOME.pattern, UP_TIMEOUT, child)
         assert outcome, f"the sim reported no outcome:\n{stack.log()}"
         result["code"] = child.wait(timeout=120)
@@ -178,18 +193,68 @@ def _figures(engine, run: dict) -> str:
             f"{run['after']:.1f} s after the outcome ({run['total']:.1f} s in all); down {run['down']:.1f} s")
 
 
+def _outsiders(tmp_path: Path) -> Callable[["Stack", int], dict]:
+    """The outsiders of tests/outsiders.py against a running stack's published port, with the stack's
+    own certificates copied out of the router's container (the CA that signs the wrong names) and
+    another CA's; then the router's guard report and a state heard as the monitor (the control)."""
+    certs, stranger = tmp_path / "stack-certs", tmp_path / "stranger"
+
+    def run(stack: "Stack", port: int) -> dict:
+        copied = subprocess.run([stack.engine, "cp", f"{stack.containers()['router']}:/certs", str(certs)],
+                                capture_output=True, text=True, timeout=60)
+        assert copied.returncode == 0, copied.stderr
+        made = socnav("certs", "make", "--out", str(certs), "--name", "intruder", timeout=60)
+        assert made.returncode == 0 and json.loads(made.stdout)["written"] == ["intruder"], made.stderr
+        assert socnav("certs", "make", "--out", str(stranger), timeout=60).returncode == 0
+        result = attack(port, certs, stranger, seconds=1.5)
+        monitor = ZenohOptions(mode="client", connect=[f"tls/127.0.0.1:{port}"], multicast=False,
+                               tls_ca=str(certs / "ca.pem"), tls_cert=str(certs / "monitor.pem"),
+                               tls_key=str(certs / "monitor.key"))
+        with Bus.open(monitor) as bus:
+            heard = state_is_published(bus)
+            report = {}
+            for reply in bus.session.get(GUARD_KEY, timeout=5.0):
+                if reply.ok is not None:
+                    report = json.loads(reply.ok.payload.to_string())
+        return {"attack": result, "monitor_heard": heard, "guard": report}
+
+    return run
+
+
 @pytest.mark.timeout(3600)
-def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp_path, pytestconfig):
-    run = _episode(engine, tmp_path, ["record"], health=True)
+def test_compose_up_runs_an_episode_over_mutual_tls_records_it_keeps_outsiders_out_and_comes_down(
+        engine, image, tmp_path, pytestconfig):
+    """``compose up`` with no set-up step: the router makes the certificates in the project's new
+    volume, every service waits for its own and connects over mutual TLS under the ACL, the planner
+    drives and the recorder records. Meanwhile outsiders on the host try the published port: none
+    connects without a certificate of the stack's CA, none with a wrong name hears a state or gets a
+    command through, and the router's guard counts each refusal."""
+    run = _episode(engine, tmp_path, ["record"], health=True, during=_outsiders(tmp_path))
     health = run["health"]
     _report(pytestconfig, f"{_figures(engine, run)}; health {health}")
     assert run["code"] == 0, f"compose up exited {run['code']} (the sim's status):\n{run['log']}"
     assert run["outcome"] == "success" and run["driver"] == "sfm", run["log"]
+    log = run["full_log"]
+    assert "router listening on tls/" in log and "certificates in /certs: made router, " in log, run["log"]
     assert {"router", "sim", "pedestrians", "local-planner", "global-planner", "recorder"} <= set(health), health
     if engine[0] == "podman":
         assert all(status == "healthy" for status in health.values()), health
     else:
         assert not any(status == "unhealthy" for status in health.values()), health
+
+    outsiders, report = run["during"]["attack"], run["during"]["guard"]
+    _report(pytestconfig, f"outsiders: refused {outsiders.refused}; states heard {outsiders.states_heard} "
+                          f"(the monitor {run['during']['monitor_heard']}); commands sent {outsiders.commands_sent}; "
+                          f"guard: {report.get('refused_connections')} refused connections "
+                          f"{report.get('refused_reasons')}, {report.get('denied_messages')} denied messages, "
+                          f"{report.get('denied_publisher_declarations')} denied publishers")
+    assert all(outsiders.refused.values()) and len(outsiders.refused) == 3, outsiders.refused
+    assert run["during"]["monitor_heard"] >= 5, "the control: the stack's own monitor hears the state"
+    assert outsiders.states_heard == dict.fromkeys(WRONG_NAMES, 0), outsiders.states_heard
+    assert report["refused_connections"] >= 3, report
+    denied = {(entry["identity"], entry["action"], entry["key"]) for entry in report["denied"]}
+    assert all((name, "Declare Subscriber", ROBOT.state) in denied for name in WRONG_NAMES), report
+    assert SOURCE not in log, "an outsider's command reached a service"
 
     recordings = run["recordings"]
     metrics = json.loads((recordings / "episode" / "metrics.json").read_text())
@@ -201,29 +266,47 @@ def test_compose_up_runs_an_episode_records_it_and_comes_down(engine, image, tmp
     assert episode.outcome == "success" and episode.scenario == run["scenario"], (episode.outcome, episode.scenario)
     assert len(episode.seqs) >= 100 and len(episode.commands) >= 100 and episode.paths, \
         (len(episode.seqs), len(episode.commands), len(episode.paths))
+    commands = [r.decode() for r in records if r.topic == ROBOT.cmd_vel]
+    assert commands and all(c.source != SOURCE for c in commands), "an outsider's command was recorded"
 
 
-@pytest.mark.slow
+def _global_address() -> str | None:
+    """An IPv4 address of this host other than loopback (``ip -4 addr``), or None."""
+    done = subprocess.run(["ip", "-o", "-4", "addr", "show", "scope", "global"], capture_output=True, text=True,
+                          timeout=30)
+    found = re.findall(r"inet (\d+\.\d+\.\d+\.\d+)/", done.stdout)
+    return found[0] if found else None
+
+
+def _plain_session_opens(host: str, port: int) -> bool:
+    try:
+        Bus.open(ZenohOptions(mode="client", connect=[f"tcp/{host}:{port}"], multicast=False)).close()
+        return True
+    except UnavailableError:
+        return False
+
+
 @pytest.mark.timeout(1200)
-def test_the_secure_compose_stack_reaches_the_goal_over_mutual_tls_and_the_acl(engine, image, tmp_path,
-                                                                               pytestconfig):
-    """docker-compose.secure.yml with the certificates of ``socnav certs make`` (keys readable by
-    the services' user, uid 1000, as the README says): every service connects over mutual TLS to a router that
-    enforces the ACL, the planner drives, and the recorder records the episode. Slow (30 s): the
-    same stack over mutual TLS and the ACL runs as processes in tests/test_secure.py."""
-    certs = tmp_path / "certs"
-    done = subprocess.run([sys.executable, "-m", "services.cli", "certs", "make", "--out", str(certs)], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    for path in certs.glob("*.key"):  # readable by the services' user (uid 1000); test keys only
-        path.chmod(0o644)
-    run = _episode(engine, tmp_path, ["record"], compose_file=SECURE_COMPOSE_FILE,
-                   env_extra={"SOCNAV_CERTS": str(certs)})
-    _report(pytestconfig, f"secure: {_figures(engine, run)}")
-    assert run["code"] == 0 and run["outcome"] == "success" and run["driver"] == "sfm", run["log"]
-    assert "router listening on tls/" in run["full_log"], run["log"]
-    episode = split_episodes(read_recording(run["recordings"] / "session.mcap"))[-1]
-    assert episode.outcome == "success" and len(episode.commands) >= 100, (episode.outcome, len(episode.commands))
+def test_the_open_profile_answers_on_the_hosts_loopback_only(engine, image, tmp_path, pytestconfig):
+    """docker-compose.open.yml's router (plain tcp/, no ACL): a plain session reaches it at 127.0.0.1
+    and not at the host's other address (the secure stack publishes on every address: TLS guards it)."""
+    address = _global_address()
+    if address is None:
+        skip_or_fail("this host has no address beyond loopback to try", "the open profile's test")
+    port = _free_port()
+    stack = Stack(engine, f"socnav-test-{os.getpid()}-open", dict(os.environ, SOCNAV_PORT=str(port)), [],
+                  OPEN_COMPOSE_FILE)
+    try:
+        assert stack.up("-d", "router").wait(timeout=300) == 0, stack.log()
+        on_loopback = wait_until(lambda: _plain_session_opens("127.0.0.1", port), 60, 0.5)
+        elsewhere = _plain_session_opens(address, port)
+    finally:
+        down = stack.down()
+    _report(pytestconfig, f"open profile: a plain session at 127.0.0.1:{port} "
+                          f"{'connected' if on_loopback else 'did not connect'}, at {address}:{port} "
+                          f"{'connected' if elsewhere else 'was refused'}; down {down:.1f} s")
+    assert on_loopback, "the open profile's router answers on the host's loopback"
+    assert not elsewhere, f"the open profile's port answered on {address}"
 
 
 @pytest.mark.slow

@@ -1,8 +1,8 @@
-"""docker-compose.yml, the Dockerfile and the engine script, read without an engine (the compose
-test, tests/test_compose.py, brings the stack up for real): every service's command is a valid
-socnav invocation once compose has filled in ``${VARIABLE:-default}``, its files exist, the Zenoh
-settings come from env vars (the router's from its flags), and the health checks are valid socnav
-commands that answer from liveliness."""
+"""docker-compose.yml (secure) and docker-compose.open.yml, the Dockerfile and the engine script,
+read without an engine (the compose test, tests/test_compose.py, brings the stack up for real):
+every service's command is a valid socnav invocation once compose has filled in
+``${VARIABLE:-default}``, its files exist, the Zenoh settings come from env vars (the router's from
+its flags), and the health checks are valid socnav commands that answer from liveliness."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import yaml
 
 from helpers import socnav, wait_alive
 from services.cli import COMMANDS
-from shared.bus import ZenohOptions, options_from_args
+from shared.bus import ZenohOptions, check_listener, options_from_args
 
 REPO = Path(__file__).resolve().parents[1]
 VARIABLE = re.compile(r"\$\{([A-Z][A-Z0-9_]*)(?::-([^}]*))?\}")
@@ -35,8 +35,12 @@ def interpolate(value, env: dict[str, str]):
     return value
 
 
-def _compose(env: dict[str, str] | None = None) -> dict:
-    return interpolate(yaml.safe_load((REPO / "docker-compose.yml").read_text()), env or {})
+FILES = ("docker-compose.yml", "docker-compose.open.yml")
+"""The secure stack and the open profile."""
+
+
+def _compose(env: dict[str, str] | None = None, file: str = "docker-compose.yml") -> dict:
+    return interpolate(yaml.safe_load((REPO / file).read_text()), env or {})
 
 
 def _parse(command: list[str]):
@@ -60,10 +64,12 @@ def test_every_variable_has_a_default_and_the_header_lists_it():
         assert match.group(1) in " ".join(header.split()), match.group(1)
 
 
+@pytest.mark.parametrize("file", FILES)
 @pytest.mark.parametrize("env", [{}, {"SOCNAV_PLANNER": "dwa", "SOCNAV_GLOBAL_PLANNER": "straight",
                                       "SOCNAV_TIMING": "lockstep", "SOCNAV_ALT_PLANNER": "orca"}])
-def test_every_compose_service_command_parses_with_the_real_cli(monkeypatch, env):
-    compose = _compose(env)
+def test_every_compose_service_command_parses_with_the_real_cli(monkeypatch, env, file):
+    secure = file == "docker-compose.yml"
+    compose = _compose(env, file)
     services = _clients(compose)
     assert {"sim", "pedestrians", "local-planner", "global-planner", "recorder", "local-planner-alt"} <= set(services)
     mounts = {}
@@ -78,7 +84,15 @@ def test_every_compose_service_command_parses_with_the_real_cli(monkeypatch, env
         assert spec["depends_on"] == ["router"] and spec["image"] == "socnav:latest" and "build" not in spec, name
         assert spec["init"] is True and spec["restart"] in ("no", "on-failure"), name
         options = options_from_args(parsed)
-        assert options.mode == "client" and options.connect == ["tcp/router:7447"] and not options.multicast, name
+        assert options.mode == "client" and options.connect == [f"{'tls' if secure else 'tcp'}/router:7447"] \
+            and not options.multicast, name
+        if secure:  # its own certificate from the volume, waited for (the router makes it on its first start)
+            identity = name.removesuffix("-alt")
+            assert (options.tls_ca, options.tls_cert, options.tls_key) == \
+                ("/certs/ca.pem", f"/certs/{identity}.pem", f"/certs/{identity}.key"), name
+            assert options.tls_wait > 0 and "socnav-certs:/certs:ro" in spec["volumes"], name
+        else:
+            assert options.tls_cert is None and not any("/certs" in v for v in spec["volumes"]), name
         assert options.config_file == "/opt/socnav/deploy/zenoh/client.json5", name
         if getattr(parsed, "timing", None):
             assert parsed.timing == env.get("SOCNAV_TIMING", "realtime"), name
@@ -101,19 +115,35 @@ def test_one_episode_ends_the_stack_and_looping_is_asked_for():
 
 
 def test_the_router_is_socnav_router_on_the_published_port(monkeypatch):
-    for name in ("SOCNAV_ZENOH_MODE", "SOCNAV_ZENOH_CONNECT", "SOCNAV_ZENOH_LISTEN", "SOCNAV_ZENOH_NO_MULTICAST"):
+    """Secure: tls/ with the ACL, its certificates made where missing, the port on every address (TLS
+    guards it). Open: plain tcp/ (``--insecure`` inside its container), the port on loopback only."""
+    for name in ("SOCNAV_ZENOH_MODE", "SOCNAV_ZENOH_CONNECT", "SOCNAV_ZENOH_LISTEN", "SOCNAV_ZENOH_NO_MULTICAST",
+                 "SOCNAV_ZENOH_INSECURE"):
         monkeypatch.delenv(name, raising=False)
-    router = _compose()["services"]["router"]
-    assert router["command"][0] == "router" and "environment" not in router
-    assert router["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}  # the one service that builds
-    options = options_from_args(_parse(router["command"]))
-    assert options.listen == ["tcp/0.0.0.0:7447"] and not options.multicast
-    assert router["ports"] == ["7447:7447"]
+    for file, listen, ports in (("docker-compose.yml", "tls/0.0.0.0:7447", ["7447:7447"]),
+                                ("docker-compose.open.yml", "tcp/0.0.0.0:7447", ["127.0.0.1:7447:7447"])):
+        router = _compose(file=file)["services"]["router"]
+        assert router["command"][0] == "router", file
+        assert router["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}  # the one service that builds
+        parsed = _parse(router["command"])
+        options = options_from_args(parsed)
+        assert options.listen == [listen] and not options.multicast, file
+        assert router["ports"] == ports, file
+        if file == "docker-compose.yml":
+            assert parsed.make_certs == "/certs" and parsed.acl == "deploy/secure/acl.yaml" and not options.insecure
+            assert options.tls_cert == "/certs/router.pem" and router["volumes"] == ["socnav-certs:/certs"]
+        else:
+            assert options.insecure and options.tls_cert is None and "environment" not in router
+        check_listener(listen, "--listen", options.insecure)  # secure: tls/; open: --insecure
     assert _compose({"SOCNAV_PORT": "17447"})["services"]["router"]["ports"] == ["17447:7447"]
+    assert _compose({"SOCNAV_PORT": "17447"}, "docker-compose.open.yml")["services"]["router"]["ports"] == \
+        ["127.0.0.1:17447:7447"]
 
 
-def test_health_checks_come_from_liveliness_and_parse(monkeypatch):
-    compose = _compose()
+@pytest.mark.parametrize("file", FILES)
+def test_health_checks_come_from_liveliness_and_parse(monkeypatch, file):
+    compose = _compose(file=file)
+    protocol = "tls" if file == "docker-compose.yml" else "tcp"
     for name, spec in compose["services"].items():
         check = spec["healthcheck"]
         assert check["test"][0] == "CMD" and check["test"][1] == "socnav", name
@@ -122,7 +152,7 @@ def test_health_checks_come_from_liveliness_and_parse(monkeypatch):
         parsed = _parse(check["test"][2:])
         assert parsed.action in ("alive", "echo"), name
         if name == "router":
-            assert parsed.check == [] and parsed.connect == ["tcp/127.0.0.1:7447"], parsed
+            assert parsed.check == [] and parsed.connect == [f"{protocol}/127.0.0.1:7447"], parsed
         elif name == "sim":
             assert parsed.action == "echo" and parsed.key == "socnav/clock" and parsed.count == 1
         else:  # the token the node declares, the one the sim waits for

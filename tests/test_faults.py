@@ -155,6 +155,7 @@ def test_realtime_keeps_its_watchdog_promise_with_a_planner_three_ticks_slow(pro
     assert gaps.max() + DEFAULT_DT < WATCHDOG and metrics["stats"]["watchdog_stops"] == 0
 
 
+@pytest.mark.slow  # 10 s; tests/test_bus.py's liveliness DELETE within the lease of a SIGKILL is the default tier's
 def test_a_restarted_sim_is_noticed_through_liveliness_and_the_services_reset(processes, tmp_path):
     """The sim SIGKILLed 2 s into a realtime run: the pedestrians and the planner see its token
     vanish and reset; a new sim's episode starts from the scenario's start and succeeds."""

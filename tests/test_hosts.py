@@ -95,8 +95,8 @@ def _host_a(hosts, processes, path, out, timing: str, *extra: str):
     """The laptop: router (listening on every address of its namespace), sim, pedestrians."""
     child = processes.start(hosts.socnav("a", "launch", EPISODE, "--param", f"scenario={path}",
                                          "--param", f"timing={timing}", "--param", f"out={out}",
-                                         "--param", f"listen=tcp/0.0.0.0:{PORT}", "--skip", "local-planner",
-                                         *extra))
+                                         "--param", f"listen=tcp/0.0.0.0:{PORT}", "--insecure",  # the test's own link
+                                         "--skip", "local-planner", *extra))
     processes.wait_text(child, "listening on", stream="stdout", timeout=30)
     return child
 

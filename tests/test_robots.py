@@ -76,7 +76,8 @@ def test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_
     with netns.Hosts(["a", "b"], [("a", "b")]) as hosts:
         # The fleet's router and recorder on host a outlive both launches: a launch stops its own router
         # when its episode ends, which would cut the recorder off from a robot still running.
-        router = processes.start(hosts.socnav("a", "router", "--listen", f"tcp/0.0.0.0:{PORT}", "--no-multicast"))
+        router = processes.start(hosts.socnav("a", "router", "--listen", f"tcp/0.0.0.0:{PORT}", "--no-multicast",
+                                                "--insecure"))  # plain tcp/ on the namespaces the test made
         processes.wait_text(router, '{"router"', stream="stdout", timeout=30)
         recorder = processes.start(hosts.socnav(
             "a", "recorder", "--out", str(recording), "--robot", "alpha", "--robot", "beta",
@@ -86,7 +87,7 @@ def test_two_robots_over_a_mesh_of_two_routers_each_hear_only_their_own_and_one_
                 here = ["--param", f"connect=tcp/127.0.0.1:{PORT}", "--skip", "router,recorder"]
             else:  # a router of its own, meshed with a's: beta's traffic crosses the mesh to the recorder
                 here = ["--param", f"listen=tcp/0.0.0.0:{PORT}", "--param", f"peers=tcp/{hosts.address('a', 'b')}:{PORT}",
-                        "--skip", "recorder"]
+                        "--skip", "recorder", "--insecure"]
             launches[robot] = processes.start(hosts.socnav(
                 host, "launch", ROBOT_STACK, "--param", f"robot={robot}", "--param", f"planner={planner}",
                 "--param", f"scenario={path}", "--param", "timing=lockstep", "--param", f"out={tmp_path / robot}",

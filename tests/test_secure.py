@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import stat
 import threading
@@ -20,7 +21,8 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from helpers import Collector, socnav, wait_until
+from helpers import QUIET, Collector, socnav, wait_until
+from outsiders import WRONG_NAMES, attack
 from services import cli
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
@@ -30,7 +32,7 @@ from shared import scenarios
 from shared.bus import CONTROL, RELIABLE, Bus, ZenohOptions, load_acl, writable_keys
 from shared.errors import ConfigError, UnavailableError
 from shared.keys import RobotKeys
-from shared.messages import EpisodeEvent, Notice, VelocityCommand, decode_any
+from shared.messages import EpisodeEvent, Notice, RobotState, VelocityCommand, decode_any
 
 EPISODE = str(STACKS / "episode.yaml")
 ROBOT = RobotKeys()
@@ -152,6 +154,92 @@ def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_
     code = cli.main(["router", "--listen", "tcp/127.0.0.1:0", *[arg for flag, value in secure_options(certs, "router")
                                                                  .items() for arg in (f"--{flag.replace('_', '-')}", value)]])
     assert code == 2
+
+
+def _tls_flags(certs: Path, identity: str) -> list[str]:
+    return [arg for flag, value in secure_options(certs, identity).items() for arg in (f"--{flag.replace('_', '-')}", value)]
+
+
+def test_outsiders_neither_drive_the_robot_nor_read_its_state_and_the_router_counts_each_refusal(
+        certs, scenario, tmp_path, processes):
+    """A secure router and a realtime sim with no planner (only a command could move the robot):
+    sessions with no certificate or one of another CA are refused at the handshake, valid ones of the
+    wrong name (``intruder``, the sim's) connect but hear no state and move nothing, and the router's
+    guard report counts every refusal and denial. The compose stack gets the same in test_compose."""
+    router = processes.socnav(*QUIET, "router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
+                              *_tls_flags(certs, "router"))
+    endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
+    sim = processes.socnav(*QUIET, "sim", "--scenario", str(scenario), "--timing", "realtime", "--participants", "",
+                           "--answers", "", "--max-ticks", "100000", "--mode", "client", "--connect", endpoint,
+                           "--no-multicast", *_tls_flags(certs, "sim"))
+    stranger = tmp_path / "stranger"
+    assert socnav("certs", "make", "--out", str(stranger), timeout=60).returncode == 0
+    with Bus.open(_client(certs, "monitor", endpoint)) as monitor:
+        states = Collector(monitor, ROBOT.state, RobotState)
+        assert states.wait_for(lambda m: True, 30), processes.text(sim)[-3000:]
+        result = attack(int(endpoint.rsplit(":", 1)[-1]), certs, stranger, seconds=1.5)
+        report = wait_until(lambda: (r := _guard(certs, endpoint))["denied_publisher_declarations"] >= 2 and r, 10)
+    heard = states.messages()
+    assert report, "the guard saw no denied publisher"
+    assert result.refused == dict.fromkeys(result.refused, True) and len(result.refused) == 3, result.refused
+    assert result.states_heard == {"intruder": 0, "sim": 0} and len(heard) > 20, (result.states_heard, len(heard))
+    assert min(result.commands_sent.values()) >= 100, result.commands_sent
+    start = heard[0]
+    assert all((m.x, m.y, m.theta) == (start.x, start.y, start.theta) for m in heard), "the robot moved"
+    assert report["refused_connections"] >= 3, report
+    denied = {(entry["identity"], entry["action"], entry["key"]) for entry in report["denied"]}
+    for name in WRONG_NAMES:
+        assert (name, "Declare Subscriber", ROBOT.state) in denied, report
+        assert ((name, "Put", ROBOT.cmd_vel) in denied
+                or any((e["identity"], e["key"]) == (name, ROBOT.cmd_vel) for e in report["denied_publishers"])), report
+    assert report["unknown_identities"] >= 1, "intruder: a name no subject lists"
+    assert router.poll() is None and sim.poll() is None
+    print(f"\noutsiders against the secure router: {len(result.refused)} refused at the handshake "
+          f"({', '.join(report['refused_reasons'])}); {', '.join(WRONG_NAMES)} sent "
+          f"{sum(result.commands_sent.values())} commands and heard {sum(result.states_heard.values())} of the "
+          f"{len(heard)} states the monitor heard; the robot did not move; guard: {report['refused_connections']} "
+          f"refused connections, {report['denied_messages']} denied messages, "
+          f"{report['denied_publisher_declarations']} denied publishers")
+
+
+STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
+
+
+def _serial(path: Path) -> int:
+    return x509.load_pem_x509_certificate(path.read_bytes()).serial_number
+
+
+def test_a_certificate_is_rotated_by_restarting_its_service_alone(certs, tmp_path, processes):
+    """docs/security.md's rotation: ``socnav certs make --renew local-planner`` issues a new pair from
+    the same CA while the secure stack drives (realtime); the local planner, killed, is restarted by
+    its policy with the new pair and rejoins, the robot reaches the goal, and no other node restarted."""
+    own = tmp_path / "certs"
+    shutil.copytree(certs, own)
+    scenario = tmp_path / "straight.json"
+    scenario.write_text(json.dumps({"name": "straight", "seed": 1, "time_limit": 30.0,
+                                    "robot": {"start": [0.0, 0.0], "goal": [0.0, 3.0]}}))
+    before = _serial(own / "local-planner.pem")
+    launch = processes.socnav("launch", EPISODE, "--secure", str(own), "--param", f"scenario={scenario}",
+                              "--param", "timing=realtime", "--param", f"out={tmp_path / 'out'}")
+    processes.wait_text(launch, "socnav.sim: cmd_vel from sfm: driving", stream="stdout", timeout=60)
+    renewed = socnav("certs", "make", "--out", str(own), "--renew", "local-planner", timeout=60)
+    assert renewed.returncode == 0 and json.loads(renewed.stdout)["written"] == ["local-planner"], renewed.stderr
+    first = int(dict(STARTED.findall(processes.text(launch, "stdout")))["local-planner"])
+    os.kill(first, signal.SIGKILL)
+    assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]
+    output = processes.text(launch, "stdout")
+    started = [name for name, _ in STARTED.findall(output)]
+    assert started.count("local-planner") == 2, started
+    assert all(started.count(name) == 1 for name in ("router", "sim", "pedestrians")), started
+    after = _serial(own / "local-planner.pem")
+    assert after != before and _serial(own / "sim.pem") == _serial(certs / "sim.pem"), "only its pair is new"
+    checked = socnav("certs", "check", str(own), timeout=60)
+    assert checked.returncode == 0, checked.stdout
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] >= 1, metrics
+    print(f"\nrotated local-planner's certificate (serial {before:x} -> {after:x}) mid-episode; the planner "
+          f"restarted with it and rejoined, the other nodes kept running; outcome {metrics['outcome']} after "
+          f"{metrics['time']:.2f} s")
 
 
 def test_under_the_acl_the_monitor_hears_the_local_planners_notice_and_no_forged_one(certs, processes):
@@ -301,24 +389,68 @@ def test_the_secure_stack_reaches_the_goal_and_a_stranger_driving_at_1khz_change
           f"router guard: {report['denied_publisher_declarations']} denied publisher declarations")
 
 
-def test_the_secure_compose_file_is_generated_and_every_container_has_its_own_certificate():
-    done = socnav("stack", "compose", "deploy/stacks/episode.yaml", "--secure", timeout=60)
+def test_the_compose_file_is_secure_and_the_open_one_publishes_on_loopback_only():
+    """docker-compose.yml: every container with its own certificate from the socnav-certs volume (the
+    router's writable: it makes the missing ones), the router on tls/ with the ACL. The open profile,
+    docker-compose.open.yml: plain tcp/, no certificate anywhere, the port on 127.0.0.1 only."""
+    done = socnav("stack", "compose", "deploy/stacks/episode.yaml", timeout=60)
     assert done.returncode == 0, done.stderr
-    assert (REPO / "docker-compose.secure.yml").read_text() == done.stdout, \
-        "regenerate: socnav stack compose deploy/stacks/episode.yaml --secure > docker-compose.secure.yml"
-    services = yaml.safe_load(done.stdout)["services"]
+    assert (REPO / "docker-compose.yml").read_text() == done.stdout, \
+        "regenerate: socnav stack compose deploy/stacks/episode.yaml > docker-compose.yml"
+    secure = yaml.safe_load(done.stdout)
+    assert secure["volumes"] == {"socnav-certs": {}}
     nodes = {"local-planner-alt": "local-planner"}
-    for name, spec in services.items():
+    for name, spec in secure["services"].items():
         identity = nodes.get(name, name)
         command = spec["command"]
         assert command[command.index("--tls-cert") + 1] == f"/certs/{identity}.pem", name
         assert command[command.index("--tls-key") + 1] == f"/certs/{identity}.key", name
-        assert "${SOCNAV_CERTS:-./certs}:/certs:ro" in spec["volumes"], name
         assert spec["environment"]["SOCNAV_ZENOH_TLS_CERT"] == "/certs/monitor.pem", "health checks run as monitor"
         if name == "router":
             assert command[command.index("--listen") + 1].startswith("tls/") and "--acl" in command
+            assert command[command.index("--make-certs") + 1] == "/certs" and "--insecure" not in command
+            assert spec["volumes"] == ["${SOCNAV_CERTS:-socnav-certs}:/certs"]
         else:
             assert spec["environment"]["SOCNAV_ZENOH_CONNECT"] == "tls/router:7447", name
+            assert float(spec["environment"]["SOCNAV_ZENOH_TLS_WAIT"]) > 0, name
+            assert "${SOCNAV_CERTS:-socnav-certs}:/certs:ro" in spec["volumes"], name
+
+    done = socnav("stack", "compose", "deploy/stacks/episode.yaml", "--open", timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert (REPO / "docker-compose.open.yml").read_text() == done.stdout, \
+        "regenerate: socnav stack compose deploy/stacks/episode.yaml --open > docker-compose.open.yml"
+    opened = yaml.safe_load(done.stdout)
+    assert "volumes" not in opened and "tls" not in done.stdout.replace("docker-compose", "")
+    router = opened["services"]["router"]
+    assert router["ports"] == ["127.0.0.1:${SOCNAV_PORT:-7447}:7447"]
+    assert router["command"][router["command"].index("--listen") + 1] == "tcp/0.0.0.0:7447"
+    assert "--insecure" in router["command"], "inside its container the router listens on every address"
+    for name, spec in opened["services"].items():
+        assert "--tls-cert" not in spec["command"] and "--make-certs" not in spec["command"], name
+
+
+def test_a_plain_listener_beyond_loopback_is_refused_unless_insecure(scenario, tmp_path, processes):
+    """The router, a service and ``socnav launch`` each refuse a plain tcp/ listener on every address
+    (exit 2, saying why and how to make certificates); ``--insecure`` lets the router open it; a peer
+    given no listener listens on loopback; tls/ and loopback listeners are as they were."""
+    config = tmp_path / "zenoh.json5"
+    config.write_text('{mode: "peer", listen: {endpoints: ["tcp/0.0.0.0:0"]}}')
+    for argv, flag in ((["router", "--listen", "tcp/0.0.0.0:0", "--no-multicast"], "--listen"),
+                       (["sim", "--scenario", str(scenario), "--listen", "tcp/[::]:0", "--no-multicast"], "--listen"),
+                       (["pedestrians", "--scenario", str(scenario), "--config", str(config)], "--config"),
+                       (["launch", EPISODE, "--param", f"scenario={scenario}", "--param", "listen=tcp/0.0.0.0:0"],
+                        "--param listen")):
+        done = socnav(*argv, timeout=60)
+        assert done.returncode == 2, (argv, done.stdout[-2000:], done.stderr[-2000:])
+        message = done.stderr
+        assert f"{flag}: " in message and "beyond loopback admits anyone" in message, message
+        assert "socnav certs make" in message and "--insecure" in message, message
+    router = processes.socnav("router", "--listen", "tcp/0.0.0.0:0", "--no-multicast", "--insecure")
+    endpoints = json.loads(processes.lines(router, 1)[0])["router"]
+    assert endpoints and not all(e.startswith("tcp/127.") for e in endpoints), endpoints
+    assert json.loads(ZenohOptions().to_config().get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    for endpoint in ("tcp/127.0.0.1:0", "tcp/localhost:0", "tcp/[::1]:0", "tls/0.0.0.0:0"):
+        assert json.loads(ZenohOptions(listen=[endpoint]).to_config().get_json("listen/endpoints")) == [endpoint]
 
 
 def test_tls_and_acl_options_are_errors_naming_the_flag(certs, tmp_path):

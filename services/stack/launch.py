@@ -29,15 +29,18 @@ from services.stack.params import check_params, resolve_planners
 from services.stack.processes import NodeProcess, Output
 from shared import keys
 from shared import stack as stacks
-from shared.bus import load_acl
+from shared.bus import check_listener, load_acl
 from shared.errors import SocnavError
 from shared.outcomes import STOPPED, Outcome
 
 REPO = Path(__file__).resolve().parents[2]
 """The checkout (or installed tree) holding ``services/``, ``shared/`` and ``deploy/``."""
-STACKS = REPO / "deploy" / "stacks"
+DEPLOY = REPO / "deploy" if (REPO / "deploy").is_dir() else Path("deploy").resolve()
+"""deploy/ beside the packages (a checkout), else in the working directory (an installed wheel,
+as in the image, which keeps it in its working directory /opt/socnav)."""
+STACKS = DEPLOY / "stacks"
 """The stack files."""
-ACL = REPO / "deploy" / "secure" / "acl.yaml"
+ACL = DEPLOY / "secure" / "acl.yaml"
 """The secure profile's access control: who may do what, by certificate name."""
 CERTS = "certs"
 """The stack parameter naming a certificate directory (``socnav certs make``): the secure profile."""
@@ -124,7 +127,9 @@ class Launch:
     The router starts first (when it runs here; ``listen`` unset: a loopback port the OS picks,
     and ``connect`` the endpoint it reports) and the others once it listens; each node's output
     goes, line by line and prefixed by its name, to ``output`` (a stream, or None) and to
-    ``log_dir/<node>.log``; ``extra`` appends arguments to a node's command.
+    ``log_dir/<node>.log``; ``extra`` appends arguments to a node's command. A router's plain
+    ``listen`` endpoint beyond loopback is refused unless ``insecure`` (which passes ``--insecure``
+    to it; ``shared.bus``).
 
     A node that exits is restarted by its policy (``on-failure``: when its code is not 0,
     ``unless-stopped``: always; after a delay that doubles from 0.5 s to 8 s, at most
@@ -146,7 +151,7 @@ class Launch:
     def __init__(self, stack: stacks.Stack, params: dict[str, Any], *, only: list[str] | None = None,
                  skip: list[str] = (), output: TextIO | None = None, log_level: str = "INFO",
                  log_dir: Path | None = None, max_restarts: int = MAX_RESTARTS, grace: float = GRACE,
-                 extra: dict[str, list[str]] | None = None, observe: bool = True):
+                 extra: dict[str, list[str]] | None = None, observe: bool = True, insecure: bool = False):
         self.stack, self.max_restarts, self.grace, self.observe = stack, max_restarts, grace, observe
         self.extra = {name: list(args) for name, args in (extra or {}).items()}
         self.params, self.navigator = resolve_planners(stack, absolute_paths(params))
@@ -175,6 +180,10 @@ class Launch:
                 if values.get(name) is not None and not str(values[name]).startswith("tls/"):
                     raise stacks.StackError(f"params.{name}: {values[name]}: with {CERTS} set (the secure "
                                             "profile) the router is reached on a tls/ endpoint only")
+        if router in self.here and values.get("listen") is not None:
+            check_listener(str(values["listen"]), "--param listen", insecure)
+            if insecure:
+                self.extra.setdefault(router, []).append("--insecure")
         self.robot = str(values.get("robot") or keys.DEFAULT_ROBOT)
         probe = dict(self.params)
         if router in self.here and values.get("connect") is None:

@@ -8,7 +8,9 @@ The identities are the router and every ``cert_common_names`` of ``deploy/secure
 the router's ACL matches. The router's certificate is valid for ``localhost``, ``127.0.0.1``,
 ``router`` (the compose service) and every ``--host``. A CA already in DIR is reused, so
 ``--name intruder`` adds one more identity signed by it; an existing certificate is kept unless
-``--force``. Nothing here is committed: keep DIR out of the repository (``/certs/`` is ignored).
+``--force``. ``--renew NAME`` issues NAME a new certificate and key from the same CA (rotation:
+restart that one service and it rejoins; the others keep theirs). Files are replaced atomically, so
+a service starting meanwhile reads the old pair or the new one. Nothing here is committed: keep DIR out of the repository (``/certs/`` is ignored).
 
 ``socnav certs check DIR`` says what expires when: one JSON line per certificate in DIR (its file,
 common name, expiry, days left, whether DIR's CA signed it), then a summary; it exits 1 when one
@@ -60,19 +62,23 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="another DNS name or IP address the router is reached at (repeatable)")
     parser.add_argument("--days", type=int, default=365, help=f"validity in days, 1-{MAX_DAYS} (default 365)")
     parser.add_argument("--force", action="store_true", help="replace existing certificates (the CA too)")
+    parser.add_argument("--renew", action="append", default=[], metavar="NAME",
+                        help="make: issue NAME a new certificate and key from DIR's CA (repeatable)")
     return parser
 
 
 def _write(path: Path, data: bytes, private: bool) -> None:
-    """Write a file; a private key is created mode 0600 (never readable by others, not even briefly)."""
-    if private:
-        if path.exists():
-            path.unlink()
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-    else:
-        path.write_bytes(data)
+    """Write a file atomically (a temporary file renamed over it); a private key is created mode
+    0600 (never readable by others, not even briefly)."""
+    temporary = path.with_name(f".{path.name}.tmp")
+    if temporary.exists():
+        temporary.unlink()
+    fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
@@ -156,9 +162,14 @@ def make_identity(out: Path, name: str, ca: tuple[x509.Certificate, ec.EllipticC
     _write(out / f"{name}.pem", _cert_pem(cert), private=False)
 
 
-def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = (), force: bool = False) -> list[str]:
-    """The CA and a certificate for the router and each name (kept when present, unless ``force``);
-    returns the identities written."""
+def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = (), force: bool = False,
+         renew: tuple[str, ...] = ()) -> list[str]:
+    """The CA and a certificate for the router and each name (kept when present, unless ``force``;
+    those in ``renew`` issued afresh from the CA there); returns the identities written."""
+    for name in renew:
+        check_segment(name, "--renew")
+        if not (out / "ca.pem").is_file() or not (out / "ca.key").is_file():
+            raise ConfigError(f"--renew: {name}: {out} has no CA (ca.pem and ca.key) to sign with")
     if not 0 < days <= MAX_DAYS:
         raise ConfigError(f"--days: must be in 1-{MAX_DAYS}, got {days}")
     for name in names:
@@ -169,12 +180,18 @@ def make(out: Path, names: list[str], days: int = 365, hosts: tuple[str, ...] = 
     out.mkdir(parents=True, exist_ok=True)
     ca = make_ca(out, days, force)
     written = []
-    for name in dict.fromkeys((ROUTER, *names)):
-        if (out / f"{name}.pem").exists() and (out / f"{name}.key").exists() and not force:
+    for name in dict.fromkeys((ROUTER, *names, *renew)):
+        if (out / f"{name}.pem").exists() and (out / f"{name}.key").exists() and not force and name not in renew:
             continue
         make_identity(out, name, ca, days, (*ROUTER_HOSTS, *hosts) if name == ROUTER else ())
         written.append(name)
     return written
+
+
+def make_default(out: Path, acl: Path = ACL) -> list[str]:
+    """The CA and the certificates of the router and every identity of ``acl`` in ``out``, where
+    missing (``socnav router --make-certs``); returns the identities written."""
+    return make(out, acl_identities(acl))
 
 
 def check(directory: Path, warn_days: int = 30, now: datetime.datetime | None = None) -> tuple[list[dict], bool]:
@@ -227,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         check_segment(name, f"--acl: {args.acl}: cert_common_names")
     names = [*identities, *args.name]
     out = Path(args.out)
-    written = make(out, names, args.days, tuple(args.host), args.force)
+    written = make(out, names, args.days, tuple(args.host), args.force, tuple(args.renew))
     sys.stdout.write(json.dumps({"certs": str(out), "written": written,
-                                 "identities": list(dict.fromkeys((ROUTER, *names)))}) + "\n")
+                                 "identities": list(dict.fromkeys((ROUTER, *names, *args.renew)))}) + "\n")
     return 0

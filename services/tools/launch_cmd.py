@@ -20,14 +20,17 @@ Exit status: the episode's outcome: 0 success, 3 collision, 4 timeout, 5 stopped
 
 Other hosts: every host launches the same stack file with the same parameters and picks its nodes
 with ``--only`` / ``--skip``; a node left out still counts as a participant the sim waits for. The
-host with the router sets ``listen`` (e.g. ``tcp/0.0.0.0:7447``), the others leave the router out
-and set ``connect`` (e.g. ``tcp/HOST:7447``); a node started before the router listens fails and is
-restarted by its policy until it connects::
+host with the router sets ``listen`` (e.g. ``tls/0.0.0.0:7447`` with ``--secure DIR``), the others
+leave the router out and set ``connect`` (e.g. ``tls/HOST:7447``, with the same DIR's certificates);
+a node started before the router listens fails and is restarted by its policy until it connects::
 
-    socnav launch deploy/stacks/episode.yaml --param scenario=S.json --param timing=realtime \\
-        --param listen=tcp/0.0.0.0:7447 --skip local-planner              # on the laptop
-    socnav launch deploy/stacks/episode.yaml --param scenario=S.json --param timing=realtime \\
-        --param connect=tcp/LAPTOP:7447 --only local-planner              # on the robot
+    socnav launch deploy/stacks/episode.yaml --secure certs --param scenario=S.json --param timing=realtime \\
+        --param listen=tls/0.0.0.0:7447 --skip local-planner              # on the laptop
+    socnav launch deploy/stacks/episode.yaml --secure certs --param scenario=S.json --param timing=realtime \\
+        --param connect=tls/LAPTOP:7447 --only local-planner              # on the robot
+
+A plain ``listen`` beyond loopback (``tcp/0.0.0.0:7447``) admits anyone who reaches the host and is
+refused unless ``--insecure`` says the network is trusted (then passed to the router).
 
 A list parameter (its default is a list, e.g. ``metadata``, ``peers``) takes one item per
 ``--param``; ``NAME=`` alone makes a list empty and any other parameter unset.
@@ -63,6 +66,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="do not run these nodes here (they run on another host)")
     parser.add_argument("--secure", default=None, metavar="DIR",
                         help="mutual TLS and the ACL with the certificates in DIR (socnav certs make): --param certs=DIR")
+    parser.add_argument("--insecure", action="store_true",
+                        help="let the router listen on a plain tcp/ endpoint beyond loopback (anyone who reaches "
+                             "it can drive the robot; --secure DIR instead)")
     parser.add_argument("--logs", default=None, metavar="DIR", help="also write each node's output to DIR/<node>.log")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="stop everything after S s of wall time (exit status 1)")
@@ -110,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     launch = Launch(stack, params, only=_names(args.only), skip=_names(args.skip) or [], output=sys.stdout,
                     log_level=logging.getLevelName(logging.getLogger().getEffectiveLevel()),
                     log_dir=Path(args.logs) if args.logs else None, max_restarts=args.max_restarts,
-                    grace=args.grace)
+                    grace=args.grace, insecure=args.insecure)
     stop = threading.Event()
     received: list[int] = []
 

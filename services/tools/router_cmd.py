@@ -11,8 +11,15 @@ only and admits only clients with a certificate its CA signed; ``--acl deploy/se
 adds Zenoh's access control by certificate name (default deny). It then also keeps a guard report
 from its own routing state: which identity (the certificate name of each link) declared a publisher
 on a key the ACL does not let it write, e.g. a client with the pedestrians' certificate publishing
-``cmd_vel``. Each such declaration is logged and counted, and the report is the JSON answer to a
-query on ``socnav-diag/router/guard`` (``socnav bus`` tools, the ``monitor`` identity).
+``cmd_vel``. It also reads Zenoh's own log (:class:`ZenohLog`): every connection refused in the TLS
+handshake (no certificate, or one another CA signed) and every message the ACL denied at ingress
+(a publication or a subscription, by identity and key). Each is logged and counted, and the report
+is the JSON answer to a query on ``socnav-diag/router/guard`` (``socnav bus`` tools, the
+``monitor`` identity).
+
+``--make-certs DIR`` first makes the secure profile's certificates in DIR where they are missing
+(``socnav certs make --out DIR``: the CA is reused, present certificates kept), so that a first
+``docker compose up`` needs no set-up step: the other services wait for their certificate files.
 """
 
 from __future__ import annotations
@@ -21,15 +28,18 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import replace
+from pathlib import Path
 
 import zenoh
 
 from shared import keys
-from shared.bus import Bus, add_zenoh_arguments, load_acl, options_from_args, writable_keys
+from shared.bus import Bus, RateLimitedLog, add_zenoh_arguments, load_acl, options_from_args, writable_keys
 from shared.cli import command_parser
 from shared.node import stop_event
 
@@ -39,6 +49,15 @@ GUARD_KEY = f"{keys.ROOT}-diag/router/guard"
 """Where the router answers with its guard report (outside ``socnav/**``: never recorded)."""
 GUARD_PERIOD = 0.2
 """Seconds between two reads of the router's publisher declarations."""
+ZENOH_LOG_FILTER = "warn,zenoh::net::routing::interceptor::access_control=trace"
+"""Zenoh's log as the guard reads it: warnings (the refused handshakes among them) and the ACL's
+decisions (``RUST_LOG``, when set, replaces it)."""
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_LINE = re.compile(r"^\S+\s+(?P<level>[A-Z]+)\s+.*?(?P<target>[a-z_]+(?:::[a-z_]+)+): (?P<text>.*)$")
+_HINT = re.compile(r"\. Hint: .*$")
+_DENIED = re.compile(r"Using cached result: (?P<zid>[0-9a-f]+) is unauthorized to (?P<action>[A-Za-z /]+?) "
+                     r"\(ingress\) on (?P<key>\S+)")
+_UNKNOWN = re.compile(r"(?P<zid>[0-9a-f]+) did not match any configured ACL subject")
 
 
 def may_write(writable: dict[str, list[zenoh.KeyExpr]], identity: str | None, key: str,
@@ -62,8 +81,54 @@ class Guard:
         self.zid = str(bus.session.info.zid())
         self._lock = threading.Lock()
         self.identities: dict[str, str | None] = {}
+        """Every link's certificate name by zid, also of links gone since."""
         self.denied: dict[tuple[str, str], dict] = {}
         self.denied_declarations = 0
+        self.refused_connections = 0
+        self.refused_reasons: Counter[str] = Counter()
+        self.denied_messages: dict[tuple[str, str, str], dict] = {}
+        self.denied_message_count = 0
+        self.unknown_identities = 0
+        self._log_limit = RateLimitedLog()
+
+    def identity(self, zid: str) -> str | None:
+        """The certificate name of link ``zid`` (looked up afresh when not seen yet)."""
+        with self._lock:
+            if zid in self.identities:
+                return self.identities[zid]
+        links = {str(link.zid): link.auth_identifier for link in self.bus.session.info.links()}
+        with self._lock:
+            self.identities.update(links)
+            return self.identities.get(zid)
+
+    def refused(self, reason: str) -> None:
+        """A connection refused in the TLS handshake, for ``reason`` (Zenoh's words)."""
+        with self._lock:
+            self.refused_connections += 1
+            self.refused_reasons[reason] += 1
+            count = self.refused_connections
+        if self._log_limit.should_log(count):
+            log.warning("refused a connection in the TLS handshake: %s (%d so far)", reason, count)
+
+    def denied_message(self, zid: str, action: str, key: str) -> None:
+        """A message the ACL denied at ingress: ``action`` (Zenoh's word, e.g. Put, Declare
+        Subscriber) on ``key`` from link ``zid``."""
+        identity = self.identity(zid)
+        with self._lock:
+            self.denied_message_count += 1
+            entry = self.denied_messages.setdefault(
+                (zid, action, key), {"identity": identity, "zid": zid, "action": action, "key": key, "count": 0})
+            entry["count"] += 1
+            first = entry["count"] == 1
+            count = self.denied_message_count
+        if first:
+            log.warning("denied: %s (zid %s) may not %s on %s (%d denied messages so far)",
+                        identity or "an unknown identity", zid, action.lower(), key, count)
+
+    def unknown_identity(self) -> None:
+        """A client whose certificate name no ACL subject lists (everything it does is denied)."""
+        with self._lock:
+            self.unknown_identities += 1
 
     def poll(self) -> None:
         """One look at the links and the publisher declarations; new denied ones are logged."""
@@ -92,7 +157,7 @@ class Guard:
                 log.warning("denied publisher: %s (zid %s) declared a publisher on %s, which the ACL does not "
                             "let it write (%d so far)", identity or "an unknown identity", zid, key, count)
         with self._lock:
-            self.identities = identities
+            self.identities.update(identities)
             for gone in set(self.denied) - seen:
                 self.denied[gone].setdefault("until", time.time())
 
@@ -100,7 +165,12 @@ class Guard:
         with self._lock:
             return {"router": self.zid, "identities": dict(self.identities),
                     "denied_publisher_declarations": self.denied_declarations,
-                    "denied_publishers": [dict(entry) for entry in self.denied.values()]}
+                    "denied_publishers": [dict(entry) for entry in self.denied.values()],
+                    "refused_connections": self.refused_connections,
+                    "refused_reasons": dict(self.refused_reasons),
+                    "denied_messages": self.denied_message_count,
+                    "denied": [dict(entry) for entry in self.denied_messages.values()],
+                    "unknown_identities": self.unknown_identities}
 
     def run(self, stop: threading.Event) -> None:
         while not stop.wait(GUARD_PERIOD):
@@ -110,22 +180,83 @@ class Guard:
                 log.exception("guard: reading the router's state failed")
 
 
+class ZenohLog:
+    """Zenoh's own log, read back by the router: the Rust library writes it on file descriptor 1,
+    which is turned into a pipe (Python's ``sys.stdout`` keeps the real one, so the endpoints line
+    is unchanged). A refused TLS handshake and an ACL denial go to the :class:`Guard`; other
+    warnings and errors to the router's log, the rest (the ACL's allowed decisions) nowhere."""
+
+    def __init__(self):
+        self.guard: Guard | None = None
+        """Set once the router's session is open; lines before it count for nothing."""
+        self.lines = 0
+
+    def start(self) -> None:
+        real_stdout = os.dup(1)
+        read_end, write_end = os.pipe()
+        sys.stdout.flush()
+        os.dup2(write_end, 1)
+        os.close(write_end)
+        sys.stdout = os.fdopen(real_stdout, "w", buffering=1, encoding="utf-8")
+        zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
+        threading.Thread(target=self._read, args=(os.fdopen(read_end, "rb"),), name="router-zenoh-log",
+                         daemon=True).start()
+
+    def _read(self, stream) -> None:
+        for raw in stream:
+            self.lines += 1
+            try:
+                self.line(raw.decode("utf-8", "replace"))
+            except Exception:  # noqa: BLE001 - one odd line must not end the reading
+                log.exception("guard: reading Zenoh's log line %r failed", raw[:200])
+
+    def line(self, raw: str) -> None:
+        """One line of Zenoh's log."""
+        match = _LINE.match(_ANSI.sub("", raw).strip())
+        if match is None:
+            return
+        level, target, text = match["level"], match["target"], match["text"]
+        if self.guard is None:
+            if level in ("WARN", "ERROR"):
+                log.warning("zenoh: %s: %s", target, _HINT.sub("", text))
+        elif target.startswith("zenoh_link_tls") and level in ("WARN", "ERROR"):
+            self.guard.refused(_HINT.sub("", text))
+        elif (denied := _DENIED.search(text)) is not None:
+            self.guard.denied_message(denied["zid"], denied["action"], denied["key"])
+        elif _UNKNOWN.search(text) is not None:
+            self.guard.unknown_identity()
+        elif level in ("WARN", "ERROR"):
+            log.warning("zenoh: %s: %s", target, _HINT.sub("", text))
+
+
 def build_parser(prog: str) -> argparse.ArgumentParser:
     parser = command_parser(prog, __doc__)
     add_zenoh_arguments(parser)
     parser.add_argument("--acl", default=None, metavar="FILE",
                         help="Zenoh access control (YAML), e.g. deploy/secure/acl.yaml (env SOCNAV_ZENOH_ACL)")
+    parser.add_argument("--make-certs", default=None, metavar="DIR",
+                        help="first make the secure profile's certificates in DIR where missing (socnav certs make)")
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
     acl_file = args.acl or os.environ.get("SOCNAV_ZENOH_ACL") or None
     options = replace(options_from_args(args), acl_file=acl_file)
+    if args.make_certs:
+        from services.tools.certs_cmd import make_default
+
+        written = make_default(Path(args.make_certs), *([Path(acl_file)] if acl_file else []))
+        log.info("certificates in %s: %s", args.make_certs,
+                 f"made {', '.join(written)}" if written else "all present, none made")
     stop = stop_event()
+    zenoh_log = None
+    if acl_file:
+        zenoh_log = ZenohLog()
+        zenoh_log.start()
     with Bus.open_router(options) as bus:
         guard = None
         if acl_file:
-            guard = Guard(bus, load_acl(acl_file))
+            guard = zenoh_log.guard = Guard(bus, load_acl(acl_file))
             queryable = bus.session.declare_queryable(
                 GUARD_KEY, lambda query: query.reply(GUARD_KEY, json.dumps(guard.report())))
             threading.Thread(target=guard.run, args=(stop,), name="router-guard", daemon=True).start()

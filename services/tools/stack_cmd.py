@@ -5,11 +5,14 @@
   a navigator, resolved as ``socnav launch`` resolves it).
 - ``graph``: the dataflow as a Mermaid flowchart: nodes, the keys they write and read.
 - ``compose``: the docker compose file of the stack (the committed ``docker-compose.yml`` is
-  this output for ``deploy/stacks/episode.yaml``, checked by a test). ``--secure``: the secure
-  profile (``deploy/secure/``, the committed ``docker-compose.secure.yml``): the stack's ``certs``
-  parameter set to ``/certs``, where ``${SOCNAV_CERTS:-./certs}`` (made by ``socnav certs make``)
-  is mounted read-only in every container; the router listens on ``tls/`` and enforces the ACL,
-  every node connects with its own certificate, the health checks as ``monitor``.
+  this output for ``deploy/stacks/episode.yaml``, checked by a test). Secure unless asked
+  otherwise: the stack's ``certs`` parameter is ``/certs``, the volume ``${SOCNAV_CERTS:-socnav-certs}``
+  (a named volume, or a directory made by ``socnav certs make``); the router makes the missing
+  certificates there on its first start (``socnav router --make-certs``), listens on ``tls/`` and
+  enforces the ACL; every other container mounts it read-only, waits for its own certificate and
+  connects with it; the health checks run as ``monitor``. ``--open``: the open profile (the
+  committed ``docker-compose.open.yml``): plain ``tcp/``, no ACL, the router's port published on
+  127.0.0.1 only (it listens on every address of its container's network, hence ``--insecure``).
 - ``acl``: the secure profile's access control from the nodes' reads and writes
   (``services.stack.acl``; the committed ``deploy/secure/acl.yaml`` is this output for
   ``deploy/stacks/episode.yaml``, checked by a test). It admits every node that can run: a
@@ -42,7 +45,14 @@ class _Dumper(yaml.SafeDumper):
 
 IMAGE = "socnav:latest"
 CERTS_MOUNT = "/certs"
-CERTS_VOLUME = f"${{SOCNAV_CERTS:-./certs}}:{CERTS_MOUNT}:ro"
+CERTS_VOLUME_NAME = "socnav-certs"
+CERTS_SOURCE = f"${{SOCNAV_CERTS:-{CERTS_VOLUME_NAME}}}"
+CERTS_VOLUME = f"{CERTS_SOURCE}:{CERTS_MOUNT}:ro"
+ROUTER_CERTS_VOLUME = f"{CERTS_SOURCE}:{CERTS_MOUNT}"
+"""The router's mount is writable: it makes the certificates that are missing."""
+CERTS_WAIT = "120"
+"""Seconds a client container waits for its certificate files (the router makes them first)."""
+LOOPBACK_HOST = "127.0.0.1"
 MONITOR_TLS = {"SOCNAV_ZENOH_TLS_CA": f"{CERTS_MOUNT}/ca.pem", "SOCNAV_ZENOH_TLS_CERT": f"{CERTS_MOUNT}/monitor.pem",
                "SOCNAV_ZENOH_TLS_KEY": f"{CERTS_MOUNT}/monitor.key"}
 """What the health checks (``socnav bus``) connect as in the secure profile; a node's own
@@ -119,10 +129,16 @@ def _secure(stack: stacks.Stack, params: dict) -> dict:
     return secure
 
 
-def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
+def _on_loopback(ports: list[str]) -> list[str]:
+    """Each ``HOST_PORT:CONTAINER_PORT`` published on the host's loopback only."""
+    return [port if _VARIABLE.sub("", port).count(":") >= 2 else f"{LOOPBACK_HOST}:{port}" for port in ports]
+
+
+def compose(stack: stacks.Stack, file_name: str, secure: bool = True) -> str:
     """The docker compose file: one service per node (and per variant), the router published, the
-    others its clients; one image, built by the router's service and named by the others. ``secure``:
-    the secure profile (mutual TLS with the certificates mounted read-only, the router's ACL)."""
+    others its clients; one image, built by the router's service and named by the others. ``secure``
+    (the default): mutual TLS with the certificates of the ``socnav-certs`` volume (made by the router
+    where missing), the router's ACL; else the open profile, published on loopback only."""
     spec = stack.compose
     if spec is None:
         raise stacks.StackError(f"{stack.source}: compose: the stack has no compose section")
@@ -136,6 +152,7 @@ def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
     client_env.update(spec.environment)
     if secure:
         client_env.update(MONITOR_TLS)
+        client_env["SOCNAV_ZENOH_TLS_WAIT"] = CERTS_WAIT
     instances = [(name, name, params) for name in stack.nodes
                  if name in stack.active(params) or name in optional]
     for name, variant in spec.variants.items():
@@ -149,12 +166,14 @@ def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
         service["init"] = True
         service["restart"] = spec.restart.get(node_name, node.restart)
         if node_name == router:
-            service["command"] = stack.argv(node_name, values, leave_out=optional)
+            command = stack.argv(node_name, values, leave_out=optional)
+            service["command"] = [*command, "--make-certs", CERTS_MOUNT] if secure else [*command, "--insecure"]
             if node_name in spec.ports:
-                service["ports"] = list(spec.ports[node_name])
+                ports = list(spec.ports[node_name])
+                service["ports"] = ports if secure else _on_loopback(ports)
             if secure:
                 service["environment"] = dict(MONITOR_TLS)
-                service["volumes"] = [CERTS_VOLUME]
+                service["volumes"] = [ROUTER_CERTS_VOLUME]
         else:
             service["depends_on"] = [router]
             service["environment"] = client_env
@@ -168,19 +187,25 @@ def compose(stack: stacks.Stack, file_name: str, secure: bool = False) -> str:
         elif name in spec.profiles:
             service["profiles"] = [spec.profiles[name]]
         services[name] = service
-    body = yaml.dump({"services": services}, Dumper=_Dumper, sort_keys=False, default_flow_style=None,
-                     width=100)
+    document: dict = {"services": services}
+    if secure:
+        document["volumes"] = {CERTS_VOLUME_NAME: {}}
+    body = yaml.dump(document, Dumper=_Dumper, sort_keys=False, default_flow_style=None, width=100)
     variables = dict.fromkeys(f"{m.group(1)} (default {m.group(2) or 'unset'})"
                               for m in _VARIABLE.finditer(body))
     profiles = "".join(f"# `docker compose --profile {p} up` also starts {n}.\n" for n, p in spec.profiles.items())
     profiles += "".join(f"# `--profile {v.profile}` adds {n}, another {v.node}; with `--scale {v.node}=0` instead of it.\n"
                         for n, v in spec.variants.items())
-    header = (f"# Generated by `socnav stack compose {file_name}{' --secure' if secure else ''}`: edit that file, "
+    header = (f"# Generated by `socnav stack compose {file_name}{'' if secure else ' --open'}`: edit that file, "
               "not this one.\n"
               f"# {stack.summary}.\n"
-              + ("# Secure profile (deploy/secure/): mutual TLS to the router, which enforces deploy/secure/acl.yaml;\n"
-                 "# the certificates of `socnav certs make --out certs` are mounted read-only from SOCNAV_CERTS\n"
-                 "# (their keys readable by the containers' user, uid 1000).\n" if secure else "")
+              + ("# Secure (deploy/secure/): mutual TLS to the router, which enforces deploy/secure/acl.yaml. The\n"
+                 "# certificates live in SOCNAV_CERTS (default: the named volume socnav-certs), where the router\n"
+                 "# makes the missing ones on its first start; every other service mounts it read-only and waits\n"
+                 "# for its own (a directory of `socnav certs make --out certs`: keys readable by uid 1000).\n"
+                 "# The open profile, no TLS and on 127.0.0.1 only, is docker-compose.open.yml.\n" if secure else
+                 "# Open profile: plain tcp/, no ACL, the router's port on the host's 127.0.0.1 only. Anyone who\n"
+                 "# reaches that port can drive the robot; docker-compose.yml is the secure stack.\n")
               + "# Every service is a Zenoh client of the router; any planner can be swapped by replacing\n"
               "# its service (same keys), or run on another host that connects to the router's port.\n"
               + profiles
@@ -208,8 +233,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("file", metavar="FILE", help="a stack file, e.g. deploy/stacks/episode.yaml")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="a parameter for check and acl (repeatable; acl: NAME= leaves a when node out)")
-    parser.add_argument("--secure", action="store_true",
-                        help="compose: the secure profile (mutual TLS, the ACL, certificates mounted from SOCNAV_CERTS)")
+    parser.add_argument("--open", action="store_true",
+                        help="compose: the open profile (no TLS or ACL; the port published on 127.0.0.1 only) "
+                             "instead of the secure default")
     return parser
 
 
@@ -218,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "graph":
         sys.stdout.write(mermaid(stack))
     elif args.action == "compose":
-        sys.stdout.write(compose(stack, args.file, secure=args.secure))
+        sys.stdout.write(compose(stack, args.file, secure=not args.open))
     elif args.action == "acl":
         sys.stdout.write(acl.render(stack, args.file, parse_params(stack, args.param)))
     else:
