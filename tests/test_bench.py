@@ -102,6 +102,28 @@ def test_bench_control(tmp_path):
             assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
 
 
+def test_bench_evaluate_and_training_name_every_navigator_and_kind(monkeypatch):
+    """The throughput groups, in this process with fewer episodes and steps: a figure per navigator,
+    family and job count, per model kind, and for ``vo``'s collection, each a positive rate."""
+    from services.tools import bench_throughput
+
+    monkeypatch.setattr(bench_throughput, "EPISODES", 1)
+    monkeypatch.setattr(bench_throughput, "NAVIGATORS", ("sfm", "cnp"))
+    monkeypatch.setattr(bench_throughput, "TRAIN_STEPS", 1)
+    monkeypatch.setattr(bench_throughput, "COLLECT_EPISODES", 2)
+    monkeypatch.setattr(bench_throughput, "PAPER_EPISODES", 6)
+    monkeypatch.setattr(bench_throughput, "KINDS", ("local", "crowd-local"))
+    figures = {**bench_throughput.bench_evaluate(1), **bench_throughput.bench_training(1)}
+    expected = {f"evaluate_{family}_{name}{jobs}_episodes_per_s" for family in ("crowd", "obstacles")
+                for name in ("sfm", "cnp") for jobs in ("", "_jobs2")}
+    expected |= {"collect_vo_episodes_per_s", "collect_vo_jobs2_episodes_per_s",
+                 "train_local_samples_per_s", "train_crowd_local_samples_per_s"}
+    assert set(figures) == expected
+    for name, entry in figures.items():
+        assert entry["value"] > 0 and math.isfinite(entry["value"]) and entry["floor"] is None, name
+    assert figures["train_local_samples_per_s"]["unit"] == "samples/s"
+
+
 def test_bench_table_says_which_figures_meet_their_floor():
     from services.tools.bench_cmd import figure, table
 

@@ -25,6 +25,9 @@ run (default: all).
   excluded).
 - ``planners``: median ``step`` time of the local planners and median plan time of the global
   CNP (with and without mode selection), in process on one thread.
+- ``evaluate``, ``training``: episodes per second of ``socnav evaluate`` per navigator (one process and
+  ``--jobs 2``), samples per second of ``socnav train`` per model kind and episodes per second of
+  ``socnav collect --expert vo`` (:mod:`services.tools.bench_throughput`).
 - ``gym``: the Gymnasium environment's steps per second, single and vectorised, against the
   in-process episode loop on the same scenes (:mod:`services.tools.bench_gym`).
 - ``control``: the ``control`` stack, a realtime sim + local planner (``cnp-local``, ``sfm``,
@@ -52,7 +55,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.tools import bench_control, bench_growth, bench_gym
+from services.tools import bench_control, bench_growth, bench_gym, bench_throughput
 from shared import scenarios
 from shared.cli import command_parser, known_names
 from shared.errors import SocnavError
@@ -469,6 +472,7 @@ def percentile(values: list[float], q: float) -> float:
 GROUPS: dict[str, Callable[[int], Figures]] = {
     "sim": bench_sim, "lockstep": bench_lockstep, "collect": bench_collect, "planners": bench_planners,
     "recorder": bench_recorder, **bench_control.GROUPS, **bench_growth.GROUPS, **bench_gym.GROUPS,
+    **bench_throughput.GROUPS,
 }
 
 
