@@ -59,6 +59,10 @@ MODES = ("peer", "client", "router")
 
 M = TypeVar("M", bound=Message)
 
+SHUTDOWN = threading.Event()
+"""Set by a service's SIGINT/SIGTERM handler (``shared.node.stop_event``): a session still waiting
+for its certificate files gives up at once."""
+
 
 class QoS(NamedTuple):
     """Publisher quality of service."""
@@ -132,7 +136,8 @@ class ZenohOptions:
             log.info("waiting up to %.0f s for %s (made by the router on its first start)", self.tls_wait,
                      ", ".join(missing))
         while missing and time.monotonic() < deadline:
-            time.sleep(0.2)
+            if SHUTDOWN.wait(0.2):
+                raise UnavailableError(f"stopped while waiting for {', '.join(missing)}")
             missing = [path for path in missing if not os.path.isfile(path)]
 
     def _check_listeners(self, config: zenoh.Config) -> None:

@@ -56,7 +56,7 @@ import time
 from typing import Callable
 
 from shared import keys
-from shared.bus import RELIABLE, STREAM, Bus, QoS, TypedPublisher, options_from_args
+from shared.bus import RELIABLE, SHUTDOWN, STREAM, Bus, QoS, TypedPublisher, options_from_args
 from shared.episode import DEFAULT_DT
 from shared.errors import ConfigError
 from shared.messages import ClockTick, Message
@@ -159,6 +159,7 @@ def stop_event() -> threading.Event:
     def handler(signum, _frame) -> None:
         log.info("signal %d: shutting down", signum)
         event.set()
+        SHUTDOWN.set()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

@@ -453,6 +453,33 @@ def test_a_plain_listener_beyond_loopback_is_refused_unless_insecure(scenario, t
         assert json.loads(ZenohOptions(listen=[endpoint]).to_config().get_json("listen/endpoints")) == [endpoint]
 
 
+def test_a_service_waits_for_its_certificate_and_a_signal_ends_the_wait(certs, scenario, tmp_path, processes):
+    """SOCNAV_ZENOH_TLS_WAIT (compose: the router makes the certificates on its first start): a sim
+    whose files are not there yet says it waits, and connects once they appear; a service still
+    waiting when SIGTERM comes exits at once."""
+    router = processes.socnav(*QUIET, "router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
+                              *_tls_flags(certs, "router"))
+    endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
+    later = tmp_path / "later"
+    later.mkdir()
+    wait = {"SOCNAV_ZENOH_TLS_WAIT": "60"}
+    sim = processes.socnav("sim", "--scenario", str(scenario), "--timing", "realtime", "--participants", "",
+                           "--answers", "", "--max-ticks", "100000", "--mode", "client", "--connect", endpoint,
+                           "--no-multicast", *_tls_flags(later, "sim"), env=wait)
+    processes.wait_text(sim, "waiting up to 60 s for", timeout=30)
+    pedestrians = processes.socnav("pedestrians", "--scenario", str(scenario), "--mode", "client", "--connect",
+                                   endpoint, "--no-multicast", *_tls_flags(tmp_path / "never", "pedestrians"), env=wait)
+    processes.wait_text(pedestrians, "waiting up to 60 s for", timeout=30)
+    for name in ("ca.pem", "sim.pem", "sim.key"):
+        shutil.copy(certs / name, later / name)
+    with Bus.open(_client(certs, "monitor", endpoint)) as monitor:
+        states = Collector(monitor, ROBOT.state, RobotState)
+        assert states.wait_for(lambda m: True, 30), processes.text(sim)[-3000:]
+    pedestrians.send_signal(signal.SIGTERM)
+    assert processes.exit_code(pedestrians, 10) == 1 and "stopped while waiting for" in processes.text(pedestrians)
+    assert sim.poll() is None
+
+
 def test_tls_and_acl_options_are_errors_naming_the_flag(certs, tmp_path):
     tls = secure_options(certs, "sim")
     for options, message in (
