@@ -71,6 +71,6 @@ USER socnav
 # Compile the numba kernels of the installed package into the cache the services read, as the
 # user they run as, so containers start without a compile pause (and build matplotlib's font
 # cache, which the sim's trajectory plot needs).
-RUN python3 -c "import services.pedestrians.kernel as k, services.local_planner.expert.kernel; \
+RUN python3 -c "import services.pedestrians.kernel as k, services.local_planner.expert.kernel, services.local_planner.vo_kernel; \
 import matplotlib.font_manager; assert k.__file__.startswith('/opt/venv/'), k.__file__"
 ENTRYPOINT ["socnav"]

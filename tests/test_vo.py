@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.local_planner.vo import VOConfig, VOPlanner, disc_collision_times
+from services.local_planner.vo import VOConfig, VOPlanner, disc_collision_times, first_contact_times
 from services.stack.inprocess import run_episode
 from shared import scenarios
 from shared.errors import ConfigError
@@ -20,6 +20,29 @@ def _view(time, robot, pedestrians=(), obstacles=(), goal=(0.0, 4.0)) -> WorldVi
     return WorldView(time=time, robot=np.asarray(robot, dtype=float), goal=np.asarray(goal, dtype=float),
                      obstacles=np.asarray(obstacles, dtype=float).reshape(-1, 5),
                      pedestrians=np.asarray(pedestrians, dtype=float).reshape(-1, 5), room=ROOM)
+
+
+def test_the_compiled_first_contact_times_are_the_numpy_minimum_bit_for_bit():
+    """services.local_planner.vo_kernel against ``disc_collision_times(...).min(axis=1)``: random scenes,
+    standing candidates, a disc moving with a candidate (no relative motion), an overlap, a NaN disc."""
+    rng = np.random.default_rng(11)
+    for trial in range(400):
+        count, discs_count = int(rng.integers(1, 250)), int(rng.integers(1, 60))
+        candidates = rng.uniform(-1.2, 1.2, (count, 2))
+        candidates[rng.random(count) < 0.05] = 0.0
+        discs = np.column_stack([rng.uniform(-3, 3, (discs_count, 2)), rng.uniform(0.05, 0.5, discs_count),
+                                 rng.uniform(-1.3, 1.3, (discs_count, 2))])
+        if trial % 5 == 0:
+            discs[:, 3:5] = candidates[0]
+        position = rng.uniform(-1.0, 1.0, 2)
+        reach = ROBOT_RADIUS + np.where(rng.random(discs_count) < 0.3, 0.05, 0.1)
+        reference = disc_collision_times(position, candidates, discs, reach).min(axis=1)
+        assert np.array_equal(first_contact_times(position, candidates, discs, reach), reference), trial
+    discs = np.array([[0.5, 0.0, 0.3, 0.0, 0.0], [np.nan, 0.0, 0.3, 0.0, 0.0]])
+    candidates = np.array([[1.0, 0.0], [0.0, 1.0]])
+    reference = disc_collision_times(np.zeros(2), candidates, discs, np.full(2, 0.3)).min(axis=1)
+    assert np.array_equal(first_contact_times(np.zeros(2), candidates, discs, np.full(2, 0.3)), reference)
+    assert reference[0] == 0.0 and math.isinf(reference[1]), "overlapping and closing; clear of both"
 
 
 def test_collision_times_are_the_first_contact_of_the_linear_motions():

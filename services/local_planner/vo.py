@@ -40,6 +40,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from services.local_planner import vo_kernel
 from services.local_planner.route import first_waypoint
 from shared import polyline
 from shared.episode import DEFAULT_DT
@@ -190,8 +191,8 @@ class VOPlanner:
                 + cfg.smooth * np.hypot(*(candidates - velocity).T))
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
         if cfg.personal > 0.0 and len(pedestrians):
-            intrusion = disc_collision_times(position, candidates, pedestrians,
-                                             ROBOT_RADIUS + cfg.personal_space).min(axis=1)
+            intrusion = first_contact_times(position, candidates, pedestrians,
+                                            np.full(len(pedestrians), ROBOT_RADIUS + cfg.personal_space))
             cost += cfg.personal * np.maximum(0.0, 1.0 - intrusion / cfg.horizon) * speed / cfg.max_speed
         chosen = candidates[int(np.argmin(cost))]
         if cfg.temperature > 0.0:
@@ -340,7 +341,7 @@ class VOPlanner:
         if len(discs):
             standing = np.hypot(discs[:, 3], discs[:, 4]) < self.config.standing_speed
             reach = ROBOT_RADIUS + np.where(standing, self.config.standing_margin, margin)
-            ttc = disc_collision_times(position, candidates, discs, reach).min(axis=1)
+            ttc = first_contact_times(position, candidates, discs, reach)
         x_min, x_max, y_min, y_max = np.asarray(view.room, dtype=float).reshape(4)
         reach = ROBOT_RADIUS + margin
         for axis, low, high in ((0, x_min, x_max), (1, y_min, y_max)):
@@ -350,6 +351,15 @@ class VOPlanner:
                 to_low = np.where(v < -1e-9, (low + reach - position[axis]) / v, np.inf)
             ttc = np.minimum(ttc, np.maximum(np.minimum(to_high, to_low), 0.0))
         return ttc
+
+
+def first_contact_times(position: np.ndarray, candidates: np.ndarray, discs: np.ndarray,
+                        reach: np.ndarray) -> np.ndarray:
+    """(S,): ``disc_collision_times(...).min(axis=1)`` with ``reach`` (N,) the radius to add to each
+    disc's, bit for bit, as one compiled loop (:mod:`services.local_planner.vo_kernel`)."""
+    return vo_kernel.first_contact_times(
+        float(position[0]), float(position[1]), np.ascontiguousarray(candidates, dtype=np.float64),
+        np.ascontiguousarray(discs, dtype=np.float64), np.ascontiguousarray(reach, dtype=np.float64))
 
 
 def disc_collision_times(position: np.ndarray, candidates: np.ndarray, discs: np.ndarray,

@@ -2,7 +2,7 @@
 
 - ``growth``: in process, one thread: the simulator's tick (``Simulator.step``) and the SFM crowd's
   step with 0-200 pedestrians; the crowd-aware local planners' ``step`` (``cnp-crowd``, ``vo``) with
-  1-50 agents in view; the ``cnp`` global plan with 1-8 obstacles.
+  1-200 agents in view; the ``cnp`` global plan with 1-8 obstacles.
 - ``robots``: lockstep ticks/s with 1-4 robots (sim, pedestrians and ``sfm`` local planner each,
   namespaced by robot id as in ``deploy/stacks/robot.yaml``) on one router, per robot and in all.
 - ``memory``: steady-state RSS (MB) of every process of the episode stack (router, sim,
@@ -31,7 +31,7 @@ from shared.errors import SocnavError
 Figures = dict[str, dict]
 
 PEDESTRIANS = (0, 10, 20, 50, 100, 200)
-AGENTS = (1, 2, 5, 10, 20, 30, 40, 50)
+AGENTS = (1, 2, 5, 10, 20, 30, 40, 50, 100, 200)
 OBSTACLES = (1, 2, 3, 4, 5, 6, 7, 8)
 ROBOTS = (1, 2, 3, 4)
 ROBOT_IDS = ("robotino", "beta", "gamma", "delta")
