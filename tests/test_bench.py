@@ -102,6 +102,7 @@ def test_bench_control(tmp_path):
             assert figures[f"{name}_p99_ms"]["floor"] == 2.0, name
 
 
+@pytest.mark.slow  # 9 s; test_bench_collect checks a group's figures in the default tier
 def test_bench_evaluate_and_training_name_every_navigator_and_kind(monkeypatch):
     """The throughput groups, in this process with fewer episodes and steps: a figure per navigator,
     family and job count, per model kind, and for ``vo``'s collection, each a positive rate."""

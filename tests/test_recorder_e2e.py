@@ -209,6 +209,7 @@ def _sigkill_mid_run_of_the_stack(tmp_path) -> tuple[list, dict, float]:
     return records, metrics, killed_at
 
 
+@pytest.mark.slow  # 6 s; test_sigkill_leaves_a_gap_free_prefix, a recorder SIGKILLed mid-stream, is the default tier's
 def test_sigkill_of_the_recorder_mid_run_of_the_stack(tmp_path):
     _sigkill_mid_run_of_the_stack(tmp_path)
 
