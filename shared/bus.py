@@ -33,9 +33,9 @@ and never raised into the caller. Handler exceptions are caught, counted and log
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
-import ipaddress
 import math
 import os
 import re
@@ -232,7 +232,7 @@ def _check_endpoints(endpoints: list[str], flag: str) -> None:
 
 LOOPBACK_LISTENER = "tcp/127.0.0.1:0"
 """The listener of a peer given none (a port the OS picks, on loopback only)."""
-SECURE_PROTOCOLS = ("tls", "quic")
+SECURE_PROTOCOLS = ("tls",)
 """Listener protocols that authenticate who connects (mutual TLS with a certificate)."""
 LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe")
 """Listener protocols that only this machine can reach."""

@@ -243,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
     acl_file = args.acl or os.environ.get("SOCNAV_ZENOH_ACL") or None
     options = replace(options_from_args(args), acl_file=acl_file)
     if args.make_certs:
-        from services.tools.certs_cmd import make_default
+        from services.tools.certs_cmd import make_default  # cryptography only for a router that makes them
 
         written = make_default(Path(args.make_certs), *([Path(acl_file)] if acl_file else []))
         log.info("certificates in %s: %s", args.make_certs,
