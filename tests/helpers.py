@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -110,6 +111,18 @@ class Collector:
                 if left <= 0:
                     return None
                 self._cond.wait(left)
+
+
+LAUNCH_STARTED = re.compile(r"^launch *\| started (\S+) \(pid (\d+)\)", re.MULTILINE)
+"""What ``socnav launch`` prints for each node it starts (or restarts)."""
+
+
+def launched_pids(output: str) -> dict[str, list[int]]:
+    """Every pid ``socnav launch`` started, by node, in start order (a restart adds one)."""
+    pids: dict[str, list[int]] = {}
+    for name, pid in LAUNCH_STARTED.findall(output):
+        pids.setdefault(name, []).append(int(pid))
+    return pids
 
 
 def wait_alive(bus: Bus, service: str, timeout: float = 30.0) -> None:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import zenoh
 
+from helpers import Collector, wait_until
+from services.stack.launch import secure_options
 from shared.bus import CONTROL, Bus, ZenohOptions
 from shared.errors import UnavailableError
 from shared.keys import RobotKeys
@@ -22,6 +24,8 @@ WRONG_NAMES = ("intruder", "sim")
 write the state but neither read it nor command the robot."""
 SOURCE = "outsider"
 """The ``source`` of every command an outsider sends (a command that got through would say so)."""
+COMMANDS = 150
+"""Commands each outsider with a certificate sends, at 100 Hz at most (1.5 s or more)."""
 
 
 @dataclass
@@ -34,15 +38,10 @@ class Attack:
     commands_sent: dict[str, int] = field(default_factory=dict)
 
 
-def _tls(certs: Path, name: str, ca: Path | None = None) -> dict[str, str]:
-    return {"tls_ca": str((ca or certs) / "ca.pem"), "tls_cert": str(certs / f"{name}.pem"),
-            "tls_key": str(certs / f"{name}.key")}
-
-
-def attack(port: int, certs: Path, stranger: Path, seconds: float, host: str = "127.0.0.1") -> Attack:
+def attack(port: int, certs: Path, stranger: Path, host: str = "127.0.0.1") -> Attack:
     """Every outsider against the router at ``tls/HOST:PORT`` (``certs``: the stack's directory, whose
-    CA signed ``intruder``; ``stranger``: a directory of another CA), the wrong names for ``seconds``
-    while they publish commands at 100 Hz."""
+    CA signed ``intruder``; ``stranger``: a directory of another CA), the wrong names subscribed to
+    the state while each publishes :data:`COMMANDS` commands."""
     result = Attack()
     endpoint = f"tls/{host}:{port}"
     strangers = {
@@ -50,7 +49,8 @@ def attack(port: int, certs: Path, stranger: Path, seconds: float, host: str = "
         "tls without a certificate": ZenohOptions(mode="client", connect=[endpoint], multicast=False,
                                                   tls_ca=str(certs / "ca.pem")),
         "a certificate of another CA": ZenohOptions(mode="client", connect=[endpoint], multicast=False,
-                                                    **_tls(stranger, "local-planner", ca=certs)),
+                                                    **{**secure_options(stranger, "local-planner"),
+                                                       "tls_ca": str(certs / "ca.pem")}),
     }
     for what, options in strangers.items():
         try:
@@ -58,7 +58,7 @@ def attack(port: int, certs: Path, stranger: Path, seconds: float, host: str = "
             result.refused[what] = False
         except UnavailableError:
             result.refused[what] = True
-    buses = [Bus.open(ZenohOptions(mode="client", connect=[endpoint], multicast=False, **_tls(certs, name)))
+    buses = [Bus.open(ZenohOptions(mode="client", connect=[endpoint], multicast=False, **secure_options(certs, name)))
              for name in WRONG_NAMES]
     try:
         heard = {name: 0 for name in WRONG_NAMES}
@@ -75,13 +75,10 @@ def attack(port: int, certs: Path, stranger: Path, seconds: float, host: str = "
             bus.session.declare_subscriber(ROBOT.state, count(name))
             publishers[name] = bus.publisher(ROBOT.cmd_vel, VelocityCommand, CONTROL)
         sent = dict.fromkeys(WRONG_NAMES, 0)
-        deadline = time.monotonic() + seconds
-        seq = 0
-        while time.monotonic() < deadline:
+        for seq in range(COMMANDS):
             for name, publisher in publishers.items():
                 publisher.put(VelocityCommand(stamp=seq * 0.01, seq=seq, vx=0.8, vy=0.0, omega=1.0, source=SOURCE))
                 sent[name] += 1
-            seq += 1
             time.sleep(0.01)  # the outsiders' 100 Hz pace, not a wait for anything
         with lock:
             result.states_heard = dict(heard)
@@ -93,11 +90,7 @@ def attack(port: int, certs: Path, stranger: Path, seconds: float, host: str = "
 
 
 def state_is_published(bus: Bus, timeout: float = 30.0) -> int:
-    """States a legitimate reader hears within ``timeout`` s (the attack's control)."""
-    heard = []
-    subscriber = bus.subscribe(ROBOT.state, RobotState, lambda _key, message: heard.append(message))
-    deadline = time.monotonic() + timeout
-    while len(heard) < 5 and time.monotonic() < deadline:
-        time.sleep(0.05)  # polling for the control's messages
-    subscriber.undeclare()
-    return len(heard)
+    """States a legitimate reader hears, waiting up to ``timeout`` s for five (the attack's control)."""
+    states = Collector(bus, ROBOT.state, RobotState)
+    wait_until(lambda: len(states.messages()) >= 5, timeout)
+    return len(states.messages())

@@ -30,6 +30,7 @@ from helpers import REPO, in_ci, skip_or_fail, socnav, wait_until
 from outsiders import ROBOT, SOURCE, WRONG_NAMES, attack, state_is_published
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
+from services.stack.launch import secure_options
 from services.tools.router_cmd import GUARD_KEY
 from shared.bus import Bus, ZenohOptions
 from shared.errors import UnavailableError
@@ -206,10 +207,9 @@ def _outsiders(tmp_path: Path) -> Callable[["Stack", int], dict]:
         made = socnav("certs", "make", "--out", str(certs), "--name", "intruder", timeout=60)
         assert made.returncode == 0 and json.loads(made.stdout)["written"] == ["intruder"], made.stderr
         assert socnav("certs", "make", "--out", str(stranger), timeout=60).returncode == 0
-        result = attack(port, certs, stranger, seconds=1.5)
+        result = attack(port, certs, stranger)
         monitor = ZenohOptions(mode="client", connect=[f"tls/127.0.0.1:{port}"], multicast=False,
-                               tls_ca=str(certs / "ca.pem"), tls_cert=str(certs / "monitor.pem"),
-                               tls_key=str(certs / "monitor.key"))
+                               **secure_options(certs, "monitor"))
         with Bus.open(monitor) as bus:
             heard = state_is_published(bus)
             report = {}

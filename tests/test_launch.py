@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import socnav, wait_until
+from helpers import launched_pids, socnav, wait_until
 from services import cli
 from services.stack.launch import OUTCOME_STATUS, STACKS
 from shared import scenarios
@@ -22,7 +22,6 @@ from shared.outcomes import ENDINGS
 
 EPISODE = str(STACKS / "episode.yaml")
 PREFIXED = re.compile(r"^(launch|router|sim|pedestrians|local-planner|recorder|pong) *\| ")
-STARTED = re.compile(r"^launch *\| started (\S+) \(pid (\d+)\)", re.MULTILINE)
 
 
 def _straight(tmp_path, goal_y: float = 4.0, time_limit: float = 30.0) -> Path:
@@ -33,13 +32,6 @@ def _straight(tmp_path, goal_y: float = 4.0, time_limit: float = 30.0) -> Path:
     path = tmp_path / "straight.json"
     path.write_text(json.dumps(data))
     return path
-
-
-def _pids(output: str) -> dict[str, list[int]]:
-    pids: dict[str, list[int]] = {}
-    for name, pid in STARTED.findall(output):
-        pids.setdefault(name, []).append(int(pid))
-    return pids
 
 
 def _alive(pid: int) -> bool:
@@ -67,7 +59,7 @@ def test_launch_runs_the_episode_stack_with_prefixed_logs_and_exits_with_the_out
     assert done.returncode == OUTCOME_STATUS["success"] == 0, done.stdout[-3000:] + done.stderr[-2000:]
     lines = done.stdout.splitlines()
     assert lines and all(PREFIXED.match(line) for line in lines), [line for line in lines if not PREFIXED.match(line)]
-    pids = _pids(done.stdout)
+    pids = launched_pids(done.stdout)
     assert sorted(pids) == ["local-planner", "pedestrians", "router", "sim"]
     for name in pids:
         assert any(line.startswith(f"{name} ") and "|" in line for line in lines if not line.startswith("launch")), name
@@ -87,8 +79,8 @@ def test_an_episode_stopped_by_max_ticks_exits_with_its_status(tmp_path):
     done = socnav("launch", str(STACKS / "control.yaml"), "--param", f"scenario={_straight(tmp_path)}",
                   "--param", "max_ticks=10", timeout=120)
     assert done.returncode == OUTCOME_STATUS["stopped"] == 5, done.stdout[-3000:] + done.stderr[-2000:]
-    assert "episode straight: stopped" in done.stdout and _all_gone(_pids(done.stdout))
-    assert sorted(_pids(done.stdout)) == ["local-planner", "pong", "router", "sim"]
+    assert "episode straight: stopped" in done.stdout and _all_gone(launched_pids(done.stdout))
+    assert sorted(launched_pids(done.stdout)) == ["local-planner", "pong", "router", "sim"]
 
 
 def test_every_ending_of_an_episode_has_its_own_exit_status():
@@ -121,7 +113,7 @@ def test_planner_cnp_starts_the_global_cnp_and_its_local_planner_and_the_run_is_
     assert "--participants pedestrians,local-planner,global-planner " in argv["sim"]
     assert "restart" not in done.stdout
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["planner"] == "cnp"
-    assert _all_gone(_pids(done.stdout))
+    assert _all_gone(launched_pids(done.stdout))
 
 
 def test_bad_parameter_values_are_one_line_errors_naming_the_parameter_before_anything_starts(tmp_path, capsys):
@@ -170,7 +162,7 @@ def test_a_node_that_exits_with_a_usage_error_is_not_restarted(tmp_path):
     assert done.returncode == 1, done.stdout[-3000:]
     assert "failed: broken exited with code 2, a usage error (its output says which): not restarted" in done.stdout
     assert "unrecognized arguments: --no-such-flag" in done.stdout
-    pids = _pids(done.stdout)
+    pids = launched_pids(done.stdout)
     assert len(pids["broken"]) == 1 and "restart 1 of" not in done.stdout
     assert _all_gone(pids)
 
@@ -186,7 +178,7 @@ def test_a_node_that_cannot_reach_the_router_exits_1_and_is_restarted(tmp_path):
     assert done.returncode == 1, done.stdout[-3000:]
     assert "pong exited with code 1; restart 1 of 1 in 0.5 s (restart: unless-stopped)" in done.stdout
     assert "failed: pong exited with code 1 after 1 restarts" in done.stdout
-    assert "cannot open Zenoh session" in done.stdout and len(_pids(done.stdout)["pong"]) == 2
+    assert "cannot open Zenoh session" in done.stdout and len(launched_pids(done.stdout)["pong"]) == 2
 
 
 @pytest.mark.slow  # 10 s; test_a_node_that_cannot_reach_the_router_exits_1_and_is_restarted is the default tier's
@@ -196,12 +188,12 @@ def test_a_killed_node_is_restarted_by_its_policy_and_the_episode_still_succeeds
     processes.wait_text(launch, "episode straight started", stream="stdout", timeout=60)
     # killed once its commands drive the robot, so the sim's watchdog has a fresh command to lose
     processes.wait_text(launch, "socnav.sim: cmd_vel from sfm: driving", stream="stdout", timeout=30)
-    first = _pids(processes.text(launch, "stdout"))["local-planner"][0]
+    first = launched_pids(processes.text(launch, "stdout"))["local-planner"][0]
     os.kill(first, signal.SIGKILL)
     assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]
     output = processes.text(launch, "stdout")
     assert "local-planner exited with code -9; restart 1 of 5 in 0.5 s (restart: unless-stopped)" in output
-    pids = _pids(output)
+    pids = launched_pids(output)
     assert len(pids["local-planner"]) == 2 and all(len(pids[name]) == 1 for name in ("router", "sim", "pedestrians"))
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["outcome"] == "success" and metrics["stats"]["watchdog_stops"] >= 1
@@ -214,7 +206,7 @@ def test_a_node_that_fails_without_a_restart_stops_every_child(tmp_path):
                   "--param", f"recording={tmp_path / 'taken'}", "--only", "router,recorder,sim", timeout=120)
     assert done.returncode == 1, done.stdout[-3000:]
     assert re.search(r"failed: recorder exited with code \d+ \(restart: no\)", done.stdout), done.stdout[-3000:]
-    assert _all_gone(_pids(done.stdout))
+    assert _all_gone(launched_pids(done.stdout))
 
 
 def test_ctrl_c_stops_the_sim_first_and_every_child_then_exits_130(tmp_path, processes):
@@ -228,7 +220,7 @@ def test_ctrl_c_stops_the_sim_first_and_every_child_then_exits_130(tmp_path, pro
     assert order[0] == "sim" and order[-1] == "router", order
     assert "stopped: signal 2 (exit status 130)" in output
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["outcome"] == "stopped", "the sim wrote its episode"
-    assert _all_gone(_pids(output))
+    assert _all_gone(launched_pids(output))
 
 
 @pytest.mark.slow
@@ -236,7 +228,7 @@ def test_the_children_stop_when_the_launcher_dies(tmp_path, processes):
     launch = processes.socnav("launch", EPISODE, "--param", f"scenario={_straight(tmp_path, 10.0)}",
                               "--param", "timing=realtime")
     processes.wait_text(launch, "episode straight started", stream="stdout", timeout=60)
-    pids = _pids(processes.text(launch, "stdout"))
+    pids = launched_pids(processes.text(launch, "stdout"))
     assert pids and all(_alive(pid) for group in pids.values() for pid in group)
     launch.send_signal(signal.SIGKILL)
     launch.wait(10)

@@ -21,8 +21,8 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from helpers import QUIET, Collector, socnav, wait_until
-from outsiders import WRONG_NAMES, attack
+from helpers import QUIET, Collector, launched_pids, socnav, wait_until
+from outsiders import COMMANDS, WRONG_NAMES, attack
 from services import cli
 from services.recorder.core import read_recording
 from services.recorder.episodes import split_episodes
@@ -60,6 +60,11 @@ def scenario(tmp_path_factory) -> Path:
 def _client(certs: Path, identity: str | None, endpoint: str) -> ZenohOptions:
     tls = secure_options(certs, identity) if identity else {"tls_ca": str(certs / "ca.pem")}
     return ZenohOptions(mode="client", connect=[endpoint], multicast=False, **tls)
+
+
+def _tls_flags(certs: Path, identity: str) -> list[str]:
+    """The ``--tls-ca/--tls-cert/--tls-key`` flags of one identity of a certificate directory."""
+    return [arg for flag, value in secure_options(certs, identity).items() for arg in (f"--{flag.replace('_', '-')}", value)]
 
 
 def _guard(certs: Path, endpoint: str) -> dict:
@@ -133,8 +138,7 @@ def test_the_acl_lets_the_monitor_and_the_recorder_read_the_notices_and_the_loca
 
 def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_tls_only(certs, tmp_path, processes):
     router = processes.socnav("router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
-                              *[arg for flag, value in secure_options(certs, "router").items()
-                                for arg in (f"--{flag.replace('_', '-')}", value)])
+                              *_tls_flags(certs, "router"))
     endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
     port = endpoint.rsplit(":", 1)[-1]
     with Bus.open(_client(certs, "monitor", endpoint)) as bus:  # the control: a valid certificate connects
@@ -151,13 +155,8 @@ def test_only_a_certificate_of_the_ca_connects_and_a_router_with_one_listens_on_
             Bus.open(options).close()
             pytest.fail(f"{what}: connected")
     assert router.poll() is None
-    code = cli.main(["router", "--listen", "tcp/127.0.0.1:0", *[arg for flag, value in secure_options(certs, "router")
-                                                                 .items() for arg in (f"--{flag.replace('_', '-')}", value)]])
+    code = cli.main(["router", "--listen", "tcp/127.0.0.1:0", *_tls_flags(certs, "router")])
     assert code == 2
-
-
-def _tls_flags(certs: Path, identity: str) -> list[str]:
-    return [arg for flag, value in secure_options(certs, identity).items() for arg in (f"--{flag.replace('_', '-')}", value)]
 
 
 def test_outsiders_neither_drive_the_robot_nor_read_its_state_and_the_router_counts_each_refusal(
@@ -177,13 +176,13 @@ def test_outsiders_neither_drive_the_robot_nor_read_its_state_and_the_router_cou
     with Bus.open(_client(certs, "monitor", endpoint)) as monitor:
         states = Collector(monitor, ROBOT.state, RobotState)
         assert states.wait_for(lambda m: True, 30), processes.text(sim)[-3000:]
-        result = attack(int(endpoint.rsplit(":", 1)[-1]), certs, stranger, seconds=1.5)
+        result = attack(int(endpoint.rsplit(":", 1)[-1]), certs, stranger)
         report = wait_until(lambda: (r := _guard(certs, endpoint))["denied_publisher_declarations"] >= 2 and r, 10)
     heard = states.messages()
     assert report, "the guard saw no denied publisher"
     assert result.refused == dict.fromkeys(result.refused, True) and len(result.refused) == 3, result.refused
     assert result.states_heard == {"intruder": 0, "sim": 0} and len(heard) > 20, (result.states_heard, len(heard))
-    assert min(result.commands_sent.values()) >= 100, result.commands_sent
+    assert result.commands_sent == dict.fromkeys(WRONG_NAMES, COMMANDS), result.commands_sent
     start = heard[0]
     assert all((m.x, m.y, m.theta) == (start.x, start.y, start.theta) for m in heard), "the robot moved"
     assert report["refused_connections"] >= 3, report
@@ -200,9 +199,6 @@ def test_outsiders_neither_drive_the_robot_nor_read_its_state_and_the_router_cou
           f"{len(heard)} states the monitor heard; the robot did not move; guard: {report['refused_connections']} "
           f"refused connections, {report['denied_messages']} denied messages, "
           f"{report['denied_publisher_declarations']} denied publishers")
-
-
-STARTED = re.compile(r"started (\S+) \(pid (\d+)\)")
 
 
 def _serial(path: Path) -> int:
@@ -224,13 +220,13 @@ def test_a_certificate_is_rotated_by_restarting_its_service_alone(certs, tmp_pat
     processes.wait_text(launch, "socnav.sim: cmd_vel from sfm: driving", stream="stdout", timeout=60)
     renewed = socnav("certs", "make", "--out", str(own), "--renew", "local-planner", timeout=60)
     assert renewed.returncode == 0 and json.loads(renewed.stdout)["written"] == ["local-planner"], renewed.stderr
-    first = int(dict(STARTED.findall(processes.text(launch, "stdout")))["local-planner"])
+    first = launched_pids(processes.text(launch, "stdout"))["local-planner"][0]
     os.kill(first, signal.SIGKILL)
     assert processes.exit_code(launch, 90) == 0, processes.text(launch, "stdout")[-3000:]
     output = processes.text(launch, "stdout")
-    started = [name for name, _ in STARTED.findall(output)]
-    assert started.count("local-planner") == 2, started
-    assert all(started.count(name) == 1 for name in ("router", "sim", "pedestrians")), started
+    started = {name: len(pids) for name, pids in launched_pids(output).items()}
+    assert started["local-planner"] == 2, started
+    assert all(started[name] == 1 for name in ("router", "sim", "pedestrians")), started
     after = _serial(own / "local-planner.pem")
     assert after != before and _serial(own / "sim.pem") == _serial(certs / "sim.pem"), "only its pair is new"
     checked = socnav("certs", "check", str(own), timeout=60)
@@ -247,8 +243,7 @@ def test_under_the_acl_the_monitor_hears_the_local_planners_notice_and_no_forged
     notice the sim forges on that key and an outcome the local planner forges on ``events`` do not;
     the local planner sees the global planner's token."""
     router = processes.socnav("router", "--listen", "tls/127.0.0.1:0", "--no-multicast", "--acl", str(ACL),
-                              *[arg for flag, value in secure_options(certs, "router").items()
-                                for arg in (f"--{flag.replace('_', '-')}", value)])
+                              *_tls_flags(certs, "router"))
     endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
     key = ROBOT.notice("local-planner")
     with Bus.open(_client(certs, "monitor", endpoint)) as monitor, \

@@ -189,7 +189,6 @@ class ZenohLog:
     def __init__(self):
         self.guard: Guard | None = None
         """Set once the router's session is open; lines before it count for nothing."""
-        self.lines = 0
 
     def start(self) -> None:
         real_stdout = os.dup(1)
@@ -204,7 +203,6 @@ class ZenohLog:
 
     def _read(self, stream) -> None:
         for raw in stream:
-            self.lines += 1
             try:
                 self.line(raw.decode("utf-8", "replace"))
             except Exception:  # noqa: BLE001 - one odd line must not end the reading
