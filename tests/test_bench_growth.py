@@ -54,6 +54,7 @@ def test_crowds_beyond_a_scenario_files_limit_are_built_and_stepped():
     assert gaps.min() > 2 * 0.3  # no two walkers start in contact
     sim_us, crowd_us = bench_growth._time_ticks(200, 3)
     assert sim_us > 0 and crowd_us > 0
+    assert bench_growth._time_ticks(200, 3, every_pair=True)[1] > 0
     assert bench_growth._time_ticks(0, 3)[1] == 0.0
 
 
@@ -125,4 +126,6 @@ def test_bench_growth_writes_every_curve_in_the_contract_and_the_png_beside_it(t
             assert set(entry) == {"value", "unit", "floor", "ratio"} and math.isfinite(entry["value"])
         assert figures[f"growth_{curve}_exponent"]["floor"] == 1.0
     assert figures["growth_crowd_step_200ped_us"]["value"] > figures["growth_crowd_step_10ped_us"]["value"]
+    assert figures["growth_crowd_step_200ped_over_50"]["floor"] == bench_growth.CROWD_GROWTH_LIMIT
+    assert figures["growth_crowd_step_every_pair_200ped_us"]["value"] > figures["growth_crowd_step_200ped_us"]["value"]
     assert (tmp_path / "bench.png").read_bytes()[:4] == b"\x89PNG"

@@ -178,3 +178,69 @@ def test_parity_crowd_numpy_reference_vs_numba_kernel():
             np.testing.assert_allclose(here, there, rtol=0, atol=1e-12)
             assert here is not compiled._states  # callers may keep what step returns
         assert (compiled.arrived == reference.arrived).all() and (compiled.targets == reference.targets).all()
+
+
+def _jam(count: int, seed: int):
+    """``count`` looping walkers on a 0.65 m grid over the room, each to another grid point."""
+    rng = np.random.default_rng(seed)
+    grid = [(round(x, 3), round(y, 3)) for y in np.arange(1.0, 13.6, 0.65) for x in np.arange(-3.5, 3.6, 0.65)]
+    picks = rng.permutation(len(grid))[:count]
+    goals = (picks + rng.integers(1, len(grid), count)) % len(grid)
+    return _scenario([{"start": list(grid[i]), "goal": list(grid[j]), "loop": True, "speed": 1.0}
+                      for i, j in zip(picks, goals)], [{"center": [2.5, -0.3], "radius": 0.3}])
+
+
+def test_nearest_others_is_exactly_a_sort_of_every_distance():
+    """The grid search against sorting all distances (the numpy reference): spread and collinear
+    points, coincident ones, and grids full of exact ties (resolved to the lower index)."""
+    from services.pedestrians.core import nearest_mask
+    from services.pedestrians.kernel import nearest_others
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        m = int(rng.integers(2, 90))
+        count = int(rng.integers(1, m))
+        z = rng.normal(size=m) * rng.uniform(0.01, 10.0) + 1j * rng.normal(size=m) * rng.uniform(0.0, 10.0)
+        if trial % 3 == 0:
+            z = np.round(z, 1)  # ties and coincident points
+        out = np.empty((m, count), np.int64)
+        nearest_others(np.ascontiguousarray(z), count, out)
+        expected = np.array([np.flatnonzero(row) for row in nearest_mask(z, count, m)])
+        np.testing.assert_array_equal(out, expected, err_msg=f"trial {trial}: {m} points, {count} nearest")
+
+
+def test_a_crowd_of_at_most_neighbours_plus_one_is_every_pair_bit_for_bit():
+    """The cap acts only beyond NEIGHBOURS + 1 pedestrians: up to that, the capped crowd is the
+    all-pairs crowd exactly (every scenario family's crowd is smaller)."""
+    from services.pedestrians.core import NEIGHBOURS
+
+    scenario = _jam(NEIGHBOURS + 1, 2)
+    capped, every_pair = PedestrianCrowd(scenario), PedestrianCrowd(scenario, neighbours=None)
+    robot = np.array([0.0, -0.5, 0.0, 0.0, 0.0, 0.0])
+    obstacles = np.array([[2.5, -0.3, 0.3, 0.0, 0.0]])
+    for _ in range(300):
+        assert capped.step(DT, robot, obstacles).tobytes() == every_pair.step(DT, robot, obstacles).tobytes()
+
+
+def test_capped_kernel_matches_the_capped_numpy_reference_and_differs_from_every_pair():
+    """Forty walkers (the cap binds): the compiled grid path against the numpy path that masks all but
+    its NEIGHBOURS nearest, within 1e-9 over 400 ticks (the jam amplifies the last-bit differences of
+    ``exp`` and of the sums' order; a different choice of neighbours would differ by far more);
+    the all-pairs crowd walks measurably apart."""
+    scenario = _jam(40, 3)
+    compiled, reference = PedestrianCrowd(scenario), PedestrianCrowd(scenario, kernel=False)
+    every_pair = PedestrianCrowd(scenario, neighbours=None)
+    robot = np.array([0.0, -0.5, 0.0, 0.0, 0.3, 0.0])
+    obstacles = np.array([[2.5, -0.3, 0.3, 0.0, 0.0]])
+    for k in range(400):
+        robot[1] += 0.3 * DT
+        here, there = compiled.step(DT, robot, obstacles), reference.step(DT, robot, obstacles)
+        np.testing.assert_allclose(here, there, rtol=0, atol=1e-9, err_msg=f"tick {k}")
+        apart = np.abs(every_pair.step(DT, robot, obstacles)[:, :2] - here[:, :2]).max()
+    assert apart > 1e-3
+
+
+@pytest.mark.parametrize("neighbours", [-1, 2.5, True, "10"])
+def test_neighbours_must_be_a_whole_number(neighbours):
+    with pytest.raises(ValueError, match="neighbours"):
+        PedestrianCrowd(_jam(3, 0), neighbours=neighbours)

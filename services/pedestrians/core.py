@@ -7,7 +7,11 @@ still yields to others). Pedestrians repel each other and the robot repels them 
 agent (radius :data:`shared.planning.ROBOT_RADIUS`), so they react to it, except those whose
 ``sees_robot`` is false: their robot terms are zero (CrowdNav's invisible robot). Integration is
 semi-implicit Euler with the speed capped at ``max_speed_factor`` times each one's desired speed.
-The model has no randomness, so the same inputs give bit-identical states.
+Each pedestrian feels at most :data:`NEIGHBOURS` other pedestrians, the nearest at the start of
+the tick (as ORCA's ``max_neighbors``), besides the robot and every obstacle, so a crowd of
+hundreds costs in proportion to its size. A crowd of at most ``NEIGHBOURS + 1`` (the ``crowd``
+family's 3-8 people, every SFM crowd of the reported suites) is unaffected: every pair counts. The model has no randomness, so the
+same inputs give bit-identical states.
 
 Each tick runs as one compiled loop (:mod:`services.pedestrians.kernel`, numba); ``kernel=False``
 runs the same maths as numpy array operations (the reference; tests hold the two within 1e-12).
@@ -16,6 +20,7 @@ runs the same maths as numpy array operations (the reference; tests hold the two
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -27,6 +32,23 @@ from shared.sfm import DEFAULT_PARAMS, PairTerms, SFMParams, WallTerms, repulsio
 STATE_COLUMNS = ("x", "y", "radius", "vx", "vy")
 _EMPTY_ROBOT = np.zeros(0)
 _NO_OBSTACLES = np.zeros((0, 5))
+NEIGHBOURS = 16
+"""Other pedestrians each pedestrian reacts to (the nearest); None or 0: all of them. Chosen by the
+cap's effect on `vo` among 40 SFM people (docs/benchmarks.md): 10 doubled its collisions there."""
+
+
+def nearest_mask(z: np.ndarray, count: int, columns: int) -> np.ndarray:
+    """(M, columns) bool: for each of the M pedestrians at ``z`` (complex), its ``count`` nearest
+    others (ties to the lower index) among the first M columns, and every column after them
+    (robot, obstacles). The numpy reference of :func:`services.pedestrians.kernel.nearest_others`."""
+    m = len(z)
+    offset = z[None, :] - z[:, None]
+    distance = offset.real * offset.real + offset.imag * offset.imag
+    np.fill_diagonal(distance, np.inf)
+    mask = np.ones((m, columns), dtype=bool)
+    mask[:, :m] = False
+    mask[np.arange(m)[:, None], np.argsort(distance, axis=1, kind="stable")[:, :count]] = True
+    return mask
 
 
 class Routes:
@@ -77,9 +99,15 @@ class Routes:
 class PedestrianCrowd:
     """All pedestrians of one scenario; :meth:`step` advances them together (vectorised)."""
 
-    def __init__(self, scenario: Scenario, params: SFMParams = DEFAULT_PARAMS, *, kernel: bool = True):
+    def __init__(self, scenario: Scenario, params: SFMParams = DEFAULT_PARAMS, *, kernel: bool = True,
+                 neighbours: int | None = NEIGHBOURS):
         self.params = params
         self.kernel = kernel
+        if neighbours is not None and (isinstance(neighbours, bool) or not isinstance(neighbours, int)
+                                       or neighbours < 0):
+            raise ValueError(f"PedestrianCrowd.neighbours must be a whole number >= 0 or None, got {neighbours!r}")
+        self.neighbours = neighbours or 0
+        """Other pedestrians each one reacts to, the nearest (0: all)."""
         peds = scenario.pedestrians
         m = len(peds)
         self._m = m
@@ -212,6 +240,10 @@ class PedestrianCrowd:
             terms = self._pair_terms(has_robot, obstacles[:, 2])
         else:
             terms = self._pair_terms(has_robot, np.zeros(0))
+        if 0 < self.neighbours < m - 1:
+            near = nearest_mask(z, self.neighbours, len(centres))
+            terms = replace(terms, amplitude=terms.amplitude * near, amplitude_behind=terms.amplitude_behind * near,
+                            fov_slope=terms.fov_slope * near)
         u = v[:, None] - other_vel if p.prediction_horizon > 0.0 else None
         force += repulsion(z, centres, terms, p, e, u)
         force += self._walls.force(self._pos, p).view(np.complex128)[:, 0]
@@ -236,13 +268,14 @@ class PedestrianCrowd:
             terms = self._pair_terms(len(robot) == 6, radii)
             p = self.params
             pair = np.ascontiguousarray(np.stack([terms.rsum, terms.neg_inv_decay, terms.amplitude,
-                                                  terms.amplitude_behind, terms.fov_slope]))
+                                                  terms.amplitude_behind, terms.fov_slope], axis=-1))
             scalars = np.zeros(kernel.SCALARS)
             scalars[[kernel.SCALAR_INV_TAU, kernel.SCALAR_HORIZON, kernel.SCALAR_MAX_EXPONENT,
                      kernel.SCALAR_COS_HALF, kernel.SCALAR_CLIP, kernel.SCALAR_STEP_FOV,
-                     kernel.SCALAR_ANISOTROPIC]] = (
+                     kernel.SCALAR_ANISOTROPIC, kernel.SCALAR_NEIGHBOURS]] = (
                 self._inv_tau, p.prediction_horizon, p.max_exponent, self._cos_half,
-                float(terms.peak > p.max_exponent), float(p.fov_lambda is None), float(terms.anisotropic))
+                float(terms.peak > p.max_exponent), float(p.fov_lambda is None), float(terms.anisotropic),
+                float(self.neighbours))
             packed = self._packed[key] = (terms.tie, pair, scalars)
             if len(self._packed) > 64:
                 self._packed.clear()

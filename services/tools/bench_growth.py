@@ -35,6 +35,8 @@ AGENTS = (1, 2, 5, 10, 20, 30, 40, 50, 100, 200)
 OBSTACLES = (1, 2, 3, 4, 5, 6, 7, 8)
 ROBOTS = (1, 2, 3, 4)
 ROBOT_IDS = ("robotino", "beta", "gamma", "delta")
+CROWD_GROWTH_LIMIT = 4.0
+"""The most a 200-pedestrian crowd step may cost, in 50-pedestrian steps (linear growth)."""
 RSS_LIMIT_MB = 300.0
 """The most a service process may hold resident (MB)."""
 
@@ -107,10 +109,12 @@ MAX_PER_FILE = 64
 """Pedestrians a scenario file may hold; the in-process crowd takes more (each walker validated)."""
 
 
-def _time_ticks(count: int, ticks: int) -> tuple[float, float]:
+def _time_ticks(count: int, ticks: int, every_pair: bool = False) -> tuple[float, float]:
     """Median (simulator step, crowd step) in us over ``ticks`` ticks with ``count`` pedestrians
-    (the robot standing still; an episode that ends early is followed by the next seed)."""
+    (the robot standing still; an episode that ends early is followed by the next seed); with
+    ``every_pair``, each pedestrian feels every other one (the reference of the neighbour cap)."""
     from services.pedestrians import make_crowd
+    from services.pedestrians.core import PedestrianCrowd
     from services.sim.core import Simulator
 
     sim_times: list[float] = []
@@ -119,7 +123,9 @@ def _time_ticks(count: int, ticks: int) -> tuple[float, float]:
     while len(sim_times) < ticks:
         scenario = _crowd_of(count, seed)
         sim = Simulator(scenario)
-        crowd = make_crowd(scenario) if scenario.pedestrians else None
+        crowd = None
+        if scenario.pedestrians:
+            crowd = PedestrianCrowd(scenario, neighbours=None) if every_pair else make_crowd(scenario)
         if crowd is not None:
             sim.place_pedestrians(crowd.states())
         while len(sim_times) < ticks and not sim.done:
@@ -145,6 +151,12 @@ def bench_sim_growth(ticks: int) -> Figures:
         sim_us, crowd_us = _time_ticks(count, ticks)
         figures[CURVES["sim_step"][0].format(n=count)] = figure(sim_us, "us per tick")
         figures[CURVES["crowd_step"][0].format(n=count)] = figure(crowd_us, "us per tick")
+    pattern = CURVES["crowd_step"][0]
+    crowd_of = {n: figures[pattern.format(n=n)]["value"] for n in (50, max(PEDESTRIANS))}
+    figures[f"growth_crowd_step_{max(PEDESTRIANS)}ped_over_50"] = figure(
+        crowd_of[max(PEDESTRIANS)] / crowd_of[50], "times the 50-pedestrian step", CROWD_GROWTH_LIMIT)
+    figures[f"growth_crowd_step_every_pair_{max(PEDESTRIANS)}ped_us"] = figure(
+        _time_ticks(max(PEDESTRIANS), ticks, every_pair=True)[1], "us per tick (reference: every pair)")
     return figures
 
 
