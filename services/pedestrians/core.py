@@ -10,8 +10,8 @@ semi-implicit Euler with the speed capped at ``max_speed_factor`` times each one
 Each pedestrian feels at most :data:`NEIGHBOURS` other pedestrians, the nearest at the start of
 the tick (as ORCA's ``max_neighbors``), besides the robot and every obstacle, so a crowd of
 hundreds costs in proportion to its size. A crowd of at most ``NEIGHBOURS + 1`` (the ``crowd``
-family's 3-8 people, every SFM crowd of the reported suites) is unaffected: every pair counts. The model has no randomness, so the
-same inputs give bit-identical states.
+family's 3-8 people, every SFM crowd of the reported suites) is unaffected: every pair counts.
+The model has no randomness, so the same inputs give bit-identical states.
 
 Each tick runs as one compiled loop (:mod:`services.pedestrians.kernel`, numba); ``kernel=False``
 runs the same maths as numpy array operations (the reference; tests hold the two within 1e-12).

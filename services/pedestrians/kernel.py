@@ -193,7 +193,8 @@ def crowd_step(z, v, targets, agent, centres, other_vel, tie, pair, scalars, wal
                 b = slot + m - neighbours if capped else slot
                 tie_ab = complex(-TIE, 0.0) if capped else tie[a, b]  # capped: b is the robot or an obstacle
                 rsum, neg_inv_decay = pair[a, b, PAIR_RSUM], pair[a, b, PAIR_NEG_INV_DECAY]
-                amplitude, behind, slope = pair[a, b, PAIR_AMPLITUDE], pair[a, b, PAIR_BEHIND], pair[a, b, PAIR_FOV_SLOPE]
+                amplitude, behind = pair[a, b, PAIR_AMPLITUDE], pair[a, b, PAIR_BEHIND]
+                slope = pair[a, b, PAIR_FOV_SLOPE]
             dz = (za + tie_ab) - centres[b]
             if horizon > 0.0:
                 u = va - other_vel[b]
