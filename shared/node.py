@@ -19,8 +19,10 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
 3. Messages from different publishers (and keys) are not ordered relative to each other, so a
    participant never acts on the clock alone: it buffers every input by seq and answers tick k
    only once it holds every input for k.
-   - pedestrians answers with ``Pedestrians`` seq k (its current states, a re-send) and seq k+1
-     (``crowd.step(dt, robot_k, obstacles_k)``); it also publishes seq 0 at startup.
+   - pedestrians answers with ``Pedestrians`` seq k+1 (``crowd.step(dt, robot_k, obstacles_k)``),
+     and tick 0 also with seq 0; it also publishes seq 0 at startup. Seq k, which the
+     local-planner reads for tick k, is the answer to tick k-1 (one message per answer: a
+     re-send of seq k in every answer slows the lockstep by about a sixth).
    - local-planner answers with ``VelocityCommand`` seq k computed from
      ``view_from_messages(state_k, goal_k, obstacles_k, pedestrians_k)``.
 4. The sim steps once it holds ``cmd_k`` and ``peds_{k+1}`` (and ``peds_0`` at k = 0), of those
@@ -29,7 +31,8 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
    ``set_pedestrians(peds_{k+1})``, ``step(cmd_k)``.
 5. Loss recovery: if answers are missing after ``--resend-timeout`` (2 s) the sim re-publishes
    tick k unchanged (logged); a participant that already answered k re-sends its cached answer
-   (idempotent: the core is stepped exactly once per tick), so a dropped sample cannot deadlock.
+   (idempotent: the core is stepped exactly once per tick; pedestrians adds seq k, which its
+   answer to tick k-1 carried), so a dropped sample cannot deadlock.
    After ``--answer-timeout`` without answers the sim aborts the episode.
 6. A tick 0 after later ticks is a new episode: participants reset their cores.
 7. A sim that goes away (its token ``alive/sim`` vanishes: it exited, was killed or lost its link
@@ -331,6 +334,10 @@ class Participant:
     def reset(self) -> None:
         raise NotImplementedError
 
+    def resend(self, answer: Answer) -> Answer:
+        """What to send when tick k is asked for again: by default the cached answer to it."""
+        return answer
+
     def on_ready(self) -> None:
         """Called once after the liveliness token is declared."""
 
@@ -409,7 +416,7 @@ class Participant:
             k = self._requested
             if k == self._answered:
                 self._requested = None
-                return ("resend", list(self._cached))
+                return ("resend", self.resend(list(self._cached)))
             if self._answered is not None and k < self._answered and k != 0:
                 self._requested = None
                 return None

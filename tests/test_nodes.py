@@ -20,6 +20,7 @@ from shared.messages import (
     Goal,
     Obstacles,
     ObstacleState,
+    Pedestrians,
     RobotState,
     Room,
     VelocityCommand,
@@ -280,3 +281,43 @@ def test_the_local_planner_is_hot_swapped_while_the_sim_runs(processes, zenoh_hu
     assert sources <= {"cnp-local", "sfm"} and "cnp-local" in sources
     assert {m.source for m in commands.messages(until=killed_at)} == {"sfm"}
     assert sim.poll() is None, "the sim runs through the swap"
+
+
+def test_pedestrians_answer_each_tick_with_the_next_states_and_a_repeated_tick_with_both(processes, zenoh_hub,
+                                                                                        tmp_path):
+    """Lockstep: tick 0 -> seq 0 and 1, tick k -> seq k+1 only (seq k went with the answer to k-1),
+    and tick k asked again (the sim re-publishes it) -> seq k and k+1, the states of the first time."""
+    bus, endpoint = zenoh_hub
+    scenario = parse({"name": "two-walkers", "robot": {"start": [0.0, 0.0], "goal": [0.0, 13.0]},
+                      "pedestrians": [{"start": [-3.0, 5.0], "goal": [3.0, 5.0]},
+                                      {"start": [3.0, 8.0], "goal": [-3.0, 8.0]}]})
+    save(scenario, tmp_path / "walkers.json")
+    answers = Collector(bus, keys.PEDESTRIANS, Pedestrians)
+    pubs = {name: bus.publisher(key, t, RELIABLE) for name, key, t in (
+        ("state", ROBOT.state, RobotState), ("obstacles", keys.OBSTACLES, Obstacles), ("clock", keys.CLOCK, ClockTick))}
+    walkers = processes.socnav(*QUIET, "pedestrians", "--scenario", str(tmp_path / "walkers.json"),
+                               "--timing", "lockstep", *connect_flags(endpoint))
+    wait_alive(bus, "pedestrians")
+    assert all(pub.wait_for_subscribers(30.0) for pub in pubs.values())
+
+    def tick(k: int) -> None:
+        state, _goal, obstacles = _world(k, k * 0.05)
+        pubs["state"].put(state)
+        pubs["obstacles"].put(obstacles)
+        pubs["clock"].put(ClockTick(stamp=k * 0.05, seq=k, tick=k, dt=0.05, mode="lockstep"))
+
+    def seqs() -> list[int]:
+        return [m.seq for m in answers.messages()]
+
+    tick(0)
+    assert answers.wait_for(lambda m: m.seq == 1, 30.0)
+    tick(1)
+    assert answers.wait_for(lambda m: m.seq == 2, 30.0)
+    first = {m.seq: m for m in answers.messages()}
+    before = len(seqs())
+    tick(1)
+    assert wait_until(lambda: len(seqs()) >= before + 2, 30.0), "a repeated tick was not answered"
+    again = answers.messages()[before:]
+    assert [m.seq for m in again] == [1, 2] and again == [first[1], first[2]]
+    assert seqs().count(2) == 2 and seqs().count(1) == 2 and 0 in seqs()
+    assert walkers.poll() is None

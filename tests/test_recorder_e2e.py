@@ -62,9 +62,9 @@ def test_recorded_lockstep_stack_holds_every_key_with_the_right_counts(tmp_path)
     assert counts[ROBOT.state] == counts[ROBOT.goal] == counts[keys.OBSTACLES] == ticks + 1
     assert counts[keys.CLOCK] == counts[ROBOT.cmd_vel] == ticks and counts[ROBOT.events] == 2
     seqs = [decode_any(r.payload).seq for r in records if r.topic == keys.PEDESTRIANS]
-    # pedestrians answer tick k with seq k (a re-send) and k+1; seq 0 is also announced before the
-    # clock starts, which the recorder may or may not have been up to hear
-    assert sorted(s for s in seqs if s > 0) == sorted([*range(1, ticks), *range(1, ticks + 1)])
+    # pedestrians answer tick k with seq k+1 (tick 0 also with seq 0): each seq once; seq 0 is also
+    # announced before the clock starts, which the recorder may or may not have been up to hear
+    assert sorted(s for s in seqs if s > 0) == list(range(1, ticks + 1))
     assert seqs.count(0) >= 1
     assert report["written"] == len(records)
 

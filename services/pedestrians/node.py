@@ -2,8 +2,9 @@
 ``pedestrian_model``) as a Zenoh service.
 
 Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``. Lockstep: answers
-tick k with Pedestrians seq k (a re-send of its current states) and seq k+1 =
-``crowd.step(dt, robot_k, obstacles_k)``; see shared.node for the protocol. Realtime: each
+tick k with Pedestrians seq k+1 = ``crowd.step(dt, robot_k, obstacles_k)`` (tick 0 also with seq 0,
+its initial states); asked for tick k again (the sim re-published it), it sends seq k too, the states
+its answer to tick k-1 carried, in case that was what went missing; see shared.node for the protocol. Realtime: each
 new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
 (seq 0) at startup, every 0.1 s until the first ClockTick.
 """
@@ -55,6 +56,7 @@ class PedestriansNode(Participant):
         self.crowd = make_crowd(self.scenario)
         self._states = self.crowd.states()
         self._seq = 0
+        self._current = None
 
     def _publisher(self):
         return self.publisher(self.keys.pedestrians, Pedestrians)
@@ -78,10 +80,17 @@ class PedestriansNode(Participant):
         dt = inputs["clock"].dt
         if self._seq != k:
             log.warning("crowd is at seq %d but tick %d came", self._seq, k)
-        current = pedestrians_message(self._states, stamp_of(k, dt), k)
+        current = (self._publisher(), pedestrians_message(self._states, stamp_of(k, dt), k))
         self._advance(dt, inputs["state"], inputs["world/obstacles"])
-        publisher = self._publisher()
-        return [(publisher, current), (publisher, pedestrians_message(self._states, stamp_of(k + 1, dt), k + 1))]
+        following = (self._publisher(), pedestrians_message(self._states, stamp_of(k + 1, dt), k + 1))
+        self._current = current
+        return [current, following] if k == 0 else [following]
+
+    def resend(self, answer: list) -> list:
+        """Tick k again: seq k (the states the answer to tick k-1 carried) before the answer itself."""
+        if self._current is None or any(item is self._current for item in answer):
+            return answer
+        return [self._current, *answer]
 
     def answer_state(self, state: RobotState) -> list:
         obstacles, _ = self.store.newest("world/obstacles")
