@@ -229,3 +229,20 @@ def test_the_final_state_logged_after_the_outcome_stays_in_its_episode():
     assert episodes[0].seqs == [0, 1, 2, 3] and sorted(episodes[0].goals) == [0, 1, 2, 3]
     assert episodes[1].seqs == [0, 1] and sorted(episodes[1].goals) == [0, 1]
     assert episodes[0].states[3].y == pytest.approx(0.3)
+
+
+def test_a_recording_whose_pedestrians_re_sent_seq_k_reads_as_the_same_episode():
+    """Recordings made while the pedestrians answered tick k with seq k again and seq k+1
+    (``tests/data/crowd-3-resend.mcap``, the crowd-3 golden as it was recorded then) hold every seq
+    but the last twice; they read as the same episode as the golden of one message per answer."""
+    old = read_recording(Path(__file__).parent / "data" / "crowd-3-resend.mcap")
+    new = read_recording(RECORDINGS / "crowd-3.mcap")
+
+    def seqs(records) -> list[int]:
+        return sorted(s for s in (r.decode().seq for r in records if r.topic == keys.PEDESTRIANS) if s > 0)
+    assert len(seqs(old)) == 2 * len(set(seqs(old))) - 1 and len(seqs(new)) == len(set(seqs(new)))
+    (before,), (after,) = split_episodes(old), split_episodes(new)
+    then, now = episode_arrays(before), episode_arrays(after)
+    assert set(then) == set(now)
+    for name in now:  # the two were recorded at different commits: the crowd's last bits differ
+        np.testing.assert_allclose(then[name], now[name], rtol=0, atol=1e-9, err_msg=name)
