@@ -26,9 +26,9 @@ def bad_inputs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("bad-inputs")
     golden = GOLDEN.read_bytes()
     (folder / "random.mcap").write_bytes(random.Random(0).randbytes(2000))
-    (folder / "truncated.mcap").write_bytes(golden[:len(golden) // 2])
-    (folder / "short.mcap").write_bytes(golden[:3])
     chunk = SeekingReader(io.BytesIO(golden)).get_summary().chunk_indexes[0]
+    (folder / "truncated.mcap").write_bytes(golden[:chunk.chunk_start_offset + chunk.chunk_length // 2])  # in chunk 1
+    (folder / "short.mcap").write_bytes(golden[:3])
     end = chunk.chunk_start_offset + chunk.chunk_length
     begin = end - chunk.compressed_size // 3
     inverted = bytes(b ^ 0xFF for b in golden[begin:end])  # the first chunk's compressed tail: zstd refuses it
