@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -246,3 +248,35 @@ def test_a_recording_whose_pedestrians_re_sent_seq_k_reads_as_the_same_episode()
     assert set(then) == set(now)
     for name in now:  # the two were recorded at different commits: the crowd's last bits differ
         np.testing.assert_allclose(then[name], now[name], rtol=0, atol=1e-9, err_msg=name)
+
+
+def test_replay_waits_for_the_last_ticks_answer_before_what_follows_the_outcome():
+    """Awaiting answers, the replay holds back what was logged after the sim's outcome event (here
+    the pedestrians' seq 0 of their reset) until the last tick is answered: a planner still on that
+    tick would otherwise see the next episode's seq 0 first and drop its tick's inputs."""
+    from shared.messages import ClockTick, EpisodeEvent, Pedestrians, VelocityCommand
+
+    tick = ClockTick(stamp=0.05, seq=1, tick=1, dt=0.05, mode="lockstep")
+    outcome = EpisodeEvent(stamp=0.1, seq=1, kind="timeout", scenario="a")
+    reset = Pedestrians(stamp=0.0, seq=0, pedestrians=())
+    records = _records([*_tick(1), (keys.CLOCK, tick), (ROBOT.events, outcome), (keys.PEDESTRIANS, reset)])
+    handlers, published = [], []
+    answered = threading.Event()
+
+    def answer() -> None:
+        time.sleep(0.3)
+        payload = VelocityCommand(stamp=0.05, seq=1, vx=0.0, vy=0.0, omega=0.0, source="sfm").to_msgpack()
+        answered.set()
+        for handler in handlers:
+            handler(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload)))
+
+    def put(payload) -> None:
+        published.append((payload, answered.is_set()))
+        if payload == records[2].payload:
+            threading.Thread(target=answer, daemon=True).start()
+    publisher = SimpleNamespace(put=put, undeclare=lambda: None)
+    bus = SimpleNamespace(session=SimpleNamespace(declare_publisher=lambda *a, **k: publisher,
+                                                  declare_subscriber=lambda _expr, handler: handlers.append(handler)))
+    stats = replay(bus, records, None, threading.Event(), await_keys=[ROBOT.cmd_vel], await_timeout=5.0)
+    assert [p for p, _ in published] == [r.payload for r in records] and stats.ticks_awaited == 1
+    assert [after for _, after in published] == [False, False, False, True, True]

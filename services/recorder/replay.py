@@ -9,7 +9,9 @@ For regression tests ``--await-key EXPR`` turns replay into a lockstep driver: b
 recorded lockstep ClockTick k+1 (and at the end) it waits until a message with seq k has arrived on
 every awaited key expression (e.g. the local planner's ``cmd_vel``), so a slow service never
 misses a tick. (Waiting before the next tick rather than right after tick k lets the inputs of
-tick k that the recorder happened to receive after its ClockTick go out first.)
+tick k that the recorder happened to receive after its ClockTick go out first.) It also waits
+before the sim's outcome event: what follows it belongs to the next episode (the pedestrians'
+seq 0 of their reset, say), and a service still on the last tick must not see it first.
 ``--wait-for SERVICE`` waits for that service's liveliness token before starting. Prints one JSON
 line with the counts on stdout.
 """
@@ -33,7 +35,7 @@ from shared import keys
 from shared.bus import MSGPACK_ENCODING, RELIABLE, Bus, add_zenoh_arguments, options_from_args, zenoh_reason
 from shared.cli import command_parser, warn
 from shared.errors import ConfigError, DecodeError, SocnavError
-from shared.messages import ClockTick, decode_any
+from shared.messages import ClockTick, EpisodeEvent, decode_any
 from shared.node import stop_event
 
 log = logging.getLogger("socnav.replay")
@@ -78,6 +80,15 @@ def schedule(records: list[Recorded], rate: float | None) -> list[float]:
         raise ConfigError(f"--rate: must be positive, got {rate}")
     first = records[0].log_time
     return [(r.log_time - first) / NS / rate for r in records]
+
+
+def episode_end(record: Recorded) -> bool:
+    """Whether a record is the sim's outcome event (an EpisodeEvent other than ``started``)."""
+    try:
+        envelope = read_envelope(record.payload)
+    except DecodeError:
+        return False
+    return envelope.message_type is EpisodeEvent and decode_any(record.payload).kind != "started"
 
 
 def lockstep_tick(record: Recorded) -> int | None:
@@ -163,8 +174,11 @@ def replay(bus: Bus, records: list[Recorded], rate: float | None, stop: threadin
             if stop.is_set():
                 break
             tick = lockstep_tick(record) if answers is not None else None
-            if tick is not None and pending is not None and not await_answers(pending):
+            ends = answers is not None and pending is not None and tick is None and episode_end(record)
+            if (tick is not None or ends) and pending is not None and not await_answers(pending):
                 break
+            if ends:
+                pending = None
             publishers[record.topic].put(record.payload)
             stats.published += 1
             if tick is not None:
