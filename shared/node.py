@@ -21,8 +21,8 @@ message belonging to tick k carries ``seq = k`` (pedestrians: the seq of the sta
    only once it holds every input for k.
    - pedestrians answers with ``Pedestrians`` seq k+1 (``crowd.step(dt, robot_k, obstacles_k)``),
      and tick 0 also with seq 0; it also publishes seq 0 at startup. Seq k, which the
-     local-planner reads for tick k, is the answer to tick k-1 (one message per answer: a
-     re-send of seq k in every answer slows the lockstep by about a sixth).
+     local-planner reads for tick k, is the answer to tick k-1 (one message per answer; what a
+     re-send of seq k in every answer cost is in docs/benchmarks.md).
    - local-planner answers with ``VelocityCommand`` seq k computed from
      ``view_from_messages(state_k, goal_k, obstacles_k, pedestrians_k)``.
 4. The sim steps once it holds ``cmd_k`` and ``peds_{k+1}`` (and ``peds_0`` at k = 0), of those

@@ -150,7 +150,8 @@ def crowd_step(z, v, targets, agent, centres, other_vel, tie, pair, scalars, wal
     (M, 5: x, y, radius, vx, vy) filled. centres, other_vel: the K discs [agents, robot?,
     obstacles]; the first M are ``z``/``v`` themselves, the robot's (if ``robot`` has 6 entries)
     and the obstacles' centres (rows x, y, ...) are copied in here. walls: (3, 4) rows gain x,
-    gain y, offset of each wall's exponent, then (2, 4) push x, push y (rows 3, 4).
+    gain y, offset of each wall's exponent, then (2, 4) push x, push y (rows 3, 4). The radius
+    column of ``states`` (set by the caller) gives two pedestrians' radius sum when the cap holds.
     """
     m, k = tie.shape
     if check_targets:

@@ -3,9 +3,9 @@
 
 Reads the robot ``state`` and ``obstacles``, writes ``socnav/world/pedestrians``. Lockstep: answers
 tick k with Pedestrians seq k+1 = ``crowd.step(dt, robot_k, obstacles_k)`` (tick 0 also with seq 0,
-its initial states); asked for tick k again (the sim re-published it), it sends seq k too, the states
-its answer to tick k-1 carried, in case that was what went missing; see shared.node for the protocol. Realtime: each
-new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
+its initial states); asked for tick k again (the sim re-published it), it sends seq k too, the
+states its answer to tick k-1 carried, in case that was what went missing; see shared.node for the
+protocol. Realtime: each new state_k gives Pedestrians seq k+1 from the newest obstacles. Publishes its initial states
 (seq 0) at startup, every 0.1 s until the first ClockTick.
 """
 
@@ -56,7 +56,8 @@ class PedestriansNode(Participant):
         self.crowd = make_crowd(self.scenario)
         self._states = self.crowd.states()
         self._seq = 0
-        self._current = None
+        self._before: tuple[np.ndarray, int, float] | None = None
+        """(states, tick, dt) of the last tick answered, before the crowd stepped."""
 
     def _publisher(self):
         return self.publisher(self.keys.pedestrians, Pedestrians)
@@ -80,17 +81,22 @@ class PedestriansNode(Participant):
         dt = inputs["clock"].dt
         if self._seq != k:
             log.warning("crowd is at seq %d but tick %d came", self._seq, k)
-        current = (self._publisher(), pedestrians_message(self._states, stamp_of(k, dt), k))
+        self._before = (self._states, k, dt)
         self._advance(dt, inputs["state"], inputs["world/obstacles"])
         following = (self._publisher(), pedestrians_message(self._states, stamp_of(k + 1, dt), k + 1))
-        self._current = current
-        return [current, following] if k == 0 else [following]
+        return [self._current(), following] if k == 0 else [following]
+
+    def _current(self) -> tuple:
+        """Seq k of the last tick answered: the states the tick started from (built only when sent)."""
+        states, k, dt = self._before
+        return self._publisher(), pedestrians_message(states, stamp_of(k, dt), k)
 
     def resend(self, answer: list) -> list:
-        """Tick k again: seq k (the states the answer to tick k-1 carried) before the answer itself."""
-        if self._current is None or any(item is self._current for item in answer):
+        """Tick k again: seq k (the states the answer to tick k-1 carried) before the answer itself
+        (tick 0's answer holds it already)."""
+        if self._before is None or self._before[1] == 0:
             return answer
-        return [self._current, *answer]
+        return [self._current(), *answer]
 
     def answer_state(self, state: RobotState) -> list:
         obstacles, _ = self.store.newest("world/obstacles")

@@ -174,10 +174,9 @@ def replay(bus: Bus, records: list[Recorded], rate: float | None, stop: threadin
             if stop.is_set():
                 break
             tick = lockstep_tick(record) if answers is not None else None
-            ends = answers is not None and pending is not None and tick is None and episode_end(record)
-            if (tick is not None or ends) and pending is not None and not await_answers(pending):
-                break
-            if ends:
+            if pending is not None and (tick is not None or episode_end(record)):
+                if not await_answers(pending):
+                    break
                 pending = None
             publishers[record.topic].put(record.payload)
             stats.published += 1

@@ -151,12 +151,11 @@ def bench_sim_growth(ticks: int) -> Figures:
         sim_us, crowd_us = _time_ticks(count, ticks)
         figures[CURVES["sim_step"][0].format(n=count)] = figure(sim_us, "us per tick")
         figures[CURVES["crowd_step"][0].format(n=count)] = figure(crowd_us, "us per tick")
-    pattern = CURVES["crowd_step"][0]
-    crowd_of = {n: figures[pattern.format(n=n)]["value"] for n in (50, max(PEDESTRIANS))}
-    figures[f"growth_crowd_step_{max(PEDESTRIANS)}ped_over_50"] = figure(
-        crowd_of[max(PEDESTRIANS)] / crowd_of[50], "times the 50-pedestrian step", CROWD_GROWTH_LIMIT)
-    figures[f"growth_crowd_step_every_pair_{max(PEDESTRIANS)}ped_us"] = figure(
-        _time_ticks(max(PEDESTRIANS), ticks, every_pair=True)[1], "us per tick (reference: every pair)")
+    pattern, most = CURVES["crowd_step"][0], max(PEDESTRIANS)
+    ratio = figures[pattern.format(n=most)]["value"] / figures[pattern.format(n=50)]["value"]
+    figures[f"growth_crowd_step_{most}ped_over_50"] = figure(ratio, "times the 50-pedestrian step", CROWD_GROWTH_LIMIT)
+    figures[f"growth_crowd_step_every_pair_{most}ped_us"] = figure(
+        _time_ticks(most, ticks, every_pair=True)[1], "us per tick (reference: every pair)")
     return figures
 
 
