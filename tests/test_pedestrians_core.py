@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.pedestrians.core import PedestrianCrowd
+from services.tools.bench_growth import _crowd_of
 from shared.planning import ROBOT_RADIUS
 from shared.scenarios import generate, parse
 from shared.sfm import DEFAULT_PARAMS
@@ -180,16 +181,6 @@ def test_parity_crowd_numpy_reference_vs_numba_kernel():
         assert (compiled.arrived == reference.arrived).all() and (compiled.targets == reference.targets).all()
 
 
-def _jam(count: int, seed: int):
-    """``count`` looping walkers on a 0.65 m grid over the room, each to another grid point."""
-    rng = np.random.default_rng(seed)
-    grid = [(round(x, 3), round(y, 3)) for y in np.arange(1.0, 13.6, 0.65) for x in np.arange(-3.5, 3.6, 0.65)]
-    picks = rng.permutation(len(grid))[:count]
-    goals = (picks + rng.integers(1, len(grid), count)) % len(grid)
-    return _scenario([{"start": list(grid[i]), "goal": list(grid[j]), "loop": True, "speed": 1.0}
-                      for i, j in zip(picks, goals)], [{"center": [2.5, -0.3], "radius": 0.3}])
-
-
 def test_nearest_others_is_exactly_a_sort_of_every_distance():
     """The grid search against sorting all distances (the numpy reference): spread and collinear
     points, coincident ones, and grids full of exact ties (resolved to the lower index)."""
@@ -214,7 +205,7 @@ def test_a_crowd_of_at_most_neighbours_plus_one_is_every_pair_bit_for_bit():
     all-pairs crowd exactly (every scenario family's crowd is smaller)."""
     from services.pedestrians.core import NEIGHBOURS
 
-    scenario = _jam(NEIGHBOURS + 1, 2)
+    scenario = _crowd_of(NEIGHBOURS + 1, 2)
     capped, every_pair = PedestrianCrowd(scenario), PedestrianCrowd(scenario, neighbours=None)
     robot = np.array([0.0, -0.5, 0.0, 0.0, 0.0, 0.0])
     obstacles = np.array([[2.5, -0.3, 0.3, 0.0, 0.0]])
@@ -227,7 +218,7 @@ def test_capped_kernel_matches_the_capped_numpy_reference_and_differs_from_every
     its NEIGHBOURS nearest, within 1e-9 over 400 ticks (the jam amplifies the last-bit differences of
     ``exp`` and of the sums' order; a different choice of neighbours would differ by far more);
     the all-pairs crowd walks measurably apart."""
-    scenario = _jam(40, 3)
+    scenario = _crowd_of(40, 3)
     compiled, reference = PedestrianCrowd(scenario), PedestrianCrowd(scenario, kernel=False)
     every_pair = PedestrianCrowd(scenario, neighbours=None)
     robot = np.array([0.0, -0.5, 0.0, 0.0, 0.3, 0.0])
@@ -243,4 +234,4 @@ def test_capped_kernel_matches_the_capped_numpy_reference_and_differs_from_every
 @pytest.mark.parametrize("neighbours", [-1, 2.5, True, "10"])
 def test_neighbours_must_be_a_whole_number(neighbours):
     with pytest.raises(ValueError, match="neighbours"):
-        PedestrianCrowd(_jam(3, 0), neighbours=neighbours)
+        PedestrianCrowd(_crowd_of(3, 0), neighbours=neighbours)
