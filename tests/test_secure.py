@@ -10,6 +10,7 @@ import re
 import shutil
 import signal
 import stat
+import sys
 import threading
 import time
 from pathlib import Path
@@ -199,6 +200,59 @@ def test_outsiders_neither_drive_the_robot_nor_read_its_state_and_the_router_cou
           f"{len(heard)} states the monitor heard; the robot did not move; guard: {report['refused_connections']} "
           f"refused connections, {report['denied_messages']} denied messages, "
           f"{report['denied_publisher_declarations']} denied publishers")
+
+
+HELD_ROUTER = """
+import os, sys, time
+from services.tools import router_cmd
+release = sys.argv[1]
+def held(line):
+    while not os.path.exists(release):
+        time.sleep(0.05)
+    zenoh_log.line(line)
+zenoh_log = router_cmd.ZenohLog(handle=held)
+sys.exit(router_cmd.run(router_cmd.build_parser("router").parse_args(sys.argv[2:]), zenoh_log=zenoh_log))
+"""
+"""``socnav router`` whose guard parses no line of Zenoh's log until the file argv[1] exists."""
+
+
+def test_the_router_routes_while_its_guard_reads_none_of_zenohs_log_and_then_reads_it_all(
+        certs, tmp_path, processes):
+    """Under the ACL Zenoh logs two lines for every sample it routes, from the threads that route
+    it. With the guard's parser held, the sim's 3000 states (congestion control BLOCK, about 1.5 MB
+    of log, past the pipe's 1 MiB) all reach the local planner; released, the guard reads every
+    line, drops none, and counts the subscription the ACL denied meanwhile."""
+    release = tmp_path / "release"
+    router = processes.start([sys.executable, "-c", HELD_ROUTER, str(release), "--listen", "tls/127.0.0.1:0",
+                              "--no-multicast", "--acl", str(ACL), *_tls_flags(certs, "router")])
+    endpoint = json.loads(processes.lines(router, 1)[0])["router"][0]
+    count = 3000
+    with (Bus.open(_client(certs, "sim", endpoint)) as sim, Bus.open(_client(certs, "local-planner", endpoint)) as planner,
+          Bus.open(_client(certs, "pedestrians", endpoint)) as pedestrians):
+        states = Collector(planner, ROBOT.state, RobotState)
+        pedestrians.session.declare_subscriber(ROBOT.cmd_vel, lambda _sample: None)
+        publisher = sim.publisher(ROBOT.state, RobotState, RELIABLE)
+        assert wait_until(lambda: publisher.put(RobotState(stamp=0.0, seq=0, x=0.0, y=0.0, theta=0.0, vx=0.0,
+                                                           vy=0.0, omega=0.0)) or states.messages(), 10, 0.1)
+
+        def publish() -> None:
+            for seq in range(1, count + 1):
+                publisher.put(RobotState(stamp=seq * 0.05, seq=seq, x=0.0, y=0.0, theta=0.0, vx=0.0, vy=0.0, omega=0.0))
+                time.sleep(0.001)
+
+        sender = threading.Thread(target=publish, daemon=True)
+        sender.start()
+        sender.join(timeout=60)
+        assert not sender.is_alive(), "the sim's puts blocked: the router waits for its log reader"
+        heard = wait_until(lambda: (seqs := {m.seq for m in states.messages()}) >= set(range(1, count + 1)) and seqs, 10)
+        assert heard, f"{count - len({m.seq for m in states.messages()} & set(range(1, count + 1)))} states lost"
+        release.touch()
+        report = wait_until(lambda: (r := _guard(certs, endpoint))["zenoh_log"]["lines"] >= 2 * count
+                            and any(e["identity"] == "pedestrians" and e["key"] == ROBOT.cmd_vel for e in r["denied"])
+                            and r, 30, 0.2)
+    assert report, _guard(certs, endpoint)
+    assert report["zenoh_log"]["dropped_lines"] == 0, report["zenoh_log"]
+    assert router.poll() is None, processes.text(router)[-2000:]
 
 
 def _serial(path: Path) -> int:

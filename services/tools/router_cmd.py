@@ -25,6 +25,7 @@ is the JSON answer to a query on ``socnav-diag/router/guard`` (``socnav bus`` to
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import logging
 import os
@@ -32,7 +33,8 @@ import re
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -52,6 +54,11 @@ GUARD_PERIOD = 0.2
 ZENOH_LOG_FILTER = "warn,zenoh::net::routing::interceptor::access_control=trace"
 """Zenoh's log as the guard reads it: warnings (the refused handshakes among them) and the ACL's
 decisions (``RUST_LOG``, when set, replaces it)."""
+LOG_PIPE_BYTES = 1 << 20
+"""The pipe Zenoh's log goes into, enlarged from Linux's 64 KiB (a few hundred lines)."""
+LOG_CHUNK_BYTES = 1 << 16
+LOG_BACKLOG_BYTES = 64 << 20
+"""Zenoh's log read but not yet parsed, at most; what arrives past it is dropped and counted."""
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _LINE = re.compile(r"^\S+\s+(?P<level>[A-Z]+)\s+.*?(?P<target>[a-z_]+(?:::[a-z_]+)+): (?P<text>.*)$")
 _HINT = re.compile(r"\. Hint: .*$")
@@ -90,6 +97,8 @@ class Guard:
         self.denied_message_count = 0
         self.unknown_identities = 0
         self._log_limit = RateLimitedLog()
+        self.log_counts: Callable[[], dict[str, int]] | None = None
+        """What its :class:`ZenohLog` read and dropped (``ZenohLog.counts``), once it has one."""
 
     def identity(self, zid: str) -> str | None:
         """The certificate name of link ``zid`` (looked up afresh when not seen yet)."""
@@ -170,7 +179,8 @@ class Guard:
                     "refused_reasons": dict(self.refused_reasons),
                     "denied_messages": self.denied_message_count,
                     "denied": [dict(entry) for entry in self.denied_messages.values()],
-                    "unknown_identities": self.unknown_identities}
+                    "unknown_identities": self.unknown_identities,
+                    "zenoh_log": self.log_counts() if self.log_counts is not None else None}
 
     def run(self, stop: threading.Event) -> None:
         while not stop.wait(GUARD_PERIOD):
@@ -184,29 +194,88 @@ class ZenohLog:
     """Zenoh's own log, read back by the router: the Rust library writes it on file descriptor 1,
     which is turned into a pipe (Python's ``sys.stdout`` keeps the real one, so the endpoints line
     is unchanged). A refused TLS handshake and an ACL denial go to the :class:`Guard`; other
-    warnings and errors to the router's log, the rest (the ACL's allowed decisions) nowhere."""
+    warnings and errors to the router's log, the rest (the ACL's allowed decisions) nowhere.
 
-    def __init__(self):
+    Zenoh writes a line for each decision of the ACL, two for every sample it routes, from the very
+    threads that route them: had the pipe filled, every message of the stack would have waited for
+    this reader. So routing never waits for it: the pipe's end Zenoh writes on never blocks (a line
+    that does not fit is Zenoh's logger's to drop, and it says so on stderr), one thread only moves
+    what arrives into memory, and another parses it (``handle``, by default :meth:`line`). Past
+    :data:`LOG_BACKLOG_BYTES` not yet parsed, what arrives is dropped and counted."""
+
+    def __init__(self, handle: Callable[[str], None] | None = None):
         self.guard: Guard | None = None
         """Set once the router's session is open; lines before it count for nothing."""
+        self.handle = handle or self.line
+        self.lines = 0
+        self.dropped_lines = 0
+        self._backlog: deque[bytes] = deque()
+        self._backlog_bytes = 0
+        self._closed = False
+        self._cond = threading.Condition()
+        self._drop_log = RateLimitedLog()
 
     def start(self) -> None:
         real_stdout = os.dup(1)
         read_end, write_end = os.pipe()
+        try:
+            fcntl.fcntl(write_end, fcntl.F_SETPIPE_SZ, LOG_PIPE_BYTES)
+        except OSError:  # above /proc/sys/fs/pipe-max-size: the default size serves, the backlog absorbs
+            pass
+        os.set_blocking(write_end, False)
         sys.stdout.flush()
         os.dup2(write_end, 1)
         os.close(write_end)
         sys.stdout = os.fdopen(real_stdout, "w", buffering=1, encoding="utf-8")
         zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
-        threading.Thread(target=self._read, args=(os.fdopen(read_end, "rb"),), name="router-zenoh-log",
-                         daemon=True).start()
+        threading.Thread(target=self._drain, args=(read_end,), name="router-zenoh-log-drain", daemon=True).start()
+        threading.Thread(target=self._parse, name="router-zenoh-log", daemon=True).start()
 
-    def _read(self, stream) -> None:
-        for raw in stream:
-            try:
-                self.line(raw.decode("utf-8", "replace"))
-            except Exception:  # noqa: BLE001 - one odd line must not end the reading
-                log.exception("guard: reading Zenoh's log line %r failed", raw[:200])
+    def counts(self) -> dict[str, int]:
+        with self._cond:
+            return {"lines": self.lines, "dropped_lines": self.dropped_lines, "backlog_bytes": self._backlog_bytes}
+
+    def _drain(self, fd: int) -> None:
+        """Move what the pipe holds into the backlog, and nothing else (no logging, no Zenoh)."""
+        while chunk := os.read(fd, LOG_CHUNK_BYTES):
+            with self._cond:
+                if self._backlog_bytes + len(chunk) > LOG_BACKLOG_BYTES:
+                    self.dropped_lines += max(1, chunk.count(b"\n"))
+                else:
+                    self._backlog.append(chunk)
+                    self._backlog_bytes += len(chunk)
+                self._cond.notify()
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+    def _parse(self) -> None:
+        partial = b""
+        reported_drops = 0
+        while True:
+            with self._cond:
+                while not self._backlog and not self._closed:
+                    self._cond.wait()
+                if not self._backlog:
+                    return
+                chunk = self._backlog.popleft()
+                self._backlog_bytes -= len(chunk)
+                dropped = self.dropped_lines
+            if dropped > reported_drops:
+                reported_drops = dropped
+                if self._drop_log.should_log(dropped):
+                    log.warning("guard: %d lines of Zenoh's log dropped unread (over %d MiB behind)",
+                                dropped, LOG_BACKLOG_BYTES >> 20)
+            *whole, partial = (partial + chunk).split(b"\n")
+            if len(partial) > LOG_CHUNK_BYTES:  # no line is that long: not a log line, dropped
+                partial = b""
+            for raw in whole:
+                with self._cond:
+                    self.lines += 1
+                try:
+                    self.handle(raw.decode("utf-8", "replace"))
+                except Exception:  # noqa: BLE001 - one odd line must not end the reading
+                    log.exception("guard: reading Zenoh's log line %r failed", raw[:200])
 
     def line(self, raw: str) -> None:
         """One line of Zenoh's log."""
@@ -237,7 +306,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, zenoh_log: ZenohLog | None = None) -> int:
+    """The router until SIGINT/SIGTERM; ``zenoh_log`` reads Zenoh's log under an ACL (a new
+    :class:`ZenohLog` when None)."""
     acl_file = args.acl or os.environ.get("SOCNAV_ZENOH_ACL") or None
     options = replace(options_from_args(args), acl_file=acl_file)
     if args.make_certs:
@@ -247,14 +318,14 @@ def run(args: argparse.Namespace) -> int:
         log.info("certificates in %s: %s", args.make_certs,
                  f"made {', '.join(written)}" if written else "all present, none made")
     stop = stop_event()
-    zenoh_log = None
     if acl_file:
-        zenoh_log = ZenohLog()
+        zenoh_log = zenoh_log or ZenohLog()
         zenoh_log.start()
     with Bus.open_router(options) as bus:
         guard = None
         if acl_file:
             guard = zenoh_log.guard = Guard(bus, load_acl(acl_file))
+            guard.log_counts = zenoh_log.counts
             queryable = bus.session.declare_queryable(
                 GUARD_KEY, lambda query: query.reply(GUARD_KEY, json.dumps(guard.report())))
             threading.Thread(target=guard.run, args=(stop,), name="router-guard", daemon=True).start()
