@@ -11,13 +11,23 @@ import shutil
 import pytest
 from mcap.reader import SeekingReader
 
-from helpers import REPO, socnav
+from forked_cli import ForkedCli
+from helpers import REPO
 
 SCENARIO = str(REPO / "deploy/scenarios/one-obstacle.json")
 GOLDEN = REPO / "recordings/paper-11.mcap"
 STACK = REPO / "deploy/stacks/control.yaml"
 OFFLINE = ("--no-multicast",)
 LISTEN = ("--listen", "tcp/127.0.0.1:0")
+
+
+@pytest.fixture(scope="module")
+def cli():
+    """The CLI forked from one interpreter with its imports done (``tests/forked_cli.py``): a hundred
+    refused commands, each a process of its own, without a hundred interpreter starts."""
+    server = ForkedCli()
+    yield server
+    server.close()
 
 
 @pytest.fixture(scope="module")
@@ -208,11 +218,11 @@ RECORDINGS = [
      "--set hidden: expected tuple like (128, 128, 128), got 8"),
     *CERTS, *DEMOS, *EVALUATE_GLOBAL, *FUZZ, *MODELS, *ROUTER, *STACKS, *REPORT, *RECORDINGS,
 ])
-def test_bad_input_exits_2_naming_the_flag(tmp_path, bad_inputs, args, message):
+def test_bad_input_exits_2_naming_the_flag(cli, tmp_path, bad_inputs, args, message):
     def filled(text: str) -> str:
         return text.replace("{tmp}", str(tmp_path)).replace("{in}", str(bad_inputs))
 
-    result = socnav(*map(filled, args), timeout=120)
+    result = cli.run(*map(filled, args), timeout=120)
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and result.stderr.endswith("\n"), f"not one line: {result.stderr!r}"
     assert filled(message) in result.stderr
@@ -221,11 +231,11 @@ def test_bad_input_exits_2_naming_the_flag(tmp_path, bad_inputs, args, message):
 
 
 @pytest.mark.parametrize("same", ["{dir}/in.mcap", "{dir}/./in.mcap", "{dir}/link.mcap"])
-def test_export_refuses_to_overwrite_its_input(tmp_path, same):
+def test_export_refuses_to_overwrite_its_input(cli, tmp_path, same):
     source = tmp_path / "in.mcap"
     shutil.copy(GOLDEN, source)
     (tmp_path / "link.mcap").symlink_to(source)
     before = hashlib.sha256(source.read_bytes()).hexdigest()
-    result = socnav("export", "--foxglove", str(source), same.replace("{dir}", str(tmp_path)), timeout=120)
+    result = cli.run("export", "--foxglove", str(source), same.replace("{dir}", str(tmp_path)), timeout=120)
     assert result.returncode == 2 and "OUT: must differ from IN" in result.stderr
     assert hashlib.sha256(source.read_bytes()).hexdigest() == before
