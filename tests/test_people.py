@@ -278,6 +278,41 @@ def test_people_become_demonstrations_of_what_they_did(tmp_path):
     assert np.allclose(data.start, [[0.0, 0.0]]) and np.allclose(data.goal, [[4.8, 0.0]])
 
 
+def test_keep_clear_gives_vo_the_samples_where_the_person_would_bring_the_robot_too_close(tmp_path):
+    """Person 1 walks along x at 1 m/s past person 2, who stands 0.55 m off its line at x = 2.4 (the
+    discs of a robot and a person touch at 0.525 m), and on to its goal 1 m from the room's wall:
+    walking as the person did, the robot's disc would come within 0.05 m of person 2's in the next
+    second from x = 1.3 until it is past, and of the wall at the end. Those samples, and only those,
+    take ``vo``'s command, which slows and turns away from person 2; the rest keep the person's
+    velocity."""
+    from services.learning.from_people import KeepClear, collect_people
+    from services.local_planner.fallback import collision_ahead
+    from shared.planning import WorldView
+
+    root = tmp_path / "data"
+    (root / "eth").mkdir(parents=True)
+    rows = [(6 * k, 1, 0.4 * k, 0.0) for k in range(13)] + [(6 * k, 2, 2.4, 0.55) for k in range(13)]
+    (root / "eth" / "obsmat.txt").write_text(obsmat(rows))
+    walked = collect_people(["eth"], dt=0.1, root=root)
+    kept = collect_people(["eth"], dt=0.1, root=root, keep_clear=KeepClear(1.0, 0.05))
+
+    def too_close(data, k):
+        view = WorldView(time=float(data.times[k]), robot=data.robot[k], goal=data.goal[0], obstacles=np.zeros((0, 5)),
+                         pedestrians=data.pedestrians[k], room=data.room[0])
+        return collision_ahead(view, float(data.commands[k, 0]), float(data.commands[k, 1]), 1.0, 0.05) is not None
+
+    unsafe = np.array([too_close(walked, k) for k in range(walked.samples)])
+    changed = np.any(kept.commands != walked.commands, axis=1)
+    assert 5 <= unsafe.sum() < walked.samples // 2 and np.array_equal(changed, unsafe), (unsafe, changed)
+    assert kept.meta["keep_clear"] == {"horizon": 1.0, "margin": 0.05, "expert": "vo", "relabelled": int(unsafe.sum())}
+    passing = np.flatnonzero(unsafe & (walked.robot[:, 0] < 2.2))
+    speed = np.hypot(kept.commands[passing, 0], kept.commands[passing, 1])
+    assert len(passing) >= 5 and np.all(kept.commands[passing, 1] < 0) and np.all(speed < 0.95), \
+        "vo slows and turns away from person 2"
+    assert np.array_equal(kept.robot, walked.robot) and np.array_equal(kept.pedestrians, walked.pedestrians)
+    assert np.allclose(walked.commands[:, :2], [1.0, 0.0])
+
+
 @pytest.mark.slow  # a whole scene; collection from a tiny track set is the default tier's
 def test_collect_from_dataset_writes_every_person_of_the_scene(tmp_path):
     from shared.dataset import Demonstrations
@@ -311,6 +346,8 @@ def test_cnp_human_is_rebuilt_from_the_other_scenes_and_drives(tmp_path):
     assert summary["scenes"] == ["eth", "hotel", "zara01", "univ"]
     meta = read_checkpoint(out).meta
     assert [d["meta"]["scenes"] for d in meta["data"]["datasets"]] == [["eth", "hotel", "zara01", "univ"]]
+    kept = meta["data"]["datasets"][0]["meta"]["keep_clear"]
+    assert (kept["horizon"], kept["margin"], kept["expert"]) == (1.0, 0.05, "vo"), "the recipe keeps the robot clear"
     scenario = people.scenarios_from_dataset("zara02", 1, 0)[0].model_copy(update={"time_limit": 2.0})
     for name in ("cnp-human", "cnp-human-fallback"):
         result = run_episode(scenario, make(name, checkpoint=str(out)))

@@ -9,21 +9,64 @@ over the next period (a world-frame twist, omega 0) - what the person did, in th
 the local planners train on
 (:mod:`shared.dataset`). People walk faster than the Robotino may drive; labels are kept as
 walked, and the planners' speed limit applies when they drive.
+
+People pass each other closer than a robot may (a real crowd's discs touch), and the one they pass
+sees them. With ``keep_clear`` (:class:`KeepClear`), a sample whose label, held for ``horizon`` s,
+would bring the robot's disc within ``margin`` of someone or of the room's wall (the guard's own check,
+:func:`services.local_planner.fallback.collision_ahead`) takes ``vo``'s command for that view
+instead: the people's way of walking, with the robot's margin kept.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from services.learning.collect import room_of
+from services.local_planner.fallback import collision_ahead
 from services.local_planner.inputs import MAX_AGENTS
+from services.local_planner.vo import VOPlanner
 from services.pedestrians.replay import ReplayCrowd
 from shared import people
 from shared.dataset import Demonstrations, from_episode
 from shared.episode import DEFAULT_DT
+from shared.errors import require_numbers
+from shared.planning import WorldView
+
+
+@dataclass(frozen=True)
+class KeepClear:
+    """Where a person's velocity, held ``horizon`` s, brings the robot's disc within ``margin`` m
+    of someone or of a wall, ``vo`` labels the sample instead."""
+
+    horizon: float = 1.0
+    margin: float = 0.05
+
+    def __post_init__(self) -> None:
+        require_numbers("keep clear", {"horizon": self.horizon})
+        require_numbers("keep clear", {"margin": self.margin}, strict=False)
+
+
+def keep_clear_labels(demo: Demonstrations, keep_clear: KeepClear) -> int:
+    """Relabel, in place, ``demo``'s samples (one episode) whose label would not keep the robot clear
+    (:class:`KeepClear`) with ``vo``'s command for that view; how many were."""
+    expert = VOPlanner()
+    expert.reset()
+    room, goal, empty = demo.room[0], demo.goal[0], np.zeros((0, 5))
+    relabelled = 0
+    for k in range(len(demo.times)):
+        view = WorldView(time=float(demo.times[k]), robot=demo.robot[k], goal=goal, obstacles=empty,
+                         pedestrians=demo.pedestrians[k], room=room)
+        expert.observe(view)
+        vx, vy = demo.commands[k, :2]
+        if collision_ahead(view, float(vx), float(vy), keep_clear.horizon, keep_clear.margin) is not None:
+            twist = expert.step(view)
+            demo.commands[k] = (twist.vx, twist.vy, twist.omega)
+            relabelled += 1
+    return relabelled
 
 
 def demonstration(scene: people.Scene, person: int, dt: float = DEFAULT_DT) -> Demonstrations:
@@ -57,15 +100,25 @@ def demonstration(scene: people.Scene, person: int, dt: float = DEFAULT_DT) -> D
                         room=room_of(scenario))
 
 
-def collect_people(scenes: list[str], dt: float = DEFAULT_DT, root: Path | str = people.DATA) -> Demonstrations:
+def collect_people(scenes: list[str], dt: float = DEFAULT_DT, root: Path | str = people.DATA,
+                   keep_clear: KeepClear | None = None) -> Demonstrations:
     """Every person of ``scenes`` a robot can take the place of (:func:`shared.people.eligible` with
-    no crowd asked for) as demonstrations, scene by scene in person order."""
+    no crowd asked for) as demonstrations, scene by scene in person order; with ``keep_clear``,
+    the samples that would not keep the robot clear labelled by ``vo`` (:func:`keep_clear_labels`)."""
     parts = []
+    relabelled = 0
     for name in scenes:
         scene = people.load_scene(name, root)
-        parts += [demonstration(scene, person, dt) for person in people.eligible(scene, crowd=0)]
-    return Demonstrations.concatenate(parts, meta={"source": "people", "scenes": list(scenes), "dt": dt,
-                                                  "episodes_run": len(parts), "episodes_kept": len(parts)})
+        for person in people.eligible(scene, crowd=0):
+            part = demonstration(scene, person, dt)
+            if keep_clear is not None:
+                relabelled += keep_clear_labels(part, keep_clear)
+            parts.append(part)
+    meta = {"source": "people", "scenes": list(scenes), "dt": dt, "episodes_run": len(parts), "episodes_kept": len(parts)}
+    if keep_clear is not None:
+        meta["keep_clear"] = {"horizon": keep_clear.horizon, "margin": keep_clear.margin, "expert": "vo",
+                              "relabelled": relabelled}
+    return Demonstrations.concatenate(parts, meta=meta)
 
 
 HELD_OUT = "zara02"
@@ -75,12 +128,16 @@ HUMAN_TRAINING = {"agent_token": "approach", "components": 3, "steps": 4000, "th
 """``crowd-local``'s options for ``cnp-human``: the crowd model's network (:data:`services.learning.
 crowd_recipe.GAUSSIAN_RECIPE`), 4000 steps, one thread (the same weights on any machine with the
 same torch build), seed 0."""
+HUMAN_KEEP_CLEAR: KeepClear | None = KeepClear(1.0, 0.05)
+"""``cnp-human``'s people relabelled by ``vo`` where they would not keep the robot clear (docs/people.md)."""
 
 
 def rebuild_human(work: str | Path, out: str | Path, held_out: str = HELD_OUT, progress: bool = True,
-                  seed: int = 0, root: Path | str = people.DATA, **overrides) -> dict:
+                  seed: int = 0, root: Path | str = people.DATA, keep_clear: KeepClear | None = HUMAN_KEEP_CLEAR,
+                  **overrides) -> dict:
     """``cnp-human`` of the fold without ``held_out``: the other four scenes' people (of ``root``)
-    collected into ``work`` (reused when there), a ``crowd-local`` model trained on them written to ``out``."""
+    collected into ``work`` (reused when there; ``keep_clear`` as :func:`collect_people`), a
+    ``crowd-local`` model trained on them written to ``out``."""
     from services.learning.train import train
 
     if held_out not in people.SCENES:
@@ -88,9 +145,10 @@ def rebuild_human(work: str | Path, out: str | Path, held_out: str = HELD_OUT, p
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     scenes = [name for name in people.SCENES if name != held_out]
-    data = work / f"people-without-{held_out}.npz"
+    kept = "" if keep_clear is None else f"-keep-clear-{keep_clear.horizon:g}-{keep_clear.margin:g}"
+    data = work / f"people-without-{held_out}{kept}.npz"
     if not data.exists():
-        collect_people(scenes, root=root).save(data)
+        collect_people(scenes, root=root, keep_clear=keep_clear).save(data)
     began = time.perf_counter()
     meta = train("crowd-local", str(data), str(out), seed=seed, progress=progress, **{**HUMAN_TRAINING, **overrides})
     return {"out": str(out), "held_out": held_out, "scenes": scenes, "seconds": round(time.perf_counter() - began, 1),

@@ -26,7 +26,7 @@ from services.tools.scenarios_cmd import add_family_options, family_options
 from shared import people, scenarios
 from shared.cli import command_parser, known_names
 from shared.episode import DEFAULT_DT
-from shared.errors import ConfigError
+from shared.errors import ConfigError, require_numbers
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -38,6 +38,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     parser.add_argument("--from-dataset", nargs="+", default=None, choices=people.SCENES, metavar="SCENE",
                         help="real people instead of an expert: each person's walk in these scenes "
                              f"({', '.join(people.SCENES)}), seen from its place, its velocity the label")
+    parser.add_argument("--keep-clear", nargs=2, type=float, default=None, metavar=("HORIZON", "MARGIN"),
+                        help="with --from-dataset: where a person's velocity, held HORIZON s, would bring the "
+                             "robot's disc within MARGIN m of someone, vo labels the sample instead (e.g. 1.0 0.05)")
     add_family_options(parser)
     parser.add_argument("--out", required=True, help="output dataset (.npz)")
     parser.add_argument("--noise-std", type=float, default=DEFAULT_NOISE_STD,
@@ -74,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--jobs/--ray: give one of them (on a Ray cluster its CPUs set the parallelism)")
     if args.from_dataset:
         return run_people(args)
+    if args.keep_clear is not None:
+        raise ConfigError("--keep-clear: only with --from-dataset (it relabels people's samples)")
     if args.scenarios:
         suite = scenarios.load(args.scenarios)
         meta = {"scenarios": args.scenarios}
@@ -99,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_people(args: argparse.Namespace) -> int:
-    from services.learning.from_people import collect_people
+    from services.learning.from_people import KeepClear, collect_people
 
     given = [flag for flag, value in (("--family", args.family), ("--scenarios", args.scenarios),
                                       ("--driver", args.driver), ("--count", args.count), ("--seed", args.seed))
@@ -107,10 +112,18 @@ def run_people(args: argparse.Namespace) -> int:
     if given:
         raise ConfigError(f"{', '.join(given)}: not with --from-dataset "
                           "(every person of the scenes is a demonstration)")
-    data = collect_people(list(dict.fromkeys(args.from_dataset)), dt=args.dt)
+    keep_clear = None
+    if args.keep_clear is not None:
+        horizon, margin = args.keep_clear
+        require_numbers("--keep-clear", {"HORIZON": horizon})
+        require_numbers("--keep-clear", {"MARGIN": margin}, strict=False)
+        keep_clear = KeepClear(horizon, margin)
+    data = collect_people(list(dict.fromkeys(args.from_dataset)), dt=args.dt, keep_clear=keep_clear)
     data.save(args.out)
+    relabelled = (f"; {data.meta['keep_clear']['relabelled']} labelled by vo to keep the robot clear"
+                  if keep_clear is not None else "")
     print(f"wrote {len(data)} demonstrations of people ({data.samples} samples; scenes "
-          f"{', '.join(data.meta['scenes'])}) to {args.out}")
+          f"{', '.join(data.meta['scenes'])}{relabelled}) to {args.out}")
     return 0
 
 
