@@ -269,9 +269,9 @@ class ZenohLog:
             *whole, partial = (partial + chunk).split(b"\n")
             if len(partial) > LOG_CHUNK_BYTES:  # no line is that long: not a log line, dropped
                 partial = b""
+            with self._cond:
+                self.lines += len(whole)
             for raw in whole:
-                with self._cond:
-                    self.lines += 1
                 try:
                     self.handle(raw.decode("utf-8", "replace"))
                 except Exception:  # noqa: BLE001 - one odd line must not end the reading
