@@ -88,5 +88,24 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry(argv: list[str] | None = None) -> None:
+    """The ``socnav`` program: :func:`main`, then the process ends with its status. Once a command
+    has had a Zenoh session, the end skips the interpreter's finalisation
+    (:func:`shared.bus.end_process`), which a Zenoh thread still busy in Python can abort."""
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        if "zenoh" not in sys.modules:
+            raise
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    if "zenoh" in sys.modules:
+        from shared.bus import end_process
+
+        end_process(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

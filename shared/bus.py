@@ -33,6 +33,7 @@ and never raised into the caller. Handler exceptions are caught, counted and log
 from __future__ import annotations
 
 import argparse
+import atexit
 import ipaddress
 import json
 import logging
@@ -40,6 +41,7 @@ import math
 import os
 import re
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -174,6 +176,22 @@ class ZenohOptions:
             for role in ("connect", "listen"):
                 _insert(config, f"transport/link/tls/{role}_certificate", self.tls_cert, "--tls-cert")
                 _insert(config, f"transport/link/tls/{role}_private_key", self.tls_key, "--tls-key")
+
+
+def end_process(code: int) -> None:
+    """Exit with ``code`` now, after the exit handlers and with the standard streams flushed, but
+    without the interpreter's finalisation. A Zenoh thread can still be handing a last sample (or
+    dropping a callback) to Python after its session closed; while the interpreter finalises, such a
+    native thread is refused the GIL and aborts the process (SIGABRT, status 134 or -6) after all
+    its work was done. Skipping finalisation loses nothing: :mod:`atexit` handlers (logging's
+    flush, temporary folders) run first."""
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
+            pass
+    os._exit(code)
 
 
 def load_acl(path: str) -> dict:

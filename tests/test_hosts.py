@@ -126,7 +126,8 @@ def test_an_episode_with_the_planner_on_another_host_equals_the_in_process_run(n
         laptop = _host_a(hosts, processes, path, out, "lockstep")
         robot = _planner_host_b(hosts, processes, path, "lockstep")
         assert processes.exit_code(laptop, 90) == 0, processes.text(laptop, "stdout")[-3000:]
-        assert processes.exit_code(robot, 30) == 0, processes.text(robot, "stdout")[-3000:]
+        assert processes.exit_code(robot, 30) == 0, (processes.text(robot, "stdout")[-3000:]
+                                                     + processes.text(robot)[-3000:])
     laptop_log, robot_log = processes.text(laptop, "stdout"), processes.text(robot, "stdout")
     assert "here router, sim, pedestrians; elsewhere local-planner" in laptop_log
     assert "here local-planner; elsewhere router, sim, pedestrians" in robot_log

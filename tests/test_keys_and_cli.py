@@ -48,3 +48,41 @@ def test_every_command_has_its_own_help(name, capsys):
         main([name, "--help"])
     assert stopped.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: socnav {name} ")
+
+
+ENDS_PROCESS = """
+import atexit, sys
+import services.cli
+
+
+class Finalised:
+    def __del__(self):
+        print("finalised", flush=True)
+
+
+held = Finalised()
+atexit.register(lambda: print("exit handlers ran", flush=True))
+if sys.argv[1] == "zenoh":
+    import zenoh  # noqa: F401 - a command that had a Zenoh session
+services.cli.entry(sys.argv[2:])
+"""
+
+
+@pytest.mark.parametrize("zenoh", ["zenoh", "none"])
+def test_the_program_ends_without_finalisation_once_zenoh_was_loaded(zenoh, tmp_path):
+    """A Zenoh thread still handing Python a last sample while the interpreter finalises aborts the
+    process (SIGABRT after a run that succeeded): ``socnav`` ends a process that loaded Zenoh
+    with its exit handlers run and its status kept, but without finalisation; other commands end
+    as Python does."""
+    import subprocess
+    import sys
+
+    from helpers import REPO
+
+    for argv, status in ((["scenarios", "--help"], 0), (["report", str(tmp_path / "none.json")], 2),
+                         (["no-such-command"], 2)):  # none of them loads Zenoh itself
+        done = subprocess.run([sys.executable, "-c", ENDS_PROCESS, zenoh, *argv], cwd=REPO, capture_output=True,
+                              text=True, timeout=60, stdin=subprocess.DEVNULL)
+        assert done.returncode == status, (argv, done.stderr[-2000:])
+        assert "exit handlers ran" in done.stdout, done.stdout[-2000:]
+        assert ("finalised" in done.stdout) is (zenoh == "none"), (argv, done.stdout[-2000:])

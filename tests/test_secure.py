@@ -523,7 +523,11 @@ def test_a_service_waits_for_its_certificate_and_a_signal_ends_the_wait(certs, s
         shutil.copy(certs / name, later / name)
     with Bus.open(_client(certs, "monitor", endpoint)) as monitor:
         states = Collector(monitor, ROBOT.state, RobotState)
-        assert states.wait_for(lambda m: True, 30), processes.text(sim)[-3000:]
+        alive: set[str] = set()
+        monitor.watch_liveliness(ROBOT.alive_all, lambda key, up: (alive.add if up else alive.discard)(key))
+        assert states.wait_for(lambda m: True, 30), (f"tokens the monitor sees: {sorted(alive)}\nsim:\n"
+                                                     f"{processes.text(sim)[-3000:]}\nrouter:\n"
+                                                     f"{processes.text(router)[-3000:]}")
     pedestrians.send_signal(signal.SIGTERM)
     assert processes.exit_code(pedestrians, 10) == 1 and "stopped while waiting for" in processes.text(pedestrians)
     assert sim.poll() is None

@@ -19,12 +19,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import os
 import shlex
-import sys
 import threading
 
-from shared.bus import Bus, add_zenoh_arguments, options_from_args
+from shared.bus import Bus, add_zenoh_arguments, end_process, options_from_args
 from shared.cli import command_parser
 from shared.errors import ConfigError, SocnavError
 from shared.node import cpu_latency_request, stop_event
@@ -105,15 +103,3 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s ended first (status %d); stopped %s", first, code, ", ".join(n for n, _ in finished[1:]) or "none")
     end_process(code)
     return code
-
-
-def end_process(code: int) -> None:
-    """Exit now, skipping the interpreter's finalisation: with several services' traffic on one
-    session, a Zenoh thread can still be delivering a last sample to Python while the interpreter
-    shuts down, and a native thread refused the GIL then aborts the process ("exception not
-    rethrown", status 134). Every service has ended and the session is closed, so nothing is lost;
-    the logs and standard streams are flushed first."""
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
-    os._exit(code)
