@@ -183,8 +183,12 @@ def end_process(code: int) -> None:
     without the interpreter's finalisation. A Zenoh thread can still be handing a last sample (or
     dropping a callback) to Python after its session closed; while the interpreter finalises, such a
     native thread is refused the GIL and aborts the process (SIGABRT, status 134 or -6) after all
-    its work was done. Skipping finalisation loses nothing: :mod:`atexit` handlers (logging's
-    flush, temporary folders) run first."""
+    its work was done. Skipping finalisation loses nothing: what a normal exit does first runs
+    first, from the main thread: waiting for the threads that are not daemons (a writer finishing
+    a file, an executor's workers), then the :mod:`atexit` handlers (logging's flush, temporary
+    folders)."""
+    if threading.current_thread() is threading.main_thread():
+        threading._shutdown()  # what the interpreter calls at exit: join the non-daemon threads
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:

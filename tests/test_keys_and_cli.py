@@ -51,7 +51,7 @@ def test_every_command_has_its_own_help(name, capsys):
 
 
 ENDS_PROCESS = """
-import atexit, sys
+import atexit, sys, threading, time
 import services.cli
 
 
@@ -61,6 +61,7 @@ class Finalised:
 
 
 held = Finalised()
+threading.Thread(target=lambda: (time.sleep(0.3), print("thread finished", flush=True))).start()
 atexit.register(lambda: print("exit handlers ran", flush=True))
 if sys.argv[1] == "zenoh":
     import zenoh  # noqa: F401 - a command that had a Zenoh session
@@ -72,8 +73,8 @@ services.cli.entry(sys.argv[2:])
 def test_the_program_ends_without_finalisation_once_zenoh_was_loaded(zenoh, tmp_path):
     """A Zenoh thread still handing Python a last sample while the interpreter finalises aborts the
     process (SIGABRT after a run that succeeded): ``socnav`` ends a process that loaded Zenoh
-    with its exit handlers run and its status kept, but without finalisation; other commands end
-    as Python does."""
+    after its other threads ended and its exit handlers ran, with its status kept, but without
+    finalisation; other commands end as Python does."""
     import subprocess
     import sys
 
@@ -84,5 +85,5 @@ def test_the_program_ends_without_finalisation_once_zenoh_was_loaded(zenoh, tmp_
         done = subprocess.run([sys.executable, "-c", ENDS_PROCESS, zenoh, *argv], cwd=REPO, capture_output=True,
                               text=True, timeout=60, stdin=subprocess.DEVNULL)
         assert done.returncode == status, (argv, done.stderr[-2000:])
-        assert "exit handlers ran" in done.stdout, done.stdout[-2000:]
+        assert "thread finished" in done.stdout and "exit handlers ran" in done.stdout, done.stdout[-2000:]
         assert ("finalised" in done.stdout) is (zenoh == "none"), (argv, done.stdout[-2000:])
