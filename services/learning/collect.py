@@ -71,18 +71,23 @@ def room_of(scenario: scenarios.Scenario) -> tuple[float, float, float, float]:
     return (room.x_min, room.x_max, room.y_min, room.y_max)
 
 
-EXPERTS = ("sfm", "vo")
-"""Demonstrators: the paper's SFM expert (with heading noise) and the velocity-obstacle crowd expert."""
+EXPERTS = ("sfm", "vo", "vo-privileged")
+"""Demonstrators: the paper's SFM expert (with heading noise), the velocity-obstacle crowd expert,
+and that expert told the crowd's future tracks (services.local_planner.vo_privileged)."""
 
 
 def make_expert(name: str, scenario: scenarios.Scenario, noise_std: float = 0.0):
-    """A demonstrator for ``scenario``: ``sfm`` seeded by it with ``noise_std``, or ``vo`` (deterministic)."""
+    """A demonstrator for ``scenario``: ``sfm`` seeded by it with ``noise_std``, or ``vo`` or
+    ``vo-privileged`` (deterministic)."""
     if name == "sfm":
         from services.local_planner.expert.scalar import SFMExpert
         return SFMExpert(seed=scenario.seed, noise_std=noise_std)
     if name == "vo":
         from services.local_planner.vo import VOPlanner
         return VOPlanner()
+    if name == "vo-privileged":
+        from services.local_planner.vo_privileged import PrivilegedVO
+        return PrivilegedVO()
     raise ConfigError(f"--expert: unknown expert {name!r} (known: {', '.join(EXPERTS)})")
 
 

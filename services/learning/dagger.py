@@ -46,6 +46,18 @@ class ExpertLabels:
         self.expert.reset()
         self.labels: list[tuple[float, float, float]] = []
 
+    @property
+    def privileged(self) -> bool:
+        """Whether the expert is told the crowd's future (``vo-privileged``): the runner then rolls it."""
+        return bool(getattr(self.expert, "privileged", False))
+
+    @property
+    def foresight(self) -> float:
+        return float(getattr(self.expert, "foresight", 0.0))
+
+    def foresee(self, tracks, dt: float) -> None:
+        self.expert.foresee(tracks, dt)
+
     def step(self, view: WorldView) -> Twist:
         label = self.expert.step(replace(view, path=None, path_sigma=None))
         self.labels.append((label.vx, label.vy, label.omega))

@@ -31,6 +31,7 @@ from services.local_planner import registry
 from shared import keys
 from shared.bus import CONTROL, RELIABLE, Bus, add_zenoh_arguments, resolve_timing_alias
 from shared.cli import command_parser
+from shared.errors import ConfigError
 from shared.messages import Goal, Notice, PlannedPath, RobotState, VelocityCommand
 from shared.node import TIMINGS, Participant, add_timing_arguments, node_bus, stop_event
 from shared.planning import DEFAULT_MAX_OMEGA, DEFAULT_MAX_SPEED, safe_twist, twist_to_command, view_from_messages
@@ -185,6 +186,9 @@ def run(args: argparse.Namespace, bus: Bus | None = None, stop: threading.Event 
     """The service; ``bus`` and ``stop`` are given when it shares a process (``socnav compose``)."""
     resolve_timing_alias(args)
     planner = registry.make(args.planner)
+    if getattr(planner, "privileged", False):
+        raise ConfigError(f"--planner {args.planner}: is told the episode's future, so it runs only in process "
+                          "(socnav evaluate, socnav collect), not as a service")
     if "torch" in sys.modules:  # a learned planner: small batches, where a thread pool only adds wake-ups
         sys.modules["torch"].set_num_threads(1)
     stop = stop or stop_event()

@@ -8,7 +8,8 @@ local CNP conditioned on the global path it is given), ``cnp-crowd`` / ``cnp-cro
 same that also sees every agent near it with its velocity, learned from and guarded by ``vo``), ``cnp-switch`` / ``cnp-switch-fallback`` (``cnp-path`` where only obstacles
 are in view, ``cnp-crowd`` where people are, services.local_planner.switch; guarded by ``vo``),
 ``dwa`` (the Dynamic Window Approach, services.local_planner.dwa), ``vo`` (sampling velocity obstacles with predicted motion, the
-crowd expert, services.local_planner.vo) and ``orca`` (the robot as an ORCA agent, CrowdNav's
+crowd expert, services.local_planner.vo), ``vo-privileged`` (``vo`` told the crowd's future, a teacher
+that runs only in process, services.local_planner.vo_privileged) and ``orca`` (the robot as an ORCA agent, CrowdNav's
 baseline, services.local_planner.orca). A new planner is one module with its core
 plus one ``register(name, factory)`` line at the end of this file; ``shared.checks`` tells whether
 it keeps the contract. Factories import lazily, so listing names costs nothing.
@@ -53,6 +54,11 @@ def _dwa(**options: Any) -> LocalPlanner:
 def _vo(**options: Any) -> LocalPlanner:
     from services.local_planner.vo import VOPlanner
     return VOPlanner(**options)
+
+
+def _vo_privileged(**options: Any) -> LocalPlanner:
+    from services.local_planner.vo_privileged import PrivilegedVO
+    return PrivilegedVO(**options)
 
 
 def _orca(**options: Any) -> LocalPlanner:
@@ -151,6 +157,8 @@ register("dwa", _dwa,
          "the Dynamic Window Approach (classical baseline)")
 register("vo", _vo,
          "sampling velocity obstacles with every agent's predicted motion: the crowd expert")
+register("vo-privileged", _vo_privileged,
+         "vo told the crowd's future tracks: a teacher for slow control rates (in process only)")
 register("orca", _orca,
          "the robot as an ORCA agent through RVO2 (CrowdNav's baseline)")
 register("cnp-local", _cnp_local,

@@ -191,8 +191,7 @@ class VOPlanner:
                 + cfg.smooth * np.hypot(*(candidates - velocity).T))
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
         if cfg.personal > 0.0 and len(pedestrians):
-            intrusion = first_contact_times(position, candidates, pedestrians,
-                                            np.full(len(pedestrians), ROBOT_RADIUS + cfg.personal_space))
+            intrusion = self.personal_space_times(position, candidates, view, ROBOT_RADIUS + cfg.personal_space)
             cost += cfg.personal * np.maximum(0.0, 1.0 - intrusion / cfg.horizon) * speed / cfg.max_speed
         chosen = candidates[int(np.argmin(cost))]
         if cfg.temperature > 0.0:
@@ -332,6 +331,13 @@ class VOPlanner:
             angle = math.atan2(offset[k, 1], offset[k, 0]) + side * half
             direction = np.array([math.cos(angle), math.sin(angle)])
         return direction
+
+    def personal_space_times(self, position: np.ndarray, candidates: np.ndarray, view: WorldView,
+                             reach: float) -> np.ndarray:
+        """Per candidate (S,): when the robot's centre first comes within ``reach`` of a pedestrian's
+        disc, every pedestrian keeping its velocity."""
+        pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
+        return first_contact_times(position, candidates, pedestrians, np.full(len(pedestrians), reach))
 
     def time_to_collision(self, position: np.ndarray, candidates: np.ndarray, view: WorldView) -> np.ndarray:
         """Per candidate (S,): the first time (s) the robot disc plus margin touches a disc or wall, inf if never."""

@@ -21,8 +21,11 @@ changes nothing they compute.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable
+
+import numpy as np
 
 from services.pedestrians.crowd import Crowd, make_crowd
 from services.sim.core import Simulator
@@ -39,6 +42,21 @@ def default_crowd(scenario: Scenario) -> Crowd:
     """The scenario's crowd, SFM or ORCA by its ``pedestrian_model`` (services.pedestrians.make_crowd,
     as the pedestrians node builds it)."""
     return make_crowd(scenario)
+
+
+def roll_crowd(scenario: Scenario, dt: float, ticks: int, crowd_factory: CrowdFactory | None = None):
+    """(ticks + 1, M, 5): the scenario's crowd stepped ``ticks`` times at ``dt`` without the robot,
+    beside the obstacles of a simulator whose robot stands still (rows x, y, radius, vx, vy). For
+    people who do not see the robot it is what they do in any episode of the scenario at ``dt``."""
+    crowd = (crowd_factory or default_crowd)(scenario)
+    sim = Simulator(scenario, dt=dt)
+    states = [crowd.states()]
+    sim.place_pedestrians(states[0])
+    for _ in range(ticks):
+        states.append(crowd.step(dt, None, sim.view().obstacles))
+        sim.set_pedestrians(states[-1])
+        sim.step(None)
+    return np.stack(states)
 
 
 class Episode:
@@ -112,6 +130,9 @@ def run_episode(scenario: Scenario, planner: LocalPlanner, crowd_factory: CrowdF
     planned from view_k exactly as the lockstep global-planner service does.
     """
     planner.reset()
+    if getattr(planner, "privileged", False):  # a teacher told the crowd's future (vo-privileged)
+        ticks = tick_limit(scenario, dt) + math.ceil(planner.foresight / dt) + 1
+        planner.foresee(roll_crowd(scenario, dt, ticks, crowd_factory) if scenario.pedestrians else None, dt)
     episode = Episode(scenario, crowd_factory, dt, substeps, global_planner)
     drivers: Counter[str] = Counter()
     reports_source = hasattr(planner, "last_source")

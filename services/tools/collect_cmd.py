@@ -54,7 +54,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         help="run the episodes on the Ray cluster at ADDRESS (HOST:PORT, ray://HOST:PORT or auto; "
                              "needs the ray extra: pip install -e '.[ray]')")
     parser.add_argument("--expert", choices=EXPERTS, default="sfm",
-                        help="demonstrator / DAgger labeller: sfm (the paper's) or vo (the crowd expert)")
+                        help="demonstrator / DAgger labeller: sfm (the paper's), vo (the crowd expert) or "
+                             "vo-privileged (vo told the crowd's future tracks, a teacher for slow control rates)")
     parser.add_argument("--keep-failures", action="store_true", help="keep collisions and timeouts")
     parser.add_argument("--driver", default=None, metavar="NAVIGATOR",
                         help="DAgger: this navigator drives, the SFM expert labels its states")
