@@ -113,3 +113,22 @@ def test_it_demonstrates_and_labels_dagger_states():
     driven = run_episode(scenario, PrivilegedVO(), dt=0.25)
     assert len(labels.labels) > 1
     assert labels.labels[0] == pytest.approx(tuple(driven.twists[0])), "the first view is the same"
+
+
+def test_the_compiled_contact_times_are_the_numpy_ones_bit_for_bit():
+    """Random tracks that turn, people overlapping the robot at the start or later, still ones."""
+    from services.local_planner.vo_privileged import track_contact_times_numpy
+
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        people, steps = int(rng.integers(1, 15)), int(rng.integers(1, 20))
+        period = float(rng.choice([0.05, 0.1, 0.25]))
+        start = rng.uniform(-3, 3, (people, 2))
+        tracks = start[None] + np.cumsum(rng.uniform(-1, 1, (steps + 1, people, 2)) * period, axis=0)
+        tracks[:, : people // 3] = tracks[:1, : people // 3]  # some stand still
+        candidates = np.vstack([np.zeros((1, 2)), rng.uniform(-1, 1, (30, 2))])
+        reach = rng.uniform(0.3, 1.0, people)
+        position = rng.uniform(-1, 1, 2)
+        compiled = track_contact_times(position, candidates, tracks, period, reach)
+        reference = track_contact_times_numpy(position, candidates, tracks, period, reach)
+        assert np.array_equal(compiled, reference), trial

@@ -44,3 +44,44 @@ def first_contact_times(x, y, candidates, discs, reach):
             if time < out[s]:
                 out[s] = time
     return out
+
+
+_TRACK_SIGNATURE = "float64[::1](float64, float64, float64[:, ::1], float64[:, :, ::1], float64, float64[::1])"
+
+
+@njit(_TRACK_SIGNATURE, cache=True, nogil=True, error_model="numpy")
+def track_contact_times(x, y, candidates, tracks, period, reach):
+    """(S,): :func:`services.local_planner.vo_privileged.track_contact_times_numpy` as one loop, operation
+    for operation: per candidate and person, the segments of the person's track in order until the
+    first contact (a contact in one segment comes before any in the next), and none past the
+    candidate's earliest contact so far."""
+    count, people, segments = candidates.shape[0], tracks.shape[1], tracks.shape[0] - 1
+    out = np.full(count, np.inf)
+    for s in range(count):
+        vx, vy = candidates[s, 0], candidates[s, 1]
+        for n in range(people):
+            for k in range(segments):
+                start = k * period
+                if start >= out[s]:
+                    break
+                px, py = tracks[k, n, 0], tracks[k, n, 1]
+                ux, uy = (tracks[k + 1, n, 0] - px) / period, (tracks[k + 1, n, 1] - py) / period
+                ox, oy = (x + vx * start) - px, (y + vy * start) - py
+                rx, ry = vx - ux, vy - uy
+                a = rx * rx + ry * ry
+                b = ox * rx + oy * ry
+                c = (ox * ox + oy * oy) - reach[n] * reach[n]
+                if c <= 0.0:
+                    time = 0.0 if b < 0.0 else math.inf
+                else:
+                    disc = b * b - a * c
+                    time = math.inf
+                    if disc >= 0.0 and b < 0.0 and a > 1e-12:
+                        root = (-b - math.sqrt(max(disc, 0.0))) / a
+                        if root <= period:
+                            time = max(root, 0.0)
+                if time < math.inf:
+                    if start + time < out[s]:
+                        out[s] = start + time
+                    break
+    return out

@@ -23,12 +23,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.local_planner import vo_kernel
 from services.local_planner.vo import VOPlanner
 from shared.planning import ROBOT_RADIUS, WorldView
 
 
 def track_contact_times(position: np.ndarray, candidates: np.ndarray, tracks: np.ndarray, period: float,
                         reach: np.ndarray) -> np.ndarray:
+    """:func:`track_contact_times_numpy`, bit for bit, as one compiled loop
+    (:func:`services.local_planner.vo_kernel.track_contact_times`)."""
+    return vo_kernel.track_contact_times(
+        float(position[0]), float(position[1]), np.ascontiguousarray(candidates, dtype=np.float64),
+        np.ascontiguousarray(tracks, dtype=np.float64), float(period), np.ascontiguousarray(reach, dtype=np.float64))
+
+
+def track_contact_times_numpy(position: np.ndarray, candidates: np.ndarray, tracks: np.ndarray, period: float,
+                              reach: np.ndarray) -> np.ndarray:
     """(S,): the first time the robot's centre, from ``position`` at each candidate velocity, comes
     within ``reach`` (N,) of a person's centre, each person moving in a straight line between the
     rows of ``tracks`` (T + 1, N, 2), ``period`` s apart. Overlapping at the start counts as 0
