@@ -229,3 +229,20 @@ def test_evaluate_global_rows_say_which_scene_was_repaired():
         ("cnp", False), ("cnp", True), ("straight", False), ("straight", False)]
     assert results["summary"]["cnp"]["repaired_rate"] == 0.5
     assert results["summary"]["straight"]["repaired_rate"] == 0.0
+
+
+def test_batched_clearances_are_each_paths_clearance_bit_for_bit():
+    """:func:`clearances` (a batch of candidate paths at once, as mode selection ranks them) gives
+    each path's :func:`clearance` exactly, with and without obstacles, padding rows ignored."""
+    from services.global_planner.geometry import clearance, clearances
+
+    rng = np.random.default_rng(8)
+    room = np.array([-4.0, 4.0, -1.0, 14.0])
+    paths = np.cumsum(rng.uniform(-0.3, 0.3, (12, 30, 2)), axis=1) + np.array([0.0, 6.0])
+    obstacles = np.column_stack([rng.uniform(-3, 3, 6), rng.uniform(1, 12, 6), rng.uniform(0.2, 0.6, 6),
+                                 np.zeros(6), np.zeros(6)])
+    obstacles[-1, 2] = 0.0  # padding
+    for rows in (obstacles, np.zeros((0, 5))):
+        batch = clearances(paths, rows, room)
+        assert batch.shape == (12,)
+        assert [float(g) for g in batch] == [clearance(p, rows, room) for p in paths]

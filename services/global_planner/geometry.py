@@ -38,6 +38,25 @@ def segment_distance(a: np.ndarray, b: np.ndarray, centres: np.ndarray) -> np.nd
     return np.linalg.norm(ac - s[..., None] * ab, axis=-1)
 
 
+def clearances(paths: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM) -> np.ndarray:
+    """:func:`clearance` of each path of a batch (C, K, 2), K >= 2, in one set of array operations
+    (the same per element, so bit for bit the same figures): (C,)."""
+    paths = np.asarray(paths, dtype=np.float64)
+    x_min, x_max, y_min, y_max = np.asarray(room, dtype=np.float64)
+    walls = np.minimum(np.minimum((paths[..., 0] - x_min).min(-1), (x_max - paths[..., 0]).min(-1)),
+                       np.minimum((paths[..., 1] - y_min).min(-1), (y_max - paths[..., 1]).min(-1))) - ROBOT_RADIUS
+    real = real_obstacles(obstacles)
+    if not len(real):
+        return walls
+    a, b = paths[:, :-1], paths[:, 1:]
+    ab = (b - a)[..., None, :]
+    ac = real[:, :2] - a[..., None, :]
+    length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
+    s = np.clip((ac * ab).sum(-1) / length2, 0.0, 1.0)
+    gaps = np.linalg.norm(ac - s[..., None] * ab, axis=-1) - real[:, 2] - ROBOT_RADIUS
+    return np.minimum(walls, gaps.min(axis=(1, 2)))
+
+
 def clearance(points: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM) -> float:
     """Smallest gap (m) between the robot disc swept along the polyline and any obstacle or wall.
 

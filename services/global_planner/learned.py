@@ -26,6 +26,7 @@ from services.global_planner.geometry import (
     CLEARANCE_MARGIN,
     DEFAULT_ROOM,
     clearance,
+    clearances,
     real_obstacles,
     repair,
     segment_distance,
@@ -187,8 +188,10 @@ class CNPPlanner:
         mean, sigma = self.model(context_u, context_y, query.expand(count, -1, -1), mask)
         return self.norm.y_back(mean).double().numpy(), self.norm.sigma_back(sigma).double().numpy()
 
-    def _candidate(self, vias, points, sigmas, obstacles, room) -> Candidate:
-        gap, length = clearance(points, obstacles, room), polyline.length(points)
+    def _candidate(self, vias, points, sigmas, obstacles, room, gap: float | None = None) -> Candidate:
+        """``gap``: the path's :func:`clearance` when already known (a batch's :func:`clearances`)."""
+        gap = clearance(points, obstacles, room) if gap is None else float(gap)
+        length = polyline.length(points)
         spread = float(np.linalg.norm(sigmas, axis=-1).mean())
         cost = (length + self.sigma_weight * spread
                 + self.clearance_weight * max(0.0, self.preferred_clearance - gap))
@@ -271,9 +274,10 @@ class CNPPlanner:
                 break
             found = any(c is not None and c.collision_free for c in done)
             means, sigmas = self.decode(gamma, [contexts[i] for i in todo])
+            gaps = clearances(means, real, room)
             margin = ROBOT_RADIUS + self.via_clearances[0] + self.refine_growth * round_
-            for i, mean, sigma in zip(todo, means, sigmas):
-                candidate = self._candidate(vias_list[i], mean, sigma, real, room)
+            for i, mean, sigma, gap in zip(todo, means, sigmas, gaps):
+                candidate = self._candidate(vias_list[i], mean, sigma, real, room, gap)
                 if widest[i] is None or candidate.clearance > widest[i].clearance:
                     widest[i] = candidate
                 if candidate.collision_free or round_ == self.refine_rounds or found:
