@@ -159,6 +159,21 @@ def test_push_outs_one_per_hit_obstacle_clear_of_it():
         assert np.sign(point[0]) == -np.sign(obstacle[0])
 
 
+def test_batched_push_outs_are_each_paths_push_outs_bit_for_bit():
+    """The batch form refinement uses gives each path's pushes, obstacles and walls, in order."""
+    rng = np.random.default_rng(9)
+    room = np.array([-2.0, 2.0, -1.0, 11.0])
+    paths = np.cumsum(rng.uniform(-0.4, 0.4, (10, 40, 2)), axis=1) + np.array([0.0, 2.0])
+    obstacles = np.column_stack([rng.uniform(-2, 2, 7), rng.uniform(0, 10, 7), rng.uniform(0.2, 0.6, 7),
+                                 np.zeros(7), np.zeros(7)])
+    batch = core.CNPPlanner._push_outs_batch(paths, obstacles, room, 0.8, 0.05)
+    assert sum(len(pushes) for pushes in batch) >= 5
+    for path, pushes in zip(paths, batch):
+        single = core.CNPPlanner._push_outs(path, obstacles, room, 0.8, 0.05)
+        assert [k for k, _ in pushes] == [k for k, _ in single]
+        assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(pushes, single))
+
+
 def _line(start=(0.0, 0.0), goal=(0.0, 13.0), count=101) -> np.ndarray:
     return np.linspace(start, goal, count)
 

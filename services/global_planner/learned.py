@@ -276,14 +276,19 @@ class CNPPlanner:
             means, sigmas = self.decode(gamma, [contexts[i] for i in todo])
             gaps = clearances(means, real, room)
             margin = ROBOT_RADIUS + self.via_clearances[0] + self.refine_growth * round_
-            for i, mean, sigma, gap in zip(todo, means, sigmas, gaps):
+            refine = []
+            for row, (i, mean, sigma, gap) in enumerate(zip(todo, means, sigmas, gaps)):
                 candidate = self._candidate(vias_list[i], mean, sigma, real, room, gap)
                 if widest[i] is None or candidate.clearance > widest[i].clearance:
                     widest[i] = candidate
                 if candidate.collision_free or round_ == self.refine_rounds or found:
                     done[i] = candidate if candidate.collision_free else widest[i]
                     continue
-                pushes = self._push_outs(mean, real, room, margin, self.min_clearance)
+                refine.append((i, row))
+            if not refine:
+                continue
+            batch = self._push_outs_batch(means[[row for _, row in refine]], real, room, margin, self.min_clearance)
+            for (i, _), pushes in zip(refine, batch):
                 vias = [(float(t[k]), float(x), float(y)) for k, (x, y) in pushes]
                 contexts[i] = contexts[i] + vias * self.refine_weight
                 vias_list[i] = vias_list[i] + vias
@@ -309,6 +314,32 @@ class CNPPlanner:
             pushes.append((k, mean[k]))
         low, high = [x_min + margin, y_min + margin], [x_max - margin, y_max - margin]
         return [(k, np.clip(point, low, high)) for k, point in pushes]
+
+    @staticmethod
+    def _push_outs_batch(means, real, room, margin, within: float = 0.0) -> list[list[tuple[int, np.ndarray]]]:
+        """:meth:`_push_outs` of each path of a batch (C, K, 2), the distances in one set of array
+        operations (the same per element, so the same pushes bit for bit)."""
+        x_min, x_max, y_min, y_max = room
+        offset = means[:, :, None, :] - real[None, None, :, :2]
+        distance = np.linalg.norm(offset, axis=-1)
+        gap = distance - real[None, None, :, 2] - ROBOT_RADIUS
+        walls = np.minimum(np.minimum(means[..., 0] - x_min, x_max - means[..., 0]),
+                           np.minimum(means[..., 1] - y_min, y_max - means[..., 1])) - ROBOT_RADIUS
+        hit = gap.min(axis=1) <= within
+        deepest = np.argmin(gap, axis=1)
+        wall_hit, wall_deepest = walls.min(axis=1) <= within, np.argmin(walls, axis=1)
+        low, high = [x_min + margin, y_min + margin], [x_max - margin, y_max - margin]
+        batch = []
+        for c in range(len(means)):
+            pushes = []
+            for n in np.where(hit[c])[0]:
+                k = int(deepest[c, n])
+                pushes.append((k, real[n, :2] + offset[c, k, n] / max(distance[c, k, n], 1e-6) * (real[n, 2] + margin)))
+            if wall_hit[c]:
+                k = int(wall_deepest[c])
+                pushes.append((k, means[c, k]))
+            batch.append([(k, np.clip(point, low, high)) for k, point in pushes])
+        return batch
 
     def choose(self, candidates: list[Candidate]) -> Candidate:
         """Lowest cost among the collision-free (clear by ``min_clearance``); if none is, the one
