@@ -8,15 +8,15 @@ people come from their actual tracks over the horizon, not from straight lines. 
 the in-process runner rolls a copy of the scenario's crowd forward without the robot, at the
 episode's period (``services.stack.inprocess.roll_crowd``), and hands the tracks over
 (:meth:`PrivilegedVO.foresee`): for people who do not see the robot (``circle-crossing`` and
-``square-crossing`` by default) they are exactly what those people will do; for people who see it,
-what they would do without it. Between two rolled
-states each person moves in a straight line (a crowd step moves each at one velocity), so each
-contact time is exact per segment. Obstacles and walls stay as ``vo`` has them.
+``square-crossing`` by default) they are exactly what those people will do; for people who see
+it, what they would do without it. Between two rolled states each person moves in a straight line
+(a crowd step moves each at one velocity), so each contact time is exact per segment. Obstacles
+and walls stay as ``vo`` has them.
 
 It is privileged (the future is not observable), so it runs only in process (``socnav evaluate``,
-``socnav collect --expert vo-privileged``), to label demonstrations and DAgger states where a
-learned planner, shown only the present, must learn to anticipate. A view whose people are not where the tracks have
-them (another scenario, people who saw the robot, no tracks yet) is planned as ``vo`` plans it.
+``socnav collect --expert vo-privileged``, a DAgger labeller), a teacher and a measure of what
+prediction costs ``vo`` at slow rates. A view whose people are not where the tracks have them
+(another scenario, people who saw the robot, no tracks yet) is planned as ``vo`` plans it.
 """
 
 from __future__ import annotations
