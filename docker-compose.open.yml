@@ -51,7 +51,7 @@ services:
     volumes: ['${SOCNAV_SCENARIOS:-./deploy/scenarios}:/scenarios:ro', '${SOCNAV_RECORDINGS:-./recordings}:/recordings']
     command: [sim, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}',
       --participants, 'pedestrians,local-planner,global-planner', --answers, 'cmd_vel,world/pedestrians',
-      --out, '/recordings/${SOCNAV_EPISODE:-episode}']
+      --out, '/recordings/${SOCNAV_EPISODE:-episode}', --start-timeout, '120']
     healthcheck:
       test: [CMD, socnav, bus, echo, socnav/clock, --count, '1']
       interval: 10s

@@ -64,7 +64,7 @@ services:
     command: [sim, --scenario, '/scenarios/${SOCNAV_SCENARIO:-one-obstacle.json}', --timing, '${SOCNAV_TIMING:-realtime}',
       --participants, 'pedestrians,local-planner,global-planner', --answers, 'cmd_vel,world/pedestrians',
       --out, '/recordings/${SOCNAV_EPISODE:-episode}', --tls-ca, /certs/ca.pem, --tls-cert, /certs/sim.pem,
-      --tls-key, /certs/sim.key]
+      --tls-key, /certs/sim.key, --start-timeout, '120']
     healthcheck:
       test: [CMD, socnav, bus, echo, socnav/clock, --count, '1']
       interval: 10s
