@@ -30,9 +30,9 @@ def real_obstacles(obstacles: np.ndarray) -> np.ndarray:
 
 
 def segment_distance(a: np.ndarray, b: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Distance from each segment a[i]-b[i] (S, 2) to each centre (N, 2): (S, N)."""
-    ab = (b - a)[:, None, :]
-    ac = centres[None, :, :] - a[:, None, :]
+    """Distance from each segment a[i]-b[i] (..., S, 2) to each centre (N, 2): (..., S, N)."""
+    ab = (b - a)[..., None, :]
+    ac = centres - a[..., None, :]
     length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
     s = np.clip((ac * ab).sum(-1) / length2, 0.0, 1.0)
     return np.linalg.norm(ac - s[..., None] * ab, axis=-1)
@@ -48,12 +48,7 @@ def clearances(paths: np.ndarray, obstacles: np.ndarray, room=DEFAULT_ROOM) -> n
     real = real_obstacles(obstacles)
     if not len(real):
         return walls
-    a, b = paths[:, :-1], paths[:, 1:]
-    ab = (b - a)[..., None, :]
-    ac = real[:, :2] - a[..., None, :]
-    length2 = np.maximum((ab ** 2).sum(-1), 1e-12)
-    s = np.clip((ac * ab).sum(-1) / length2, 0.0, 1.0)
-    gaps = np.linalg.norm(ac - s[..., None] * ab, axis=-1) - real[:, 2] - ROBOT_RADIUS
+    gaps = segment_distance(paths[:, :-1], paths[:, 1:], real[:, :2]) - real[:, 2] - ROBOT_RADIUS
     return np.minimum(walls, gaps.min(axis=(1, 2)))
 
 

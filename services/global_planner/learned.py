@@ -298,7 +298,8 @@ class CNPPlanner:
     def _push_outs(mean, real, room, margin, within: float = 0.0) -> list[tuple[int, np.ndarray]]:
         """(index, point) per obstacle or wall the path hits (comes within ``within`` m of, beyond
         the robot radius): its deepest point pushed ``margin`` beyond the obstacle's radius
-        (radially) or off the wall, kept inside the room."""
+        (radially) or off the wall, kept inside the room. Refinement runs the batch form,
+        :meth:`_push_outs_batch`; this one path at a time is its reference in tests."""
         x_min, x_max, y_min, y_max = room
         offset = mean[:, None, :] - real[None, :, :2]
         distance = np.linalg.norm(offset, axis=-1)

@@ -21,6 +21,8 @@ prediction costs ``vo`` at slow rates. A view whose people are not where the tra
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from services.local_planner import vo_kernel
@@ -113,9 +115,7 @@ class PrivilegedVO(VOPlanner):
         if ahead is None:
             return super().time_to_collision(position, candidates, view)
         pedestrians = np.asarray(view.pedestrians, dtype=float).reshape(-1, 5)
-        without = WorldView(view.time, view.robot, view.goal, view.obstacles, np.zeros((0, 5)), view.room,
-                            view.path, view.path_sigma)
-        ttc = super().time_to_collision(position, candidates, without)
+        ttc = super().time_to_collision(position, candidates, replace(view, pedestrians=np.zeros((0, 5))))
         present = pedestrians[:, 2] > 0.0
         if not present.any():
             return ttc

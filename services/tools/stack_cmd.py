@@ -179,8 +179,8 @@ def compose(stack: stacks.Stack, file_name: str, secure: bool = True) -> str:
             service["environment"] = client_env
             service["volumes"] = list(spec.volumes) + ([CERTS_VOLUME] if secure else [])
             service["command"] = stack.argv(node_name, values, zenoh=False, leave_out=optional)
-            if node_name == stack.clock:  # compose starts the containers one at a time, each may wait for its certificate
-                service["command"] += ["--start-timeout", CERTS_WAIT]
+            if node_name == stack.clock:  # compose starts the containers one at a time (and, secure, each
+                service["command"] += ["--start-timeout", CERTS_WAIT]  # may wait that long for its certificate)
         health = _healthcheck(stack, node_name, str(params["listen"]))
         if health:
             service["healthcheck"] = health
